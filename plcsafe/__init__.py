@@ -1,0 +1,1 @@
+"""plcsafe: safety monitoring with programmable light curtains."""

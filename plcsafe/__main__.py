@@ -1,0 +1,5 @@
+import sys
+
+from plcsafe.cli import main
+
+sys.exit(main())
