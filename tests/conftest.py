@@ -1,0 +1,57 @@
+"""Shared fixtures: an in-process Zenoh router on a free loopback port, multicast scouting off.
+
+Every test that touches the bus connects clients to ``router`` (127.0.0.1 only); nothing is
+ever sent to another address.
+"""
+
+from __future__ import annotations
+
+import socket
+import time
+
+import pytest
+import zenoh
+
+from common.bus import ZenohOptions, loopback, zenoh_config
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Router:
+    """An in-process router; ``client()`` gives the options for a session attached to it."""
+
+    def __init__(self, port: int):
+        self.port = port
+        self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.session = zenoh.open(zenoh_config(loopback(port, mode="router")))
+
+    def client(self) -> ZenohOptions:
+        return loopback(self.port)
+
+    def close(self) -> None:
+        self.session.close()
+
+
+@pytest.fixture
+def router():
+    """A fresh router per test (a function-scoped fixture keeps tests independent)."""
+    r = Router(free_port())
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+def wait_until(predicate, timeout_s: float = 5.0, period_s: float = 0.01) -> bool:
+    """Poll predicate until it is true or the deadline passes; returns the last value."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(period_s)
+    return bool(predicate())
