@@ -29,6 +29,8 @@ import numpy as np
 import pinocchio as pin
 from scipy.spatial import ConvexHull
 
+from common.errors import PlcsafeError
+
 __all__ = [
     "GP4_URDF",
     "JointError",
@@ -45,8 +47,11 @@ _DEFAULT_MAX_SAMPLING_ERROR_M = 0.003
 _DEFAULT_POINTS_PER_M2 = 50.0
 
 
-class JointError(ValueError):
+class JointError(PlcsafeError, ValueError):
     """A joint vector that cannot be used: unknown or missing joint, NaN/inf, or out of limits.
+
+    A :class:`~common.errors.PlcsafeError` and a ``ValueError``; on the safety path it means
+    "no valid joint input" for that robot.
 
     Attributes:
         robot: name of the robot model that rejected the input.
@@ -417,6 +422,19 @@ class RobotModel:
         self._max_point_speed_mps = self._worst_case_speed(point_joint)
         self._frozen = True
 
+    def renamed(self, name: str) -> "RobotModel":
+        """The same model under another name (e.g. the robot's id in the cell), sharing all geometry.
+
+        Cheap: nothing is recomputed, the read-only arrays and the Pinocchio model are shared,
+        and :func:`collision_points_many` still batches the two together.
+        """
+        clone = object.__new__(RobotModel)
+        for key, value in self.__dict__.items():
+            object.__setattr__(clone, key, value)
+        object.__setattr__(clone, "name", name)
+        object.__setattr__(clone, "_local", threading.local())
+        return clone
+
     def __setattr__(self, key: str, value: object) -> None:
         if getattr(self, "_frozen", False):
             raise AttributeError(f"RobotModel is immutable (tried to set {key!r})")
@@ -656,16 +674,16 @@ class RobotModel:
         if not len(self.primitives):
             return sdf
         world_from_prim = self._primitive_poses(q_one, pose)
-        prim_from_world_rot = np.swapaxes(world_from_prim[:, :3, :3], 1, 2)
-        # p_prim = R^T (p_world - t), for every primitive at once: (M, K, 3)
-        local = np.einsum("mij,mkj->mki", prim_from_world_rot, points[None] - world_from_prim[:, None, :3, 3])
+        # p_prim = R^T (p_world - t) for every primitive at once, in row form (p_world - t) @ R: (M, K, 3)
+        local = (points[None] - world_from_prim[:, None, :3, 3]) @ world_from_prim[:, :3, :3]
         if len(self._sphere_idx):
             s = self._sphere_idx
             sdf[s] = np.linalg.norm(local[s], axis=2) - self._radius[s, None]
         if len(self._cylinder_idx):
             c = self._cylinder_idx
-            radial = np.hypot(local[c][..., 0], local[c][..., 1]) - self._radius[c, None]
-            axial = np.abs(local[c][..., 2]) - self._half_length[c, None]
+            local_c = local[c]
+            radial = np.hypot(local_c[..., 0], local_c[..., 1]) - self._radius[c, None]
+            axial = np.abs(local_c[..., 2]) - self._half_length[c, None]
             outside = np.hypot(np.maximum(radial, 0.0), np.maximum(axial, 0.0))
             sdf[c] = outside + np.minimum(np.maximum(radial, axial), 0.0)
         if len(self._box_idx):
@@ -695,9 +713,14 @@ class RobotModel:
         jacobian = pin.computeJointJacobians(model, data, self._to_pin(qa))[:, self._idx_v]  # (6, n)
         base_from_joint = self._read_base_from_joints(data)
         points = self._points_from_joints(base_from_joint[None])[0]  # (P, 3) in base
-        linear, angular = jacobian[:3].T, jacobian[3:].T  # (n, 3) each
-        speed = np.linalg.norm(linear[:, None, :] + np.cross(angular[:, None, :], points[None]), axis=2)
+        (vx, vy, vz), (wx, wy, wz) = jacobian[:3, :, None], jacobian[3:, :, None]  # (n, 1) each
+        px, py, pz = points.T  # (P,) each
+        # |v + w x p| for every (joint, point), written out: np.cross is several times slower here.
+        speed = np.sqrt(
+            (vx + wy * pz - wz * py) ** 2 + (vy + wz * px - wx * pz) ** 2 + (vz + wx * py - wy * px) ** 2
+        )
         reach = np.where(self._moved, speed, 0.0).max(axis=1)
+        angular = jacobian[3:].T
         reach = reach + np.linalg.norm(angular, axis=1) * self.sampling_error_m * self._moved.any(axis=1)
         return float(np.abs(qdot_a) @ reach)
 
@@ -751,7 +774,8 @@ def collision_points_many(
     """Collision points in world for many robots at once: robot i -> (P_i, 3) float64.
 
     ``models[i]``, ``qs[i]`` (n_i,) and ``world_from_bases[i]`` (4, 4) describe robot i; robots
-    that share one :class:`RobotModel` instance are transformed in a single vectorised batch.
+    that share one model (the same instance, or :meth:`RobotModel.renamed` copies of it) are
+    transformed in a single vectorised batch.
     """
     if not (len(models) == len(qs) == len(world_from_bases)):
         raise ValueError(
@@ -761,7 +785,7 @@ def collision_points_many(
     out: list[np.ndarray | None] = [None] * len(models)
     groups: dict[int, list[int]] = {}
     for i, model in enumerate(models):
-        groups.setdefault(id(model), []).append(i)
+        groups.setdefault(id(model._selector), []).append(i)  # shared by renamed copies
     for members in groups.values():
         model = models[members[0]]
         q_batch = np.stack([model._q_one(qs[i]) for i in members])

@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial import ConvexHull
 
+from common.errors import PlcsafeError
 from common.robot import GP4_URDF, JointError, RobotModel, collision_points_many, pose_matrix
 
 GP4_JOINTS = ("joint_1_s", "joint_2_l", "joint_3_u", "joint_4_r", "joint_5_b", "joint_6_t")
@@ -175,7 +176,7 @@ def test_batched_points_equal_per_config(qs, world_from_base):
 
 def test_collision_points_many(gp4):
     other = RobotModel.from_urdf(GP4_URDF, name="robot_b")
-    models = [gp4, other, gp4]
+    models = [gp4, other, gp4.renamed("robot_c")]
     rng = np.random.default_rng(1)
     qs = [rng.uniform(gp4.lower_rad, gp4.upper_rad) for _ in models]
     bases = [pose_matrix([i, 1.0, 0.7], [0, 0, i]) for i in range(3)]
@@ -270,7 +271,7 @@ def test_check_joints_rejects(gp4, names, values, field, pattern):
     assert info.value.field == field
     assert info.value.robot == "robot_a"
     assert "robot 'robot_a'" in str(info.value)
-    assert isinstance(info.value, ValueError)
+    assert isinstance(info.value, ValueError) and isinstance(info.value, PlcsafeError)
 
 
 def test_check_joints_tolerance(gp4):
@@ -290,6 +291,17 @@ def test_shape_errors(gp4):
         gp4.collision_points_in_world(np.zeros((2, 6)), np.stack([np.eye(4)] * 3))
     with pytest.raises(KeyError, match="unknown frame 'flange'"):
         gp4.frame_in_base(np.zeros(6), "flange")
+
+
+def test_renamed_shares_geometry(gp4):
+    other = gp4.renamed("robot_z")
+    assert other.name == "robot_z" and gp4.name == "robot_a"
+    q = np.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.6])
+    np.testing.assert_array_equal(other.collision_points_in_world(q, np.eye(4)), gp4.collision_points_in_world(q, np.eye(4)))
+    with pytest.raises(JointError, match="robot 'robot_z'"):
+        other.check_joints(GP4_JOINTS, [9.0] * 6)
+    with pytest.raises(AttributeError):
+        other.name = "again"
 
 
 def test_model_is_immutable_and_thread_safe(gp4):
