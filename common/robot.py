@@ -126,8 +126,7 @@ def _floats(text: str | None, count: int, default: float, where: str) -> tuple[f
     return values
 
 
-def _parse_primitives(urdf_path: pathlib.Path) -> tuple[Primitive, ...]:
-    root = ET.parse(urdf_path).getroot()
+def _parse_primitives(root: ET.Element, urdf_path: pathlib.Path) -> tuple[Primitive, ...]:
     primitives: list[Primitive] = []
     for link in root.findall("link"):
         link_name = link.get("name", "")
@@ -462,10 +461,11 @@ class RobotModel:
         urdf_path = pathlib.Path(path)
         if not urdf_path.is_file():
             raise FileNotFoundError(f"URDF not found: {urdf_path}")
-        primitives = _parse_primitives(urdf_path)
+        root = ET.parse(urdf_path).getroot()
+        primitives = _parse_primitives(root, urdf_path)
         model = pin.buildModelFromUrdf(str(urdf_path))
         if name is None:
-            name = ET.parse(urdf_path).getroot().get("name") or urdf_path.stem
+            name = root.get("name") or urdf_path.stem
         return cls(model, primitives, name=name, max_sampling_error_m=max_sampling_error_m, points_per_m2=points_per_m2)
 
     def __repr__(self) -> str:

@@ -199,6 +199,17 @@ def test_points_lie_on_their_primitive_surface(q, world_from_base):
     assert np.all(_GP4.distance_to_surface(points, q, world_from_base) <= 1e-12)
 
 
+@settings(max_examples=20, deadline=None)
+@given(q=q_in_limits())
+def test_geometry_covers_the_kinematic_skeleton(q):
+    """Every segment between successive joint origins, and tool0, lies inside the primitives."""
+    chain = gp4_chain(q)
+    origins = [np.array([0.0, 0.0, 0.01])] + [chain[f][:3, 3] for f in ("link_1_s", "link_3_u", "link_4_r", "tool0")]
+    t = np.linspace(0.0, 1.0, 25)[:, None]
+    skeleton = np.concatenate([a + t * (b - a) for a, b in zip(origins[:-1], origins[1:])])
+    assert np.all(_GP4.distance_to_surface(skeleton, q, np.eye(4)) < -0.005)
+
+
 def test_hull_of_samples_encloses_each_primitive_within_sampling_error(gp4):
     """max over directions of (true support - sample support) is the hull's shortfall."""
     q = np.array([0.2, 0.3, -0.1, 0.4, 0.5, 0.6])
