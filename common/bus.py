@@ -192,6 +192,7 @@ class Received:
     message: Message | None = None
     error: DecodeError | None = None
     alive: bool | None = None  # liveliness samples: True = token appeared, False = gone
+    payload: bytes | None = None  # raw subscriptions only: the undecoded bytes
 
 
 @dataclass(eq=False)
@@ -202,6 +203,7 @@ class Subscription:
     key: str
     depth: int | None
     queue: deque = field(default_factory=deque)
+    raw: bool = False
     received: int = 0
     errors: int = 0
 
@@ -215,8 +217,8 @@ class Inbox:
         self._pending = 0
         self.subs: list[Subscription] = []
 
-    def add(self, name: str, key: str, depth: int | None) -> Subscription:
-        sub = Subscription(name, key, depth, deque(maxlen=depth))
+    def add(self, name: str, key: str, depth: int | None, *, raw: bool = False) -> Subscription:
+        sub = Subscription(name, key, depth, deque(maxlen=depth), raw)
         self.subs.append(sub)
         return sub
 
@@ -346,9 +348,10 @@ class Bus:
         """Publish once without a declared publisher."""
         self.session.put(key, encode(msg), encoding=_encoding(msg), **qos)
 
-    def subscribe(self, key: str, *, name: str | None = None, depth: int | None = None) -> Subscription:
-        """Subscribe to key; samples wait in the inbox (``depth`` newest kept, None = all)."""
-        sub = self.inbox.add(name or key, key, depth)
+    def subscribe(self, key: str, *, name: str | None = None, depth: int | None = None, raw: bool = False) -> Subscription:
+        """Subscribe to key; samples wait in the inbox (``depth`` newest kept, None = all).
+        ``raw`` subscriptions yield the undecoded payload (for tools, never the safety path)."""
+        sub = self.inbox.add(name or key, key, depth, raw=raw)
         inbox = self.inbox
 
         def on_sample(sample: Any) -> None:
@@ -375,6 +378,9 @@ class Bus:
             if isinstance(payload, bool):
                 yield Received(sub, key, recv_ns, alive=payload)
                 continue
+            if sub.raw:
+                yield Received(sub, key, recv_ns, payload=payload)
+                continue
             try:
                 yield Received(sub, key, recv_ns, message=decode(payload))
             except DecodeError as err:
@@ -399,8 +405,3 @@ def wait_for_liveliness(session: Any, key: str, timeout_s: float) -> bool:
                 return True
         time.sleep(0.05)
     return False
-
-
-def names(items: Iterable[Received], sub: Subscription) -> list[Received]:
-    """The items of one subscription, in arrival order."""
-    return [it for it in items if it.sub is sub]

@@ -306,7 +306,7 @@ class Cell:
             model = cache[path]
             if r.joint_names is not None and tuple(r.joint_names) != tuple(model.joint_names):
                 raise ConfigError(self.path, f"robots[{r.id}].joint_names", r.joint_names, f"the URDF's actuated joints {list(model.joint_names)}")
-            models[r.id] = model
+            models[r.id] = model.renamed(r.id)
         return models
 
     def stopping_time_s(self, robot_id: str) -> float:
@@ -331,7 +331,9 @@ def _loc(loc: tuple[Any, ...], data: Any) -> tuple[str, Any]:
     parts: list[str] = []
     node = data
     for p in loc:
-        if isinstance(p, int) and isinstance(node, list) and p < len(node):
+        if isinstance(p, int) and isinstance(node, list) and p >= len(node):
+            break  # a missing element: the list itself is at fault
+        if isinstance(p, int) and isinstance(node, list):
             item = node[p]
             ident = item.get("id") if isinstance(item, dict) else None
             parts[-1] = f"{parts[-1]}[{ident}]" if ident else f"{parts[-1]}[{p}]"
@@ -363,8 +365,9 @@ def load_cell(path: str | Path) -> Cell:
         if isinstance(original, _RefError):
             field, value = _loc(tuple(int(x) if x.isdigit() else x for x in original.field.split(".")), data)
             raise ConfigError(path, field, original.value, original.expected) from None
-        field, value = _loc(tuple(err.get("loc", ())), data)
-        if err.get("type") == "missing":
+        loc = tuple(err.get("loc", ()))
+        field, value = _loc(loc, data)
+        if err.get("type") == "missing" and value is None:
             value = "<missing>"
         raise ConfigError(path, field, value if value is not None else err.get("input"), err.get("msg", "invalid")) from None
     return Cell(path, doc)

@@ -4,6 +4,7 @@
 
     PlcsafeError
     ├── ConfigError            a cell/stack/layout file is invalid (file, field, value, expected)
+    ├── JointError             (common.robot) joint names/values unknown, NaN or out of limits
     └── DecodeError            a wire payload was rejected (field, reason)
         ├── MalformedPayload   not a msgpack map, or truncated
         ├── UnknownSchema      the schema string names no registered message

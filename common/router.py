@@ -1,0 +1,42 @@
+"""``plcsafe router``: a Zenoh router in Python (zenohd is not installable from our registries;
+a Python session in router mode is a full router).
+
+Prints one readiness line (``router listening on ...``) once the session is open and runs
+until SIGINT/SIGTERM, then closes the session within a second.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+import zenoh
+
+from common.bus import Shutdown, ZenohOptions, add_zenoh_args, zenoh_config
+
+
+def main(argv: list[str]) -> int:
+    """Run a router until SIGINT/SIGTERM."""
+    ap = argparse.ArgumentParser(prog="plcsafe router", description="Run a Zenoh router (a Python session in router mode).")
+    add_zenoh_args(ap)
+    ap.add_argument("--log-level", default="INFO")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s router: %(message)s")
+    opts = ZenohOptions.from_args(args)
+    if opts.mode not in (None, "router"):
+        ap.error(f"--mode {opts.mode}: a router runs in mode router")
+    listen = opts.listen or ("tcp/127.0.0.1:7447",)
+    opts = ZenohOptions(mode="router", connect=opts.connect, listen=listen, config_file=opts.config_file,
+                        no_multicast_scouting=opts.no_multicast_scouting, cfg=opts.cfg)
+    shutdown = Shutdown()
+    try:
+        conf = zenoh_config(opts)
+    except ValueError as exc:
+        print(f"plcsafe router: {exc}", file=sys.stderr)
+        return 2
+    with zenoh.open(conf) as session:
+        print(f"router listening on {', '.join(listen)} (zid {session.zid()})", flush=True)
+        while not shutdown.wait(0.2):
+            pass
+    return 0
