@@ -1,0 +1,679 @@
+"""The stop arbiter's decisions: per-robot permits, debounced intrusion stops, watchdogs, resume.
+
+Pure logic. :class:`Arbiter` is fed typed events, each with the time it was received
+(``on_detection(det, now_ns)``, ``on_health``, ``on_curtain``, ``on_joints``, ``on_status``,
+``on_liveliness``, ``on_decode_error``, ``on_reset``, ``tick`` for deadlines) and returns
+:class:`Actions`: permits that changed (publish them at once), incidents to log and publish,
+reset replies, and whether the per-robot state changed. Time is always passed in, so every
+watchdog is testable without sleeping. This module never imports zenoh and never touches a file.
+
+Fail closed. A robot is permitted only while the arbiter can vouch for it: every sensor
+guarding it sends fresh, healthy safety frames imaged on a fresh curtain that covers the
+robot, the sensor's driver and planner are alive, the robot's joints are fresh and valid,
+no message on one of its safety keys failed to decode, and no debounced intrusion is active.
+Each failed condition is a *cause*; a robot with any cause is stopped. At start-up every
+input is missing, so every robot starts stopped; under manual-reset policy a (re)started
+arbiter additionally waits for an accepted reset (restart interlock).
+
+State machine per robot::
+
+    RUNNING --cause--> STOPPING (permit withdrawn; one Incident) --status 'stopped'--> STOPPED
+    STOPPING/STOPPED --no cause, N clear frames per guard, [reset accepted]--> RUNNING
+
+A robot resumes from STOPPING without a 'stopped' status only once its stopping time plus the
+permit timeout has passed since the withdrawal (a robot that reports no status must have
+stopped by then, as its own permit timeout forces it to).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Iterable, Optional
+
+import numpy as np
+
+from common.config import Cell
+from common.messages import (
+    ArbiterState,
+    Detection,
+    Health,
+    Incident,
+    JointState,
+    Permit,
+    ResetReply,
+    ResetRequest,
+    RobotStatus,
+    SafetyCurtain,
+)
+from common.sensor import SensorModel
+
+log = logging.getLogger("plcsafe.stop_arbiter")
+
+__all__ = [
+    "RUNNING",
+    "STOPPING",
+    "STOPPED",
+    "WATCHED_SERVICES",
+    "MAX_INCIDENT_POINTS",
+    "Actions",
+    "Cause",
+    "Arbiter",
+    "default_margin_m",
+    "safety_gap_frames",
+]
+
+RUNNING, STOPPING, STOPPED = "RUNNING", "STOPPING", "STOPPED"
+
+# The per-sensor services whose liveliness tokens a guarded robot depends on.
+WATCHED_SERVICES = ("plc_driver", "curtain_planner")
+
+# Hit points kept in one incident record (the count is always in ``detail``).
+MAX_INCIDENT_POINTS = 256
+
+# Slack added to the protective distance when mapping hits to robots: the curtain is a convex
+# hull of the robot's projection grown by the margin, so a hit on it can lie a little further
+# from the true geometry than the margin (hull concavities, the robot's motion since the
+# curtain was planned). Hits on the robot's own curtain within its extent are caught by the
+# column-owner band test as well (see ``Arbiter.threatened``).
+DEFAULT_MAPPING_TOLERANCE_M = 0.10
+
+
+def default_margin_m(cell: Cell, robot_id: str, frame_period_s: float) -> float:
+    """Protective distance (m) used for hit mapping until a sensor's curtain reports its margin.
+
+    ``fixed_margin_m`` when ``margin_mode = "fixed"``; otherwise ISO 13855's ``K·T + C`` for a
+    stationary robot plus the position uncertainty, with ``T`` = the debounce window
+    (K + 1 frames, one frame when strict) + planning + transport + the robot's stopping time.
+    """
+    s = cell.safety
+    if s.margin_mode == "fixed":
+        return s.fixed_margin_m
+    frames = 1 if cell.strict(robot_id) else cell.debounce_frames(robot_id) + 1
+    t_s = frame_period_s * frames + s.planning_s + s.transport_s + cell.stopping_time_s(robot_id)
+    return s.human_speed_mps * t_s + s.intrusion_allowance_m + s.position_uncertainty_m
+
+
+def safety_gap_frames(schedule: Iterable[str]) -> int:
+    """Longest interval between safety frames, in frames, of a cyclic schedule, plus one for
+    the reference check the driver inserts once per period."""
+    kinds = list(schedule)
+    n = len(kinds)
+    idx = [i for i, k in enumerate(kinds) if k == "safety"]
+    gaps = [((idx[(j + 1) % len(idx)] - i - 1) % n) + 1 for j, i in enumerate(idx)]
+    return max(gaps) + 1
+
+
+@dataclass
+class Cause:
+    """One reason a robot may not move."""
+
+    kind: str  # Incident.cause vocabulary
+    sensor: str  # the sensor concerned ('' when none)
+    detail: str
+    since_ns: int
+    first_hit_capture_ns: int = 0
+    points_world: Optional[np.ndarray] = None
+
+    def text(self) -> str:
+        where = f" ({self.sensor})" if self.sensor else ""
+        return f"{self.kind}{where}: {self.detail}" if self.detail else f"{self.kind}{where}"
+
+
+@dataclass
+class Actions:
+    """What an event asks the adapter to do, in this order: publish ``permits`` at once, then
+    log and publish ``incidents``, publish ``replies``, and publish the state if ``state_changed``."""
+
+    permits: list[Permit] = field(default_factory=list)
+    incidents: list[Incident] = field(default_factory=list)
+    replies: list[ResetReply] = field(default_factory=list)
+    state_changed: bool = False
+
+    def extend(self, other: "Actions") -> "Actions":
+        self.permits += other.permits
+        self.incidents += other.incidents
+        self.replies += other.replies
+        self.state_changed |= other.state_changed
+        return self
+
+    def __bool__(self) -> bool:
+        return bool(self.permits or self.incidents or self.replies or self.state_changed)
+
+
+@dataclass
+class _Run:
+    """Consecutive safety frames of one sensor for one robot."""
+
+    hits: int = 0
+    clear: int = 0
+    first_capture_ns: int = 0
+
+
+@dataclass
+class _Sensor:
+    id: str
+    guards: tuple[str, ...]
+    model: SensorModel
+    frame_period_s: float
+    deadline_ns: int
+    safety_deadline_ns: int
+    keys: dict[str, str]  # detections/health/curtain -> key
+    last_detection_ns: Optional[int] = None
+    last_safety_ns: Optional[int] = None
+    margin_m: Optional[float] = None
+    alive: dict[str, bool] = field(default_factory=lambda: {s: False for s in WATCHED_SERVICES})
+
+
+@dataclass
+class _Robot:
+    id: str
+    guards: tuple[str, ...]
+    limit: int  # consecutive hit frames that trip (K + 1, or 1 when strict)
+    policy: str
+    stopping_time_s: float
+    model: object
+    world_from_base: np.ndarray
+    joints_key: str
+    default_margin_m: dict[str, float]
+    state: str = STOPPING
+    withdrawn_ns: int = 0
+    needs_reset: bool = False
+    causes: dict[str, Cause] = field(default_factory=dict)
+    runs: dict[str, _Run] = field(default_factory=dict)
+    q: Optional[np.ndarray] = None
+    joints_ns: Optional[int] = None
+    incident: Optional[Incident] = None
+    seq: int = 0
+
+    @property
+    def allowed(self) -> bool:
+        return self.state == RUNNING
+
+
+class Arbiter:
+    """Per-robot permits for one cell. Not thread-safe: drive it from one loop.
+
+    Args:
+        cell: the loaded cell (robots, sensors and who guards whom, safety parameters).
+        now_ns: the start time (wall clock, ns); every robot starts STOPPING from it.
+        arbiter_id: instance id, part of every incident id.
+        mapping_tolerance_m: slack added to the protective distance when mapping hits.
+    """
+
+    def __init__(self, cell: Cell, now_ns: int, *, arbiter_id: str = "main", mapping_tolerance_m: float = DEFAULT_MAPPING_TOLERANCE_M):
+        self.cell = cell
+        self.safety = cell.safety
+        self.keys = cell.keys
+        self.arbiter_id = arbiter_id
+        self.mapping_tolerance_m = float(mapping_tolerance_m)
+        self.started_ns = now_ns
+        self._state_seq = 0
+        self._reply_seq = 0
+        self._incident_seq = 0
+        self._last_unmapped_log = -math.inf
+        self.unmapped_hits = 0  # hits that threatened no guarded robot (far from every robot)
+
+        s = self.safety
+        self.sensors: dict[str, _Sensor] = {}
+        for cfg in cell.sensors:
+            period = cfg.frame_period_s
+            self.sensors[cfg.id] = _Sensor(
+                id=cfg.id,
+                guards=tuple(cfg.guards),
+                model=SensorModel.from_config(cfg),
+                frame_period_s=period,
+                deadline_ns=int(s.detection_deadline_frames * period * 1e9),
+                safety_deadline_ns=int(s.detection_deadline_frames * safety_gap_frames(cfg.schedule) * period * 1e9),
+                keys={"detections": self.keys.detections(cfg.id), "health": self.keys.health(cfg.id), "curtain": self.keys.curtain(cfg.id)},
+            )
+        models = cell.robot_models
+        self.robots: dict[str, _Robot] = {}
+        for rc in cell.robots:
+            guards = tuple(cell.guards_of(rc.id))
+            strict = cell.strict(rc.id)
+            k = cell.debounce_frames(rc.id)
+            robot = _Robot(
+                id=rc.id,
+                guards=guards,
+                limit=1 if strict or k == 0 else k + 1,
+                policy=cell.resume_policy(rc.id),
+                stopping_time_s=cell.stopping_time_s(rc.id),
+                model=models[rc.id],
+                world_from_base=rc.world_from_base,
+                joints_key=self.keys.joints(rc.id),
+                default_margin_m={g: default_margin_m(cell, rc.id, self.sensors[g].frame_period_s) for g in guards},
+                withdrawn_ns=now_ns,
+                needs_reset=cell.resume_policy(rc.id) == "manual",
+                runs={g: _Run() for g in guards},
+            )
+            self.robots[rc.id] = robot
+            if not guards:
+                self._set(robot, "unguarded", "", "no sensor of the cell guards this robot", now_ns)
+            robot.causes["joints"] = Cause("joints", "", "no joint data yet", now_ns)
+        for sensor in self.sensors.values():
+            for robot_id in sensor.guards:
+                robot = self.robots[robot_id]
+                robot.causes[f"stale_detections:{sensor.id}"] = Cause("stale_detections", sensor.id, "no detection yet", now_ns)
+                robot.causes[f"no_safety_frames:{sensor.id}"] = Cause("no_safety_frames", sensor.id, "no safety frame yet", now_ns)
+                for service in WATCHED_SERVICES:
+                    robot.causes[f"liveliness:{service}/{sensor.id}"] = Cause("liveliness", sensor.id, f"no {service} liveliness token yet", now_ns)
+        self._key_robots: dict[str, tuple[str, ...]] = {}
+        for sensor in self.sensors.values():
+            for key in sensor.keys.values():
+                self._key_robots[key] = sensor.guards
+        for robot in self.robots.values():
+            self._key_robots[robot.joints_key] = (robot.id,)
+
+    # ------------------------------------------------------------------ queries
+
+    def permitted(self, robot_id: str) -> bool:
+        """Whether the robot currently holds a run permit."""
+        return self.robots[robot_id].allowed
+
+    def state_of(self, robot_id: str) -> str:
+        return self.robots[robot_id].state
+
+    def causes_of(self, robot_id: str) -> list[Cause]:
+        """Active causes of a robot, oldest first."""
+        return list(self.robots[robot_id].causes.values())
+
+    def blocking(self, robot_id: str, now_ns: int) -> str:
+        """Why the robot may not run now ('' when it may): causes, clear frames, reset, stopping."""
+        robot = self.robots[robot_id]
+        if robot.causes:
+            return "; ".join(c.text() for c in robot.causes.values())
+        short = [f"{g} {robot.runs[g].clear}/{self.safety.resume_clear_frames}" for g in robot.guards if robot.runs[g].clear < self.safety.resume_clear_frames]
+        if short:
+            return "waiting for clear safety frames: " + ", ".join(short)
+        if robot.state == STOPPING and not self._stop_complete(robot, now_ns):
+            return "robot has not reported stopped yet"
+        if robot.needs_reset:
+            return "awaiting manual reset"
+        return ""
+
+    def permit(self, robot_id: str, now_ns: int) -> Permit:
+        """The robot's current permit, stamped now (the heartbeat calls this at permit_rate_hz)."""
+        robot = self.robots[robot_id]
+        robot.seq += 1
+        reason = "running" if robot.allowed else (self.blocking(robot_id, now_ns) or "stopping")
+        return Permit(
+            stamp_ns=now_ns,
+            seq=robot.seq,
+            robot=robot.id,
+            allowed=robot.allowed,
+            reason=reason,
+            valid_until_ns=now_ns + int(self.safety.permit_validity_s * 1e9),
+        )
+
+    def permits(self, now_ns: int) -> list[Permit]:
+        """Every robot's permit, stamped now."""
+        return [self.permit(r, now_ns) for r in self.robots]
+
+    def state_message(self, now_ns: int) -> ArbiterState:
+        """ArbiterState of every robot."""
+        self._state_seq += 1
+        robots = list(self.robots.values())
+        return ArbiterState(
+            stamp_ns=now_ns,
+            seq=self._state_seq,
+            robots=[r.id for r in robots],
+            states=[r.state for r in robots],
+            causes=["" if r.allowed else self.blocking(r.id, now_ns) for r in robots],
+        )
+
+    def set_withdrawn(self, incident_id: str, published_ns: int) -> Optional[Incident]:
+        """Record when the stop permit of an open incident was actually published; returns it updated."""
+        for robot in self.robots.values():
+            if robot.incident is not None and robot.incident.incident_id == incident_id:
+                robot.incident = robot.incident.model_copy(update={"permit_withdrawn_ns": published_ns})
+                return robot.incident
+        return None
+
+    # ------------------------------------------------------------------ events
+
+    def on_detection(self, det: Detection, now_ns: int) -> Actions:
+        """One Detection of a sensor (any frame kind; hits count on safety frames only)."""
+        sensor = self.sensors.get(det.sensor)
+        if sensor is None:
+            log.warning("detection from unknown sensor %r ignored", det.sensor)
+            return Actions()
+        sensor.last_detection_ns = now_ns
+        robots = [self.robots[r] for r in sensor.guards]
+        for robot in robots:
+            self._clear(robot, f"stale_detections:{sensor.id}")
+            self._clear(robot, f"decode_error:{sensor.keys['detections']}")
+            if det.healthy:
+                self._clear(robot, f"unhealthy:{sensor.id}")
+            else:
+                self._set(robot, "health_fault", sensor.id, "detection reports the sensor unhealthy", now_ns, key=f"unhealthy:{sensor.id}")
+        if det.kind == "safety":
+            sensor.last_safety_ns = now_ns
+            age_s = det.curtain_age_ns / 1e9
+            stale = det.curtain_seq < 0 or age_s > self.safety.curtain_max_age_s
+            threatened = self.threatened(sensor.id, det, now_ns)
+            for robot in robots:
+                self._clear(robot, f"no_safety_frames:{sensor.id}")
+                if stale:
+                    detail = "frame imaged no curtain" if det.curtain_seq < 0 else f"curtain {age_s * 1e3:.0f} ms old > {self.safety.curtain_max_age_s * 1e3:.0f} ms"
+                    self._set(robot, "curtain_stale", sensor.id, detail, now_ns)
+                else:
+                    self._clear(robot, f"curtain_stale:{sensor.id}")
+                if robot.id in det.uncovered_robots:
+                    self._set(robot, "uncovered", sensor.id, "frame did not cover the robot", now_ns)
+                else:
+                    self._clear(robot, f"uncovered:{sensor.id}")
+                self._count(robot, sensor.id, det, threatened.get(robot.id), now_ns)
+        return self._evaluate(robots, now_ns)
+
+    def on_health(self, health: Health, now_ns: int) -> Actions:
+        """A sensor's Health: a fault, or laser/galvo not ok, stops the robots it guards."""
+        sensor = self.sensors.get(health.sensor)
+        if sensor is None:
+            log.warning("health of unknown sensor %r ignored", health.sensor)
+            return Actions()
+        robots = [self.robots[r] for r in sensor.guards]
+        problems = []
+        if health.fault:
+            problems.append(health.fault)
+        for flag in ("laser_on", "laser_ok", "galvo_ok"):
+            if not getattr(health, flag):
+                problems.append(f"{flag} = false")
+        for robot in robots:
+            self._clear(robot, f"decode_error:{sensor.keys['health']}")
+            if problems:
+                self._set(robot, "health_fault", sensor.id, "; ".join(problems), now_ns)
+            else:
+                self._clear(robot, f"health_fault:{sensor.id}")
+        return self._evaluate(robots, now_ns)
+
+    def on_curtain(self, curtain: SafetyCurtain, now_ns: int) -> Actions:
+        """A sensor's SafetyCurtain: its margin sets the protective distance; a flagged robot has no curtain."""
+        sensor = self.sensors.get(curtain.sensor)
+        if sensor is None:
+            log.warning("curtain of unknown sensor %r ignored", curtain.sensor)
+            return Actions()
+        sensor.margin_m = float(curtain.margin_m)
+        robots = [self.robots[r] for r in sensor.guards]
+        for robot in robots:
+            self._clear(robot, f"decode_error:{sensor.keys['curtain']}")
+            if robot.id in curtain.flagged_robots:
+                self._set(robot, "curtain_flagged", sensor.id, "planner flagged the robot: no curtain", now_ns)
+            else:
+                self._clear(robot, f"curtain_flagged:{sensor.id}")
+        return self._evaluate(robots, now_ns)
+
+    def on_joints(self, joints: JointState, now_ns: int) -> Actions:
+        """A robot's JointState: fresh valid joints feed the hit mapping and clear the joints cause."""
+        robot = self.robots.get(joints.robot)
+        if robot is None:
+            log.warning("joints of unknown robot %r ignored", joints.robot)
+            return Actions()
+        self._clear(robot, f"decode_error:{robot.joints_key}")
+        try:
+            q = robot.model.check_joints(joints.names, joints.position)
+        except ValueError as exc:  # JointError: unknown/missing joint, NaN, out of limits
+            robot.q, robot.joints_ns = None, None
+            self._set(robot, "joints", "", f"invalid joints: {exc}", now_ns)
+            return self._evaluate([robot], now_ns)
+        age_s = (now_ns - joints.stamp_ns) / 1e9
+        if age_s > self.safety.joint_timeout_s:
+            self._set(robot, "joints", "", f"joint message {age_s * 1e3:.0f} ms old at receipt", now_ns)
+            return self._evaluate([robot], now_ns)
+        robot.q, robot.joints_ns = q, now_ns
+        self._clear(robot, "joints")
+        return self._evaluate([robot], now_ns)
+
+    def on_status(self, status: RobotStatus, now_ns: int) -> Actions:
+        """A robot's RobotStatus: 'stopped' completes STOPPING -> STOPPED and the open incident."""
+        robot = self.robots.get(status.robot)
+        if robot is None or status.mode != "stopped" or robot.state != STOPPING:
+            return Actions()
+        acts = Actions(state_changed=True)
+        robot.state = STOPPED
+        if robot.incident is not None:
+            acts.incidents.append(robot.incident.model_copy(update={"robot_stopped_ns": status.stamp_ns}))
+            robot.incident = None
+        return acts.extend(self._evaluate([robot], now_ns))
+
+    def on_liveliness(self, service: str, node_id: str, alive: bool, now_ns: int) -> Actions:
+        """A liveliness token of a watched service appeared or went away."""
+        sensor = self.sensors.get(node_id)
+        if service not in WATCHED_SERVICES or sensor is None:
+            return Actions()
+        sensor.alive[service] = alive
+        robots = [self.robots[r] for r in sensor.guards]
+        for robot in robots:
+            if alive:
+                self._clear(robot, f"liveliness:{service}/{sensor.id}")
+            else:
+                self._set(robot, "liveliness", sensor.id, f"{service} liveliness token gone", now_ns, key=f"liveliness:{service}/{sensor.id}")
+        return self._evaluate(robots, now_ns)
+
+    def on_decode_error(self, key: str, now_ns: int, reason: str = "") -> Actions:
+        """A message on a key failed to decode: on a safety key, stop the robots concerned."""
+        robot_ids = self._key_robots.get(key)
+        if robot_ids is None:
+            return Actions()
+        robots = [self.robots[r] for r in robot_ids]
+        sensor = next((s.id for s in self.sensors.values() if key in s.keys.values()), "")
+        for robot in robots:
+            self._set(robot, "decode_error", sensor, f"undecodable message on {key}{': ' + reason if reason else ''}", now_ns, key=f"decode_error:{key}")
+        return self._evaluate(robots, now_ns)
+
+    def on_reset(self, req: ResetRequest, now_ns: int) -> Actions:
+        """An operator's reset: accepted only when nothing blocks the robot but the interlock."""
+        robot = self.robots.get(req.robot)
+        acts = Actions()
+        if robot is None:
+            acts.replies.append(self._reply(req, now_ns, False, f"unknown robot {req.robot!r}; robots are {list(self.robots)}"))
+            return acts
+        if robot.allowed:
+            acts.replies.append(self._reply(req, now_ns, True, "robot already running"))
+            return acts
+        if robot.policy != "manual":
+            acts.replies.append(self._reply(req, now_ns, False, "robot resumes automatically (resume = auto); nothing to reset"))
+            return acts
+        robot.needs_reset = False
+        why = self.blocking(robot.id, now_ns)
+        if why:
+            robot.needs_reset = True
+            acts.replies.append(self._reply(req, now_ns, False, why))
+            return acts
+        log.info("reset of %s accepted from operator %s", robot.id, req.operator)
+        acts.extend(self._evaluate([robot], now_ns))
+        acts.replies.append(self._reply(req, now_ns, True, "reset accepted"))
+        return acts
+
+    def tick(self, now_ns: int) -> Actions:
+        """Check every deadline (detections, safety frames, joints) and pending resumes."""
+        for sensor in self.sensors.values():
+            late = self._late(sensor.last_detection_ns, sensor.deadline_ns, now_ns)
+            late_safety = self._late(sensor.last_safety_ns, sensor.safety_deadline_ns, now_ns)
+            for robot_id in sensor.guards:
+                robot = self.robots[robot_id]
+                if late is not None:
+                    self._set(robot, "stale_detections", sensor.id, late, now_ns)
+                if late_safety is not None:
+                    self._set(robot, "no_safety_frames", sensor.id, late_safety, now_ns)
+        timeout_ns = int(self.safety.joint_timeout_s * 1e9)
+        for robot in self.robots.values():
+            if robot.joints_ns is not None and now_ns - robot.joints_ns > timeout_ns:
+                robot.q, robot.joints_ns = None, None
+                self._set(robot, "joints", "", f"no joint data for more than {timeout_ns / 1e6:.0f} ms", now_ns)
+        return self._evaluate(self.robots.values(), now_ns)
+
+    # ------------------------------------------------------------------ internals
+
+    @staticmethod
+    def _late(last_ns: Optional[int], deadline_ns: int, now_ns: int) -> Optional[str]:
+        if last_ns is None:
+            return None  # the start-up cause is already set
+        if now_ns - last_ns > deadline_ns:
+            return f"last one {(now_ns - last_ns) / 1e6:.0f} ms ago > deadline {deadline_ns / 1e6:.0f} ms"
+        return None
+
+    def _set(self, robot: _Robot, kind: str, sensor: str, detail: str, now_ns: int, *, key: Optional[str] = None, **extra: object) -> None:
+        key = key or (f"{kind}:{sensor}" if sensor else kind)
+        cause = robot.causes.get(key)
+        if cause is None:
+            robot.causes[key] = Cause(kind, sensor, detail, now_ns, **extra)  # type: ignore[arg-type]
+        else:
+            cause.detail = detail
+        for run in robot.runs.values():
+            run.clear = 0  # frames count towards resume only once the robot is vouched for again
+
+    @staticmethod
+    def _clear(robot: _Robot, key: str) -> None:
+        robot.causes.pop(key, None)
+
+    def _fresh_q(self, robot: _Robot, now_ns: int) -> Optional[np.ndarray]:
+        if robot.q is None or robot.joints_ns is None:
+            return None
+        if now_ns - robot.joints_ns > self.safety.joint_timeout_s * 1e9:
+            return None
+        return robot.q
+
+    def threatened(self, sensor_id: str, det: Detection, now_ns: int) -> dict[str, np.ndarray]:
+        """Per robot guarded by the sensor, the (K,) mask of the detection's hits that threaten it
+        (robots no hit threatens are absent).
+
+        A hit threatens a robot with fresh joints when its 3D distance to the robot's geometry
+        is within the protective distance (curtain margin + half the curtain thickness at the
+        hit's depth + position uncertainty + mapping tolerance), or when it lies on that
+        robot's own curtain columns within the robot's extent along the sensor's y axis grown
+        by the same distance (the curtain wraps the robot's convex hull, which can lie further
+        from the geometry than the margin). Without fresh joints, the column owner decides and
+        a hit of a column without owner threatens the robot (fail closed).
+        """
+        sensor = self.sensors[sensor_id]
+        k = det.points_world.shape[0]
+        if k == 0:
+            return {}
+        points = det.points_world.astype(np.float64)
+        in_sensor = sensor.model.to_sensor(points)
+        half_thickness = 0.5 * sensor.model.thickness_m(np.abs(in_sensor[:, 2]))
+        owner_names = np.array([det.robots[o] if o >= 0 else "" for o in det.owners.tolist()], dtype=object)
+        out: dict[str, np.ndarray] = {}
+        any_mask = np.zeros(k, dtype=bool)
+        for robot_id in sensor.guards:
+            robot = self.robots[robot_id]
+            own = owner_names == robot_id
+            q = self._fresh_q(robot, now_ns)
+            if q is None:
+                mask = own | (owner_names == "")
+            else:
+                margin = sensor.margin_m if sensor.margin_m is not None else robot.default_margin_m[sensor.id]
+                reach = margin + half_thickness + self.safety.position_uncertainty_m + self.mapping_tolerance_m
+                distance = robot.model.distance_to_surface(points, q, robot.world_from_base)
+                mask = distance <= reach
+                if own.any():
+                    body_y = sensor.model.to_sensor(robot.model.collision_points_in_world(q, robot.world_from_base))[:, 1]
+                    y = in_sensor[:, 1]
+                    mask |= own & (y >= body_y.min() - reach) & (y <= body_y.max() + reach)
+            if mask.any():
+                out[robot_id] = mask
+                any_mask |= mask
+        unmapped = int(k - any_mask.sum())
+        if unmapped:
+            self.unmapped_hits += unmapped
+            t = time.monotonic()
+            if t - self._last_unmapped_log >= 5.0:
+                self._last_unmapped_log = t
+                log.info("%s frame %d: %d hit(s) far from every guarded robot, not a threat (%d so far)", det.sensor, det.frame_seq, unmapped, self.unmapped_hits)
+        return out
+
+    def _count(self, robot: _Robot, sensor_id: str, det: Detection, mask: Optional[np.ndarray], now_ns: int) -> None:
+        """Advance the debounce and clear-frame runs of one robot with one safety frame."""
+        run = robot.runs[sensor_id]
+        if mask is not None:
+            if run.hits == 0:
+                run.first_capture_ns = det.capture_ns
+            run.hits += 1
+            run.clear = 0
+            if run.hits >= robot.limit:
+                points = det.points_world[mask]
+                key = f"intrusion:{sensor_id}"
+                if key not in robot.causes:
+                    robot.causes[key] = Cause(
+                        "intrusion", sensor_id,
+                        f"{int(mask.sum())} hit(s) for {run.hits} consecutive frame(s)",
+                        now_ns, first_hit_capture_ns=run.first_capture_ns, points_world=points[:MAX_INCIDENT_POINTS],
+                    )
+                    for other in robot.runs.values():
+                        other.clear = 0
+                else:
+                    robot.causes[key].detail = f"{int(mask.sum())} hit(s) for {run.hits} consecutive frame(s)"
+            return
+        run.hits = 0
+        if any(c.kind != "intrusion" for c in robot.causes.values()):
+            run.clear = 0
+        else:
+            run.clear += 1
+        n = self.safety.resume_clear_frames
+        if all(r.clear >= n for r in robot.runs.values()):
+            for key in [k for k, c in robot.causes.items() if c.kind == "intrusion"]:
+                del robot.causes[key]
+
+    def _stop_complete(self, robot: _Robot, now_ns: int) -> bool:
+        if robot.state == STOPPED:
+            return True
+        grace_ns = int((robot.stopping_time_s + self.safety.permit_timeout_s) * 1e9)
+        return now_ns - robot.withdrawn_ns >= grace_ns
+
+    def _evaluate(self, robots: Iterable[_Robot], now_ns: int) -> Actions:
+        """Apply the state machine to robots after their inputs changed."""
+        acts = Actions()
+        n = self.safety.resume_clear_frames
+        for robot in robots:
+            if robot.state == RUNNING:
+                if robot.causes:
+                    self._stop(robot, now_ns, acts)
+                continue
+            if robot.causes or robot.needs_reset:
+                continue
+            if any(robot.runs[g].clear < n for g in robot.guards):
+                continue
+            if not self._stop_complete(robot, now_ns):
+                continue
+            robot.state = RUNNING
+            robot.incident = None  # a stop that never reported 'stopped' stays as first logged
+            acts.state_changed = True
+            acts.permits.append(self.permit(robot.id, now_ns))
+            log.info("%s resumed", robot.id)
+        return acts
+
+    def _stop(self, robot: _Robot, now_ns: int, acts: Actions) -> None:
+        cause = next(iter(robot.causes.values()))  # the first set since RUNNING: the trigger
+        robot.state = STOPPING
+        robot.withdrawn_ns = now_ns
+        robot.needs_reset = robot.policy == "manual"
+        acts.state_changed = True
+        acts.permits.append(self.permit(robot.id, now_ns))
+        self._incident_seq += 1
+        points = cause.points_world if cause.points_world is not None else np.zeros((0, 3), dtype=np.float32)
+        others = [c.text() for c in list(robot.causes.values())[1:]]
+        detail = cause.text() + (f"; also: {'; '.join(others)}" if others else "")
+        incident = Incident(
+            stamp_ns=now_ns,
+            seq=self._incident_seq,
+            incident_id=f"{self.arbiter_id}-{robot.id}-{now_ns}-{self._incident_seq}",
+            robot=robot.id,
+            cause=cause.kind,
+            sensor=cause.sensor,
+            first_hit_capture_ns=cause.first_hit_capture_ns,
+            detection_ns=cause.since_ns,
+            permit_withdrawn_ns=now_ns,
+            robot_stopped_ns=0,
+            hit_points_world=points,
+            detail=detail,
+        )
+        robot.incident = incident
+        acts.incidents.append(incident)
+        log.warning("%s stopped: %s", robot.id, detail)
+
+    def _reply(self, req: ResetRequest, now_ns: int, accepted: bool, reason: str) -> ResetReply:
+        self._reply_seq += 1
+        return ResetReply(stamp_ns=now_ns, seq=self._reply_seq, robot=req.robot, operator=req.operator, accepted=accepted, reason=reason)

@@ -1,0 +1,481 @@
+"""Pure-core tests of the stop arbiter: debounce, mapping, watchdogs, resume, incidents.
+
+No network: every event carries its simulated receive time (see test_arbiter_support.Clock).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common.messages import decode, encode
+from services.stop_arbiter.core import RUNNING, STOPPED, STOPPING, Arbiter, default_margin_m, safety_gap_frames
+from test_arbiter_support import (
+    FAR_ALONG_Y,
+    NEAR_A1_ONLY,
+    NEAR_BOTH_A,
+    T0,
+    Clock,
+    base_cell,
+    cell_variant,
+    curtain,
+    detection,
+    distance,
+    health,
+    joints,
+    reset,
+    status,
+)
+
+A = ("gp4-a1", "gp4-a2")
+B = ("gp4-b1", "gp4-b2")
+ALL = A + B
+HIT_A1 = {"plc-blue": np.array([NEAR_A1_ONLY])}
+
+
+def only_stopped(clock: Clock, robots) -> bool:
+    return {r for r, ok in clock.permitted().items() if not ok} == set(robots)
+
+
+def running(clock: Clock) -> Clock:
+    clock.warm_up()
+    return clock
+
+
+# ------------------------------------------------------------------ geometry preconditions
+
+
+def test_reference_points_are_where_the_tests_need_them():
+    cell = base_cell()
+    reach = default_margin_m(cell, "gp4-a1", 1 / 60) + cell.safety.position_uncertainty_m
+    assert distance("gp4-a1", NEAR_A1_ONLY)[0] < reach
+    assert distance("gp4-a2", NEAR_A1_ONLY)[0] > reach + 0.2
+    assert max(distance(r, NEAR_BOTH_A)[0] for r in A) < reach
+    assert min(distance(r, FAR_ALONG_Y)[0] for r in ALL) > 2 * reach
+
+
+def test_safety_gap_of_a_schedule():
+    assert safety_gap_frames(["safety"]) == 2
+    assert safety_gap_frames(["safety", "safety", "safety", "sweep"]) == 3
+    assert safety_gap_frames(["safety", "sweep", "sweep", "safety", "random"]) == 4
+
+
+# ------------------------------------------------------------------ start-up
+
+
+def test_every_robot_starts_stopped_and_needs_every_input():
+    clock = Clock()
+    assert not any(clock.permitted().values())
+    assert all(clock.arbiter.state_of(r) == STOPPING for r in ALL)
+    clock.warm_up()
+    assert all(clock.permitted().values())
+
+
+@pytest.mark.parametrize("missing", ["plc_driver", "curtain_planner", "joints", "detections"])
+def test_start_up_waits_for_each_input(missing):
+    clock = Clock(live=False)
+    for s in ("plc-blue", "plc-red"):
+        for service in ("plc_driver", "curtain_planner"):
+            if not (service == missing and s == "plc-blue"):
+                clock.arbiter.on_liveliness(service, s, True, clock.now)
+    if missing == "joints":
+        clock.silent_joints.add("gp4-a1")
+    if missing == "detections":
+        clock.silent_sensors.add("plc-blue")
+    clock.frame()
+    clock.report_stopped()
+    clock.frames(40)
+    expected = {"gp4-a1"} if missing == "joints" else set(A)
+    assert only_stopped(clock, expected)
+    assert not clock.incidents()  # never running: nothing to report as a stop
+
+
+def test_start_up_needs_clear_frames_from_every_guard():
+    clock = Clock()
+    clock.frame()
+    clock.report_stopped()
+    n = clock.cell.safety.resume_clear_frames
+    clock.frames(n - 2)
+    assert not any(clock.permitted().values())
+    clock.frames(2)
+    assert all(clock.permitted().values())
+
+
+# ------------------------------------------------------------------ debounce
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.tuples(st.integers(1, 4), st.integers(1, 3)), min_size=1, max_size=6))
+def test_interference_bursts_of_one_to_four_frames_never_stop(bursts):
+    clock = running(Clock())
+    for hit_frames, gap_frames in bursts:
+        clock.frames(hit_frames, hits=HIT_A1)
+        clock.frames(gap_frames)
+        assert all(clock.permitted().values())
+    assert not clock.incidents()
+
+
+def test_five_consecutive_hit_frames_stop():
+    clock = running(Clock())
+    clock.frames(4, hits=HIT_A1)
+    assert all(clock.permitted().values())
+    acts = clock.frame(hits=HIT_A1)
+    assert only_stopped(clock, ["gp4-a1"])
+    assert [p.robot for p in acts.permits] == ["gp4-a1"] and not acts.permits[0].allowed
+
+
+@pytest.mark.parametrize("cell", [cell_variant(strict=True), cell_variant(debounce_frames=0), cell_variant(robots={"gp4-a1": {"strict": True}})])
+def test_strict_mode_stops_on_the_first_frame(cell):
+    clock = running(Clock(cell))
+    clock.frame(hits=HIT_A1)
+    assert only_stopped(clock, ["gp4-a1"])
+
+
+def test_debounce_is_per_robot():
+    cell = cell_variant(robots={"gp4-a1": {"debounce_frames": 2}})
+    clock = running(Clock(cell))
+    clock.frames(2, hits=HIT_A1)
+    assert all(clock.permitted().values())
+    clock.frame(hits=HIT_A1)
+    assert only_stopped(clock, ["gp4-a1"])
+
+
+def test_non_safety_frames_neither_count_nor_break_a_run():
+    clock = running(Clock())
+    clock.frames(4, hits=HIT_A1)
+    clock.frames(3, hits=HIT_A1, kind="sweep")  # a sweep images the scene: not an intrusion
+    assert all(clock.permitted().values())
+    clock.frame(hits=HIT_A1)
+    assert only_stopped(clock, ["gp4-a1"])
+
+
+# ------------------------------------------------------------------ hit -> robot mapping
+
+
+def test_a_hit_near_robot_a_does_not_stop_robot_b_of_the_same_sensor():
+    clock = running(Clock())
+    clock.frames(10, hits=HIT_A1)
+    assert only_stopped(clock, ["gp4-a1"])
+
+
+def test_a_hit_near_two_robots_threatens_both():
+    clock = running(Clock())
+    clock.frames(5, hits={"plc-blue": np.array([NEAR_BOTH_A])})
+    assert only_stopped(clock, A)
+    assert sorted(i.robot for i in clock.incidents()) == sorted(A)
+
+
+def test_a_hit_far_along_the_curtain_from_every_robot_does_not_stop():
+    clock = running(Clock())
+    clock.frames(10, hits={"plc-blue": np.array([FAR_ALONG_Y])}, owners={"plc-blue": [0]})
+    assert all(clock.permitted().values())
+    assert clock.arbiter.unmapped_hits == 10
+
+
+def test_the_column_owner_decides_when_joints_are_missing():
+    clock = running(Clock())
+    arb = clock.arbiter
+    det = detection("plc-blue", 99, clock.now, [FAR_ALONG_Y, FAR_ALONG_Y, FAR_ALONG_Y], owners=[0, 1, -1])
+    assert arb.threatened("plc-blue", det, clock.now) == {}
+    clock.silent_joints.add("gp4-a1")
+    clock.advance(int(clock.cell.safety.joint_timeout_s * 1e9) + 1)
+    arb.on_joints(joints("gp4-a2", clock.now), clock.now)
+    threatened = arb.threatened("plc-blue", det, clock.now)
+    assert list(threatened) == ["gp4-a1"]
+    assert threatened["gp4-a1"].tolist() == [True, False, True]  # its column, and no owner: fail closed
+
+
+def test_a_larger_curtain_margin_widens_the_protective_distance():
+    clock = running(Clock())
+    arb = clock.arbiter
+    point = NEAR_A1_ONLY + np.array([-0.6, 0.0, 0.0])  # 0.9 m behind gp4-a1
+    det = detection("plc-blue", 99, clock.now, [point], owners=[-1])  # by distance alone
+    assert "gp4-a1" not in arb.threatened("plc-blue", det, clock.now)
+    arb.on_curtain(curtain("plc-blue", clock.now, margin_m=1.0), clock.now)
+    assert "gp4-a1" in arb.threatened("plc-blue", det, clock.now)
+
+
+def test_hits_follow_the_robot_through_its_joints():
+    clock = running(Clock())
+    arb = clock.arbiter
+    q = np.array([np.pi / 2, 0, 0, 0, 0, 0])  # gp4-a1 turned to face +y
+    point = np.array([2.6, 3.9, 1.3])  # 0.55 m from the turned arm, 0.88 m from it at home
+    det = detection("plc-blue", 99, clock.now, [point], owners=[-1])
+    assert "gp4-a1" not in arb.threatened("plc-blue", det, clock.now)
+    arb.on_joints(joints("gp4-a1", clock.now, q), clock.now)
+    assert "gp4-a1" in arb.threatened("plc-blue", det, clock.now)
+
+
+# ------------------------------------------------------------------ watchdogs
+
+
+def _heartbeat_ns(clock: Clock) -> int:
+    return int(1e9 / clock.cell.safety.permit_rate_hz)
+
+
+def test_stale_detections_stop_only_the_guarded_robots_within_deadline_plus_a_beat():
+    clock = running(Clock())
+    deadline_ns = int(clock.cell.safety.detection_deadline_frames * clock.period_ns)
+    last = clock.now
+    clock.silent_sensors.add("plc-blue")
+    beat = _heartbeat_ns(clock)
+    while clock.now + beat <= last + deadline_ns:
+        clock.advance(beat)
+        assert all(clock.permitted().values())
+        for r in ALL:
+            clock.arbiter.on_joints(joints(r, clock.now), clock.now)
+        for s in ("plc-red",):
+            clock.arbiter.on_detection(detection(s, 1, clock.now), clock.now)
+    clock.advance(beat)
+    assert clock.now <= last + deadline_ns + beat
+    assert only_stopped(clock, A)
+    assert {i.cause for i in clock.incidents()} == {"stale_detections"}
+
+
+def test_sweep_only_frames_stop_by_the_safety_frame_deadline():
+    clock = running(Clock())
+    clock.frames(12, kind="sweep")
+    assert not any(clock.permitted().values())
+    assert {i.cause for i in clock.incidents()} == {"no_safety_frames"}
+
+
+@pytest.mark.parametrize(
+    "event, cause",
+    [
+        (lambda c: c.arbiter.on_detection(detection("plc-blue", 500, c.now, healthy=False), c.now), "health_fault"),
+        (lambda c: c.arbiter.on_health(health("plc-blue", c.now, fault="reference sheet 40% dark"), c.now), "health_fault"),
+        (lambda c: c.arbiter.on_health(health("plc-blue", c.now, galvo_ok=False), c.now), "health_fault"),
+        (lambda c: c.arbiter.on_liveliness("plc_driver", "plc-blue", False, c.now), "liveliness"),
+        (lambda c: c.arbiter.on_liveliness("curtain_planner", "plc-blue", False, c.now), "liveliness"),
+        (lambda c: c.arbiter.on_detection(detection("plc-blue", 500, c.now, curtain_age_ns=int(0.2e9)), c.now), "curtain_stale"),
+        (lambda c: c.arbiter.on_detection(detection("plc-blue", 500, c.now, curtain_seq=-1), c.now), "curtain_stale"),
+        (lambda c: c.arbiter.on_detection(detection("plc-blue", 500, c.now, uncovered=["gp4-a1", "gp4-a2"]), c.now), "uncovered"),
+        (lambda c: c.arbiter.on_curtain(curtain("plc-blue", c.now, flagged=["gp4-a1", "gp4-a2"]), c.now), "curtain_flagged"),
+        (lambda c: c.arbiter.on_decode_error(c.cell.keys.detections("plc-blue"), c.now), "decode_error"),
+        (lambda c: c.arbiter.on_decode_error(c.cell.keys.health("plc-blue"), c.now), "decode_error"),
+        (lambda c: c.arbiter.on_decode_error(c.cell.keys.curtain("plc-blue"), c.now), "decode_error"),
+    ],
+)
+def test_each_sensor_watchdog_stops_exactly_that_sensors_robots_at_once(event, cause):
+    clock = running(Clock())
+    acts = event(clock)
+    assert only_stopped(clock, A)
+    assert sorted(p.robot for p in acts.permits) == sorted(A) and not any(p.allowed for p in acts.permits)
+    assert [i.cause for i in acts.incidents] == [cause, cause]
+
+
+@pytest.mark.parametrize(
+    "event, cause",
+    [
+        (lambda c: c.arbiter.on_decode_error(c.cell.keys.joints("gp4-a1"), c.now), "decode_error"),
+        (lambda c: c.arbiter.on_joints(joints("gp4-a1", c.now, np.array([0, 0, 0, 0, 4.0, 0])), c.now), "joints"),  # out of limits
+        (lambda c: c.arbiter.on_joints(joints("gp4-a1", c.now, np.zeros(6), names=["a", "b", "c", "d", "e", "f"]), c.now), "joints"),
+        (lambda c: c.arbiter.on_joints(joints("gp4-a1", c.now - int(0.5e9)), c.now), "joints"),  # stale at receipt
+    ],
+)
+def test_bad_joints_stop_only_that_robot(event, cause):
+    clock = running(Clock())
+    clock.record(event(clock))
+    assert only_stopped(clock, ["gp4-a1"])
+    assert [i.cause for i in clock.incidents()] == [cause]
+
+
+def test_stale_joints_stop_only_that_robot_within_timeout_plus_a_beat():
+    clock = running(Clock())
+    clock.silent_joints.add("gp4-a1")
+    last = clock.now
+    timeout_ns = int(clock.cell.safety.joint_timeout_s * 1e9)
+    while clock.now + clock.period_ns <= last + timeout_ns:
+        clock.frame()
+        assert all(clock.permitted().values())
+    clock.frame()
+    assert clock.now <= last + timeout_ns + _heartbeat_ns(clock)
+    assert only_stopped(clock, ["gp4-a1"])
+    assert [i.cause for i in clock.incidents()] == ["joints"]
+
+
+def test_other_keys_failing_to_decode_stop_nothing():
+    clock = running(Clock())
+    clock.arbiter.on_decode_error(clock.cell.keys.status("gp4-a1"), clock.now)
+    clock.arbiter.on_decode_error(clock.cell.keys.arbiter_reset, clock.now)
+    assert all(clock.permitted().values())
+
+
+# ------------------------------------------------------------------ state machine and resume
+
+
+def test_state_machine_running_stopping_stopped_running():
+    clock = running(Clock())
+    arb = clock.arbiter
+    clock.frames(5, hits=HIT_A1)
+    assert arb.state_of("gp4-a1") == STOPPING
+    clock.report_stopped(["gp4-a1"])
+    assert arb.state_of("gp4-a1") == STOPPED
+    n = clock.cell.safety.resume_clear_frames
+    clock.frames(n - 1)
+    assert arb.state_of("gp4-a1") == STOPPED
+    acts = clock.frame()
+    assert arb.state_of("gp4-a1") == RUNNING
+    assert [p.robot for p in acts.permits] == ["gp4-a1"] and acts.permits[0].allowed and acts.state_changed
+    msg = arb.state_message(clock.now)
+    assert msg.states == [RUNNING] * 4 and msg.causes == [""] * 4
+
+
+def test_hits_during_the_clear_run_restart_it():
+    clock = running(Clock())
+    clock.frames(5, hits=HIT_A1)
+    clock.report_stopped(["gp4-a1"])
+    n = clock.cell.safety.resume_clear_frames
+    clock.frames(n - 1)
+    clock.frame(hits=HIT_A1)
+    clock.frames(n - 1)
+    assert not clock.arbiter.permitted("gp4-a1")
+    clock.frame()
+    assert clock.arbiter.permitted("gp4-a1")
+    assert len({i.incident_id for i in clock.incidents()}) == 1  # a hit while stopped is no new stop
+
+
+def test_a_robot_without_status_resumes_only_after_its_stopping_time():
+    clock = running(Clock())
+    arb = clock.arbiter
+    clock.frames(5, hits=HIT_A1)
+    withdrawn = clock.now
+    grace_ns = int((clock.cell.stopping_time_s("gp4-a1") + clock.cell.safety.permit_timeout_s) * 1e9)
+    while clock.now + clock.period_ns < withdrawn + grace_ns:
+        clock.frame()
+        assert arb.state_of("gp4-a1") == STOPPING
+    clock.frames(2)
+    assert arb.state_of("gp4-a1") == RUNNING
+
+
+def test_watchdog_stop_resumes_after_n_clear_frames_once_the_cause_cleared():
+    clock = running(Clock())
+    arb = clock.arbiter
+    arb.on_health(health("plc-blue", clock.now, fault="laser power low"), clock.now)
+    clock.report_stopped(A)
+    clock.frames(30)
+    assert only_stopped(clock, A)
+    assert "laser power low" in arb.blocking("gp4-a1", clock.now)
+    arb.on_health(health("plc-blue", clock.now), clock.now)
+    clock.frames(clock.cell.safety.resume_clear_frames - 1)
+    assert only_stopped(clock, A)
+    clock.frame()
+    assert all(clock.permitted().values())
+
+
+def test_manual_reset_is_refused_while_the_cause_persists_and_accepted_after():
+    cell = cell_variant(resume="manual")
+    clock = running(Clock(cell))
+    arb = clock.arbiter
+    clock.frames(5, hits=HIT_A1)
+    clock.report_stopped(["gp4-a1"])
+    acts = arb.on_reset(reset("gp4-a1", clock.now), clock.now)
+    assert not acts.replies[0].accepted and "intrusion" in acts.replies[0].reason
+    clock.frames(40, hits=HIT_A1)
+    acts = arb.on_reset(reset("gp4-a1", clock.now), clock.now)
+    assert not acts.replies[0].accepted and "intrusion" in acts.replies[0].reason
+    clock.frames(40)  # clear for long: a manual robot still waits
+    assert not arb.permitted("gp4-a1") and arb.blocking("gp4-a1", clock.now) == "awaiting manual reset"
+    acts = arb.on_reset(reset("gp4-a1", clock.now), clock.now)
+    assert acts.replies[0].accepted and arb.permitted("gp4-a1")
+    assert [p.robot for p in acts.permits] == ["gp4-a1"] and acts.permits[0].allowed
+
+
+def test_manual_reset_names_a_watchdog_cause():
+    cell = cell_variant(robots={"gp4-b1": {"resume": "manual"}})
+    clock = running(Clock(cell))
+    arb = clock.arbiter
+    arb.on_liveliness("plc_driver", "plc-red", False, clock.now)
+    clock.report_stopped(B)
+    clock.frames(20)
+    reply = arb.on_reset(reset("gp4-b1", clock.now), clock.now).replies[0]
+    assert not reply.accepted and "plc_driver" in reply.reason
+    reply = arb.on_reset(reset("gp4-b2", clock.now), clock.now).replies[0]
+    assert not reply.accepted and "auto" in reply.reason
+    arb.on_liveliness("plc_driver", "plc-red", True, clock.now)
+    clock.frames(clock.cell.safety.resume_clear_frames)
+    assert arb.permitted("gp4-b2") and not arb.permitted("gp4-b1")
+    assert arb.on_reset(reset("gp4-b1", clock.now), clock.now).replies[0].accepted
+
+
+def test_a_restarted_arbiter_under_manual_reset_waits_for_a_reset():
+    cell = cell_variant(resume="manual")
+    clock = Clock(cell)
+    clock.frame()
+    clock.report_stopped()
+    clock.frames(60)
+    assert not any(clock.permitted().values())
+    assert all(clock.arbiter.blocking(r, clock.now) == "awaiting manual reset" for r in ALL)
+    reply = clock.arbiter.on_reset(reset("gp4-a2", clock.now), clock.now).replies[0]
+    assert reply.accepted and only_stopped(clock, ["gp4-a1", *B])
+
+
+def test_reset_of_an_unknown_robot_is_refused():
+    clock = running(Clock(cell_variant(resume="manual")))
+    reply = clock.arbiter.on_reset(reset("gp4-zz", clock.now), clock.now).replies[0]
+    assert not reply.accepted and "unknown robot" in reply.reason
+
+
+# ------------------------------------------------------------------ permits and incidents
+
+
+def test_permits_carry_a_short_validity_and_a_reason():
+    clock = running(Clock())
+    permit = clock.arbiter.permit("gp4-a1", clock.now)
+    assert permit.allowed and permit.valid_until_ns == clock.now + int(clock.cell.safety.permit_validity_s * 1e9)
+    clock.frames(5, hits=HIT_A1)
+    permit = clock.arbiter.permit("gp4-a1", clock.now)
+    assert not permit.allowed and "intrusion" in permit.reason
+    assert decode(encode(permit)) == permit
+    seqs = [clock.arbiter.permit("gp4-a2", clock.now).seq for _ in range(3)]
+    assert seqs == sorted(set(seqs))
+
+
+def test_one_incident_per_stop_with_its_timeline():
+    clock = running(Clock())
+    clock.frame()
+    first = clock.now
+    clock.frames(5, hits=HIT_A1)
+    tripped = clock.now
+    (incident,) = clock.incidents()
+    assert incident.robot == "gp4-a1" and incident.cause == "intrusion" and incident.sensor == "plc-blue"
+    assert incident.first_hit_capture_ns == first + clock.period_ns - 1_000_000  # capture of the run's first frame
+    assert incident.detection_ns == tripped and incident.permit_withdrawn_ns == tripped and incident.robot_stopped_ns == 0
+    assert np.allclose(incident.hit_points_world, [NEAR_A1_ONLY])
+    clock.frames(3, hits=HIT_A1)
+    clock.now += 1000
+    acts = clock.report_stopped(["gp4-a1"])
+    (update,) = acts.incidents
+    assert update.incident_id == incident.incident_id and update.robot_stopped_ns == clock.now
+    assert update.detection_ns == incident.detection_ns
+    assert not clock.report_stopped(["gp4-a1"]).incidents  # only once
+    clock.frames(12)
+    clock.frames(5, hits=HIT_A1)
+    ids = {i.incident_id for i in clock.incidents()}
+    assert len(ids) == 2  # a second stop is a second incident
+
+
+def test_set_withdrawn_updates_the_open_incident():
+    clock = running(Clock())
+    (incident,) = clock.frames(5, hits=HIT_A1).incidents
+    updated = clock.arbiter.set_withdrawn(incident.incident_id, clock.now + 5)
+    assert updated.permit_withdrawn_ns == clock.now + 5
+    (done,) = clock.report_stopped(["gp4-a1"]).incidents
+    assert done.permit_withdrawn_ns == clock.now + 5
+
+
+def test_unknown_sources_are_ignored():
+    clock = running(Clock())
+    arb = clock.arbiter
+    assert not arb.on_liveliness("plc_driver", "plc-green", False, clock.now)
+    assert not arb.on_liveliness("reconstructor", "plc-blue", False, clock.now)
+    assert not arb.on_status(status("gp4-zz", clock.now), clock.now)
+    assert all(clock.permitted().values())
+
+
+def test_arbiter_start_time_is_the_withdrawal_of_every_robot():
+    arb = Arbiter(base_cell(), T0)
+    assert all(arb.state_of(r) == STOPPING for r in ALL)
+    assert "no joint data yet" in arb.blocking("gp4-a1", T0)

@@ -1,0 +1,172 @@
+"""Shared support for the stop-arbiter tests: cell variants, real messages, a simulated clock.
+
+Not a test module of its own (it holds no tests); it lives under the ``test_arbiter`` name
+because the arbiter's test files are the only test files its author owns.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import Iterable, Optional
+
+import numpy as np
+
+from common.config import Cell, load_cell
+from common.messages import Detection, Health, JointState, ResetRequest, RobotStatus, SafetyCurtain
+from services.stop_arbiter.core import WATCHED_SERVICES, Actions, Arbiter
+
+T0 = 1_800_000_000_000_000_000
+HOME = np.zeros(6)
+
+
+@lru_cache(maxsize=None)
+def base_cell() -> Cell:
+    cell = load_cell("testbed")
+    cell.robot_models  # noqa: B018 - load once, shared by every variant
+    return cell
+
+
+def cell_variant(robots: Optional[dict[str, dict]] = None, **safety) -> Cell:
+    """The testbed cell with some safety fields (and per-robot overrides) replaced."""
+    base = base_cell()
+    doc = base.doc
+    new_robots = [r.model_copy(update=(robots or {}).get(r.id, {})) for r in doc.robots]
+    doc = doc.model_copy(update={"safety": doc.safety.model_copy(update=safety), "robots": new_robots})
+    cell = Cell(base.path, doc)
+    cell.__dict__["robot_models"] = base.robot_models
+    return cell
+
+
+def tool_point(robot: str, offset=(0.0, 0.0, 0.0), q=HOME) -> np.ndarray:
+    """The world position of a robot's tool flange (plus an offset), m."""
+    cell = base_cell()
+    pose = cell.robot_models[robot].frame_in_world(q, "tool0", cell.robot(robot).world_from_base)
+    return pose[:3, 3] + np.asarray(offset)
+
+
+def distance(robot: str, points, q=HOME) -> np.ndarray:
+    cell = base_cell()
+    return cell.robot_models[robot].distance_to_surface(np.atleast_2d(points), q, cell.robot(robot).world_from_base)
+
+
+# Points of the testbed used throughout (checked geometrically in test_arbiter_core).
+NEAR_A1_ONLY = np.array([2.2, 2.95, 1.0])  # behind gp4-a1, away from gp4-a2
+NEAR_BOTH_A = np.array([3.0, 2.95, 1.45])  # between the two tool flanges of workstation A
+FAR_ALONG_Y = np.array([2.75, 0.4, 0.9])  # on plc-blue's curtain sheet, 2.5 m from every arm
+
+
+def detection(sensor: str, seq: int, now_ns: int, points=(), owners=None, *, kind="safety", healthy=True,
+              curtain_age_ns=0, curtain_seq: Optional[int] = None, uncovered: Iterable[str] = (), stamp_ns=None) -> Detection:
+    cell = base_cell()
+    robots = list(cell.sensor(sensor).guards)
+    pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+    own = np.zeros(len(pts), dtype=np.int16) if owners is None else np.asarray(owners, dtype=np.int16)
+    return Detection(
+        stamp_ns=stamp_ns or now_ns, seq=seq, sensor=sensor, frame_seq=seq,
+        curtain_seq=seq if curtain_seq is None else curtain_seq, capture_ns=now_ns - 1_000_000, kind=kind,
+        points_world=pts, intensities=np.full(len(pts), 0.8, dtype=np.float32), owners=own, robots=robots,
+        curtain_age_ns=curtain_age_ns, healthy=healthy, uncovered_robots=list(uncovered),
+    )
+
+
+def joints(robot: str, now_ns: int, q=HOME, seq: int = 0, names=None) -> JointState:
+    cell = base_cell()
+    model = cell.robot_models[robot]
+    q = np.asarray(q, dtype=np.float64)
+    return JointState(stamp_ns=now_ns, seq=seq, robot=robot, names=list(names or model.joint_names), position=q, velocity=np.zeros(len(q)))
+
+
+def health(sensor: str, now_ns: int, fault: Optional[str] = None, **flags) -> Health:
+    values = {"laser_on": True, "laser_ok": True, "galvo_ok": True, **flags}
+    return Health(stamp_ns=now_ns, seq=0, sensor=sensor, last_reference_ns=now_ns, fault=fault, **values)
+
+
+def curtain(sensor: str, now_ns: int, margin_m: float = 0.6, flagged: Iterable[str] = ()) -> SafetyCurtain:
+    cell = base_cell()
+    robots = list(cell.sensor(sensor).guards)
+    w = 8
+    return SafetyCurtain(
+        stamp_ns=now_ns, seq=0, sensor=sensor, ranges_m=np.full(w, 2.5, dtype=np.float32), owners=np.zeros(w, dtype=np.int16),
+        robots=robots, joint_stamps_ns=[now_ns] * len(robots), margin_m=margin_m, plan_ns=1000, feasible=True, flagged_robots=list(flagged),
+    )
+
+
+def status(robot: str, now_ns: int, mode: str = "stopped") -> RobotStatus:
+    return RobotStatus(stamp_ns=now_ns, seq=0, robot=robot, mode=mode, speed_mps=0.0)
+
+
+def reset(robot: str, now_ns: int, operator: str = "alice") -> ResetRequest:
+    return ResetRequest(stamp_ns=now_ns, seq=0, robot=robot, operator=operator)
+
+
+class Clock:
+    """Drives an Arbiter through simulated time: 60 Hz safety frames of every sensor, joints of
+    every robot each frame, liveliness of every watched service, and a tick per frame."""
+
+    def __init__(self, cell: Optional[Cell] = None, *, live: bool = True):
+        self.cell = cell or base_cell()
+        self.now = T0
+        self.arbiter = Arbiter(self.cell, self.now)
+        self.seq = 0
+        self.period_ns = int(1e9 / self.cell.sensors[0].fps)
+        self.log: list[Actions] = []
+        self.joints_of = {r.id: HOME for r in self.cell.robots}
+        self.silent_joints: set[str] = set()
+        self.silent_sensors: set[str] = set()
+        if live:
+            for s in self.cell.sensors:
+                for service in WATCHED_SERVICES:
+                    self.record(self.arbiter.on_liveliness(service, s.id, True, self.now))
+
+    def record(self, acts: Actions) -> Actions:
+        self.log.append(acts)
+        return acts
+
+    def advance(self, dt_ns: int) -> Actions:
+        self.now += dt_ns
+        return self.record(self.arbiter.tick(self.now))
+
+    def frame(self, hits: Optional[dict[str, np.ndarray]] = None, owners: Optional[dict[str, list]] = None, **det_kw) -> Actions:
+        """One frame period: joints of every robot, a detection of every sensor, a tick."""
+        acts = Actions()
+        self.now += self.period_ns
+        self.seq += 1
+        for r in self.cell.robots:
+            if r.id not in self.silent_joints:
+                acts.extend(self.arbiter.on_joints(joints(r.id, self.now, self.joints_of[r.id], self.seq), self.now))
+        for s in self.cell.sensors:
+            if s.id in self.silent_sensors:
+                continue
+            pts = (hits or {}).get(s.id, ())
+            own = (owners or {}).get(s.id)
+            acts.extend(self.arbiter.on_detection(detection(s.id, self.seq, self.now, pts, own, **det_kw), self.now))
+        acts.extend(self.arbiter.tick(self.now))
+        return self.record(acts)
+
+    def frames(self, n: int, **kw) -> Actions:
+        acts = Actions()
+        for _ in range(n):
+            acts.extend(self.frame(**kw))
+        return acts
+
+    def report_stopped(self, robots: Optional[Iterable[str]] = None) -> Actions:
+        acts = Actions()
+        for r in robots or [r.id for r in self.cell.robots]:
+            acts.extend(self.arbiter.on_status(status(r, self.now), self.now))
+        return self.record(acts)
+
+    def warm_up(self) -> None:
+        """Bring every robot to RUNNING the way a healthy cell does."""
+        self.frame()
+        self.report_stopped()
+        self.frames(self.cell.safety.resume_clear_frames + 1)
+        for r in self.cell.robots:
+            if self.cell.resume_policy(r.id) == "manual":
+                self.arbiter.on_reset(reset(r.id, self.now), self.now)
+        assert all(self.arbiter.permitted(r.id) for r in self.cell.robots), [self.arbiter.blocking(r.id, self.now) for r in self.cell.robots]
+
+    def permitted(self) -> dict[str, bool]:
+        return {r.id: self.arbiter.permitted(r.id) for r in self.cell.robots}
+
+    def incidents(self) -> list:
+        return [i for a in self.log for i in a.incidents]
