@@ -170,3 +170,158 @@ class Clock:
 
     def incidents(self) -> list:
         return [i for a in self.log for i in a.incidents]
+
+
+# ------------------------------------------------------------------ on the bus
+
+import threading  # noqa: E402
+import time  # noqa: E402
+from contextlib import contextmanager  # noqa: E402
+
+import zenoh  # noqa: E402
+
+from common.bus import SAFETY, STATE, Shutdown, ZenohOptions, now_ns, zenoh_config  # noqa: E402
+from common.messages import ArbiterState, Incident, Permit, ResetReply, decode as _decode, encode as _encode  # noqa: E402
+
+
+class Feeder:
+    """A fake cell around an arbiter on the bus: every sensor's detections at its frame rate
+    (with the hits asked for), every robot's joints, liveliness tokens of every driver and
+    planner, and robot stand-ins that report 'stopped' whenever they hold no valid run permit
+    (as a robot bridge must). Records permits, states, incidents and reset replies."""
+
+    def __init__(self, cell: Cell, opts: ZenohOptions, *, rate_hz: float = 60.0, tokens: bool = True):
+        self.cell, self.keys = cell, cell.keys
+        self.period_s = 1.0 / rate_hz
+        self.session = zenoh.open(zenoh_config(opts))
+        self.tokens = {}
+        if tokens:
+            for s in cell.sensors:
+                for service in WATCHED_SERVICES:
+                    self.declare_token(service, s.id)
+        self.hits: dict[str, np.ndarray] = {}
+        self.silent: set[str] = set()
+        self.lock = threading.Lock()
+        self.permits: dict[str, Permit] = {}
+        self.permit_log: list[tuple[int, Permit]] = []
+        self.states: list[ArbiterState] = []
+        self.incidents: list[Incident] = []
+        self.replies: list[ResetReply] = []
+        self.stopped_at: dict[str, int] = {}
+        self._subs = [
+            *(self.session.declare_subscriber(self.keys.permit(r.id), self._on_permit) for r in cell.robots),
+            self.session.declare_subscriber(self.keys.arbiter_state, lambda s: self._store(self.states, s)),
+            self.session.declare_subscriber(self.keys.arbiter_incident, lambda s: self._store(self.incidents, s)),
+            self.session.declare_subscriber(self.keys.arbiter_reset_reply, lambda s: self._store(self.replies, s)),
+        ]
+        self._pubs = {s.id: self.session.declare_publisher(self.keys.detections(s.id), **SAFETY) for s in cell.sensors}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self.seq = 0
+
+    # callbacks: decode and store, nothing else
+    def _on_permit(self, sample) -> None:
+        msg = _decode(sample.payload.to_bytes())
+        with self.lock:
+            self.permits[msg.robot] = msg
+            self.permit_log.append((time.time_ns(), msg))
+
+    def _store(self, into: list, sample) -> None:
+        msg = _decode(sample.payload.to_bytes())
+        with self.lock:
+            into.append(msg)
+
+    def declare_token(self, service: str, sensor: str) -> None:
+        self.tokens[(service, sensor)] = self.session.liveliness().declare_token(self.keys.alive(service, sensor))
+
+    def drop_token(self, service: str, sensor: str) -> None:
+        self.tokens.pop((service, sensor)).undeclare()
+
+    def put(self, key: str, msg_or_bytes) -> None:
+        payload = msg_or_bytes if isinstance(msg_or_bytes, bytes) else _encode(msg_or_bytes)
+        self.session.put(key, payload, **SAFETY)
+
+    def holds_permit(self, robot: str) -> bool:
+        with self.lock:
+            p = self.permits.get(robot)
+        return bool(p is not None and p.allowed and p.valid_until_ns > time.time_ns())
+
+    def _run(self) -> None:
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            self.seq += 1
+            t = now_ns()
+            for r in self.cell.robots:
+                self.session.put(self.keys.joints(r.id), _encode(joints(r.id, t, seq=self.seq)), **SAFETY)
+                moving = self.holds_permit(r.id)
+                if not moving and r.id not in self.stopped_at:
+                    self.stopped_at[r.id] = t
+                if moving:
+                    self.stopped_at.pop(r.id, None)
+                self.session.put(self.keys.status(r.id), _encode(status(r.id, t, "moving" if moving else "stopped")), **STATE)
+            for s in self.cell.sensors:
+                if s.id in self.silent:
+                    continue
+                hits = self.hits.get(s.id, ())
+                self._pubs[s.id].put(_encode(detection(s.id, self.seq, t, hits)))
+            next_t += self.period_s
+            self._stop.wait(max(0.0, next_t - time.monotonic()))
+
+    def start(self) -> "Feeder":
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(5)
+        for sub in self._subs:
+            sub.undeclare()
+        for token in self.tokens.values():
+            token.undeclare()
+        self.session.close()
+
+    def __enter__(self) -> "Feeder":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+@contextmanager
+def arbiter_thread(cell: Cell, opts: ZenohOptions, incident_log, **kw):
+    """Run the arbiter node in a thread of this process; stop it on exit."""
+    from services.stop_arbiter.node import run_arbiter
+
+    shutdown = Shutdown(install=False)
+    ready = threading.Event()
+    errors: list[BaseException] = []
+
+    def target() -> None:
+        try:
+            run_arbiter(cell, opts, incident_log=incident_log, shutdown=shutdown, ready=ready, **kw)
+        except BaseException as exc:  # surfaced by the test, never swallowed
+            errors.append(exc)
+            ready.set()
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    assert ready.wait(15), "arbiter did not come up"
+    assert not errors, errors
+    try:
+        yield thread
+    finally:
+        shutdown.set()
+        thread.join(5)
+        assert not thread.is_alive(), "arbiter did not stop within 5 s"
+        assert not errors, errors
+
+
+def cell_file(tmp_path, *, resume: str = "auto", strict: bool = False) -> str:
+    """A copy of the testbed cell file with its resume policy / strict mode replaced."""
+    text = base_cell().path.read_text()
+    text = text.replace('resume = "auto"', f'resume = "{resume}"')
+    text = text.replace("strict = false", f"strict = {'true' if strict else 'false'}")
+    path = tmp_path / f"cell-{resume}-{strict}.toml"
+    path.write_text(text)
+    return str(path)

@@ -1,0 +1,172 @@
+"""The stop arbiter's Zenoh adapter: subscribe, decode, feed the core, publish permits first.
+
+One loop drives :class:`services.stop_arbiter.core.Arbiter` from ``bus.poll`` with a timeout
+of at most one heartbeat period. Every item is handed to the core as it is decoded, and any
+permit that changed is published before anything else happens (no file I/O, no logging on
+that path). Then incidents are written to the log (fsync) and only then published; the
+heartbeat publishes every robot's permit at ``permit_rate_hz`` with ``valid_until_ns = now +
+permit_validity_s`` on the SAFETY QoS, and the state goes out on change and at ~2 Hz.
+
+A message of the wrong type, or naming another sensor or robot than its key, counts as a
+decode error on that key: on a safety key that stops the robots concerned.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional
+
+from common.bus import SAFETY, STATE, Bus, Received, Shutdown, ZenohOptions, now_ns
+from common.config import Cell
+from common.messages import Detection, Health, JointState, Message, ResetRequest, RobotStatus, SafetyCurtain
+from services.stop_arbiter.core import WATCHED_SERVICES, Actions, Arbiter
+from services.stop_arbiter.incidents import IncidentLog
+
+log = logging.getLogger("plcsafe.stop_arbiter")
+
+__all__ = ["SERVICE", "STATE_PERIOD_S", "run_arbiter"]
+
+SERVICE = "stop_arbiter"
+STATE_PERIOD_S = 0.5
+
+
+@dataclass(frozen=True)
+class _Route:
+    kind: str  # detections | health | curtain | joints | status | reset
+    ident: str  # sensor or robot id ('' for reset)
+    type: type[Message]
+
+
+def run_arbiter(
+    cell: Cell,
+    opts: ZenohOptions,
+    *,
+    node_id: str = "main",
+    incident_log: Optional[str | Path] = None,
+    shutdown: Optional[Shutdown] = None,
+    mapping_tolerance_m: Optional[float] = None,
+    ready: Optional[threading.Event] = None,
+) -> int:
+    """Run the arbiter until shutdown; returns the exit code."""
+    shutdown = shutdown or Shutdown(install=False)
+    keys = cell.keys
+    path = Path(incident_log or cell.safety.incident_log)
+    extra = {} if mapping_tolerance_m is None else {"mapping_tolerance_m": mapping_tolerance_m}
+    with IncidentLog(path) as ilog, Bus(opts, keys, SERVICE, node_id, shutdown=shutdown) as bus:
+        arbiter = Arbiter(cell, now_ns(), arbiter_id=node_id, **extra)
+        permit_pubs = {r.id: bus.publisher(keys.permit(r.id), SAFETY) for r in cell.robots}
+        state_pub = bus.publisher(keys.arbiter_state, STATE)
+        incident_pub = bus.publisher(keys.arbiter_incident, STATE)
+        reply_pub = bus.publisher(keys.arbiter_reset_reply, STATE)
+
+        routes: dict[Any, _Route] = {}
+        for s in cell.sensors:
+            routes[bus.subscribe(keys.detections(s.id))] = _Route("detections", s.id, Detection)
+            routes[bus.subscribe(keys.health(s.id))] = _Route("health", s.id, Health)
+            routes[bus.subscribe(keys.curtain(s.id))] = _Route("curtain", s.id, SafetyCurtain)
+        for r in cell.robots:
+            routes[bus.subscribe(keys.joints(r.id))] = _Route("joints", r.id, JointState)
+            routes[bus.subscribe(keys.status(r.id))] = _Route("status", r.id, RobotStatus)
+        routes[bus.subscribe(keys.arbiter_reset)] = _Route("reset", "", ResetRequest)
+        for service in WATCHED_SERVICES:
+            bus.watch_liveliness(keys.alive_of(service))
+
+        handlers = {
+            "detections": arbiter.on_detection,
+            "health": arbiter.on_health,
+            "curtain": arbiter.on_curtain,
+            "joints": arbiter.on_joints,
+            "status": arbiter.on_status,
+            "reset": arbiter.on_reset,
+        }
+
+        def dispatch(item: Received) -> Actions:
+            if item.alive is not None:
+                parsed = keys.parse_alive(item.key)
+                if parsed is None:
+                    return Actions()
+                return arbiter.on_liveliness(parsed[0], parsed[1], item.alive, item.recv_ns)
+            route = routes.get(item.sub)
+            if route is None:
+                return Actions()
+            if item.error is not None:
+                return arbiter.on_decode_error(item.key, item.recv_ns, str(item.error))
+            msg = item.message
+            name = getattr(msg, "sensor", None) if route.kind in ("detections", "health", "curtain") else getattr(msg, "robot", None)
+            if not isinstance(msg, route.type) or (route.kind != "reset" and name != route.ident):
+                bus.decode_log.record(item.key, _WrongMessage(route, msg))
+                return arbiter.on_decode_error(item.key, item.recv_ns, f"expected {route.type.__name__} of {route.ident}, got {type(msg).__name__}")
+            return handlers[route.kind](msg, item.recv_ns)
+
+        def handle(acts: Actions) -> None:
+            published: dict[str, int] = {}
+            for permit in acts.permits:  # the latency-critical step: nothing before it
+                permit_pubs[permit.robot].put(permit)
+                published[permit.robot] = now_ns()
+            for incident in acts.incidents:
+                if incident.robot_stopped_ns == 0:
+                    t = published.get(incident.robot)
+                    incident = (arbiter.set_withdrawn(incident.incident_id, t) if t else None) or incident
+                    event = "stop"
+                else:
+                    event = "stopped"
+                try:
+                    ilog.append(incident, event)
+                except OSError as exc:  # the stop already happened; never lose the bus record
+                    log.error("incident log %s: write failed: %s", ilog.path, exc)
+                incident_pub.put(incident)
+            for reply in acts.replies:
+                reply_pub.put(reply)
+                log.info("reset %s by %s: %s (%s)", reply.robot, reply.operator, "accepted" if reply.accepted else "refused", reply.reason)
+            if acts.state_changed:
+                state_pub.put(arbiter.state_message(now_ns()))
+
+        period_s = 1.0 / cell.safety.permit_rate_hz
+        for permit in arbiter.permits(now_ns()):
+            permit_pubs[permit.robot].put(permit)
+        state_pub.put(arbiter.state_message(now_ns()))
+        next_beat = time.monotonic() + period_s
+        next_state = time.monotonic() + STATE_PERIOD_S
+        log.info("stop arbiter %s up: %d robots, %d sensors, incidents -> %s", node_id, len(cell.robots), len(cell.sensors), path)
+        if ready is not None:
+            ready.set()
+        while not shutdown.is_set():
+            for item in bus.poll(max(0.0, next_beat - time.monotonic())):
+                acts = dispatch(item)
+                if acts:
+                    handle(acts)
+            acts = arbiter.tick(now_ns())
+            if acts:
+                handle(acts)
+            t = time.monotonic()
+            if t >= next_beat:
+                stamp = now_ns()
+                for permit in arbiter.permits(stamp):
+                    permit_pubs[permit.robot].put(permit)
+                next_beat += period_s
+                if next_beat < t:  # fell behind (the machine stalled): beat from now on
+                    next_beat = t + period_s
+            if t >= next_state:
+                state_pub.put(arbiter.state_message(now_ns()))
+                next_state = t + STATE_PERIOD_S
+        # Leaving: withdraw every permit explicitly (the robots would stop on timeout anyway).
+        stamp = now_ns()
+        for robot_id, pub in permit_pubs.items():
+            permit = arbiter.permit(robot_id, stamp)
+            if permit.allowed:
+                permit = permit.model_copy(update={"allowed": False, "reason": "arbiter shutting down"})
+            pub.put(permit)
+        log.info("stop arbiter %s down", node_id)
+    return 0
+
+
+class _WrongMessage(Exception):
+    """A well-formed message that does not belong on its key (for the decode log)."""
+
+    def __init__(self, route: _Route, msg: Any):
+        self.field = "schema" if not isinstance(msg, route.type) else ("sensor" if route.kind in ("detections", "health", "curtain") else "robot")
+        super().__init__(f"expected {route.type.__name__} of {route.ident!r}, got {type(msg).__name__}")
