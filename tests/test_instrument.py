@@ -144,10 +144,12 @@ def test_score_does_not_depend_on_plc_order_and_batch_equals_scalar(problem, dat
     assert np.all(scores == scores[0])
     assert scores[0] == core.score_paper(problem, poses)
     cov = core.coverage(problem, tables, poses)
-    # Honest visibility never exceeds the transparent-robot count, and the score only counts
-    # corners a PLC could see were robots transparent.
+    # Honest visibility never exceeds the transparent-robot count. With occlusion the score
+    # only counts corners truly visible; without it, it may count a corner behind the robot's
+    # own body (hypothesis found one: a thin rectangle seen from beside its long edge).
     assert np.all(cov.visible_mask & ~cov.visible_mask_no_occlusion == 0)
-    assert np.all(cov.observed_mask & ~cov.visible_mask_no_occlusion == 0)
+    if problem.occlusion:
+        assert np.all(cov.observed_mask & ~cov.visible_mask == 0)
     assert 0.0 <= cov.visible_pct <= cov.visible_no_occlusion_pct <= 100.0
     assert cov.angle_sum_rad + problem.full_robot_bonus * cov.robots_fully_observed == pytest.approx(scores[0], abs=1e-9)
 
@@ -189,7 +191,7 @@ def test_anneal_reaches_the_exhaustive_optimum_with_far_fewer_evaluations():
     problem = to_problem(load_layout(LAYOUT_DIR / "three.toml"), grid_steps=(10, 10, 20))
     tables = core.precompute(problem)
     truth = core.search_exhaustive(problem, tables, 2)
-    found = core.search_anneal(problem, tables, 2, seed=0)
+    found = core.search_anneal(problem, tables, 2, seed=0, evaluations=100_000)
     assert found.score == pytest.approx(truth.score, abs=1e-12)
     assert core.score_paper(problem, found.pose_indices) == found.score
     assert found.evaluations < truth.evaluations / 10
@@ -200,6 +202,50 @@ def test_anneal_on_the_tiny_layout_matches_exhaustive_for_three_plcs():
     tables = core.precompute(problem)
     truth = core.search_exhaustive(problem, tables, 3)
     assert core.search_anneal(problem, tables, 3, seed=5, evaluations=5000).score == pytest.approx(truth.score, abs=1e-12)
+
+
+def test_coverage_objective_counts_corners_truly_seen():
+    # From (0, 0) looking at 45 deg, a box in front shows its near corner and both silhouette
+    # corners; the far corner is behind the box's own body.
+    box = [[2.0, 1.5], [3.0, 1.5], [3.0, 2.5], [2.0, 2.5]]
+    problem = core.make_problem([box], (4.0, 4.0), math.radians(60.0), 8.0, (3, 3, 8), objective="coverage")
+    corner = core.pose_index(problem, 0, 0, 1)
+    tables = core.precompute(problem)
+    assert tables.visible_mask[corner].tolist() == [0b1011]
+    score = core.score_batch(problem, tables, np.array([[corner]]))[0]
+    assert math.floor(score) == 3 and score - 3 == pytest.approx(core.score_paper(problem, [corner]) / (math.pi + 10.0 + 1.0))
+    with pytest.raises(core.InstrumentError, match="Algorithm 1 only"):
+        core.search_paper(problem, 1, 10, 0)
+
+
+def naive_visible_corners(problem: core.Problem, poses) -> int:
+    """Corners seen by any PLC, from the scalar geometry helpers: fan, range, line of sight."""
+    _, ny, nt = problem.grid_shape
+    seen = set()
+    for pose in poses:
+        ix, iy, it = pose // (ny * nt), (pose // nt) % ny, pose % nt
+        px, py = float(problem.x_m[ix]), float(problem.y_m[iy])
+        c, s = float(problem.cos_theta[it]), float(problem.sin_theta[it])
+        if any(core._point_in_robot(px, py, q) for q in problem.robots_xy_m):
+            continue
+        for r, quad in enumerate(problem.robots_xy_m):
+            for k, (cx, cy) in enumerate(quad.tolist()):
+                if core._corner_in_fan(problem, cx - px, cy - py, c, s) and not any(
+                    core._segment_hidden_by(px, py, cx, cy, q) for q in problem.robots_xy_m
+                ):
+                    seen.add((r, k))
+    return len(seen)
+
+
+def test_exhaustive_coverage_objective_equals_a_naive_count():
+    problem = to_problem(load_layout(TINY), grid_steps=(4, 4, 6), objective="coverage")
+    tables = core.precompute(problem)
+    result = core.search_exhaustive(problem, tables, 2)
+    combos = list(itertools.combinations_with_replacement(range(problem.n_poses), 2))
+    best_count = max(naive_visible_corners(problem, combo) for combo in combos)
+    assert math.floor(result.score) == best_count == core.coverage(problem, tables, result.pose_indices).corners_visible
+    anneal = core.search_anneal(problem, tables, 2, seed=0, evaluations=4000)
+    assert anneal.score == pytest.approx(result.score, abs=1e-12)
 
 
 def test_bad_requests_raise_clear_errors():

@@ -6,8 +6,11 @@ Measures, never hard-codes: every figure below comes from running the searches n
 * ``fast_1e6_s``: the same score vectorised, 10^6 samples (pose tables included).
 * ``exhaustive_10x10x20_m2_s``: every pair of poses on the 10 x 10 x 20 grid (tables included).
 * ``anneal_s``, ``anneal_score``, ``exhaustive_score``: annealing vs ground truth on that grid.
-* ``coverage``: percent of robot corners visible on the paper's four layouts with 2, 2, 3 and
-  4 PLCs, found by ``anneal`` on the 50 x 50 x 20 grid with the layout's own score rules.
+* ``coverage``: percent of robot corners visible (fan, range, line of sight) on the paper's
+  four layouts with 2, 2, 3 and 4 PLCs, found by ``anneal`` on the 50 x 50 x 20 grid with
+  the coverage objective. ``coverage_of_paper_score`` is the same measure for the
+  configuration that maximises Algorithm 1's score; ``coverage_observed`` counts the corners
+  that score marked observed and ``coverage_no_occlusion`` treats robots as transparent.
 """
 
 from __future__ import annotations
@@ -23,6 +26,10 @@ from deploy.instrument.layout import layout_path, load_layout, to_problem
 # The paper's Fig. 5: layout -> number of PLCs it used (and the coverage it reported, %).
 PAPER_COVERAGE = {"grid": ("grid6", 2, 67.0), "staggered": ("staggered6", 2, 100.0), "random": ("random7", 3, 86.0), "octagon": ("octagon8", 4, 87.5)}
 SEED = 0
+# Annealing budgets: 1/20 of exhaustive's 2,001,000 on the small grid; on the 50 x 50 x 20
+# layouts the paper's own budget of 10^6 samples.
+ANNEAL_SMALL_EVALUATIONS = 100_000
+ANNEAL_COVERAGE_EVALUATIONS = 1_000_000
 
 
 def _timed(fn, *args, **kwargs) -> tuple[Any, float]:
@@ -49,25 +56,33 @@ def measure() -> dict[str, Any]:
         return core.search_exhaustive(small, core.precompute(small), 2)
 
     def anneal_run() -> core.SearchResult:
-        return core.search_anneal(small, core.precompute(small), 2, SEED)
+        return core.search_anneal(small, core.precompute(small), 2, SEED, evaluations=ANNEAL_SMALL_EVALUATIONS)
 
     exhaustive, exhaustive_s = _timed(exhaustive_run)
     anneal, anneal_s = _timed(anneal_run)
 
+    # Coverage, honestly measured (line of sight), of the best configuration under each
+    # objective: "coverage" maximises it directly, "paper" maximises Algorithm 1's score.
     coverage: dict[str, float] = {}
+    coverage_paper_score: dict[str, float] = {}
     coverage_observed: dict[str, float] = {}
     coverage_no_occlusion: dict[str, float] = {}
     coverage_s: dict[str, float] = {}
     for key, (name, n_plcs, _) in PAPER_COVERAGE.items():
-        problem = to_problem(load_layout(layout_path(name)))
-        start = time.perf_counter()
-        tables = core.precompute(problem)
-        result = core.search_anneal(problem, tables, n_plcs, SEED)
-        coverage_s[key] = time.perf_counter() - start
-        cov = core.coverage(problem, tables, result.pose_indices)
-        coverage[key] = cov.visible_pct
-        coverage_observed[key] = cov.observed_pct
-        coverage_no_occlusion[key] = cov.visible_no_occlusion_pct
+        layout = load_layout(layout_path(name))
+        for objective in ("coverage", "paper"):
+            problem = to_problem(layout, objective=objective)
+            start = time.perf_counter()
+            tables = core.precompute(problem)
+            result = core.search_anneal(problem, tables, n_plcs, SEED, evaluations=ANNEAL_COVERAGE_EVALUATIONS)
+            cov = core.coverage(problem, tables, result.pose_indices)
+            if objective == "coverage":
+                coverage_s[key] = time.perf_counter() - start
+                coverage[key] = cov.visible_pct
+            else:
+                coverage_paper_score[key] = cov.visible_pct
+                coverage_observed[key] = cov.observed_pct
+                coverage_no_occlusion[key] = cov.visible_no_occlusion_pct
 
     return {
         "paper_1e4_s": paper_s,
@@ -83,6 +98,7 @@ def measure() -> dict[str, Any]:
         "fast_1e6_score": fast.score,
         "anneal_evaluations": anneal.evaluations,
         "exhaustive_evaluations": exhaustive.evaluations,
+        "coverage_of_paper_score": coverage_paper_score,
         "coverage_observed": coverage_observed,
         "coverage_no_occlusion": coverage_no_occlusion,
         "coverage_anneal_s": coverage_s,
@@ -103,10 +119,12 @@ def main(argv: list[str]) -> int:
     print(f"fast    10^6 samples, 50x50x20, 2 PLCs: {figures['fast_1e6_s']:8.2f} s  (score {figures['fast_1e6_score']:.4f}; matches paper at 10^4: {figures['fast_matches_paper_1e4']})")
     print(f"exhaustive 10x10x20, 2 PLCs:            {figures['exhaustive_10x10x20_m2_s']:8.2f} s  (score {figures['exhaustive_score']:.4f}, {figures['exhaustive_evaluations']} evaluations)")
     print(f"anneal     10x10x20, 2 PLCs:            {figures['anneal_s']:8.2f} s  (score {figures['anneal_score']:.4f}, {figures['anneal_evaluations']} evaluations)")
-    print("coverage (% of robot corners visible; paper's figure in brackets; score-counted; if robots were transparent):")
+    print("coverage, % of robot corners visible [paper's figure]:")
+    print("              coverage objective | paper objective: visible, score-counted, if transparent")
     for key in PAPER_COVERAGE:
         print(
-            f"  {key:<10} {figures['coverage'][key]:6.1f}  [{figures['coverage_paper'][key]:5.1f}]"
-            f"  {figures['coverage_observed'][key]:6.1f}  {figures['coverage_no_occlusion'][key]:6.1f}"
+            f"  {key:<10} {figures['coverage'][key]:6.1f} [{figures['coverage_paper'][key]:5.1f}]"
+            f"      | {figures['coverage_of_paper_score'][key]:6.1f} {figures['coverage_observed'][key]:6.1f}"
+            f" {figures['coverage_no_occlusion'][key]:6.1f}"
         )
     return 0

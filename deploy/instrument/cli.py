@@ -24,7 +24,7 @@ from deploy.instrument import core
 from deploy.instrument.layout import LayoutError, load_layout, to_problem
 
 METHODS = ("paper", "fast", "anneal", "exhaustive")
-DEFAULT_ITERS = {"paper": 10_000, "fast": 1_000_000, "anneal": 100_000}
+DEFAULT_ITERS = {"paper": 10_000, "fast": 1_000_000, "anneal": 300_000}
 # Beyond this many configurations exhaustive takes minutes; ask for a smaller grid instead.
 MAX_EXHAUSTIVE = 200_000_000
 
@@ -156,11 +156,16 @@ def _parser() -> argparse.ArgumentParser:
         "--iters",
         type=int,
         metavar="N",
-        help="samples for paper/fast, annealing evaluations for anneal (default: 1e4, 1e6, 1e5); ignored by exhaustive",
+        help="samples for paper/fast, annealing evaluations for anneal (default: 1e4, 1e6, 3e5); ignored by exhaustive",
     )
     p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default: 0)")
     p.add_argument("--grid", type=int, nargs=3, metavar=("NX", "NY", "NT"), help="override the layout's pose grid")
     p.add_argument("--occlusion", action=argparse.BooleanOptionalAction, default=None, help="let robots hide corners behind them in the score (default: the layout's [score] occlusion)")
+    p.add_argument(
+        "--objective",
+        choices=core.OBJECTIVES,
+        help="maximise the paper's score, or the corners truly visible with the paper's score breaking ties (default: the layout's [score] objective)",
+    )
     p.add_argument("--plot", type=Path, metavar="OUT.png", help="write a top-down plot of the result")
     p.add_argument("--json", action="store_true", help="print JSON instead of TOML")
     return p
@@ -171,9 +176,12 @@ def main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
     try:
         layout = load_layout(args.layout)
-        problem = to_problem(layout, grid_steps=tuple(args.grid) if args.grid else None, occlusion=args.occlusion)
+        problem = to_problem(layout, grid_steps=tuple(args.grid) if args.grid else None, occlusion=args.occlusion, objective=args.objective)
     except (LayoutError, core.InstrumentError) as exc:
         print(f"plcsafe instrument: {exc}", file=sys.stderr)
+        return 2
+    if args.method == "paper" and problem.objective != "paper":
+        print("plcsafe instrument: --method paper runs Algorithm 1 as written; use --objective paper", file=sys.stderr)
         return 2
     if args.plcs < 1:
         print(f"plcsafe instrument: --plcs {args.plcs}: expected at least 1 PLC", file=sys.stderr)
@@ -202,7 +210,7 @@ def main(argv: list[str]) -> int:
     header = (
         f"plcsafe instrument {args.layout} --plcs {args.plcs} --method {args.method}"
         + (f" --iters {iters}" if args.method != "exhaustive" else "")
-        + f" --seed {args.seed}  (grid {nx} x {ny} x {nt}, {result.evaluations} evaluations, {elapsed_s:.2f} s)"
+        + f" --seed {args.seed} --objective {problem.objective}  (grid {nx} x {ny} x {nt}, {result.evaluations} evaluations, {elapsed_s:.2f} s)"
     )
     if args.plot:
         from deploy.instrument import plot
@@ -218,6 +226,7 @@ def main(argv: list[str]) -> int:
             "iters": iters if args.method != "exhaustive" else None,
             "grid": [nx, ny, nt],
             "occlusion": problem.occlusion,
+            "objective": problem.objective,
             "elapsed_s": elapsed_s,
             **summary_of(problem, result, cov),
             "sensors": sensors,

@@ -41,6 +41,8 @@ import numpy as np
 # generator buffers 32-bit halves within one call, so the stream depends on the chunking.
 SAMPLE_BATCH = 65536
 FULL_MASK = 0b1111
+OBJECTIVES = ("paper", "coverage")
+_POPCOUNT = np.array([bin(m).count("1") for m in range(16)], dtype=np.int64)
 
 Progress = Callable[[int, int], None]
 """Progress callback ``(done, total)``; the core never prints."""
@@ -67,6 +69,8 @@ class Problem:
         cos_theta, sin_theta: (nt,) tables of the headings, shared by every evaluation path.
         full_robot_bonus: added once per robot whose four corners are all observed.
         occlusion: if True, a corner hidden behind a robot polygon is not in view.
+        objective: "paper" (Algorithm 1's score) or "coverage" (corners truly visible,
+            ties broken by the paper score; see ``score_batch``).
     """
 
     robots_xy_m: np.ndarray
@@ -80,6 +84,7 @@ class Problem:
     sin_theta: np.ndarray
     full_robot_bonus: float = 10.0
     occlusion: bool = False
+    objective: str = "paper"
 
     @property
     def n_robots(self) -> int:
@@ -111,6 +116,7 @@ def make_problem(
     *,
     full_robot_bonus: float = 10.0,
     occlusion: bool = False,
+    objective: str = "paper",
 ) -> Problem:
     """Build a Problem from robot corners (R, 4, 2) in metres and grid steps (nx, ny, nt).
 
@@ -122,6 +128,8 @@ def make_problem(
         raise InstrumentError(f"robots_xy_m must be (R, 4, 2) with R >= 1, got {robots.shape}")
     if not 0.0 < fov_rad < math.pi:
         raise InstrumentError(f"fov_rad must be in (0, pi), got {fov_rad}")
+    if objective not in OBJECTIVES:
+        raise InstrumentError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
     if not range_m > 0.0:
         raise InstrumentError(f"range_m must be > 0, got {range_m}")
     nx, ny, nt = (int(s) for s in grid_steps)
@@ -158,6 +166,7 @@ def make_problem(
         sin_theta=sin_t,
         full_robot_bonus=float(full_robot_bonus),
         occlusion=bool(occlusion),
+        objective=objective,
     )
 
 
@@ -413,9 +422,18 @@ def precompute(problem: Problem, *, chunk_poses: int = 8192) -> PoseTables:
     return PoseTables(in_view, pair_mask, angle, visible, visible_free)
 
 
-def _view_mask(tables: PoseTables) -> np.ndarray:
-    """(P * R,) uint8: the pair mask where the robot is in view, else 0 (one gather fewer)."""
-    return np.where(tables.in_view, tables.pair_mask, 0).astype(np.uint8).ravel()
+@dataclass(frozen=True)
+class _FlatTables:
+    """PoseTables flattened to (P * R,) for gathers at ``pose * R + robot``."""
+
+    view_mask: np.ndarray  # uint8: the pair mask where the robot is in view, else 0
+    angle: np.ndarray  # float64
+    visible: np.ndarray  # uint8
+
+
+def _flatten(tables: PoseTables) -> _FlatTables:
+    view = np.where(tables.in_view, tables.pair_mask, 0).astype(np.uint8).ravel()
+    return _FlatTables(view, tables.angle_rad.ravel(), tables.visible_mask.ravel())
 
 
 # --------------------------------------------------------------------------- scoring
@@ -433,15 +451,17 @@ def _check_samples(problem: Problem, samples: np.ndarray) -> np.ndarray:
 def score_batch(problem: Problem, tables: PoseTables, samples: np.ndarray) -> np.ndarray:
     """(K,) float64 scores of K configurations given as (K, M) int flat pose indices.
 
-    Same arithmetic, in the same order, as ``score_paper``; rows are sorted first.
+    With the "paper" objective: the same arithmetic, in the same order, as ``score_paper``.
+    With "coverage": the number of robot corners truly visible (fan, range, line of sight)
+    plus the paper score divided by an upper bound of it plus one, so the paper's score only
+    breaks ties between configurations that see equally many corners.
+    Rows are sorted first (the scoring order).
     """
     samples = np.sort(_check_samples(problem, samples), axis=1)
-    return _score_sorted(problem, _view_mask(tables), tables.angle_rad.ravel(), samples)
+    return _score_sorted(problem, _flatten(tables), samples)
 
 
-def _score_sorted(
-    problem: Problem, view_mask: np.ndarray, angle_flat: np.ndarray, samples: np.ndarray
-) -> np.ndarray:
+def _score_sorted(problem: Problem, flat: _FlatTables, samples: np.ndarray) -> np.ndarray:
     n_cfg, n_plcs = samples.shape
     n_robots = problem.n_robots
     total = np.zeros(n_cfg, dtype=np.float64)
@@ -450,14 +470,23 @@ def _score_sorted(
         base = samples[:, j] * n_robots
         for r in range(n_robots):
             idx = base + r
-            mask = view_mask[idx]
+            mask = flat.view_mask[idx]
             add = (mask & ~observed[r]) != 0
             # Adding 0.0 leaves a float unchanged, so this is the scalar loop's exact sum.
-            total += np.where(add, angle_flat[idx], 0.0)
+            total += np.where(add, flat.angle[idx], 0.0)
             observed[r] |= mask
     for r in range(n_robots):
         total += np.where(observed[r] == FULL_MASK, problem.full_robot_bonus, 0.0)
-    return total
+    if problem.objective == "paper":
+        return total
+    seen = np.zeros(n_cfg, dtype=np.int64)
+    for r in range(n_robots):
+        union = np.zeros(n_cfg, dtype=np.uint8)
+        for j in range(n_plcs):
+            union |= flat.visible[samples[:, j] * n_robots + r]
+        seen += _POPCOUNT[union]
+    paper_bound = n_plcs * n_robots * math.pi + n_robots * problem.full_robot_bonus
+    return seen + total / (paper_bound + 1.0)
 
 
 # --------------------------------------------------------------------------- searches
@@ -505,6 +534,8 @@ def search_paper(
 ) -> SearchResult:
     """Algorithm 1 as written: score n uniform samples of M grid poses from the geometry."""
     _check_counts(n_plcs, n_samples)
+    if problem.objective != "paper":
+        raise InstrumentError(f"the paper method scores Algorithm 1 only, not the {problem.objective!r} objective")
     best_score, best = -math.inf, None
     done = 0
     for batch in sample_batches(problem.n_poses, n_plcs, n_samples, seed):
@@ -528,12 +559,12 @@ def search_fast(
 ) -> SearchResult:
     """Algorithm 1 on precomputed tables, scored in vectorised batches; same result as paper."""
     _check_counts(n_plcs, n_samples)
-    view_mask, angle_flat = _view_mask(tables), tables.angle_rad.ravel()
+    flat = _flatten(tables)
     best_score, best = -math.inf, None
     done = 0
     for batch in sample_batches(problem.n_poses, n_plcs, n_samples, seed):
         batch = np.sort(batch, axis=1)
-        scores = _score_sorted(problem, view_mask, angle_flat, batch)
+        scores = _score_sorted(problem, flat, batch)
         i = int(np.argmax(scores))  # first maximum, as the strict > of the scalar loop
         if scores[i] > best_score:
             best_score, best = float(scores[i]), batch[i].copy()
@@ -554,44 +585,26 @@ def search_exhaustive(
     """Score every multiset of M grid poses; ground truth for small grids.
 
     Multisets rather than combinations, because a random sample may repeat a pose. The
-    first M - 1 poses are enumerated in Python and the last one is vectorised over the grid.
+    first M - 1 poses are enumerated in Python and the last one is vectorised over the grid,
+    scored by the same routine as ``fast`` so the two cannot drift apart.
     """
     _check_counts(n_plcs)
-    n_poses, n_robots = problem.n_poses, problem.n_robots
-    view_all = np.where(tables.in_view, tables.pair_mask, 0).astype(np.uint8)
-    view_cols = [np.ascontiguousarray(view_all[:, r]) for r in range(n_robots)]
-    angle_cols = [np.ascontiguousarray(tables.angle_rad[:, r]) for r in range(n_robots)]
-    view_py = [col.tolist() for col in view_cols]
-    angle_py = [col.tolist() for col in angle_cols]
+    n_poses = problem.n_poses
+    flat = _flatten(tables)
     n_prefix = n_exhaustive(n_poses, n_plcs - 1) if n_plcs > 1 else 1
     best_score, best = -math.inf, None
     for count, prefix in enumerate(itertools.combinations_with_replacement(range(n_poses), n_plcs - 1)):
-        # Prefix state with the scalar loop, then the last PLC for every pose >= prefix[-1].
-        total = 0.0
-        observed = [0] * n_robots
-        for pose in prefix:
-            for r in range(n_robots):
-                mask = view_py[r][pose]
-                if mask & ~observed[r]:
-                    total += angle_py[r][pose]
-                observed[r] |= mask
         first = prefix[-1] if prefix else 0
-        scores = np.full(n_poses - first, total)
-        fulls = []
-        for r in range(n_robots):
-            mask = view_cols[r][first:]
-            add = (mask & (~observed[r] & 0xFF)) != 0
-            scores += np.where(add, angle_cols[r][first:], 0.0)
-            fulls.append((mask | observed[r]) == FULL_MASK)
-        # Bonuses after all angles, robot by robot, as in score_paper.
-        for full_r in fulls:
-            scores += np.where(full_r, problem.full_robot_bonus, 0.0)
+        samples = np.empty((n_poses - first, n_plcs), dtype=np.int64)
+        samples[:, : n_plcs - 1] = prefix
+        samples[:, -1] = np.arange(first, n_poses)
+        scores = _score_sorted(problem, flat, samples)
         i = int(np.argmax(scores))
         if scores[i] > best_score:
-            best_score, best = float(scores[i]), [*prefix, first + i]
+            best_score, best = float(scores[i]), samples[i].copy()
         if progress and (count % 64 == 63 or count == n_prefix - 1):
             progress(count + 1, n_prefix)
-    return SearchResult("exhaustive", np.array(best, dtype=np.int64), best_score, n_exhaustive(n_poses, n_plcs))
+    return SearchResult("exhaustive", best, best_score, n_exhaustive(n_poses, n_plcs))
 
 
 def _flat(problem: Problem, cells: np.ndarray) -> np.ndarray:
@@ -605,7 +618,7 @@ def search_anneal(
     n_plcs: int,
     seed: int,
     *,
-    evaluations: int = 100_000,
+    evaluations: int = 300_000,
     chains: int = 64,
     temp_start: float = 1.0,
     temp_end: float = 0.003,
@@ -630,10 +643,10 @@ def search_anneal(
         raise InstrumentError(f"chains and step_cells must be >= 1, got {chains}, {step_cells}")
     rng = np.random.default_rng(seed)
     nx, ny, nt = problem.grid_shape
-    view_mask, angle_flat = _view_mask(tables), tables.angle_rad.ravel()
+    flat = _flatten(tables)
 
     def score(cells: np.ndarray) -> np.ndarray:
-        return _score_sorted(problem, view_mask, angle_flat, np.sort(_flat(problem, cells), axis=1))
+        return _score_sorted(problem, flat, np.sort(_flat(problem, cells), axis=1))
 
     def random_cells(shape: tuple[int, ...]) -> np.ndarray:
         return np.stack(

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import tomllib
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -58,9 +58,10 @@ class GridSpec(BaseModel):
 
 
 class ScoreSpec(BaseModel):
-    """Score rules: the bonus per fully observed robot and whether robots hide each other."""
+    """Score rules: what is maximised, the bonus per fully observed robot, occlusion."""
 
     model_config = _STRICT
+    objective: Literal["paper", "coverage"] = "paper"
     full_robot_bonus: Annotated[float, Field(ge=0)] = 10.0
     occlusion: bool = False
 
@@ -158,8 +159,9 @@ def to_problem(
     *,
     grid_steps: tuple[int, int, int] | None = None,
     occlusion: bool | None = None,
+    objective: str | None = None,
 ) -> core.Problem:
-    """Build the core Problem of a layout; optionally override its grid or occlusion rule."""
+    """Build the core Problem of a layout; optionally override its grid, occlusion, objective."""
     steps = grid_steps or (layout.grid.x_steps, layout.grid.y_steps, layout.grid.theta_steps)
     return core.make_problem(
         [r.corners_xy_m for r in layout.robots],
@@ -169,6 +171,7 @@ def to_problem(
         steps,
         full_robot_bonus=layout.score.full_robot_bonus,
         occlusion=layout.score.occlusion if occlusion is None else occlusion,
+        objective=objective or layout.score.objective,
     )
 
 
