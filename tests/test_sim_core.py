@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from scipy.spatial.distance import cdist
 
 from common.config import load_cell
 from common.messages import Permit, encode
@@ -226,7 +227,7 @@ def test_workstation_arms_keep_clear_of_each_other(cell, empty, pair):
     qb = b.trajectory.sample_many(ss + b.s)
     pa = a.model.collision_points_in_world(qa, a.world_from_base)
     pb = b.model.collision_points_in_world(qb, b.world_from_base)
-    gaps = [np.linalg.norm(pa[k][:, None] - pb[k][None], axis=2).min() for k in range(len(ss))]
+    gaps = [cdist(pa[k], pb[k]).min() for k in range(len(ss))]
     assert min(gaps) > 0.05
 
 

@@ -190,8 +190,11 @@ def parse_scenario(data: dict[str, Any], source: str | Path = "<scenario>") -> S
         return Scenario.model_validate(data)
     except ValidationError as exc:
         err = exc.errors(include_url=False)[0]
-        field, value = _loc(tuple(err.get("loc", ())), data)
-        if err.get("type") == "missing":
+        loc = tuple(err.get("loc", ()))
+        if err.get("type") in ("union_tag_invalid", "union_tag_not_found"):
+            loc = (*loc, "kind")  # the discriminator itself is at fault
+        field, value = _loc(loc, data)
+        if err.get("type") in ("missing", "union_tag_not_found"):
             value = "<missing>"
         elif value is None:
             value = err.get("input")

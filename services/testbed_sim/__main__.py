@@ -1,0 +1,59 @@
+"""``python -m services.testbed_sim`` / ``plcsafe sim``: run the simulated testbed cell."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from common.bus import Shutdown, ZenohOptions, add_zenoh_args
+from common.config import load_cell
+from common.errors import ConfigError
+
+
+def main(argv: list[str]) -> int:
+    """Parse the command line and run the simulated cell."""
+    ap = argparse.ArgumentParser(
+        prog="plcsafe sim",
+        description="Simulated robot controllers (obeying permits), actors, and world ground truth.",
+    )
+    ap.add_argument("--cell", default="testbed", help="cell TOML file or the name of one in deploy/cells (default: testbed)")
+    ap.add_argument("--scenario", default="empty", help="scenario TOML file or the name of one in deploy/scenarios (default: empty)")
+    ap.add_argument("--id", default="main", help="instance id for the liveliness token (default: main)")
+    ap.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    ap.add_argument("--joint-rate-hz", type=float, default=40.0, help="JointState rate per robot (default: 40)")
+    ap.add_argument("--world-rate-hz", type=float, default=100.0, help="WorldState rate (default: 100)")
+    ap.add_argument("--status-rate-hz", type=float, default=10.0, help="RobotStatus rate, besides every mode change (default: 10)")
+    ap.add_argument("--permit-timeout-s", type=float, default=None, help="stop when no valid permit for this long (default: the cell's safety.permit_timeout_s)")
+    ap.add_argument("--duration-s", type=float, default=None, help="exit after this many seconds (default: run until SIGINT/SIGTERM)")
+    ap.add_argument("--speed-scale", type=float, default=1.0, help="robots' speed relative to their program (default: 1.0)")
+    ap.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_zenoh_args(ap)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    shutdown = Shutdown()
+
+    from services.testbed_sim.node import SimOptions, run
+    from services.testbed_sim.scenario import check_against_cell, load_scenario
+
+    try:
+        cell = load_cell(args.cell)
+        scenario = load_scenario(args.scenario)
+        check_against_cell(scenario, cell, args.scenario)
+        options = SimOptions(
+            joint_rate_hz=args.joint_rate_hz, world_rate_hz=args.world_rate_hz, status_rate_hz=args.status_rate_hz,
+            permit_timeout_s=args.permit_timeout_s, duration_s=args.duration_s, speed_scale=args.speed_scale, seed=args.seed,
+        )
+        zopts = ZenohOptions.from_args(args)
+    except (ConfigError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        return run(cell, scenario, zopts, options, node_id=args.id, shutdown=shutdown)
+    except ValueError as exc:  # e.g. a speed scale beyond the joints' velocity limits
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
