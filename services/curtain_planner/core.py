@@ -1,0 +1,357 @@
+"""The curtain planner's pure core: joint states in, one safety curtain per sensor frame out.
+
+Per frame (DESIGN section 4, the paper's Section IV-B), for each guarded robot with valid,
+fresh joints: predict its pose at the expected capture instant (latency compensation), run
+forward kinematics (Pinocchio) to the samples on its collision primitives, move them to the
+sensor frame, drop y, take the 2D convex hull (Qhull), grow it by the robot's protective
+margin (margin.py) and cast every camera column's ray against it exactly (geometry.py). Each
+column takes the nearest entry over all robots (its owner); columns that meet no hull take
+the configured fallback. The galvo stage (galvo.py) then only ever pulls control points
+towards the sensor until the mirror can follow them.
+
+A robot whose joints are missing, stale, invalid (NaN, out of limits, unknown names) or whose
+grown hull contains the sensor gets no hull and is listed in ``flagged``: the arbiter stops
+it. Nothing here ever reuses an old pose.
+
+Everything that can be built once (sensor model, robot models, fallback ranges, column
+angles) is built in the constructor; ``plan`` allocates only its per-frame arrays. Never
+imports zenoh.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Literal, Mapping, Sequence
+
+import numpy as np
+
+from common.config import Cell
+from common.robot import JointError, RobotModel, collision_points_many
+from common.sensor import SensorModel
+from services.curtain_planner.geometry import (
+    column_window,
+    grown_entry_ranges,
+    hull_xz,
+    origin_in_grown_hull,
+)
+from services.curtain_planner.galvo import make_feasible
+from services.curtain_planner.margin import MarginBreakdown, ResponseTimes, protective_margin, response_times
+
+__all__ = [
+    "Fallback",
+    "JointSample",
+    "GuardedRobot",
+    "PlannerOptions",
+    "CurtainPlan",
+    "CurtainPlanner",
+    "static_fallback_ranges",
+    "to_float32_conservative",
+]
+
+Fallback = Literal["off", "fixed", "floor"]
+
+
+@dataclass(frozen=True)
+class JointSample:
+    """A robot's joint state as the core needs it (from a JointState message)."""
+
+    names: tuple[str, ...]
+    position_rad: np.ndarray  # (n,)
+    velocity_rad_s: np.ndarray  # (n,)
+    stamp_ns: int
+
+
+@dataclass(frozen=True, eq=False)
+class GuardedRobot:
+    """One robot a sensor guards: its model, base pose and response times (built once)."""
+
+    robot_id: str
+    model: RobotModel
+    world_from_base: np.ndarray  # (4, 4)
+    times: ResponseTimes
+
+
+@dataclass(frozen=True)
+class PlannerOptions:
+    """How the planner behaves beyond the cell's safety section."""
+
+    fallback: Fallback = "floor"
+    fallback_range_m: float = 3.0  # for fallback = "fixed"
+    joint_timeout_s: float = 0.1
+    capture_lead_s: float = 0.0  # target capture = now + this
+    human_speed_mps: float = 1.6
+    intrusion_allowance_m: float = 0.0
+    position_uncertainty_m: float = 0.02
+    fixed_margin_m: float | None = None  # None = computed margin
+    galvo: bool = True
+    flag_unlit: bool = False  # flag a robot when some of its columns lie outside the laser fan
+
+    @classmethod
+    def from_cell(cls, cell: Cell, frame_period_s: float, **overrides: object) -> "PlannerOptions":
+        """Options from a cell's safety section; the capture lead is planning + transport +
+        half a frame (the mid-exposure of the next frame)."""
+        s = cell.safety
+        base = dict(
+            joint_timeout_s=s.joint_timeout_s,
+            capture_lead_s=s.planning_s + s.transport_s + 0.5 * frame_period_s,
+            human_speed_mps=s.human_speed_mps,
+            intrusion_allowance_m=s.intrusion_allowance_m,
+            position_uncertainty_m=s.position_uncertainty_m,
+            fixed_margin_m=s.fixed_margin_m if s.margin_mode == "fixed" else None,
+        )
+        base.update(overrides)
+        return cls(**base)  # type: ignore[arg-type]
+
+
+@dataclass
+class CurtainPlan:
+    """One planned curtain and how it was made."""
+
+    ranges_m: np.ndarray  # (W,) float64, NaN = laser off
+    owners: np.ndarray  # (W,) int16, index into robots, -1 none
+    robots: tuple[str, ...]
+    joint_stamps_ns: list[int]
+    margins: list[MarginBreakdown | None]  # per robot, None when flagged before the margin
+    feasible: bool
+    target_capture_ns: int
+    flagged: dict[str, str]  # robot -> reason
+    plan_ns: int
+    raw_ranges_m: np.ndarray  # (W,) before the galvo stage
+    hulls_xz: list[np.ndarray | None] = field(default_factory=list)  # per robot, ccw vertices
+    points_xz: list[np.ndarray | None] = field(default_factory=list)  # per robot, hull input
+    unlit_columns: int = 0
+
+    @property
+    def margin_m(self) -> float:
+        """The largest margin any hull was grown by (0 when no robot was planned)."""
+        return max((m.total_m for m in self.margins if m is not None), default=0.0)
+
+    @property
+    def flagged_robots(self) -> list[str]:
+        return [r for r in self.robots if r in self.flagged]
+
+
+def static_fallback_ranges(sensor: SensorModel, floor_z_m: float, boxes: Sequence[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """Range (W,) along each column ray (in the sensor's x-z plane) to the floor or the nearest
+    static box, NaN where neither lies within max_range_m.
+
+    ``boxes``: (world_from_box (4, 4), size_m (3,)) per box."""
+    origin = sensor.world_from_sensor[:3, 3]
+    rot = sensor.world_from_sensor[:3, :3]
+    dirs = sensor.column_dirs_xz[:, 0:1] * rot[:, 0] + sensor.column_dirs_xz[:, 1:2] * rot[:, 2]  # (W, 3) world
+    best = np.full(sensor.width, np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_floor = (floor_z_m - origin[2]) / dirs[:, 2]
+    best = np.where(t_floor > 0, t_floor, best)
+    for world_from_box, size in boxes:
+        box_rot, box_t = world_from_box[:3, :3], world_from_box[:3, 3]
+        o = box_rot.T @ (origin - box_t)
+        d = dirs @ box_rot  # rows: box_rot.T @ dir
+        half = 0.5 * np.asarray(size, dtype=np.float64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1 = (-half - o) / d
+            t2 = (half - o) / d
+        t_near = np.nanmax(np.minimum(t1, t2), axis=1)
+        t_far = np.nanmin(np.maximum(t1, t2), axis=1)
+        hit = (t_near <= t_far) & (t_near > 0)
+        best = np.where(hit & (t_near < best), t_near, best)
+    return np.where(best <= sensor.max_range_m, best, np.nan)
+
+
+class CurtainPlanner:
+    """Plans the safety curtain of one sensor. Build once, call :meth:`plan` per frame."""
+
+    def __init__(self, sensor: SensorModel, robots: Sequence[GuardedRobot], options: PlannerOptions, *, floor_ranges_m: np.ndarray | None = None):
+        self.sensor = sensor
+        self.robots = tuple(robots)
+        self.robot_ids = tuple(r.robot_id for r in self.robots)
+        self.options = options
+        self._dirs = np.ascontiguousarray(sensor.column_dirs_xz)
+        self._angles = np.arctan2(self._dirs[:, 0], self._dirs[:, 1])
+        self._sensor_from_world = sensor.sensor_from_world
+        w = sensor.width
+        if options.fallback == "off":
+            fallback = np.full(w, np.nan)
+        elif options.fallback == "fixed":
+            fallback = np.full(w, min(options.fallback_range_m, sensor.max_range_m))
+        else:
+            if floor_ranges_m is None:
+                floor_ranges_m = static_fallback_ranges(sensor, 0.0, [])
+            fallback = np.asarray(floor_ranges_m, dtype=np.float64)
+            if fallback.shape != (w,):
+                raise ValueError(f"floor_ranges_m must have shape ({w},), got {fallback.shape}")
+        fallback.setflags(write=False)
+        self.fallback_ranges_m = fallback  # (W,) range of a column that meets no hull
+        self._velocity_index: dict[tuple[str, tuple[str, ...]], np.ndarray] = {}
+
+    @classmethod
+    def from_cell(cls, cell: Cell, sensor_id: str, **option_overrides: object) -> "CurtainPlanner":
+        """The planner of one of a cell's sensors, for the robots it guards (in cell order)."""
+        cfg = cell.sensor(sensor_id)
+        sensor = SensorModel.from_config(cfg)
+        models = cell.robot_models
+        robots = [
+            GuardedRobot(r.id, models[r.id], r.world_from_base, response_times(cell, r.id, sensor.frame_period_s))
+            for r in cell.robots
+            if r.id in cfg.guards
+        ]
+        options = PlannerOptions.from_cell(cell, sensor.frame_period_s, **option_overrides)
+        boxes = [(b.world_from_box, np.asarray(b.size_m)) for b in cell.static.boxes]
+        floor = static_fallback_ranges(sensor, cell.static.floor_z_m, boxes)
+        return cls(sensor, robots, options, floor_ranges_m=floor)
+
+    # ------------------------------------------------------------------ inputs
+
+    def _velocity_in_model_order(self, robot: GuardedRobot, names: tuple[str, ...], velocity: np.ndarray) -> np.ndarray:
+        if names == robot.model.joint_names:
+            return velocity
+        key = (robot.robot_id, names)
+        index = self._velocity_index.get(key)
+        if index is None:
+            where = {n: i for i, n in enumerate(names)}
+            index = np.array([where[n] for n in robot.model.joint_names], dtype=np.intp)
+            self._velocity_index[key] = index
+        return velocity[index]
+
+    def _predict(self, robot: GuardedRobot, sample: JointSample | None, now_ns: int, target_ns: int) -> tuple[np.ndarray, np.ndarray] | str:
+        """(q at the target capture instant, qdot) or the reason the input is unusable."""
+        if sample is None:
+            return "no joint state received"
+        timeout_ns = int(self.options.joint_timeout_s * 1e9)
+        age_ns = now_ns - sample.stamp_ns
+        if age_ns > timeout_ns:
+            return f"joints stale: {age_ns / 1e6:.1f} ms old (timeout {timeout_ns / 1e6:.0f} ms)"
+        if age_ns < -timeout_ns:
+            return f"joints stamped {-age_ns / 1e6:.1f} ms in the future"
+        model = robot.model
+        try:
+            q = model.check_joints(sample.names, sample.position_rad)
+        except JointError as exc:
+            return f"joints invalid: {exc}"
+        velocity = np.asarray(sample.velocity_rad_s, dtype=np.float64)
+        if velocity.shape != (len(sample.names),) or not np.all(np.isfinite(velocity)):
+            return "joint velocities missing or not finite"
+        qdot = self._velocity_in_model_order(robot, tuple(sample.names), velocity)
+        dt_s = (target_ns - sample.stamp_ns) * 1e-9
+        q_target = np.clip(q + qdot * dt_s, model.lower_rad, model.upper_rad)
+        return q_target, qdot
+
+    # ------------------------------------------------------------------ plan
+
+    def plan(self, joints: Mapping[str, JointSample | None], now_ns: int, *, target_capture_ns: int | None = None) -> CurtainPlan:
+        """Plan the curtain for the frame captured at ``target_capture_ns`` (default: now + the
+        configured capture lead). ``joints``: the latest sample per guarded robot (or None)."""
+        t0 = time.perf_counter_ns()
+        opts = self.options
+        target_ns = now_ns + int(opts.capture_lead_s * 1e9) if target_capture_ns is None else target_capture_ns
+        n_robots = len(self.robots)
+        flagged: dict[str, str] = {}
+        stamps = [0] * n_robots
+        margins: list[MarginBreakdown | None] = [None] * n_robots
+        hulls: list[np.ndarray | None] = [None] * n_robots
+        points_out: list[np.ndarray | None] = [None] * n_robots
+
+        valid: list[int] = []
+        qs: list[np.ndarray] = []
+        qdots: list[np.ndarray] = []
+        for i, robot in enumerate(self.robots):
+            sample = joints.get(robot.robot_id)
+            if sample is not None:
+                stamps[i] = int(sample.stamp_ns)
+            predicted = self._predict(robot, sample, now_ns, target_ns)
+            if isinstance(predicted, str):
+                flagged[robot.robot_id] = predicted
+                continue
+            valid.append(i)
+            qs.append(predicted[0])
+            qdots.append(predicted[1])
+
+        ranges = np.full(self.sensor.width, np.inf)
+        owners = np.full(self.sensor.width, -1, dtype=np.int16)
+        if valid:
+            world_points = collision_points_many(
+                [self.robots[i].model for i in valid], qs, [self.robots[i].world_from_base for i in valid]
+            )
+            rot, trans = self._sensor_from_world[:3, :3], self._sensor_from_world[:3, 3]
+            rot_xz, trans_xz = rot[[0, 2]], trans[[0, 2]]
+            for k, i in enumerate(valid):
+                robot = self.robots[i]
+                xz = world_points[k] @ rot_xz.T + trans_xz
+                points_out[i] = xz
+                speed = 0.0
+                if opts.fixed_margin_m is None:
+                    try:
+                        speed = robot.model.point_velocity_bound_mps(qs[k], qdots[k])
+                    except Exception as exc:  # no speed bound, no margin we can trust: fail closed
+                        flagged[robot.robot_id] = f"robot speed bound failed: {type(exc).__name__}: {exc}"
+                        continue
+                margin = protective_margin(
+                    robot.times,
+                    human_speed_mps=opts.human_speed_mps,
+                    robot_speed_mps=speed,
+                    intrusion_allowance_m=opts.intrusion_allowance_m,
+                    position_uncertainty_m=opts.position_uncertainty_m,
+                    sampling_error_m=robot.model.sampling_error_m,
+                    fixed_margin_m=opts.fixed_margin_m,
+                )
+                margins[i] = margin
+                try:
+                    vertices = hull_xz(xz)
+                except Exception as exc:  # Qhull on degenerate input: no hull we can trust
+                    flagged[robot.robot_id] = f"convex hull failed: {type(exc).__name__}"
+                    continue
+                hulls[i] = vertices
+                m = margin.total_m
+                if origin_in_grown_hull(vertices, m):
+                    flagged[robot.robot_id] = f"sensor inside the robot's grown hull (margin {m:.3f} m): unguardable"
+                    hulls[i] = None
+                    continue
+                window = column_window(self._angles, vertices, m)
+                if window.stop <= window.start:
+                    continue
+                t = grown_entry_ranges(self._dirs[window], vertices, m)
+                seg = ranges[window]
+                closer = t < seg
+                seg[closer] = t[closer]
+                owners[window][closer] = i
+
+        hit = np.isfinite(ranges)
+        raw = np.where(hit, np.minimum(ranges, self.sensor.max_range_m), self.fallback_ranges_m)
+        final = raw
+        feasible = True
+        unlit = 0
+        if opts.galvo:
+            final, feasible, lit = make_feasible(self.sensor, raw)
+            lost = hit & ~lit
+            unlit = int(np.count_nonzero(lost))
+            if unlit and opts.flag_unlit:
+                for i in np.unique(owners[lost]):
+                    rid = self.robot_ids[int(i)]
+                    flagged.setdefault(rid, f"{int(np.count_nonzero(owners[lost] == i))} of its columns outside the laser's field of view")
+        plan_ns = time.perf_counter_ns() - t0
+        return CurtainPlan(
+            ranges_m=final,
+            owners=owners,
+            robots=self.robot_ids,
+            joint_stamps_ns=stamps,
+            margins=margins,
+            feasible=feasible,
+            target_capture_ns=int(target_ns),
+            flagged=flagged,
+            plan_ns=plan_ns,
+            raw_ranges_m=raw,
+            hulls_xz=hulls,
+            points_xz=points_out,
+            unlit_columns=unlit,
+        )
+
+
+def to_float32_conservative(ranges_m: np.ndarray) -> np.ndarray:
+    """float64 ranges -> float32, rounded towards the sensor (never into a hull); NaN stays NaN."""
+    out = ranges_m.astype(np.float32)
+    up = out.astype(np.float64) > ranges_m
+    if up.any():
+        out[up] = np.nextafter(out[up], np.float32(0.0))
+    return out
+

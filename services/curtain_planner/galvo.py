@@ -1,0 +1,124 @@
+"""Make a curtain followable by the galvo, only ever pulling control points towards the sensor.
+
+The mirror limits are on the beam angle θ_c of each column (``SensorModel.laser_angles_rad``):
+adjacent steps |Δθ| <= v (velocity) and changes of step |Δ²θ| <= a (acceleration). θ grows
+monotonically with the range along the column's ray, so "towards the sensor" is "lower θ",
+and any θ' <= θ keeps the control point between the sensor and the hull's entry point, never
+inside a hull. Within each chain of lit columns (NaN = laser off breaks the chain):
+
+1. Lipschitz envelope: θ <- min_k (θ_k + v·|c - k|), the greatest minorant with |Δθ| <= v
+   (two cumulative minima).
+2. Valleys (Δ²θ > a, e.g. where a ramp meets a hull's silhouette): at each such column, a
+   parabola of curvature a tangent between the two slopes and capped at slope ±v is laid
+   under the curve and the curve takes the minimum. A minimum of sequences with Δ² <= a and
+   |Δ| <= v keeps both, so this removes every valley without breaking step 1.
+3. Peaks (Δ²θ < -a, e.g. where two robots' curtains meet): the greatest minorant with
+   Δ²θ >= -a, i.e. the lower convex envelope of θ + a·c²/2, minus a·c²/2 (Qhull). It keeps
+   |Δθ| <= v and never raises Δ²θ at the columns it keeps, so it adds no valley.
+
+The limits are applied with a small slack so that rounding the result to float32 (towards
+the sensor) stays feasible. Columns whose point lies outside the laser's fan: a point beyond
++half-FOV is pulled in to the fan's edge (towards the sensor); one beyond -half-FOV cannot
+be lit by pulling in and is switched off (NaN), as are points pulled behind the laser.
+
+Pure numpy/scipy; never imports zenoh.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import ConvexHull
+
+from common.sensor import SensorModel
+
+__all__ = ["make_feasible", "feasible_angles"]
+
+_SLACK = 1e-3  # fraction of each limit kept in reserve for float32 rounding
+
+
+def _segments(finite: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) of each run of True."""
+    edges = np.diff(np.concatenate(([0], finite.view(np.int8), [0])))
+    starts = np.flatnonzero(edges == 1)
+    stops = np.flatnonzero(edges == -1)
+    return list(zip(starts.tolist(), stops.tolist()))
+
+
+def _lipschitz(theta: np.ndarray, v: float) -> np.ndarray:
+    c = np.arange(len(theta), dtype=np.float64) * v
+    out = np.minimum.accumulate(theta - c) + c  # forward: θ'_c <= θ'_{c-1} + v
+    out = (np.minimum.accumulate((out + c)[::-1]))[::-1] - c  # backward
+    return out
+
+
+def _valleys(theta: np.ndarray, v: float, a: float) -> np.ndarray:
+    step = np.diff(theta)
+    curv = np.diff(step)
+    bad = np.flatnonzero(curv > a) + 1  # column indices of the valleys
+    if len(bad) == 0:
+        return theta
+    n = len(theta)
+    s0 = 0.5 * (step[bad - 1] + step[bad])  # (K,) slope of each tangent parabola
+    k = np.arange(n, dtype=np.float64)[None, :] - bad[:, None]  # (K, W) offset from the valley
+    # Step from column c to c+1 of the parabola through (c0, θ_c0) with slope s0 at c0:
+    # s0 + a·(k + 1/2), capped to ±v; summed from c0 outwards.
+    steps = np.clip(s0[:, None] + a * (k + 0.5), -v, v)
+    right = np.where(k >= 0, steps, 0.0)
+    left = np.where(k < 0, steps, 0.0)
+    # P(c) - θ_c0 = sum of steps from c0 to c (right) or minus the steps from c to c0 (left).
+    cum_right = np.cumsum(right, axis=1)
+    cum_right = np.concatenate([np.zeros((len(bad), 1)), cum_right[:, :-1]], axis=1)
+    cum_left = np.cumsum(left[:, ::-1], axis=1)[:, ::-1]
+    offset = np.where(k >= 0, cum_right - np.take_along_axis(cum_right, bad[:, None], axis=1), -cum_left)
+    parabolas = theta[bad][:, None] + offset
+    return np.minimum(theta, parabolas.min(axis=0))
+
+
+def _peaks(theta: np.ndarray, a: float) -> np.ndarray:
+    n = len(theta)
+    if n < 3 or not np.any(np.diff(theta, 2) < -a):
+        return theta
+    c = np.arange(n, dtype=np.float64)
+    lift = 0.5 * a * (c - 0.5 * (n - 1)) ** 2  # centred, for conditioning
+    pts = np.column_stack([c, theta + lift])
+    try:
+        hull = ConvexHull(pts)
+    except Exception:  # collinear lifted points: already convex
+        return theta
+    vertices = hull.vertices  # counter-clockwise: from the leftmost, the lower chain first
+    start = int(np.argmin(pts[vertices, 0]))
+    ordered = np.roll(vertices, -start)
+    stop = int(np.argmax(pts[ordered, 0]))
+    lower = ordered[: stop + 1]
+    envelope = np.interp(c, pts[lower, 0], pts[lower, 1]) - lift
+    return np.minimum(theta, envelope)
+
+
+def feasible_angles(theta: np.ndarray, max_step_rad: float, max_step_change_rad: float) -> np.ndarray:
+    """Lower a chain of beam angles (no NaN) until |Δθ| <= max_step and |Δ²θ| <= max_step_change."""
+    v = max_step_rad * (1.0 - _SLACK)
+    a = max_step_change_rad * (1.0 - _SLACK)
+    out = _lipschitz(theta, v)
+    out = _valleys(out, v, a)
+    return _peaks(out, a)
+
+
+def make_feasible(sensor: SensorModel, ranges_m: np.ndarray) -> tuple[np.ndarray, bool, np.ndarray]:
+    """(ranges (W,), feasible, lit (W,) bool) for planned ranges (W,) float64 (NaN = off).
+
+    The result is never further from the sensor than the input, column by column; ``lit``
+    is False where a planned point could not be lit (outside the laser fan)."""
+    theta = sensor.laser_angles_rad(ranges_m)
+    half = sensor.laser_half_fov_rad
+    theta = np.where(theta > half, half, theta)
+    theta[theta < -half] = np.nan
+    out = theta.copy()
+    for start, stop in _segments(np.isfinite(theta)):
+        if stop - start >= 2:
+            out[start:stop] = feasible_angles(theta[start:stop], sensor.max_step_rad, sensor.max_step_change_rad)
+    out[out < -half] = np.nan
+    ranges = sensor.ranges_from_laser_angles(out)
+    with np.errstate(invalid="ignore"):
+        ranges = np.where(ranges > ranges_m, ranges_m, ranges)  # rounding only: never further out
+    lit = np.isfinite(ranges)
+    return ranges, sensor.galvo_feasible(ranges), lit

@@ -1,0 +1,105 @@
+"""The protective margin a robot's hull is grown by: computed from the cell's response time.
+
+ISO 13855 gives the minimum distance of a protective device from a hazard for a person
+approaching at speed K during the system's response time T: ``S = K·T + C``. ISO/TS 15066
+(speed and separation monitoring) adds the robot's own motion and the uncertainties:
+``S_p = S_h + S_r + S_s + C + Z_d + Z_r``. Here, per robot:
+
+- ``T_r`` (reaction) = frame period x (debounce + 1) + planning + transport: the time from a
+  person crossing the curtain to the stop being issued (the debounce window of K frames plus
+  the frame that trips, the curtain's planning and the bus hops);
+- ``T_s`` = the robot's stopping time (STOP issued -> at rest), from the cell config;
+- ``S_h = K·(T_r + T_s)``: the person's approach (ISO 13855's K·T);
+- ``S_r = v_r·T_r`` and ``S_s = v_r·T_s``: the robot's own travel towards the person, with
+  ``v_r`` the bound on the speed of any point of its collision geometry at the planned pose
+  (``RobotModel.point_velocity_bound_mps``). ``S_s`` takes no credit for braking (constant
+  speed through the stop), which over-estimates ISO/TS 15066's integral of the braking curve;
+- ``Z = position uncertainty + sampling error of the hull + v_r x one frame period``: encoder
+  and calibration error, the gap between the sampled points' hull and the true primitives,
+  and the robot's motion between the predicted capture instant and the end of the frame that
+  images the curtain (the curtain is swept column by column over a frame period);
+- ``C`` = the configured intrusion allowance (reach-through).
+
+For a stationary robot the margin is ISO 13855's ``K·T + C`` plus ``Z``. ``margin_mode =
+"fixed"`` replaces all of this by ``fixed_margin_m`` (the paper's code used 0.30 m).
+
+Pure arithmetic: no zenoh, no numpy state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from common.config import Cell
+
+__all__ = ["ResponseTimes", "MarginBreakdown", "response_times", "protective_margin"]
+
+
+@dataclass(frozen=True)
+class ResponseTimes:
+    """The timing terms of one robot's margin, s."""
+
+    reaction_s: float  # T_r: crossing -> stop issued
+    stopping_s: float  # T_s: stop issued -> at rest
+    frame_period_s: float
+
+    @property
+    def total_s(self) -> float:
+        """ISO 13855's T = T_r + T_s."""
+        return self.reaction_s + self.stopping_s
+
+
+@dataclass(frozen=True)
+class MarginBreakdown:
+    """Every term of a margin, m; ``total_m`` is what the hull is grown by."""
+
+    human_m: float  # S_h = K·T
+    intrusion_m: float  # C
+    robot_reaction_m: float  # S_r = v_r·T_r
+    robot_stopping_m: float  # S_s = v_r·T_s
+    uncertainty_m: float  # Z: position + sampling + v_r·frame
+    robot_speed_mps: float  # v_r
+    fixed: bool = False
+
+    @property
+    def iso13855_m(self) -> float:
+        """ISO 13855's S = K·T + C."""
+        return self.human_m + self.intrusion_m
+
+    @property
+    def total_m(self) -> float:
+        return self.human_m + self.intrusion_m + self.robot_reaction_m + self.robot_stopping_m + self.uncertainty_m
+
+
+def response_times(cell: Cell, robot_id: str, frame_period_s: float) -> ResponseTimes:
+    """The reaction and stopping times of one robot, from the cell's safety section.
+
+    A strict robot trips on the first frame with a hit, so its debounce window is one frame."""
+    safety = cell.safety
+    frames = 1 if cell.strict(robot_id) else cell.debounce_frames(robot_id) + 1
+    reaction_s = frame_period_s * frames + safety.planning_s + safety.transport_s
+    return ResponseTimes(reaction_s, cell.stopping_time_s(robot_id), frame_period_s)
+
+
+def protective_margin(
+    times: ResponseTimes,
+    *,
+    human_speed_mps: float,
+    robot_speed_mps: float,
+    intrusion_allowance_m: float = 0.0,
+    position_uncertainty_m: float = 0.0,
+    sampling_error_m: float = 0.0,
+    fixed_margin_m: float | None = None,
+) -> MarginBreakdown:
+    """The margin of one robot (see the module docstring); ``fixed_margin_m`` overrides it."""
+    if fixed_margin_m is not None:
+        return MarginBreakdown(0.0, 0.0, 0.0, 0.0, fixed_margin_m, robot_speed_mps, fixed=True)
+    v_r = max(0.0, robot_speed_mps)
+    return MarginBreakdown(
+        human_m=human_speed_mps * times.total_s,
+        intrusion_m=intrusion_allowance_m,
+        robot_reaction_m=v_r * times.reaction_s,
+        robot_stopping_m=v_r * times.stopping_s,
+        uncertainty_m=position_uncertainty_m + sampling_error_m + v_r * times.frame_period_s,
+        robot_speed_mps=v_r,
+    )
