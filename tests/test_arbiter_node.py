@@ -11,16 +11,21 @@ import time
 
 import numpy as np
 
-from common.config import load_cell
 from conftest import wait_until
 from services.stop_arbiter.incidents import read_incidents, read_lines
 from services.stop_arbiter.reset import main as reset_main
 from services.stop_arbiter.reset import request_reset
-from test_arbiter_support import NEAR_A1_ONLY, Feeder, arbiter_thread, base_cell, cell_file, detection
+from test_arbiter_support import NEAR_A1_ONLY, Feeder, arbiter_thread, base_cell, cell_file, cell_variant, detection
 
 A = ("gp4-a1", "gp4-a2")
 B = ("gp4-b1", "gp4-b2")
 ALL = A + B
+
+# The feeder shares this process (and its GIL) with the arbiter on a noisy 2-core machine; the
+# wiring tests widen the detection and joint deadlines so that scheduling jitter of the fake
+# sensors is not mistaken for the failure under test (the core tests pin the deadlines exactly).
+def wide_cell():
+    return cell_variant(detection_deadline_frames=15, joint_timeout_s=0.5)
 
 
 def all_running(feeder: Feeder) -> bool:
@@ -32,7 +37,7 @@ def stopped_set(feeder: Feeder) -> set[str]:
 
 
 def test_fails_closed_then_permits_with_a_heartbeat(router, tmp_path):
-    cell = base_cell()
+    cell = wide_cell()
     with Feeder(cell, router.client(), tokens=False) as feeder, arbiter_thread(cell, router.client(), tmp_path / "inc.jsonl"):
         assert wait_until(lambda: len(feeder.permits) == 4, 5)
         assert wait_until(lambda: feeder.states, 5)
@@ -52,7 +57,7 @@ def test_fails_closed_then_permits_with_a_heartbeat(router, tmp_path):
 
 
 def test_intrusion_stops_only_the_threatened_robot_and_logs_the_incident(router, tmp_path):
-    cell = base_cell()
+    cell = wide_cell()
     log_path = tmp_path / "inc.jsonl"
     with Feeder(cell, router.client()) as feeder, arbiter_thread(cell, router.client(), log_path):
         assert wait_until(lambda: all_running(feeder), 10)
@@ -77,19 +82,19 @@ def test_intrusion_stops_only_the_threatened_robot_and_logs_the_incident(router,
 
 
 def test_lost_liveliness_stops_that_sensors_robots(router, tmp_path):
-    cell = base_cell()
+    cell = wide_cell()
     with Feeder(cell, router.client()) as feeder, arbiter_thread(cell, router.client(), tmp_path / "inc.jsonl"):
         assert wait_until(lambda: all_running(feeder), 10)
         feeder.drop_token("curtain_planner", "plc-red")
         assert wait_until(lambda: stopped_set(feeder) == set(B), 3)
         assert wait_until(lambda: len(feeder.incidents) >= 2, 3)
-        assert {i.cause for i in feeder.incidents} == {"liveliness"}
+        assert {i.cause for i in feeder.incidents} == {"liveliness"} and {i.robot for i in feeder.incidents} == set(B)
         feeder.declare_token("curtain_planner", "plc-red")
         assert wait_until(lambda: all_running(feeder), 5)
 
 
 def test_silent_sensor_and_undecodable_detections_stop_its_robots(router, tmp_path):
-    cell = base_cell()
+    cell = wide_cell()
     with Feeder(cell, router.client()) as feeder, arbiter_thread(cell, router.client(), tmp_path / "inc.jsonl"):
         assert wait_until(lambda: all_running(feeder), 10)
         feeder.silent.add("plc-blue")
@@ -98,12 +103,13 @@ def test_silent_sensor_and_undecodable_detections_stop_its_robots(router, tmp_pa
         assert wait_until(lambda: all_running(feeder), 5)
         n = len(feeder.incidents)
         feeder.put(cell.keys.detections("plc-blue"), b"\x93garbage")
-        assert wait_until(lambda: {i.cause for i in feeder.incidents[n:]} == {"decode_error"} and len(feeder.incidents) - n == 2, 3)
+        assert wait_until(lambda: {i.robot for i in feeder.incidents[n:] if i.cause == "decode_error"} == set(A), 3)
+        assert not any(i.robot in B for i in feeder.incidents[n:])
         assert wait_until(lambda: all_running(feeder), 5)  # the next valid detection clears it
 
 
 def test_a_detection_of_another_sensor_on_a_key_counts_as_undecodable(router, tmp_path):
-    cell = base_cell()
+    cell = wide_cell()
     with Feeder(cell, router.client()) as feeder, arbiter_thread(cell, router.client(), tmp_path / "inc.jsonl"):
         assert wait_until(lambda: all_running(feeder), 10)
         feeder.put(cell.keys.detections("plc-red"), detection("plc-blue", 1, time.time_ns()))
@@ -111,9 +117,8 @@ def test_a_detection_of_another_sensor_on_a_key_counts_as_undecodable(router, tm
 
 
 def test_manual_reset_over_the_bus(router, tmp_path):
-    path = cell_file(tmp_path, resume="manual")
-    cell = load_cell(path)
-    cell.__dict__["robot_models"] = base_cell().robot_models
+    path = cell_file(tmp_path, resume="manual")  # for the CLI, which needs only the keys
+    cell = cell_variant(resume="manual", detection_deadline_frames=15, joint_timeout_s=0.5)
     opts = router.client()
     zflags = ["--connect", router.endpoint, "--no-multicast-scouting"]
     with Feeder(cell, opts) as feeder, arbiter_thread(cell, opts, tmp_path / "inc.jsonl"):
