@@ -370,7 +370,7 @@ def test_stale_joints_flag_one_robot_and_the_other_keeps_its_curtain():
     assert list(plan.flagged) == ["gp4-a2"] and "stale" in plan.flagged["gp4-a2"]
     assert plan.flagged_robots == ["gp4-a2"]
     assert plan.hulls_xz[1] is None and not np.any(plan.owners == 1)
-    assert plan.joint_stamps_ns == [NOW_NS, NOW_NS - timeout_ns - 1]
+    assert plan.joint_stamps_ns == [NOW_NS, 0]  # nothing of a2's was used
     # robot 0 keeps exactly the curtain it has on its own
     alone = planner.plan({"gp4-a1": fresh["gp4-a1"]}, NOW_NS)
     np.testing.assert_array_equal(plan.owners, alone.owners)

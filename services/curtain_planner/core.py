@@ -111,7 +111,7 @@ class CurtainPlan:
     ranges_m: np.ndarray  # (W,) float64, NaN = laser off
     owners: np.ndarray  # (W,) int16, index into robots, -1 none
     robots: tuple[str, ...]
-    joint_stamps_ns: list[int]
+    joint_stamps_ns: list[int]  # per robot, the stamp of the sample used; 0 when flagged on input
     margins: list[MarginBreakdown | None]  # per robot, None when flagged before the margin
     feasible: bool
     target_capture_ns: int
@@ -214,10 +214,12 @@ class CurtainPlanner:
             self._velocity_index[key] = index
         return velocity[index]
 
-    def _predict(self, robot: GuardedRobot, sample: JointSample | None, now_ns: int, target_ns: int) -> tuple[np.ndarray, np.ndarray] | str:
+    def _predict(self, robot: GuardedRobot, sample: JointSample | str | None, now_ns: int, target_ns: int) -> tuple[np.ndarray, np.ndarray] | str:
         """(q at the target capture instant, qdot) or the reason the input is unusable."""
         if sample is None:
             return "no joint state received"
+        if isinstance(sample, str):  # the adapter's reason, e.g. a malformed message
+            return sample
         timeout_ns = int(self.options.joint_timeout_s * 1e9)
         age_ns = now_ns - sample.stamp_ns
         if age_ns > timeout_ns:
@@ -239,9 +241,11 @@ class CurtainPlanner:
 
     # ------------------------------------------------------------------ plan
 
-    def plan(self, joints: Mapping[str, JointSample | None], now_ns: int, *, target_capture_ns: int | None = None) -> CurtainPlan:
+    def plan(self, joints: Mapping[str, JointSample | str | None], now_ns: int, *, target_capture_ns: int | None = None) -> CurtainPlan:
         """Plan the curtain for the frame captured at ``target_capture_ns`` (default: now + the
-        configured capture lead). ``joints``: the latest sample per guarded robot (or None)."""
+        configured capture lead). ``joints``: per guarded robot, its latest sample, or None
+        (nothing received), or a string saying why its input is unusable (flagged as such).
+        A robot missing from the mapping counts as None."""
         t0 = time.perf_counter_ns()
         opts = self.options
         target_ns = now_ns + int(opts.capture_lead_s * 1e9) if target_capture_ns is None else target_capture_ns
@@ -257,12 +261,11 @@ class CurtainPlanner:
         qdots: list[np.ndarray] = []
         for i, robot in enumerate(self.robots):
             sample = joints.get(robot.robot_id)
-            if sample is not None:
-                stamps[i] = int(sample.stamp_ns)
             predicted = self._predict(robot, sample, now_ns, target_ns)
             if isinstance(predicted, str):
                 flagged[robot.robot_id] = predicted
                 continue
+            stamps[i] = int(sample.stamp_ns)  # type: ignore[union-attr]
             valid.append(i)
             qs.append(predicted[0])
             qdots.append(predicted[1])

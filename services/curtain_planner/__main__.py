@@ -1,0 +1,61 @@
+"""``plcsafe planner`` / ``python -m services.curtain_planner``: plan one sensor's safety curtains."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from common.bus import Shutdown, ZenohOptions, add_zenoh_args
+from common.config import load_cell
+from common.errors import ConfigError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="plcsafe planner", description="Plan a sensor's dynamic safety curtains from the joint streams of the robots it guards.")
+    ap.add_argument("--cell", default="testbed", help="cell TOML file, or the name of one in deploy/cells (default: testbed)")
+    ap.add_argument("--sensor", default=None, help="sensor id (default: --id if it names a sensor, else the cell's first sensor)")
+    ap.add_argument("--id", default=None, help="instance id for liveliness (default: the sensor id)")
+    ap.add_argument("--rate-hz", type=float, default=None, help="curtain rate (default: the sensor's fps)")
+    ap.add_argument("--fallback", choices=("off", "fixed", "floor"), default="floor", help="range of columns that meet no hull: laser off (NaN), a fixed range, or the floor/table surface (default)")
+    ap.add_argument("--fallback-range-m", type=float, default=3.0, help="range for --fallback fixed, m")
+    ap.add_argument("--capture-lead-ms", type=float, default=None, help="plan for the pose this long after now (default: planning + transport + half a frame)")
+    ap.add_argument("--fixed-margin-m", type=float, default=None, help="grow hulls by this fixed margin instead of the computed one (the paper: 0.30)")
+    ap.add_argument("--flag-unlit", action="store_true", help="flag (stop) a robot when some of its curtain lies outside the laser's fan")
+    ap.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_zenoh_args(ap)
+    return ap
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    log = logging.getLogger("plcsafe.curtain_planner")
+    try:
+        cell = load_cell(args.cell)
+        sensor_ids = [s.id for s in cell.sensors]
+        sensor_id = args.sensor or (args.id if args.id in sensor_ids else sensor_ids[0])
+        if sensor_id not in sensor_ids:
+            raise ConfigError(cell.path, "sensors", sensor_id, f"--sensor must name a sensor of the cell, one of {sensor_ids}")
+        from services.curtain_planner.core import CurtainPlanner  # Pinocchio loads here, after argparse
+        from services.curtain_planner.node import NodeOptions, run
+
+        overrides: dict[str, object] = {"fallback": args.fallback, "fallback_range_m": args.fallback_range_m, "flag_unlit": args.flag_unlit}
+        if args.capture_lead_ms is not None:
+            overrides["capture_lead_s"] = args.capture_lead_ms / 1000.0
+        if args.fixed_margin_m is not None:
+            overrides["fixed_margin_m"] = args.fixed_margin_m
+        planner = CurtainPlanner.from_cell(cell, sensor_id, **overrides)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    shutdown = Shutdown()
+    try:
+        return run(cell, sensor_id, ZenohOptions.from_args(args), shutdown, planner, NodeOptions(rate_hz=args.rate_hz, node_id=args.id))
+    except ValueError as exc:  # a bad --cfg and the like
+        log.error("%s", exc)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
