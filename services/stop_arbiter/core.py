@@ -187,6 +187,7 @@ class _Robot:
     joints_ns: Optional[int] = None
     incident: Optional[Incident] = None
     seq: int = 0
+    y_extent: dict[str, tuple] = field(default_factory=dict)  # sensor -> (joints_ns, y_min, y_max)
 
     @property
     def allowed(self) -> bool:
@@ -555,7 +556,7 @@ class Arbiter:
         points = det.points_world.astype(np.float64)
         in_sensor = sensor.model.to_sensor(points)
         half_thickness = 0.5 * sensor.model.thickness_m(np.abs(in_sensor[:, 2]))
-        owner_names = np.array([det.robots[o] if o >= 0 else "" for o in det.owners.tolist()], dtype=object)
+        owner_names = np.array([*det.robots, ""], dtype=object)[det.owners]  # owner -1 -> ""
         out: dict[str, np.ndarray] = {}
         any_mask = np.zeros(k, dtype=bool)
         for robot_id in sensor.guards:
@@ -570,9 +571,9 @@ class Arbiter:
                 distance = robot.model.distance_to_surface(points, q, robot.world_from_base)
                 mask = distance <= reach
                 if own.any():
-                    body_y = sensor.model.to_sensor(robot.model.collision_points_in_world(q, robot.world_from_base))[:, 1]
+                    y_min, y_max = self._y_extent(robot, sensor)
                     y = in_sensor[:, 1]
-                    mask |= own & (y >= body_y.min() - reach) & (y <= body_y.max() + reach)
+                    mask |= own & (y >= y_min - reach) & (y <= y_max + reach)
             if mask.any():
                 out[robot_id] = mask
                 any_mask |= mask
@@ -584,6 +585,16 @@ class Arbiter:
                 self._last_unmapped_log = t
                 log.info("%s frame %d: %d hit(s) far from every guarded robot, not a threat (%d so far)", det.sensor, det.frame_seq, unmapped, self.unmapped_hits)
         return out
+
+    def _y_extent(self, robot: _Robot, sensor: _Sensor) -> tuple[float, float]:
+        """The robot's extent along the sensor's y axis at its latest joints (cached per joint message)."""
+        cached = robot.y_extent.get(sensor.id)
+        if cached is not None and cached[0] == robot.joints_ns:
+            return cached[1], cached[2]
+        body_y = sensor.model.to_sensor(robot.model.collision_points_in_world(robot.q, robot.world_from_base))[:, 1]
+        y_min, y_max = float(body_y.min()), float(body_y.max())
+        robot.y_extent[sensor.id] = (robot.joints_ns, y_min, y_max)
+        return y_min, y_max
 
     def _count(self, robot: _Robot, sensor_id: str, det: Detection, mask: Optional[np.ndarray], now_ns: int) -> None:
         """Advance the debounce and clear-frame runs of one robot with one safety frame."""
