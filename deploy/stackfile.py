@@ -110,6 +110,7 @@ class ServiceSpec(_Strict):
     restart_backoff_s: float = Field(0.5, ge=0, le=600, description="delay before the first restart; doubles per recent restart")
     restart_backoff_max_s: float = Field(10.0, ge=0, le=3600)
     stop_timeout_s: float = Field(5.0, gt=0, le=300, description="SIGTERM, then SIGKILL after this")
+    no_restart_exit_codes: list[int] = Field([2], description="exit codes that mean 'restarting will not help' (2: usage or configuration error)")
     zenoh_client: bool = Field(True, description="append --connect {router} --no-multicast-scouting")
     env: dict[str, str] = Field(default_factory=dict)
     systemd: SystemdSection = Field(default_factory=SystemdSection)
@@ -347,11 +348,14 @@ def decide_restart(svc: ServiceSpec, exit_code: int | None, failed: bool, restar
     """Whether to restart a service that just exited, and after how long.
 
     ``exit_code`` is the process's return code (negative: killed by that signal); ``failed``
-    forces the exit to count as a failure (e.g. it never became ready). ``restart_times`` are
+    forces the exit to count as a failure (e.g. it never became ready). An exit code in
+    ``no_restart_exit_codes`` (default 2: bad arguments or configuration) is never restarted. ``restart_times`` are
     the monotonic times of its earlier restarts. A service that used up ``max_restarts``
     within ``restart_window_s`` stays down: for a safety service, down is the safe state.
     """
     failure = failed or exit_code != 0
+    if exit_code in svc.no_restart_exit_codes and not failed:
+        return RestartDecision(False, 0.0, f"exit {exit_code} is in no_restart_exit_codes (a usage or configuration error: fix it, then start again)")
     if svc.restart == "no" or (svc.restart == "on-failure" and not failure):
         how = "failed" if failure else "exited cleanly"
         return RestartDecision(False, 0.0, f"{how} (exit {exit_code}); restart = {svc.restart}")

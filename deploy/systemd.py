@@ -133,6 +133,8 @@ def render_dropin(svc: ServiceSpec, stack: Stack, *, prefix: str) -> str:
         f"RestartSec={_seconds(svc.restart_backoff_s)}",
         f"TimeoutStopSec={_seconds(svc.stop_timeout_s)}",
     ]
+    if svc.no_restart_exit_codes:
+        lines.append("RestartPreventExitStatus=" + " ".join(str(c) for c in svc.no_restart_exit_codes))
     env = stack.environment(svc)
     lines += [f"Environment={quote_env(k, v)}" for k, v in env.items()]
     for dev in svc.systemd.devices:

@@ -190,6 +190,8 @@ def test_foreground_order_readiness_deadline_and_sigterm(tmp_path):
         service("base")
         + service("top", depends_on=["base"])
         + service("mute", "--no-token", ready_timeout_s=1.5, max_restarts=1, restart_backoff_s=0.1, stop_timeout_s=2)
+        + '[[services]]\nname = "misconfigured"\nhost = "here"\ncommand = ["python", "-c", "raise SystemExit(2)"]\n'
+          'zenoh_client = false\nrestart_backoff_s = 0.1\n'
     ))
     run = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "plcsafe", "up", str(stack), "--host", "all", "--run-dir", str(run)],
@@ -204,6 +206,11 @@ def test_foreground_order_readiness_deadline_and_sigterm(tmp_path):
         mute = svc_state(run, "mute")
         assert mute["restarts"] == 1
         assert (run / "logs" / "mute.log").read_text().count("not ready within ready_timeout_s") == 2
+
+        # exit code 2 (bad arguments or configuration) is not worth a restart
+        assert wait_until(lambda: svc_state(run, "misconfigured").get("status") == "failed", timeout_s=10, period_s=0.05)
+        assert svc_state(run, "misconfigured")["restarts"] == 0 and svc_state(run, "misconfigured")["exit_code"] == 2
+        assert "no_restart_exit_codes" in svc_state(run, "misconfigured")["note"]
 
         pids = {n: v["pid"] for n, v in services(run).items() if v["pid"]}
         proc.send_signal(signal.SIGTERM)

@@ -304,6 +304,9 @@ def test_backoff_doubles_then_caps():
     ("on-failure", -9, False, True),   # killed by a signal
     ("on-failure", 0, False, False),   # clean exit
     ("on-failure", 0, True, True),     # exited 0 but never became ready
+    ("on-failure", 2, False, False),   # a usage/configuration error: restarting will not help
+    ("always", 2, False, False),
+    ("on-failure", 2, True, True),     # ...unless it is the supervisor that stopped it
     ("always", 0, False, True),
     ("no", 1, False, False),
     ("no", 0, True, False),

@@ -29,7 +29,7 @@ KNOWN = {
     "Unit": {"Description", "Documentation", "After", "Wants", "StartLimitIntervalSec", "StartLimitBurst"},
     "Service": {
         "Type", "ExecStart", "User", "Group", "WorkingDirectory", "StateDirectory", "LogsDirectory", "Environment",
-        "Restart", "RestartSec", "TimeoutStartSec", "TimeoutStopSec", "KillSignal", "NoNewPrivileges",
+        "Restart", "RestartSec", "RestartPreventExitStatus", "TimeoutStartSec", "TimeoutStopSec", "KillSignal", "NoNewPrivileges",
         "CapabilityBoundingSet", "AmbientCapabilities", "ProtectSystem", "ProtectHome", "PrivateTmp", "PrivateDevices",
         "DevicePolicy", "DeviceAllow", "SupplementaryGroups", "ProtectKernelTunables", "ProtectKernelModules",
         "ProtectKernelLogs", "ProtectControlGroups", "ProtectClock", "ProtectHostname", "ProtectProc",
@@ -124,6 +124,7 @@ def test_units_parse_with_the_required_keys(rendered):
             assert last(eff, "Unit", "StartLimitIntervalSec") in (f"{svc.restart_window_s:g}s",)
             assert last(eff, "Service", "Type") in ("exec", "simple")
             assert last(eff, "Service", "Restart") == "on-failure"
+            assert last(eff, "Service", "RestartPreventExitStatus") == " ".join(map(str, svc.no_restart_exit_codes))
             assert last(eff, "Service", "TimeoutStopSec") == f"{svc.stop_timeout_s:g}s"
             assert last(eff, "Service", "KillSignal") == "SIGTERM"
             assert last(eff, "Service", "User") == last(eff, "Service", "Group") == "plcsafe"
