@@ -416,3 +416,19 @@ def test_protective_distance_mirrors_the_margin_formula(cell):
     assert protective_distance_m(cell, "gp4-b1") == pytest.approx(expected)
     sc = parse_scenario({"seed": 0, "duration_s": 1.0, "intrusion": {"protective_distance_m": 0.3}})
     assert SimCore(cell, sc).protective_m["gp4-b1"] == 0.3
+
+
+def test_repeat_replays_the_actors(cell):
+    sc = parse_scenario({"seed": 2, "duration_s": 3.0, "actors": [
+        {"id": "p", "kind": "person", "path_m": [[2.6, 0.8], [2.6, 2.2]], "speed_mps": 1.5},
+    ]})
+    once, again = SimCore(cell, sc), SimCore(cell, sc, repeat=True)
+    e_once, e_again = [], []
+    for k in range(1, 800):
+        e_once += once.step(k * 10 * MS)
+        e_again += again.step(k * 10 * MS)
+    first = [e.intrusion_ns for e in e_again if e.robot == "gp4-a1"]
+    assert len([e for e in e_once if e.robot == "gp4-a1"]) == 1
+    assert len(first) == 3  # cycles starting at 0, 3 and 6 s
+    assert abs((first[1] - first[0]) - 3 * S) <= 1 * MS
+    np.testing.assert_allclose(again.actors[0].actor.state_at(again.scenario_time_s(int(4.0 * S)))[0], once.actors[0].actor.state_at(1.0)[0])

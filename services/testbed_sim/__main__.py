@@ -26,6 +26,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--status-rate-hz", type=float, default=10.0, help="RobotStatus rate, besides every mode change (default: 10)")
     ap.add_argument("--permit-timeout-s", type=float, default=None, help="stop when no valid permit for this long (default: the cell's safety.permit_timeout_s)")
     ap.add_argument("--duration-s", type=float, default=None, help="exit after this many seconds (default: run until SIGINT/SIGTERM)")
+    ap.add_argument("--repeat", action="store_true", help="replay the scenario's actors every duration_s (for a demo left running)")
     ap.add_argument("--speed-scale", type=float, default=1.0, help="robots' speed relative to their program (default: 1.0)")
     ap.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     add_zenoh_args(ap)
@@ -43,6 +44,7 @@ def main(argv: list[str]) -> int:
         options = SimOptions(
             joint_rate_hz=args.joint_rate_hz, world_rate_hz=args.world_rate_hz, status_rate_hz=args.status_rate_hz,
             permit_timeout_s=args.permit_timeout_s, duration_s=args.duration_s, speed_scale=args.speed_scale, seed=args.seed,
+            repeat=args.repeat,
         )
         zopts = ZenohOptions.from_args(args)
     except (ConfigError, ValueError) as exc:

@@ -376,6 +376,8 @@ class SimCore:
         permit_timeout_s: robot side: stop when the last valid permit is older (default: the cell's).
         resume_s: time to accelerate from rest back to full speed.
         program: the pick-and-place program every robot runs.
+        repeat: replay the scenario's actors every ``duration_s`` (robots carry on); an actor
+            inside a zone at the wrap counts as entering again at the wrap instant.
     """
 
     def __init__(
@@ -389,8 +391,11 @@ class SimCore:
         permit_timeout_s: float | None = None,
         resume_s: float = 0.5,
         program: PickPlaceProgram = DEFAULT_PROGRAM,
+        repeat: bool = False,
     ) -> None:
         self.cell = cell
+        self.repeat = bool(repeat)
+        self._duration_ns = int(round(scenario.duration_s * _NS))
         self.scenario = scenario
         self.seed = scenario.seed if seed is None else int(seed)
         self.start_ns = int(start_ns)
@@ -485,7 +490,12 @@ class SimCore:
     # -- time ------------------------------------------------------------------------------------
 
     def scenario_time_s(self, t_ns: int | None = None) -> float:
-        return ((self.t_ns if t_ns is None else t_ns) - self.start_ns) / _NS
+        """Scenario time (s since the run's start, modulo the duration when repeating) at t_ns."""
+        elapsed = (self.t_ns if t_ns is None else t_ns) - self.start_ns
+        return (elapsed % self._duration_ns if self.repeat else elapsed) / _NS
+
+    def _cycle(self, t_ns: int) -> int:
+        return (t_ns - self.start_ns) // self._duration_ns if self.repeat else 0
 
     def step(self, t_ns: int) -> list[IntrusionEvent]:
         """Advance the world to simulated time t_ns (no-op if not later); return new intrusion events."""
@@ -496,7 +506,13 @@ class SimCore:
         self._prev_t_ns = self.t_ns
         for rc in self.robots.values():
             rc.advance(t_ns)
+        wrapped = self._cycle(t_ns) != self._cycle(self.t_ns)
         self.t_ns = t_ns
+        if wrapped:  # the actors start over: zones are judged afresh, without refinement
+            for entry in self.actors:
+                for zone in entry.zones.values():
+                    zone.inside = False
+            return self._evaluate_zones(first=True)
         return self._evaluate_zones()
 
     def advance(self, dt_s: float) -> list[IntrusionEvent]:

@@ -41,6 +41,7 @@ class SimOptions:
     duration_s: float | None = None  # None: until SIGINT/SIGTERM
     speed_scale: float = 1.0
     seed: int | None = None  # None: the scenario's seed
+    repeat: bool = False  # replay the scenario's actors every duration_s
 
     def __post_init__(self) -> None:
         for name in ("joint_rate_hz", "world_rate_hz", "status_rate_hz", "speed_scale"):
@@ -100,7 +101,7 @@ def run(cell: Cell, scenario: Scenario, zopts: ZenohOptions, options: SimOptions
         start_ns = now_ns()
         core = SimCore(
             cell, scenario, options.seed, start_ns=start_ns, speed_scale=options.speed_scale,
-            permit_timeout_s=options.permit_timeout_s,
+            permit_timeout_s=options.permit_timeout_s, repeat=options.repeat,
         )
         log.info(
             "simulating cell %r, scenario %r (seed %d, %d actors), %d robots; joints %.0f Hz, world %.0f Hz; permit timeout %.3f s",
