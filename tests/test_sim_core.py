@@ -432,3 +432,15 @@ def test_repeat_replays_the_actors(cell):
     assert len(first) == 3  # cycles starting at 0, 3 and 6 s
     assert abs((first[1] - first[0]) - 3 * S) <= 1 * MS
     np.testing.assert_allclose(again.actors[0].actor.state_at(again.scenario_time_s(int(4.0 * S)))[0], once.actors[0].actor.state_at(1.0)[0])
+
+
+def test_protective_distance_follows_strict_and_fixed_modes(tmp_path):
+    text = load_cell("testbed").path.read_text().replace("strict = false ", "strict = true ")
+    path = tmp_path / "strict.toml"
+    path.write_text(text)
+    strict = load_cell(path)
+    s = strict.safety
+    assert strict.strict("gp4-a1")
+    assert protective_distance_m(strict, "gp4-a1") == pytest.approx(s.human_speed_mps * (1 / 60 + s.planning_s + s.transport_s + 0.28) + s.position_uncertainty_m)
+    path.write_text(text.replace('margin_mode = "computed"', 'margin_mode = "fixed"'))
+    assert protective_distance_m(load_cell(path), "gp4-a1") == pytest.approx(0.30)

@@ -21,8 +21,9 @@ Intrusions. An actor enters a robot's protective zone when any of its shapes com
 the robot's protective distance of the robot's collision geometry. That distance mirrors the
 curtain planner's stationary margin (ISO 13855 S = K T + C), computed here from the cell's
 safety section: ``human_speed_mps * (frame_period * (debounce_frames + 1) + planning_s +
-transport_s + stopping_time_s) + position_uncertainty_m + intrusion_allowance_m`` (the
-``fixed_margin_m`` in fixed margin mode), or the scenario's override. The entry instant is
+transport_s + stopping_time_s) + position_uncertainty_m + intrusion_allowance_m`` (one frame
+instead of debounce + 1 for a strict robot; ``fixed_margin_m`` in fixed margin mode), or the
+scenario's override. The entry instant is
 refined by bisection between steps. One event per entry; after the actor has left by
 ``rearm_m`` more it can enter (and be reported) again.
 
@@ -35,7 +36,6 @@ import logging
 import math
 from collections import deque
 from dataclasses import dataclass, field
-from functools import lru_cache
 from typing import Literal, Sequence
 
 import numpy as np
@@ -192,7 +192,8 @@ def protective_distance_m(cell: Cell, robot: str) -> float:
         return s.fixed_margin_m
     guards = [cell.sensor(g) for g in cell.guards_of(robot)]
     frame_period_s = max((g.frame_period_s for g in guards), default=1.0 / 60.0)
-    response_s = frame_period_s * (cell.debounce_frames(robot) + 1) + s.planning_s + s.transport_s + cell.stopping_time_s(robot)
+    frames = 1 if cell.strict(robot) else cell.debounce_frames(robot) + 1  # strict: trips on the first frame
+    response_s = frame_period_s * frames + s.planning_s + s.transport_s + cell.stopping_time_s(robot)
     return s.human_speed_mps * response_s + s.position_uncertainty_m + s.intrusion_allowance_m
 
 
