@@ -242,3 +242,23 @@ def test_dry_run_and_bad_host(tmp_path):
     bad = plcsafe("up", str(stack), "--host", "pi-green", "--dry-run")
     assert bad.returncode == 2 and "--host" in bad.stderr and "pi-green" in bad.stderr
     assert plcsafe("ps", "--run-dir", str(tmp_path / "nothing")).returncode == 1
+
+
+def test_down_after_the_supervisor_was_killed_stops_its_leftovers(tmp_path):
+    stack, _port = make_stack(tmp_path, service("steady"))
+    run = tmp_path / "run"
+    try:
+        up = plcsafe("up", str(stack), "--host", "all", "--run-dir", str(run), "--detach")
+        assert up.returncode == 0, up.stdout + up.stderr
+        sup = supervisor_pid(run)
+        pids = [s["pid"] for s in services(run).values()]
+        assert len(pids) == 2 and all(pid_alive(p) for p in pids)
+        os.kill(sup, signal.SIGKILL)
+        assert wait_until(lambda: not pid_alive(sup), timeout_s=10)
+        assert all(pid_alive(p) for p in pids)  # orphans: nobody supervises them now
+        assert plcsafe("ps", "--run-dir", str(run)).stdout.count("not running") == 1
+        down = plcsafe("down", "--run-dir", str(run))
+        assert down.returncode == 0 and "stopped 2 leftover" in down.stdout, down.stdout
+        assert not any(pid_alive(p) for p in pids)
+    finally:
+        kill_everything(run)
