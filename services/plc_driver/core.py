@@ -1,0 +1,272 @@
+"""The driver's logic, frame by frame: pick the curtain, image it, detect, check health.
+
+``DriverCore.step(start_ns)`` runs one frame on a Device and returns the messages to publish:
+a Detection on every safety frame (empty or not: it is the sensor's heartbeat), a sparse Frame
+for sweep and random frames, a decimated full image about once a second, and Health when it
+changed. Inputs arrive through ``on_curtain`` (a SafetyCurtain) and ``on_static_map``.
+
+Fail closed: a malformed curtain is rejected (the previous one is kept and its age keeps
+growing, so the arbiter stops when it is stale); with no curtain the laser images nothing and
+the Detection carries ``curtain_seq = -1`` and every guarded robot as uncovered; a failed
+reference check switches the laser off and every Detection from then on says
+``healthy = false``. Pure logic: never imports zenoh (node.py is the adapter).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.config import Cell
+from common.errors import ConfigError
+from common.messages import Detection, Frame, Health, SafetyCurtain, StaticMap
+from common.sensor import SensorModel
+from services.plc_driver.detect import StaticMapIndex, find_hits, static_depth_m
+from services.plc_driver.devices.base import Device, DeviceFrame
+from services.plc_driver.health import HealthState, ReferenceMonitor
+from services.plc_driver.scheduler import Scheduler, Slot
+
+log = logging.getLogger("plcsafe.plc_driver")
+
+
+def check_reference_reachable(cell: Cell, sensor_id: str) -> None:
+    """Raise ConfigError when the laser cannot reach the reference sheet in its columns (the
+    eye-safety check could then never pass)."""
+    cfg = cell.sensor(sensor_id)
+    model = SensorModel.from_config(cfg)
+    a, b = cfg.reference.columns
+    if not (0 <= a < b <= model.width):
+        raise ConfigError(cell.path, f"sensors[{sensor_id}].reference.columns", list(cfg.reference.columns), f"a column span [start, stop) within [0, {model.width})")
+    ranges = cfg.reference.range_m / model.column_dirs_xz[a:b, 1]
+    full = np.full(model.width, np.nan)
+    full[a:b] = ranges
+    reach = model.in_laser_fov(full)[a:b]
+    if not reach.all():
+        ok = np.flatnonzero(model.in_laser_fov(cfg.reference.range_m / model.column_dirs_xz[:, 1]))
+        hint = f"e.g. [{ok[-1] + 1 - (b - a)}, {ok[-1] + 1}]" if ok.size >= b - a else "move the sheet further away"
+        raise ConfigError(
+            cell.path, f"sensors[{sensor_id}].reference.columns", list(cfg.reference.columns),
+            f"columns the laser reaches at range_m = {cfg.reference.range_m} m within its {math.degrees(2 * model.laser_half_fov_rad):.0f} deg FOV ({hint})",
+        )
+
+
+def resample_columns(values: np.ndarray, cols: int) -> np.ndarray:
+    """Full-resolution per-column ranges (W,) resampled to a device with cols columns (the same
+    optics decimated by W / cols): linear between the two nearest full columns, NaN if either is."""
+    w = values.shape[0]
+    if cols == w:
+        return values.astype(np.float64)
+    d = w // cols
+    p = (np.arange(cols) + 0.5) * d - 0.5
+    lo = np.floor(p).astype(int)
+    hi = np.minimum(lo + 1, w - 1)
+    f = p - lo
+    return (1 - f) * values[lo].astype(np.float64) + f * values[hi].astype(np.float64)
+
+
+def resample_owners(owners: np.ndarray, cols: int) -> np.ndarray:
+    """Owner per device column: the owner of the nearest full column (ties: the left one unless -1)."""
+    w = owners.shape[0]
+    if cols == w:
+        return owners.astype(np.int16)
+    d = w // cols
+    p = (np.arange(cols) + 0.5) * d - 0.5
+    lo = np.floor(p).astype(int)
+    hi = np.minimum(lo + 1, w - 1)
+    return np.where(owners[lo] >= 0, owners[lo], owners[hi]).astype(np.int16)
+
+
+@dataclass(frozen=True)
+class StepOutput:
+    """What one frame produced (None: nothing to publish of that kind)."""
+
+    kind: str
+    device_frame: DeviceFrame
+    detection: Detection | None = None
+    frame: Frame | None = None
+    health: Health | None = None
+
+
+class DriverCore:
+    """One sensor's driver logic over a Device (see the module docstring)."""
+
+    def __init__(
+        self,
+        cell: Cell,
+        sensor_id: str,
+        device: Device,
+        *,
+        seed: int = 0,
+        start_ns: int = 0,
+        image_decimation: int = 4,
+        image_period_s: float = 1.0,
+        check_reference: bool = True,
+    ):
+        if check_reference:
+            check_reference_reachable(cell, sensor_id)
+        self.cell = cell
+        self.sensor_id = sensor_id
+        self.full_config = cell.sensor(sensor_id)
+        self.device = device
+        self.model = device.model
+        self.config = getattr(device, "config", self.full_config)
+        w_full = self.full_config.intrinsics.width
+        a, b = self.full_config.reference.columns
+        d = max(1, w_full // self.model.width)
+        self.reference_columns = (a // d, min(self.model.width, max(a // d + 1, -(-b // d))))
+        self.static_depth = static_depth_m(self.model, cell.static)
+        self.noise_floor = self.config.noise_floor
+        self.tolerance_m = cell.safety.position_uncertainty_m
+        self.scheduler = Scheduler(self.config, self.model, seed=seed, start_ns=start_ns, reference_columns=self.reference_columns)
+        self.health = HealthState(laser_on=device.laser_on)
+        self.monitor = ReferenceMonitor(self.config.reference, self.noise_floor)
+        self.curtain: SafetyCurtain | None = None
+        self._curtain_ranges: np.ndarray | None = None
+        self._curtain_owners: np.ndarray | None = None
+        self.curtains_rejected = 0
+        self.last_hits = None
+        self.static_map: StaticMapIndex | None = None
+        self.frame_seq = 0
+        self._det_seq = 0
+        self._frame_msg_seq = 0
+        self._health_seq = 0
+        self._health_key: tuple | None = None
+        self.image_decimation = image_decimation
+        self.image_period_ns = int(image_period_s * 1e9)
+        self._last_image_ns = -(1 << 62)
+
+    # ------------------------------------------------------------------ inputs
+
+    def on_curtain(self, msg: SafetyCurtain) -> bool:
+        """Take a new safety curtain; False (and kept the previous one) when it is unusable."""
+        w = self.full_config.intrinsics.width
+        reason = None
+        if msg.sensor != self.sensor_id:
+            reason = f"for sensor {msg.sensor!r}"
+        elif msg.ranges_m.shape != (w,):
+            reason = f"{msg.ranges_m.shape[0]} columns, expected {w}"
+        elif np.any(np.isinf(msg.ranges_m)) or np.any(msg.ranges_m[np.isfinite(msg.ranges_m)] <= 0):
+            reason = "ranges must be > 0 or NaN"
+        elif self.curtain is not None and msg.stamp_ns < self.curtain.stamp_ns:
+            reason = "older than the curtain in use"
+        if reason is not None:
+            self.curtains_rejected += 1
+            log.warning("rejected curtain seq %d (%d so far): %s", msg.seq, self.curtains_rejected, reason)
+            return False
+        self.curtain = msg
+        self._curtain_ranges = resample_columns(msg.ranges_m, self.model.width)
+        self._curtain_owners = resample_owners(msg.owners, self.model.width)
+        return True
+
+    def on_static_map(self, msg: StaticMap) -> None:
+        """Take the reconstructor's map of the static scene for the static discount."""
+        self.static_map = StaticMapIndex(msg.occupied_world, msg.voxel_m)
+
+    # ------------------------------------------------------------------ frames
+
+    def step(self, start_ns: int) -> StepOutput:
+        """Image one frame starting at start_ns and return what to publish."""
+        slot = self.scheduler.next(start_ns)
+        if slot.kind == "safety":
+            ranges = self._curtain_ranges if self._curtain_ranges is not None else np.full(self.model.width, np.nan)
+        else:
+            ranges = slot.ranges_m
+        df = self.device.image(ranges, start_ns)
+        self.frame_seq += 1
+        detection = frame = None
+        if slot.kind == "safety":
+            detection = self._detect(df)
+        elif slot.kind == "reference":
+            self._reference(df)
+        if slot.kind in ("sweep", "random"):
+            frame = self._frame(df, slot)
+        if df.capture_ns - self._last_image_ns >= self.image_period_ns:
+            self._last_image_ns = df.capture_ns
+            frame = self._frame(df, slot, with_image=True) if frame is None else frame.model_copy(update={"image": self._decimated(df.intensity), "decimation": self.image_decimation})
+        self.health.laser_on = self.device.laser_on
+        health = None
+        if self.health.key() != self._health_key:
+            health = self.health_message(df.capture_ns)
+        return StepOutput(slot.kind, df, detection, frame, health)
+
+    def _reference(self, df: DeviceFrame) -> None:
+        if self.health.fault is not None:
+            return  # latched; the laser is off
+        result = self.monitor.check(df.intensity, self.reference_columns, self.health, df.capture_ns)
+        if not result.ok:
+            self.device.set_laser(False)
+            self.health.laser_on = False
+            log.error("sensor %s: %s", self.sensor_id, self.health.fault)
+
+    def _detect(self, df: DeviceFrame) -> Detection:
+        c = self.curtain
+        hits = find_hits(
+            df.intensity, df.imaged_ranges_m, self.model, self.static_depth,
+            noise_floor=self.noise_floor, tolerance_m=self.tolerance_m,
+            ignore_columns=self.reference_columns, static_map=self.static_map,
+        )
+        self.last_hits = hits
+        if c is None:
+            robots: list[str] = []
+            owners = np.zeros(0, dtype=np.int16)
+            uncovered = list(self.full_config.guards)
+            seq, age = -1, df.capture_ns
+            hits_owners = np.full(hits.rows.size, -1, dtype=np.int16)
+        else:
+            robots = list(c.robots)
+            owners = self._curtain_owners
+            hits_owners = owners[hits.cols].astype(np.int16)
+            uncovered = list(c.flagged_robots)
+            planned = np.isfinite(self._curtain_ranges)
+            a, b = self.reference_columns
+            blind = planned & ~np.isfinite(df.imaged_ranges_m)
+            blind[a:b] = planned[a:b]
+            for o in np.unique(owners[blind]):
+                if o >= 0 and robots[o] not in uncovered:
+                    uncovered.append(robots[o])
+            seq, age = c.seq, max(0, df.capture_ns - c.stamp_ns)
+        self._det_seq += 1
+        return Detection(
+            stamp_ns=df.capture_ns, seq=self._det_seq, sensor=self.sensor_id, frame_seq=self.frame_seq,
+            curtain_seq=seq, capture_ns=df.capture_ns, kind="safety",
+            points_world=hits.points_world.astype(np.float32), intensities=np.clip(hits.intensities, 0, 1),
+            owners=hits_owners, robots=robots, curtain_age_ns=int(age),
+            healthy=self.health.healthy and df.laser_on, galvo_clamped=df.clamped, uncovered_robots=uncovered,
+        )
+
+    def _frame(self, df: DeviceFrame, slot: Slot, with_image: bool = False) -> Frame:
+        rows, cols = np.nonzero(df.intensity > self.noise_floor)
+        a, b = self.reference_columns
+        keep = ((cols < a) | (cols >= b)) & np.isfinite(df.imaged_ranges_m[cols])
+        rows, cols = rows[keep], cols[keep]
+        self._frame_msg_seq += 1
+        return Frame(
+            stamp_ns=df.capture_ns, seq=self._frame_msg_seq, sensor=self.sensor_id, frame_seq=self.frame_seq,
+            capture_ns=df.capture_ns, kind=slot.kind, rows=self.model.height, cols=self.model.width,
+            ranges_m=df.imaged_ranges_m.astype(np.float32),
+            pixel_rows=rows.astype(np.uint16), pixel_cols=cols.astype(np.uint16),
+            pixel_intensities=df.intensity[rows, cols].astype(np.float32),
+            sweep_id=slot.sweep_id, sweep_index=slot.sweep_index, sweep_size=slot.sweep_size,
+            image=self._decimated(df.intensity) if with_image else None,
+            decimation=self.image_decimation if with_image else 1,
+        )
+
+    def _decimated(self, intensity: np.ndarray) -> np.ndarray:
+        d = self.image_decimation
+        h, w = (intensity.shape[0] // d) * d, (intensity.shape[1] // d) * d
+        return intensity[:h, :w].reshape(h // d, d, w // d, d).mean(axis=(1, 3), dtype=np.float32)
+
+    def health_message(self, now_ns: int) -> Health:
+        """The current Health (also remembers it as published)."""
+        self._health_key = self.health.key()
+        self._health_seq += 1
+        h = self.health
+        return Health(
+            stamp_ns=int(now_ns), seq=self._health_seq, sensor=self.sensor_id, laser_on=h.laser_on,
+            laser_ok=h.laser_ok, galvo_ok=h.galvo_ok, last_reference_ns=h.last_reference_ns,
+            fault=h.fault if h.fault is not None else (None if h.learned else "reference check pending"),
+            reference_intensity=h.reference_intensity,
+        )

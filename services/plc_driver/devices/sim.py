@@ -1,0 +1,367 @@
+"""SimDevice: a simulated programmable light curtain that renders frames of a simulated world.
+
+Stable API (the reconstructor's benchmark and tests use it directly)::
+
+    dev = SimDevice(sensor_model, cell, seed=0, decimate=1)
+    dev.set_world(world_state)             # WorldState from testbed_sim (robots by joints, actors by shapes)
+    frame = dev.image(ranges_m, start_ns)  # ranges_m: (dev.cols,) range per column (NaN = laser off)
+    frame.intensity                        # (dev.rows, dev.cols) float32 0..1
+    frame.imaged_ranges_m, frame.clamped   # where the galvo actually put the curtain
+    dev.model                              # SensorModel at the device's resolution (use it for geometry)
+    dev.set_laser(on, power=1.0); dev.inject_fault("galvo_stuck" | "laser_power_drop", factor=0.5)
+
+Physics per frame (DESIGN section 3; every approximation is listed in docs/plc_driver.md):
+
+1. Galvo: the commanded beam angle per column is tracked column by column with the beam-angle
+   step limited to ``model.max_step_rad`` (velocity) and its change to ``model.max_step_change_rad``
+   (acceleration); angles beyond the laser FOV are laser-off columns. The imaged ranges are
+   ``model.ranges_from_laser_angles(actual)``; ``clamped`` when actual differs from commanded.
+2. Depth per pixel: the static scene (floor, configured boxes, the reference sheet) is cast
+   once at construction; each frame only the dynamic primitives (robot links from their joints,
+   actor shapes) are cast analytically inside the pixel rectangle each one projects to, and
+   combined by minimum depth. The world is rendered as last set (``set_world``): poses are not
+   interpolated over the rolling-shutter sweep; ``capture_ns`` is the frame's mid-exposure.
+3. Return of pixel (v, c) with surface depth z and curtain depth z_c in column c:
+   ``I = reflectance · max(0, 1 - |z - z_c| / (thickness(z_c)/2)) · power · (z_ref/z)²``
+   with ``thickness = SensorModel.thickness_m``; zero where the surface point is shadowed from
+   the laser origin (a shadow map of the world seen from the laser, at half resolution).
+4. Camera: ``+ ambient + N(0, noise_sigma)`` per pixel (seeded ``numpy.random.default_rng``),
+   clipped to 0..1 (saturation).
+
+The reference sheet is a white target behind an attenuating filter, fixed at
+``reference.range_m`` in the reference columns of every frame, so its return on a reference
+curtain is ``reference_level`` (about 0.7, below saturation, so that a power drop shows).
+Same world, same calls, same seed: same frames.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from common.config import Cell, SensorConfig
+from common.messages import WorldState
+from common.sensor import SensorModel
+from services.plc_driver.devices.base import DeviceFrame
+from services.plc_driver.geometry import Solid, View, cast_solid, cast_static, pixel_rects, solid_from_world
+
+FAULTS = ("galvo_stuck", "laser_power_drop")
+
+ROBOT_REFLECTANCE = 0.6
+Z_REF_M = 2.0  # a white surface at this depth returns ~1 on the curtain's centre line
+AMBIENT = 0.01  # ambient light left after the sensor's ambient subtraction
+NOISE_SIGMA = 0.006  # read noise, in intensity units
+REFERENCE_LEVEL = 0.7
+SHADOW_EPS_M = 0.03  # a point is shadowed when the laser sees something this much nearer
+
+
+def decimated_config(cfg: SensorConfig, factor: int) -> SensorConfig:
+    """The same sensor imaged at 1/factor resolution (pixel centres kept consistent)."""
+    if factor == 1:
+        return cfg
+    k = cfg.intrinsics
+    w, h = k.width // factor, k.height // factor
+    intr = k.model_copy(update=dict(
+        fx=k.fx / factor, fy=k.fy / factor,
+        cx=(k.cx + 0.5) / factor - 0.5, cy=(k.cy + 0.5) / factor - 0.5,
+        width=w, height=h,
+    ))
+    a, b = cfg.reference.columns
+    ref = cfg.reference.model_copy(update=dict(columns=(a // factor, max(a // factor + 1, -(-b // factor)))))
+    return cfg.model_copy(update=dict(intrinsics=intr, reference=ref))
+
+
+def track_galvo(angles_rad: np.ndarray, max_step_rad: float, max_step_change_rad: float, half_fov_rad: float) -> np.ndarray:
+    """Beam angles (W,) a galvo produces when commanded angles_rad (NaN = laser off, which breaks
+    the chain: the galvo is free to reposition while the laser is off). A chain that satisfies the
+    limits is followed exactly; otherwise the galvo moves toward each target as fast as its
+    velocity and acceleration limits allow."""
+    out = np.array(angles_rad, dtype=np.float64)
+    prev = math.nan
+    step = 0.0
+    for c in range(out.size):
+        target = out[c]
+        if not math.isfinite(target):
+            prev = math.nan
+            continue
+        if not math.isfinite(prev):
+            nxt = out[c + 1] if c + 1 < out.size else math.nan
+            step = (nxt - target) if math.isfinite(nxt) else 0.0
+            step = max(-max_step_rad, min(max_step_rad, step))
+            prev = target
+            out[c] = target
+            continue
+        want = target - prev
+        want = max(step - max_step_change_rad, min(step + max_step_change_rad, want))
+        want = max(-max_step_rad, min(max_step_rad, want))
+        step = want
+        prev = max(-half_fov_rad, min(half_fov_rad, prev + step))
+        out[c] = prev
+    return out
+
+
+class SimDevice:
+    """A simulated PLC device (see the module docstring for the physics and the stable API)."""
+
+    def __init__(
+        self,
+        sensor_model: SensorModel,
+        cell: Cell,
+        *,
+        seed: int = 0,
+        decimate: int = 1,
+        noise_sigma: float = NOISE_SIGMA,
+        ambient: float = AMBIENT,
+    ):
+        if decimate < 1 or sensor_model.width // decimate < 2:
+            raise ValueError(f"decimate must be >= 1 and leave >= 2 columns, got {decimate}")
+        self.full_model = sensor_model
+        self.decimate = decimate
+        self.config = decimated_config(cell.sensor(sensor_model.sensor_id), decimate)
+        self.model = SensorModel.from_config(self.config)
+        self.cell = cell
+        self.noise_sigma = float(noise_sigma)
+        self.ambient = float(ambient)
+        self._rng = np.random.default_rng(seed)
+        self._laser_on = True
+        self._power = 1.0
+        self._power_factor = 1.0
+        self._stuck_angle: float | None = None
+        self._last_angle = 0.0
+        m = self.model
+        self._sensor_from_world = m.sensor_from_world
+        self.camera = View(np.zeros(3), m.fx, m.fy, m.cx, m.cy, m.height, m.width)
+        # the laser's shadow map: a half-resolution view from the laser origin over its FOV
+        fx_l, fy_l = m.fx / 2.0, m.fy / 2.0
+        half_u = math.tan(m.laser_half_fov_rad) + 4.0 / fx_l
+        cols_l = int(math.ceil(2.0 * half_u * fx_l)) + 1
+        self.laser_view = View(np.array([m.baseline_m, 0.0, 0.0]), fx_l, fy_l, (cols_l - 1) / 2.0, (m.cy + 0.5) / 2.0 - 0.5, int(math.ceil(m.height / 2.0)), cols_l)
+        depth, refl = cast_static(self.camera, cell.static, self._sensor_from_world)
+        a, b = self.config.reference.columns
+        self.reference_columns = (a, min(b, m.width))
+        ref_range = self.config.reference.range_m
+        depth[:, a:b] = ref_range
+        refl[:, a:b] = REFERENCE_LEVEL * (ref_range / Z_REF_M) ** 2
+        self.static_depth_m = depth.astype(np.float32)
+        self.static_depth_m.flags.writeable = False
+        self._static_refl = refl.astype(np.float32)
+        shadow, _ = cast_static(self.laser_view, cell.static, self._sensor_from_world)
+        self._static_shadow = shadow.astype(np.float32)
+        self._u = self.camera.u.astype(np.float32)
+        self._s = self.camera.s.astype(np.float32)
+        self._dz = m.column_dirs_xz[:, 1].copy()
+        self._robot_bases: dict[str, np.ndarray] = {}
+        self.set_solids([])
+        self.world_stamp_ns = 0
+
+    # ------------------------------------------------------------------ Device protocol
+
+    @property
+    def rows(self) -> int:
+        return self.model.height
+
+    @property
+    def cols(self) -> int:
+        return self.model.width
+
+    @property
+    def frame_period_s(self) -> float:
+        return self.model.frame_period_s
+
+    @property
+    def laser_on(self) -> bool:
+        return self._laser_on
+
+    @property
+    def laser_power(self) -> float:
+        return self._power * self._power_factor
+
+    def set_laser(self, on: bool, power: float = 1.0) -> None:
+        """Switch the laser; power is relative (0..1)."""
+        if not 0.0 <= power <= 1.0:
+            raise ValueError(f"laser power must be within 0..1, got {power}")
+        self._laser_on = bool(on)
+        self._power = float(power)
+
+    def inject_fault(self, kind: str, factor: float = 0.5) -> None:
+        """Inject a hardware fault: ``galvo_stuck`` (the galvo stays at its current angle) or
+        ``laser_power_drop`` (the laser emits ``factor`` of its set power)."""
+        if kind == "galvo_stuck":
+            self._stuck_angle = self._last_angle
+        elif kind == "laser_power_drop":
+            if not 0.0 <= factor < 1.0:
+                raise ValueError(f"laser_power_drop factor must be within [0, 1), got {factor}")
+            self._power_factor = float(factor)
+        else:
+            raise ValueError(f"unknown fault {kind!r}; one of {FAULTS}")
+
+    # ------------------------------------------------------------------ world
+
+    def set_world(self, world: WorldState) -> None:
+        """Take the robots (by their joints, through the cell's robot models) and actor shapes
+        of a world snapshot. Robots the cell does not know are ignored."""
+        sfw = self._sensor_from_world
+        solids: list[Solid] = []
+        models = self.cell.robot_models
+        for robot_id, q in zip(world.robots, world.positions):
+            model = models.get(robot_id)
+            if model is None:
+                continue
+            wfb = self._robot_bases.get(robot_id)
+            if wfb is None:
+                wfb = self._robot_bases[robot_id] = self.cell.robot(robot_id).world_from_base
+            for prim, wfp in model.primitive_poses_in_world(np.asarray(q, dtype=np.float64), wfb):
+                if prim.kind == "box":
+                    size = prim.size_m
+                elif prim.kind == "sphere":
+                    size = (prim.radius_m, 0.0, 0.0)
+                else:
+                    size = (prim.radius_m, prim.length_m, 0.0)
+                solids.append(solid_from_world(prim.kind, wfp, size, ROBOT_REFLECTANCE, sfw, owner=robot_id))
+        for shape in world.shapes:
+            solids.append(solid_from_world(shape.kind, shape.world_from_shape, shape.size_m, shape.reflectance, sfw, owner=shape.owner))
+        self.set_solids(solids)
+        self.world_stamp_ns = world.stamp_ns
+
+    def set_solids(self, solids: list[Solid]) -> None:
+        """Replace the dynamic world with primitives already in the sensor frame (tests, benches)."""
+        self._solids = list(solids)
+        self._cam_rects, self._cam_zrange = pixel_rects(self.camera, self._solids)
+        self._laser_rects, self._laser_zrange = pixel_rects(self.laser_view, self._solids)
+        self._cache_depth: tuple[np.ndarray, np.ndarray] | None = None
+
+    # ------------------------------------------------------------------ imaging
+
+    def galvo_angles(self, ranges_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(commanded, actual) beam angles (W,) for a curtain; NaN = laser off."""
+        m = self.model
+        cmd = m.laser_angles_rad(ranges_m)
+        cmd = np.where(np.isfinite(cmd) & (np.abs(cmd) <= m.laser_half_fov_rad) & (np.asarray(ranges_m) > 0), cmd, np.nan)
+        if self._stuck_angle is not None:
+            return cmd, np.where(np.isfinite(cmd), self._stuck_angle, np.nan)
+        if m.galvo_feasible(np.where(np.isfinite(cmd), ranges_m, np.nan)):
+            return cmd, cmd
+        return cmd, track_galvo(cmd, m.max_step_rad, m.max_step_change_rad, m.laser_half_fov_rad)
+
+    def depth_m(self) -> tuple[np.ndarray, np.ndarray]:
+        """Camera depth (H, W) f4 (inf = nothing) and reflectance (H, W) f4 of the current world
+        (computed once per world; do not modify)."""
+        if self._cache_depth is None:
+            depth = self.static_depth_m.copy()
+            refl = self._static_refl.copy()
+            for solid, rect in zip(self._solids, self._cam_rects):
+                if rect is None:
+                    continue
+                r0, r1, c0, c1 = rect
+                t = cast_solid(self.camera, solid, rect)
+                d = depth[r0:r1, c0:c1]
+                nearer = t < d
+                if nearer.any():
+                    np.copyto(d, t, where=nearer, casting="unsafe")
+                    refl[r0:r1, c0:c1][nearer] = solid.reflectance
+            self._cache_depth = (depth, refl)
+        return self._cache_depth
+
+    def _shadowed(self, il: np.ndarray, jl: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """For surface points seen at laser-view pixels (il, jl) with depth z: hidden from the laser."""
+        hidden = self._static_shadow[il, jl] < z - SHADOW_EPS_M
+        zmax = float(z.max())
+        for n, rect in enumerate(self._laser_rects):
+            if rect is None or self._laser_zrange[n, 0] >= zmax - SHADOW_EPS_M:
+                continue  # outside the laser's view, or wholly behind every point
+            r0, r1, c0, c1 = rect
+            k = np.flatnonzero((il >= r0) & (il < r1) & (jl >= c0) & (jl < c1) & ~hidden)
+            if not k.size:
+                continue
+            sub = (int(il[k].min()), int(il[k].max()) + 1, int(jl[k].min()), int(jl[k].max()) + 1)
+            t = cast_solid(self.laser_view, self._solids[n], sub)
+            hidden[k] = t[il[k] - sub[0], jl[k] - sub[2]] < z[k] - SHADOW_EPS_M
+        return hidden
+
+    def _lit_depth(self, zc: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Depth and reflectance (H, W), exact at every pixel whose surface may lie in the curtain's
+        slab, and the mask of those pixels. A solid is cast only over the columns where it can
+        matter: its depth range meets the column's slab, or it may hide a static surface that
+        lies in the slab."""
+        depth = self.static_depth_m.copy()
+        refl = self._static_refl.copy()
+        lit = np.abs(depth - zc) < half
+        lo, hi = zc - half, zc + half
+        touched = []
+        for n, rect in enumerate(self._cam_rects):
+            if rect is None:
+                continue
+            r0, r1, c0, c1 = rect
+            zmin, zmax = self._cam_zrange[n]
+            cols = (lo[c0:c1] <= zmax) & (hi[c0:c1] >= zmin)
+            cols |= lit[r0:r1, c0:c1].any(axis=0)
+            k = np.flatnonzero(cols)
+            if not k.size:
+                continue
+            sub = (r0, r1, c0 + int(k[0]), c0 + int(k[-1]) + 1)
+            t = cast_solid(self.camera, self._solids[n], sub)
+            d = depth[sub[0]:sub[1], sub[2]:sub[3]]
+            nearer = t < d
+            if nearer.any():
+                np.copyto(d, t, where=nearer, casting="unsafe")
+                refl[sub[0]:sub[1], sub[2]:sub[3]][nearer] = self._solids[n].reflectance
+                touched.append(sub)
+        for r0, r1, c0, c1 in touched:
+            lit[r0:r1, c0:c1] = np.abs(depth[r0:r1, c0:c1] - zc[c0:c1]) < half[c0:c1]
+        return depth, refl, lit
+
+    def image(self, ranges_m: np.ndarray, start_ns: int) -> DeviceFrame:
+        """Image the curtain ranges_m (W,) (m along each column's ray; NaN = laser off)."""
+        m = self.model
+        ranges = np.asarray(ranges_m, dtype=np.float64)
+        if ranges.shape != (m.width,):
+            raise ValueError(f"ranges_m must have shape ({m.width},), got {ranges.shape}")
+        cmd, actual = self.galvo_angles(ranges)
+        finite = np.isfinite(actual)
+        if finite.any():
+            self._last_angle = float(actual[finite][-1])
+        clamped = bool(np.any(np.abs(actual[finite] - cmd[finite]) > 1e-6))
+        imaged = m.ranges_from_laser_angles(actual)
+        commanded = np.where(np.isfinite(cmd), ranges, np.nan)
+
+        img = self._rng.standard_normal((m.height, m.width), dtype=np.float32)
+        img *= self.noise_sigma
+        img += self.ambient
+        if self._laser_on and self.laser_power > 0 and np.isfinite(imaged).any():
+            zc = (imaged * self._dz).astype(np.float32)
+            half = (0.5 * m.thickness_m(zc)).astype(np.float32)
+            off = ~np.isfinite(zc)
+            zc[off] = -1e6  # laser-off columns: no surface is ever inside their slab
+            half[off] = 0.0
+            depth, refl, lit_mask = self._lit_depth(zc, half)
+            idx = np.flatnonzero(lit_mask)
+            if idx.size:
+                rows, cols = np.divmod(idx, m.width)
+                z = depth.ravel()[idx]
+                weight = 1.0 - np.abs(z - zc[cols]) / half[cols]
+                a, b = self.reference_columns
+                on_sheet = (cols >= a) & (cols < b)  # nothing sits between the laser and the sheet
+                lv = self.laser_view
+                jl = np.rint(lv.fx * (z * self._u[cols] - lv.origin_sensor[0]) / z + lv.cx).astype(np.intp)
+                il = np.rint(lv.fy * self._s[rows] + lv.cy).astype(np.intp)
+                inside = (jl >= 0) & (jl < lv.cols) & (il >= 0) & (il < lv.rows)
+                lit = on_sheet.copy()
+                test = inside & ~on_sheet
+                if test.any():
+                    lit[test] = ~self._shadowed(il[test], jl[test], z[test])
+                signal = weight * refl.ravel()[idx] * np.float32(self.laser_power) * (np.float32(Z_REF_M) / z) ** 2
+                img.ravel()[idx[lit]] += signal[lit]
+        np.clip(img, 0.0, 1.0, out=img)
+        mid = 0.5 * (m.width - 1) * m.column_time_s
+        return DeviceFrame(
+            intensity=img,
+            commanded_ranges_m=commanded,
+            imaged_ranges_m=imaged,
+            clamped=clamped,
+            start_ns=int(start_ns),
+            capture_ns=int(start_ns + round(mid * 1e9)),
+            column_time_s=m.column_time_s,
+            laser_on=self._laser_on,
+            laser_power=self.laser_power if self._laser_on else 0.0,
+        )

@@ -1,0 +1,277 @@
+"""The simulated PLC device: depth, slab physics, reflectance, galvo limits, laser shadows, seeds."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from common.config import load_cell
+from common.messages import Shape, WorldState
+from common.sensor import SensorModel
+from services.plc_driver.devices.sim import AMBIENT, REFERENCE_LEVEL, SimDevice, track_galvo
+from services.plc_driver.geometry import Solid
+from services.plc_driver.scheduler import planar_ranges, random_ranges, reference_ranges
+
+TESTBED = Path(__file__).resolve().parent.parent / "deploy" / "cells" / "testbed.toml"
+
+
+@pytest.fixture(scope="module")
+def cell(tmp_path_factory):
+    """The testbed with the reference sheet where the laser reaches it (columns 488..512)."""
+    text = TESTBED.read_text().replace("columns = [0, 24]", "columns = [488, 512]")
+    path = tmp_path_factory.mktemp("cell") / "testbed.toml"
+    path.write_text(text)
+    return load_cell(path)
+
+
+@pytest.fixture(scope="module")
+def model(cell):
+    return SensorModel.from_config(cell.sensor("plc-blue"))
+
+
+def plate(depth_m: float, half_m: float = 0.6, reflectance: float = 0.8, x_m: float = 0.0, y_m: float = 0.0) -> Solid:
+    """A flat square target facing the camera, its front face at depth_m (sensor frame)."""
+    pose = np.eye(4)
+    pose[:3, 3] = (x_m, y_m, depth_m + 0.005)
+    return Solid("box", pose, (2 * half_m, 2 * half_m, 0.01), reflectance, "target")
+
+
+def ball(center, radius_m: float, reflectance: float) -> Solid:
+    pose = np.eye(4)
+    pose[:3, 3] = center
+    return Solid("sphere", pose, (radius_m, 0.0, 0.0), reflectance, "ball")
+
+
+def test_flat_target_lights_exactly_the_predicted_pixels(cell, model):
+    dev = SimDevice(model, cell, seed=1, decimate=4)
+    z_t, half = 2.0, 0.5
+    dev.set_solids([plate(z_t, half)])
+    frame = dev.image(planar_ranges(dev.model, z_t), 0)
+    m = dev.model
+    u = (np.arange(m.width) - m.cx) / m.fx
+    s = (np.arange(m.height) - m.cy) / m.fy
+    on_plate = (np.abs(s[:, None] * z_t) < half) & (np.abs(u[None, :] * z_t) < half)
+    in_fov = np.isfinite(frame.imaged_ranges_m)
+    predicted = on_plate & in_fov[None, :]
+    lit = frame.intensity > cell.sensor("plc-blue").noise_floor
+    a, b = dev.reference_columns
+    lit[:, a:b] = False  # the reference sheet is always there
+    assert predicted.sum() > 500
+    # pixels whose ray grazes the plate's edge may go either way; everything else must match
+    edge = (np.abs(np.abs(s[:, None] * z_t) - half) < 1.0 / m.fy * z_t) | (np.abs(np.abs(u[None, :] * z_t) - half) < 1.0 / m.fx * z_t)
+    assert np.array_equal(lit & ~edge, predicted & ~edge)
+    expected = 0.8 * (2.0 / z_t) ** 2 + AMBIENT
+    assert abs(float(np.median(frame.intensity[predicted & ~edge])) - expected) < 0.01
+
+
+def test_depth_agrees_with_open3d_raycasting(cell, model):
+    import open3d as o3d
+
+    dev = SimDevice(model, cell, seed=0, decimate=4)
+    depth, _ = dev.depth_m()
+    m = dev.model
+    scene = o3d.t.geometry.RaycastingScene()
+    floor = o3d.geometry.TriangleMesh.create_box(20.0, 20.0, 0.001)
+    floor.translate((-8.0, -8.0, cell.static.floor_z_m - 0.001))
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(floor))
+    for bx in cell.static.boxes:
+        mesh = o3d.geometry.TriangleMesh.create_box(*bx.size_m)
+        mesh.translate(-0.5 * np.array(bx.size_m))
+        mesh.transform(bx.world_from_box)
+        scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    u = (np.arange(m.width) - m.cx) / m.fx
+    s = (np.arange(m.height) - m.cy) / m.fy
+    d_sensor = np.stack(np.broadcast_arrays(u[None, :], s[:, None], np.ones((1, 1))), axis=-1).reshape(-1, 3)
+    wfs = m.world_from_sensor
+    d_world = d_sensor @ wfs[:3, :3].T
+    rays = np.concatenate([np.broadcast_to(wfs[:3, 3], d_world.shape), d_world], axis=1).astype(np.float32)
+    t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(m.height, m.width)
+    a, b = dev.reference_columns
+    mask = np.ones_like(depth, dtype=bool)
+    mask[:, a:b] = False  # the reference sheet is not in the Open3D scene
+    np.testing.assert_allclose(depth[mask], t_hit[mask], atol=2e-3)  # t along (u, s, 1) is depth
+
+
+@pytest.mark.parametrize("z_t", [1.5, 2.5, 3.2])
+def test_measured_thickness_follows_the_formula(cell, model, z_t):
+    dev = SimDevice(model, cell, seed=0, decimate=4, noise_sigma=0.0, ambient=0.0)
+    dev.set_solids([plate(z_t, 0.3, y_m=1.0)])  # beside the table, which would hide it
+    m = dev.model
+    col = int(np.argmin(np.abs(m.column_dirs_xz[:, 0])))  # the column on the optical axis
+    row = int(round(m.cy + m.fy * 1.0 / z_t))
+    expected = float(m.thickness_m(z_t))
+    steps = np.linspace(z_t - expected, z_t + expected, 801)
+    lit = [dev.image(planar_ranges(m, z), 0).intensity[row, col] > 0 for z in steps]
+    span = steps[np.flatnonzero(lit)]
+    measured = span.max() - span.min()
+    assert abs(measured - expected) / expected < 0.10
+
+
+def test_thickness_grows_with_depth(cell, model):
+    dev = SimDevice(model, cell, seed=0, decimate=4, noise_sigma=0.0, ambient=0.0)
+    m = dev.model
+    col = int(np.argmin(np.abs(m.column_dirs_xz[:, 0])))
+    widths = []
+    for z_t in (1.5, 2.5, 3.2):
+        row = int(round(m.cy + m.fy * 1.0 / z_t))
+        dev.set_solids([plate(z_t, 0.3, y_m=1.0)])
+        steps = np.linspace(z_t - 0.2, z_t + 0.2, 801)
+        lit = [dev.image(planar_ranges(m, z), 0).intensity[row, col] > 0 for z in steps]
+        widths.append(np.ptp(steps[np.flatnonzero(lit)]))
+    assert widths[0] < widths[1] < widths[2]
+
+
+def _return(dev, solid, z_c):
+    dev.set_solids([solid])
+    f = dev.image(planar_ranges(dev.model, z_c), 0)
+    a, b = dev.reference_columns
+    img = f.intensity.copy()
+    img[:, a:b] = 0
+    above = img > 0.05
+    return float(img[above].sum()), int(above.sum()), float(img.max())
+
+
+def test_dark_or_small_objects_return_less(cell, model):
+    dev = SimDevice(model, cell, seed=2, decimate=2)
+    centre = (0.1, 0.2, 2.3)
+    white = _return(dev, ball(centre, 0.15, 0.9), 2.3 - 0.05)
+    dark = _return(dev, ball(centre, 0.15, 0.15), 2.3 - 0.05)
+    small = _return(dev, ball(centre, 0.03, 0.9), 2.3 - 0.01)
+    assert white[1] > 0
+    assert dark[0] < 0.5 * white[0] and dark[2] < 0.5 * white[2]
+    assert small[0] < 0.5 * white[0] and small[1] < white[1]
+
+
+def test_feasible_curtain_is_imaged_as_planned(cell, model):
+    dev = SimDevice(model, cell, seed=0)
+    rng = np.random.default_rng(5)
+    for ranges in (planar_ranges(model, 2.4), random_ranges(model, rng, 2.0, 3.5)):
+        assert model.galvo_feasible(ranges)
+        f = dev.image(ranges, 0)
+        assert not f.clamped
+        ok = np.isfinite(f.commanded_ranges_m)
+        np.testing.assert_allclose(f.imaged_ranges_m[ok], ranges[ok], rtol=1e-9)
+
+
+def test_infeasible_curtain_is_clamped_and_flagged(cell, model):
+    dev = SimDevice(model, cell, seed=0)
+    z = np.where(np.arange(model.width) < model.width // 2, 2.0, 3.3)  # a step: no galvo can do it
+    ranges = z / model.column_dirs_xz[:, 1]
+    assert not model.galvo_feasible(ranges)
+    f = dev.image(ranges, 0)
+    assert f.clamped
+    ok = np.isfinite(f.imaged_ranges_m)
+    assert not np.allclose(f.imaged_ranges_m[ok], ranges[ok])
+    angles = model.laser_angles_rad(f.imaged_ranges_m)
+    step = np.diff(angles)
+    assert np.nanmax(np.abs(step)) <= model.max_step_rad + 1e-9
+    assert np.nanmax(np.abs(np.diff(step))) <= model.max_step_change_rad + 1e-9
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(-0.35, 0.35), min_size=8, max_size=60), st.floats(1e-4, 0.01), st.floats(1e-6, 1e-3))
+def test_galvo_never_exceeds_its_limits(targets, vmax, amax):
+    out = track_galvo(np.array(targets), vmax, amax, 0.35)
+    step = np.diff(out)
+    assert np.all(np.abs(step) <= vmax + 1e-12)
+    assert np.all(np.abs(np.diff(step)) <= amax + 1e-12)
+    assert np.all(np.abs(out) <= 0.35 + 1e-12)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.floats(-0.3, 0.3), st.floats(-1e-3, 1e-3), st.floats(-1e-5, 1e-5), st.integers(5, 80))
+def test_galvo_follows_feasible_paths_exactly(start, step0, accel, n):
+    c = np.arange(n)
+    targets = start + step0 * c + 0.5 * accel * c * c
+    targets = np.clip(targets, -0.34, 0.34)
+    steps = np.diff(targets)
+    vmax, amax = 2e-3, 2e-5
+    if np.any(np.abs(steps) > vmax) or np.any(np.abs(np.diff(steps)) > amax):
+        return  # not a feasible path for these limits
+    np.testing.assert_allclose(track_galvo(targets, vmax, amax, 0.35), targets, atol=1e-12)
+
+
+def test_laser_shadow(cell, model):
+    """A box near the laser shadows floor points the camera still sees."""
+    dev = SimDevice(model, cell, seed=0, decimate=4, noise_sigma=0.0)
+    m = dev.model
+    occluder = Solid("box", np.array([[1, 0, 0, 0.45], [0, 1, 0, 0.0], [0, 0, 1, 1.0], [0, 0, 0, 1.0]]), (0.1, 0.6, 0.1), 0.5, "occluder")
+    dev.set_solids([occluder])
+    z_floor = 3.35
+    f = dev.image(planar_ranges(m, z_floor), 0)
+    depth, _ = dev.depth_m()
+    u = (np.arange(m.width) - m.cx) / m.fx
+    s = (np.arange(m.height) - m.cy) / m.fy
+    rows, cols = np.nonzero(np.abs(depth - z_floor) < 1e-3)  # camera sees the floor here
+    p = np.stack([u[cols] * z_floor, s[rows] * z_floor, np.full(rows.size, z_floor)], axis=1)
+    laser = np.array([m.baseline_m, 0.0, 0.0])
+    k = np.linspace(0.0, 1.0, 400)[None, :, None]
+    seg = laser + k * (p[:, None, :] - laser)  # points along laser -> floor point
+
+    table = cell.static.boxes[0]
+    table_c = m.to_sensor(np.array([table.center_xyz_m]))[0]
+    table_h = 0.5 * np.array(table.size_m)  # the sensor looks straight down: axes stay aligned
+
+    def blocked(grow_m: float, c=np.array([0.45, 0.0, 1.0]), h=np.array([0.05, 0.3, 0.05])) -> np.ndarray:
+        inside = np.all(np.abs(seg - c) < h + grow_m, axis=-1)
+        return inside.any(axis=1)
+
+    by_table = blocked(0.03, table_c, table_h)  # the table shadows the floor beside it too
+
+    in_fov = np.isfinite(f.imaged_ranges_m[cols])
+    lit = f.intensity[rows, cols] > 0.05
+    # the shadow map has a coarse texel (about 2 cm at the occluder here): judge away from the edge
+    deep_shadow = blocked(-0.03) & in_fov
+    clear = ~blocked(0.03) & ~by_table & in_fov
+    assert deep_shadow.sum() > 20  # the scene does cast a shadow the camera can see
+    assert not lit[deep_shadow].any()
+    assert lit[clear].all()
+
+
+def test_same_seed_same_frames(cell, model):
+    frames = []
+    for seed in (7, 7, 8):
+        dev = SimDevice(model, cell, seed=seed, decimate=4)
+        dev.set_solids([ball((0.0, 0.3, 2.3), 0.2, 0.6)])
+        frames.append([dev.image(planar_ranges(dev.model, z), 0).intensity for z in (2.2, 2.3)])
+    assert all(np.array_equal(a, b) for a, b in zip(frames[0], frames[1]))
+    assert not np.array_equal(frames[0][0], frames[2][0])
+
+
+def test_world_state_robots_and_actors_are_rendered(cell, model):
+    dev = SimDevice(model, cell, seed=0, decimate=4)
+    empty, _ = dev.depth_m()
+    empty = empty.copy()
+    pose = np.eye(4)
+    pose[:3, 3] = (3.0, 2.0, 1.0)
+    world = WorldState(
+        stamp_ns=1, seq=1, sim_time_ns=1, robots=["gp4-a1", "gp4-a2", "unknown-robot"],
+        positions=[np.zeros(6), np.zeros(6), np.zeros(6)],
+        shapes=[Shape(owner="person", kind="capsule", world_from_shape=pose, size_m=[0.2, 0.6, 0.0], reflectance=0.5)],
+    )
+    dev.set_world(world)
+    depth, _ = dev.depth_m()
+    nearer = depth < empty - 0.05
+    assert nearer.sum() > 100
+    # the capsule's top (world z = 1.0 + 0.3 + 0.2) is the nearest point of the actor: depth 3.35 - 1.5
+    pix = dev.model.to_sensor(np.array([[3.0, 2.0, 1.5]]))[0]
+    col = int(round(dev.model.fx * pix[0] / pix[2] + dev.model.cx))
+    row = int(round(dev.model.fy * pix[1] / pix[2] + dev.model.cy))
+    assert abs(depth[row, col] - 1.85) < 0.02
+
+
+def test_reference_sheet_returns_its_level(cell, model):
+    dev = SimDevice(model, cell, seed=0)
+    a, b = dev.reference_columns
+    f = dev.image(reference_ranges(model, cell.sensor("plc-blue").reference.range_m, (a, b)), 0)
+    assert not f.clamped
+    assert abs(float(f.intensity[:, a:b].mean()) - (REFERENCE_LEVEL + AMBIENT)) < 0.01
+    outside = np.ones(model.width, dtype=bool)
+    outside[a:b] = False
+    assert float(f.intensity[:, outside].max()) < 0.05  # laser off elsewhere: noise only
+    assert math.isclose(f.capture_ns - f.start_ns, 0.5 * (model.width - 1) * model.column_time_s * 1e9, abs_tol=1)
