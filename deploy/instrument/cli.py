@@ -109,6 +109,7 @@ def summary_of(problem: core.Problem, result: core.SearchResult, cov: core.Cover
         "score": result.score,
         "angle_sum_rad": cov.angle_sum_rad,
         "robots_fully_observed": cov.robots_fully_observed,
+        "robots_fully_visible": cov.robots_fully_visible,
         "coverage_pct": cov.visible_pct,
         "coverage_no_occlusion_pct": cov.visible_no_occlusion_pct,
         "observed_pct": cov.observed_pct,
@@ -118,13 +119,20 @@ def summary_of(problem: core.Problem, result: core.SearchResult, cov: core.Cover
     }
 
 
-def toml_snippet(problem: core.Problem, cov: core.Coverage, sensors: list[dict[str, Any]], header: str) -> str:
+def toml_snippet(
+    problem: core.Problem, result: core.SearchResult, cov: core.Coverage, sensors: list[dict[str, Any]], header: str
+) -> str:
     """The poses as ``[[sensors]]`` tables ready to paste into a cell config."""
+    paper = f"{cov.angle_sum_rad:.4f} rad subtended + {problem.full_robot_bonus:g} x {cov.robots_fully_observed} fully observed robots"
+    if problem.objective == "paper":
+        score_line = f"# score {result.score:.4f} = {paper}"
+    else:
+        score_line = f"# score {result.score:.4f} = {cov.corners_visible} corners visible + tie-break by the paper score ({paper})"
     lines = [
         f"# {header}",
-        f"# score {cov.angle_sum_rad + problem.full_robot_bonus * cov.robots_fully_observed:.4f}"
-        f" = {cov.angle_sum_rad:.4f} rad subtended + {problem.full_robot_bonus:g} x {cov.robots_fully_observed} fully observed robots",
-        f"# coverage {cov.visible_pct:.1f} % of robot corners visible ({cov.corners_visible}/{cov.corners_total});"
+        score_line,
+        f"# coverage {cov.visible_pct:.1f} % of robot corners visible ({cov.corners_visible}/{cov.corners_total},"
+        f" {cov.robots_fully_visible} robots on all four);"
         f" {cov.visible_no_occlusion_pct:.1f} % if robots did not hide each other;"
         f" the score counted {cov.observed_pct:.1f} %",
         "# world frame: origin at the cell's lower-left corner; yaw_deg counter-clockwise from +x.",
@@ -230,12 +238,12 @@ def main(argv: list[str]) -> int:
             "elapsed_s": elapsed_s,
             **summary_of(problem, result, cov),
             "sensors": sensors,
-            "toml": toml_snippet(problem, cov, sensors, header),
+            "toml": toml_snippet(problem, result, cov, sensors, header),
             "plot": str(args.plot) if args.plot else None,
         }
         print(json.dumps(out, indent=2, default=lambda v: v.tolist() if isinstance(v, np.ndarray) else str(v)))
     else:
-        print(toml_snippet(problem, cov, sensors, header), end="")
+        print(toml_snippet(problem, result, cov, sensors, header), end="")
         if args.plot:
             print(f"# plot written to {args.plot}")
     return 0

@@ -355,7 +355,6 @@ def _hidden_table(px: np.ndarray, py: np.ndarray, robots: np.ndarray) -> np.ndar
 
 def precompute(problem: Problem, *, chunk_poses: int = 8192) -> PoseTables:
     """Evaluate every grid pose against every robot once; see PoseTables for the shapes."""
-    nx, ny, nt = problem.grid_shape
     n_poses, n_robots = problem.n_poses, problem.n_robots
     robots = problem.robots_xy_m
     all_cells = pose_cells(problem, np.arange(n_poses))
@@ -539,10 +538,12 @@ def search_paper(
     best_score, best = -math.inf, None
     done = 0
     for batch in sample_batches(problem.n_poses, n_plcs, n_samples, seed):
-        for row in batch.tolist():
+        for i, row in enumerate(batch.tolist()):
             score = score_paper(problem, row)
             if score > best_score:  # strict: the first sample of equal score is kept
                 best_score, best = score, sorted(row)
+            if progress and i % 1024 == 1023:
+                progress(done + i + 1, n_samples)
         done += batch.shape[0]
         if progress:
             progress(done, n_samples)
