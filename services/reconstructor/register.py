@@ -1,0 +1,419 @@
+"""Registration of each sensor's cloud with ICP (Open3D, point-to-plane), and cloud filtering.
+
+Why against the static model and not sensor to sensor: the two testbed PLCs look down over
+different workstations and their laser fans do not overlap on the floor (blue reaches
+x <= 4.3 m, red x >= 5.2 m), so a sensor-to-sensor ICP has nothing to lock onto; and even
+with overlap it would give only the relative pose, while each sensor's own calibration error
+is what the drivers need corrected. So each sensor's cloud is registered to a point model of
+the known static scene: the floor, the cell's boxes (tables) with their side faces, and the
+robots' bases (the primitives that do not move with any joint). The floor fixes height, roll
+and pitch; the table tops' edges (matched against the side faces) and the robot bases fix x,
+y and yaw. The result is an absolute correction per sensor, ``world_from_sensor_refined =
+correction @ world_from_sensor_initial``.
+
+ICP runs coarse to fine (large correspondence distance and voxels first: a 3° tilt moves
+floor points 17 cm at 3.35 m) with a Tukey robust kernel, so the moving arms and people,
+which the static model does not explain, are down-weighted rather than dragging the pose.
+Pure computation, never imports zenoh.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+
+from common.config import Cell
+
+log = logging.getLogger("plcsafe.reconstructor")
+
+# (voxel_m, max correspondence distance m, iterations), coarse to fine.
+DEFAULT_SCHEDULE: tuple[tuple[float, float, int], ...] = (
+    (0.10, 0.40, 15),
+    (0.05, 0.15, 15),
+    (0.03, 0.05, 15),
+)
+
+
+@dataclass(frozen=True)
+class Registration:
+    """The ICP result of one sensor's cloud against the static model."""
+
+    sensor: str
+    correction: np.ndarray  # (4, 4) world_refined_from_world_initial
+    world_from_sensor: np.ndarray  # (4, 4) refined pose
+    fitness: float  # share of source points with a correspondence within the final distance
+    rmse_m: float  # inlier RMSE at the final distance
+    n_points: int  # source points used at the finest level
+    accepted: bool
+    reason: str = ""
+    initial: np.ndarray = field(default_factory=lambda: np.eye(4))  # (4, 4) the pose ICP started from
+
+    @property
+    def translation_m(self) -> float:
+        """How far the refinement moves the sensor's origin, m."""
+        moved = self.correction[:3, :3] @ self.initial[:3, 3] + self.correction[:3, 3]
+        return float(np.linalg.norm(moved - self.initial[:3, 3]))
+
+    @property
+    def rotation_deg(self) -> float:
+        return rotation_angle_deg(self.correction[:3, :3])
+
+    def summary(self) -> dict:
+        """JSON-friendly report of this registration."""
+        return {
+            "sensor": self.sensor,
+            "fitness": round(self.fitness, 4),
+            "rmse_m": round(self.rmse_m, 5),
+            "refinement_translation_m": round(self.translation_m, 5),
+            "refinement_rotation_deg": round(self.rotation_deg, 4),
+            "refinement": np.round(self.correction, 6).tolist(),
+            "n_points": self.n_points,
+            "accepted": self.accepted,
+            "reason": self.reason,
+        }
+
+
+def rotation_angle_deg(rot: np.ndarray) -> float:
+    """Angle of a rotation matrix, degrees."""
+    c = (np.trace(rot) - 1.0) / 2.0
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """(translation m, rotation deg) of truth⁻¹·estimate."""
+    d = np.linalg.inv(truth) @ estimate
+    return float(np.linalg.norm(d[:3, 3])), rotation_angle_deg(d[:3, :3])
+
+
+# --------------------------------------------------------------------------- static model
+
+
+def _grid(u: float, v: float, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    nu, nv = max(2, int(math.ceil(u / spacing)) + 1), max(2, int(math.ceil(v / spacing)) + 1)
+    a, b = np.meshgrid(np.linspace(-u / 2, u / 2, nu), np.linspace(-v / 2, v / 2, nv), indexing="ij")
+    return a.ravel(), b.ravel()
+
+
+def _box_surface(size: tuple[float, float, float], world_from_box: np.ndarray, spacing: float, *, bottom: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    sx, sy, sz = size
+    pts, nrm = [], []
+    for axis, (u, v), (iu, iv) in ((2, (sx, sy), (0, 1)), (0, (sy, sz), (1, 2)), (1, (sx, sz), (0, 2))):
+        half = size[axis] / 2
+        for sign in (1.0, -1.0):
+            if axis == 2 and sign < 0 and not bottom:
+                continue
+            a, b = _grid(u, v, spacing)
+            p = np.zeros((len(a), 3))
+            p[:, iu], p[:, iv], p[:, axis] = a, b, sign * half
+            n = np.zeros_like(p)
+            n[:, axis] = sign
+            pts.append(p)
+            nrm.append(n)
+    p, n = np.concatenate(pts), np.concatenate(nrm)
+    return p @ world_from_box[:3, :3].T + world_from_box[:3, 3], n @ world_from_box[:3, :3].T
+
+
+def _cylinder_surface(radius: float, length: float, world_from_cyl: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    n_around = max(12, int(math.ceil(2 * math.pi * radius / spacing)))
+    n_along = max(2, int(math.ceil(length / spacing)) + 1)
+    th, z = np.meshgrid(np.linspace(0, 2 * math.pi, n_around, endpoint=False), np.linspace(-length / 2, length / 2, n_along), indexing="ij")
+    th, z = th.ravel(), z.ravel()
+    side = np.stack([radius * np.cos(th), radius * np.sin(th), z], axis=1)
+    side_n = np.stack([np.cos(th), np.sin(th), np.zeros_like(th)], axis=1)
+    rr, tt = np.meshgrid(np.arange(spacing / 2, radius, spacing), np.linspace(0, 2 * math.pi, n_around, endpoint=False), indexing="ij")
+    caps, caps_n = [], []
+    for sign in (1.0, -1.0):
+        c = np.stack([(rr * np.cos(tt)).ravel(), (rr * np.sin(tt)).ravel(), np.full(rr.size, sign * length / 2)], axis=1)
+        caps.append(c)
+        caps_n.append(np.tile([0.0, 0.0, sign], (len(c), 1)))
+    p = np.concatenate([side, *caps])
+    n = np.concatenate([side_n, *caps_n])
+    return p @ world_from_cyl[:3, :3].T + world_from_cyl[:3, 3], n @ world_from_cyl[:3, :3].T
+
+
+def static_primitives(cell: Cell) -> list[tuple[str, object, np.ndarray]]:
+    """Robot primitives that no joint moves (their world pose is the same at any joint
+    state): ``(robot id, Primitive, world_from_prim)``."""
+    out = []
+    rng = np.random.default_rng(0)
+    for r in cell.robots:
+        model = cell.robot_models[r.id]
+        lo, hi = np.asarray(model.lower_rad, dtype=float), np.asarray(model.upper_rad, dtype=float)
+        qs = [np.clip(rng.uniform(np.maximum(lo, -3), np.minimum(hi, 3)), lo, hi) for _ in range(2)]
+        a = model.primitive_poses_in_world(qs[0], r.world_from_base)
+        b = model.primitive_poses_in_world(qs[1], r.world_from_base)
+        for (prim, pa), (_, pb) in zip(a, b):
+            if np.allclose(pa, pb, atol=1e-9):
+                out.append((r.id, prim, pa))
+    return out
+
+
+def static_model(cell: Cell, *, spacing_m: float = 0.01, floor_spacing_m: float = 0.03) -> tuple[np.ndarray, np.ndarray]:
+    """Points (N, 3) and outward normals (N, 3) sampled on the known static scene: the floor
+    (over the cell, coarser: a plane needs few samples for point-to-plane), the boxes (top and
+    sides) and the robots' unmoving base primitives."""
+    sx, sy = cell.doc.cell.size_m
+    a, b = _grid(sx, sy, floor_spacing_m)
+    pts = [np.stack([a + sx / 2, b + sy / 2, np.full(a.shape, cell.static.floor_z_m)], axis=1)]
+    nrm = [np.tile([0.0, 0.0, 1.0], (len(a), 1))]
+    for box in cell.static.boxes:
+        p, n = _box_surface(box.size_m, box.world_from_box, spacing_m)
+        pts.append(p)
+        nrm.append(n)
+    for _rid, prim, world_from_prim in static_primitives(cell):
+        if prim.kind == "cylinder":
+            p, n = _cylinder_surface(prim.radius_m, prim.length_m, world_from_prim, spacing_m)
+        elif prim.kind == "box":
+            p, n = _box_surface(prim.size_m, world_from_prim, spacing_m, bottom=True)
+        else:
+            k = max(50, int(4 * math.pi * prim.radius_m**2 / spacing_m**2))
+            g = np.arange(k) + 0.5
+            phi, th = np.arccos(1 - 2 * g / k), math.pi * (1 + 5**0.5) * g
+            n = np.stack([np.cos(th) * np.sin(phi), np.sin(th) * np.sin(phi), np.cos(phi)], axis=1)
+            p = world_from_prim[:3, 3] + prim.radius_m * n
+        pts.append(p)
+        nrm.append(n)
+    return np.concatenate(pts), np.concatenate(nrm)
+
+
+def _pcd(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
+    if normals is not None:
+        pc.normals = o3d.utility.Vector3dVector(np.ascontiguousarray(normals, dtype=np.float64))
+    return pc
+
+
+# --------------------------------------------------------------------------- filtering
+
+
+def filter_cloud(
+    points: np.ndarray,
+    intensities: np.ndarray | None = None,
+    *,
+    voxel_m: float = 0.01,
+    nb_neighbors: int = 20,
+    std_ratio: float = 2.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Voxel down-sampling then statistical outlier removal: (M, 3) points, (M,) intensities."""
+    if len(points) == 0:
+        return np.zeros((0, 3)), np.zeros(0)
+    inten = np.zeros(len(points)) if intensities is None else np.asarray(intensities, dtype=np.float64)
+    pc = _pcd(points)
+    # Carry intensity through the down-sampling in the colour channel (averaged per voxel).
+    pc.colors = o3d.utility.Vector3dVector(np.repeat(inten[:, None], 3, axis=1))
+    if voxel_m > 0:
+        pc = pc.voxel_down_sample(voxel_m)
+    if nb_neighbors > 0 and len(pc.points) > nb_neighbors:
+        pc, _ = pc.remove_statistical_outlier(nb_neighbors=nb_neighbors, std_ratio=std_ratio)
+    return np.asarray(pc.points), np.asarray(pc.colors)[:, 0].copy()
+
+
+# --------------------------------------------------------------------------- registration
+
+
+class StaticModel:
+    """The static scene as points with exact normals, plus the boxes' top rectangles for the
+    in-plane (x, y, yaw) edge alignment, built once per cell."""
+
+    def __init__(self, cell: Cell, *, spacing_m: float = 0.01, floor_spacing_m: float = 0.03):
+        self.points, self.normals = static_model(cell, spacing_m=spacing_m, floor_spacing_m=floor_spacing_m)
+        # Top rectangles: (top z, centre xy, half extents, yaw) per box.
+        self.tops = [
+            (b.center_xyz_m[2] + b.size_m[2] / 2, np.array(b.center_xyz_m[:2]), np.array(b.size_m[:2]) / 2, math.radians(b.yaw_deg))
+            for b in cell.static.boxes
+        ]
+
+    def crop(self, lo: np.ndarray, hi: np.ndarray) -> o3d.geometry.PointCloud:
+        """The model inside an axis-aligned box, as an Open3D cloud with normals."""
+        m = np.all((self.points >= lo) & (self.points <= hi), axis=1)
+        return _pcd(self.points[m], self.normals[m])
+
+
+def _rect_signed_distance(p_local: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed distance (K,) of 2D points in a rectangle's frame to its boundary (positive
+    outside) and the outward normal (K, 2) of the nearest edge."""
+    q = np.abs(p_local) - half
+    use_x = q[:, 0] > q[:, 1]
+    inside = (q[:, 0] <= 0) & (q[:, 1] <= 0)
+    sd_in = np.maximum(q[:, 0], q[:, 1])
+    outside = np.hypot(np.maximum(q[:, 0], 0), np.maximum(q[:, 1], 0))
+    sd = np.where(inside, sd_in, outside)
+    n = np.zeros_like(p_local)
+    n[use_x, 0] = np.sign(p_local[use_x, 0])
+    n[~use_x, 1] = np.sign(p_local[~use_x, 1])
+    return sd, n
+
+
+def _outermost(sd: np.ndarray, along: np.ndarray, edge: np.ndarray, bin_m: float) -> np.ndarray:
+    """Indices of the outermost point (largest sd) in each bin of ``bin_m`` along each edge."""
+    if len(sd) == 0:
+        return np.zeros(0, dtype=np.intp)
+    key = edge.astype(np.int64) * 1_000_000 + np.floor(along / bin_m).astype(np.int64)
+    order = np.lexsort((-sd, key))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = key[order[1:]] != key[order[:-1]]
+    return order[first]
+
+
+def align_edges_2d(
+    points_world: np.ndarray,
+    model: StaticModel,
+    *,
+    z_tol_m: float = 0.02,
+    reach_m: float = 0.15,
+    bin_m: float = 0.02,
+    corner_m: float = 0.04,
+    gates_m: tuple[float, ...] = (0.10, 0.06, 0.04, 0.03, 0.02, 0.02, 0.02, 0.02),
+    min_points: int = 20,
+) -> tuple[np.ndarray, int, str]:
+    """In-plane correction (4, 4: x, y, yaw) that puts the outline of the points seen on each
+    box top onto the box's edges (point-to-line, Gauss-Newton).
+
+    Per iteration, each top point is assigned to its nearest edge; along each edge, in bins of
+    ``bin_m``, the outermost point is the edge's sample (interior outlines, e.g. an arm's
+    shadow, are never outermost unless they hide the edge, and then they fail the gate), bins
+    within ``corner_m`` of a corner are skipped (ambiguous edge). Needs height, roll and pitch
+    already right (the floor fixes them). Returns (correction, edge samples used, note)."""
+    groups = []
+    for top_z, c, half, yaw in model.tops:
+        near = np.abs(points_world[:, 2] - top_z) < z_tol_m
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        rot = np.array([[cy, -sy], [sy, cy]])
+        loc = (points_world[near, :2] - c) @ rot
+        inside = np.all(np.abs(loc) <= half + reach_m, axis=1)
+        if inside.sum() >= min_points:
+            groups.append((points_world[near][inside, :2], c, half, rot))
+    if not groups:
+        return np.eye(4), 0, "no box top in view: x, y, yaw left to ICP"
+    centre = np.concatenate([g[0] for g in groups]).mean(axis=0)
+    theta, t = 0.0, np.zeros(2)
+    used = 0
+    for gate in gates_m:
+        rows, res = [], []
+        ct, st = math.cos(theta), math.sin(theta)
+        r2 = np.array([[ct, -st], [st, ct]])
+        for pts, c, half, rot in groups:
+            q = (pts - centre) @ r2.T + centre + t
+            loc = (q - c) @ rot
+            sd, n_loc = _rect_signed_distance(loc, half)
+            use_x = n_loc[:, 0] != 0
+            edge = np.where(use_x, np.where(n_loc[:, 0] > 0, 0, 1), np.where(n_loc[:, 1] > 0, 2, 3))
+            along = np.where(use_x, loc[:, 1], loc[:, 0])
+            extent = np.where(use_x, half[1], half[0])
+            ok = (np.abs(sd) < gate) & (np.abs(along) < extent - corner_m)
+            idx = np.flatnonzero(ok)
+            pick = idx[_outermost(sd[idx], along[idx], edge[idx], bin_m)]
+            n = n_loc[pick] @ rot.T  # world
+            lever = q[pick] - centre - t
+            # d sd / d(theta, tx, ty) = n . (perp(lever), 1, 1), perp(v) = (-v_y, v_x)
+            rows.append(np.stack([-n[:, 0] * lever[:, 1] + n[:, 1] * lever[:, 0], n[:, 0], n[:, 1]], axis=1))
+            res.append(sd[pick])
+        a, b = np.concatenate(rows), np.concatenate(res)
+        used = len(b)
+        if used < min_points:
+            return np.eye(4), used, "too few outline points on the box tops"
+        w = 1.0 / np.maximum(1.0, np.abs(b) / (gate / 3))  # Huber-like: corners, shadows
+        step, *_ = np.linalg.lstsq(a * w[:, None], -b * w, rcond=None)
+        theta += float(step[0])
+        t = t + step[1:]
+    ct, st = math.cos(theta), math.sin(theta)
+    out = np.eye(4)
+    out[:2, :2] = [[ct, -st], [st, ct]]
+    out[:2, 3] = centre + t - out[:2, :2] @ centre
+    return out, used, ""
+
+
+def register_to_model(
+    sensor: str,
+    points_world: np.ndarray,
+    world_from_sensor_initial: np.ndarray,
+    model: StaticModel,
+    *,
+    schedule: tuple[tuple[float, float, int], ...] = DEFAULT_SCHEDULE,
+    min_fitness: float = 0.3,
+    max_translation_m: float = 0.5,
+    max_rotation_deg: float = 15.0,
+    robust: bool = True,
+    edges: bool = True,
+) -> Registration:
+    """ICP (point-to-plane, coarse to fine) of a sensor's world cloud, computed with its
+    initial pose, against the static model. The correction is rejected (identity kept,
+    ``accepted`` False) when too few points match or it is implausibly large."""
+    identity = np.eye(4)
+    if len(points_world) < 100:
+        return Registration(sensor, identity, world_from_sensor_initial.copy(), 0.0, 0.0, len(points_world), False, "too few points", world_from_sensor_initial.copy())
+    src_full = _pcd(points_world)
+    lo = points_world.min(axis=0) - 0.6
+    hi = points_world.max(axis=0) + 0.6
+    tgt = model.crop(lo, hi)
+    current = np.eye(4)
+    result = None
+    n_src = 0
+    for voxel_m, dist_m, iters in schedule:
+        src = src_full.voxel_down_sample(voxel_m)
+        n_src = len(src.points)
+        if robust:
+            est = o3d.pipelines.registration.TransformationEstimationPointToPlane(
+                o3d.pipelines.registration.TukeyLoss(k=dist_m / 2)
+            )
+        else:
+            est = o3d.pipelines.registration.TransformationEstimationPointToPlane()
+        result = o3d.pipelines.registration.registration_icp(
+            src, tgt, dist_m, current, est,
+            o3d.pipelines.registration.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iters),
+        )
+        current = np.asarray(result.transformation).copy()
+    note = ""
+    if edges:
+        planar, _n_edge, note = align_edges_2d(points_world @ current[:3, :3].T + current[:3, 3], model)
+        current = planar @ current
+    fitness, rmse = _point_to_plane_fit(np.asarray(src.points) @ current[:3, :3].T + current[:3, 3], tgt, schedule[-1][1])
+    moved = current[:3, :3] @ world_from_sensor_initial[:3, 3] + current[:3, 3]
+    t = float(np.linalg.norm(moved - world_from_sensor_initial[:3, 3]))
+    rot = rotation_angle_deg(current[:3, :3])
+    reason = ""
+    if fitness < min_fitness:
+        reason = f"fitness {fitness:.3f} < {min_fitness}"
+    elif t > max_translation_m or rot > max_rotation_deg:
+        reason = f"refinement {t:.3f} m / {rot:.2f} deg beyond the plausible {max_translation_m} m / {max_rotation_deg} deg"
+    if not reason and note:
+        log.info("%s: %s", sensor, note)
+    if reason:
+        log.warning("%s: registration rejected: %s", sensor, reason)
+        return Registration(sensor, current, world_from_sensor_initial.copy(), fitness, rmse, n_src, False, reason, world_from_sensor_initial.copy())
+    return Registration(sensor, current, current @ world_from_sensor_initial, fitness, rmse, n_src, True, "", world_from_sensor_initial.copy())
+
+
+def _point_to_plane_fit(points: np.ndarray, target: o3d.geometry.PointCloud, max_dist_m: float) -> tuple[float, float]:
+    """(fitness, point-to-plane inlier RMSE) of points against a target with normals."""
+    from scipy.spatial import cKDTree
+
+    tp, tn = np.asarray(target.points), np.asarray(target.normals)
+    if len(points) == 0 or len(tp) == 0:
+        return 0.0, 0.0
+    d, i = cKDTree(tp).query(points, distance_upper_bound=max_dist_m)
+    ok = np.isfinite(d)
+    if not ok.any():
+        return 0.0, 0.0
+    r = np.einsum("ij,ij->i", points[ok] - tp[i[ok]], tn[i[ok]])
+    return float(ok.mean()), float(np.sqrt(np.mean(r * r)))
+
+
+def perturb_pose(world_from_sensor: np.ndarray, rng: np.random.Generator, *, translation_m: float = 0.05, rotation_deg: float = 3.0) -> np.ndarray:
+    """The pose rotated by ``rotation_deg`` about a random axis through the sensor's origin
+    and moved ``translation_m`` in a random direction (the benchmark's calibration error)."""
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    ang = math.radians(rotation_deg)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    rot = np.eye(3) + math.sin(ang) * k + (1 - math.cos(ang)) * k @ k
+    out = world_from_sensor.copy()
+    out[:3, :3] = rot @ world_from_sensor[:3, :3]
+    out[:3, 3] = world_from_sensor[:3, 3] + translation_m * direction
+    return out
