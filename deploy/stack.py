@@ -245,10 +245,11 @@ class Supervisor:
                 self._signal(c, signal.SIGKILL)
                 c.stop_deadline = now + 3600
             if c.status in ("waiting", "backoff") and now >= c.next_start:
-                if self._deps_ready(c):
+                missing = self._missing_deps(c)
+                if not missing:
                     self._start(c, now)
-                elif c.status == "backoff":
-                    self._set(c, "waiting", "waiting for its dependencies")
+                else:
+                    self._set(c, "waiting", f"waiting for {', '.join(missing)}")
             if c.status == "starting":
                 if self.readiness.check(c.target, c.started_mono):
                     c.ready, c.ready_at = True, time.time()
@@ -266,15 +267,18 @@ class Supervisor:
                     self._dirty = True
                     (log.info if ready else log.warning)("%s: %s", c.name, "ready again" if ready else f"lost its ready signal ({c.target[1]})")
 
-    def _deps_ready(self, c: Child) -> bool:
+    def _missing_deps(self, c: Child) -> list[str]:
+        """The dependencies of c that are not ready (a service of another host is ready when
+        its signal is seen from here)."""
+        missing = []
         for dep in c.spec.depends_on:
             local = self._by_name.get(dep)
             if local is not None:
                 if not (local.status == "running" and local.ready):
-                    return False
+                    missing.append(dep)
             elif not self.readiness.check(self.stack.ready_target(self.stack.service(dep)), max_age_s=1.0):
-                return False  # a service of another host: ready when its signal is seen from here
-        return True
+                missing.append(dep)
+        return missing
 
     def _set(self, c: Child, status: str, note: str) -> None:
         if c.status != status or c.note != note:
@@ -296,7 +300,7 @@ class Supervisor:
     def _start(self, c: Child, now: float) -> None:
         if c.starts > 0:
             c.restarts += 1
-            c.restart_times.append(now)
+            c.restart_times = [t for t in c.restart_times if now - t < c.spec.restart_window_s] + [now]
         c.starts += 1
         c.ready, c.exit_code, c.stop_reason = False, None, None
         c.log_file = open(c.log_path, "ab")

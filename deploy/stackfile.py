@@ -112,6 +112,7 @@ class ServiceSpec(_Strict):
     stop_timeout_s: float = Field(5.0, gt=0, le=300, description="SIGTERM, then SIGKILL after this")
     no_restart_exit_codes: list[int] = Field([2], description="exit codes that mean 'restarting will not help' (2: usage or configuration error)")
     zenoh_client: bool = Field(True, description="append --connect {router} --no-multicast-scouting")
+    simulation_only: bool = Field(False, description="run only with --host all (the cell simulated on one machine); never on a named host, never as a systemd unit")
     env: dict[str, str] = Field(default_factory=dict)
     systemd: SystemdSection = Field(default_factory=SystemdSection)
 
@@ -159,12 +160,14 @@ class Stack:
         raise KeyError(f"stack {self.name!r} has no service {name!r}; it has {[s.name for s in self.services]}")
 
     def on_host(self, host: str) -> tuple[ServiceSpec, ...]:
-        """The services of a host (``all``: every service), in dependency order."""
+        """The services of a host, in dependency order. ``all``: every service on this machine
+        (simulation); a named host never runs the simulation-only ones (a simulator publishing
+        robot joints on a real cell's bus would be dangerous)."""
         if host == "all":
             return self.services
         if host not in self.hosts:
             raise ConfigError(self.path, "--host", host, f"one of {sorted(self.hosts)} or 'all'")
-        return tuple(s for s in self.services if s.host == host)
+        return tuple(s for s in self.services if s.host == host and not s.simulation_only)
 
     def with_router(self, router: str) -> "Stack":
         """The same stack attached to another router endpoint (``plcsafe up --router``)."""
@@ -280,6 +283,8 @@ def _check(path: Path, doc: StackFile) -> Stack:
         for dep in s.depends_on:
             if dep not in by_name:
                 raise ConfigError(path, f"{f}.depends_on", dep, f"the name of a service of this stack {sorted(by_name)}")
+            if by_name[dep].simulation_only and not s.simulation_only:
+                raise ConfigError(path, f"{f}.depends_on", dep, "no simulation-only service (it never runs on a real host)")
         for i, word in enumerate([*s.command, s.ready, *s.env.values(), *doc.stack.env.values()]):
             try:
                 _fill(word, probe)

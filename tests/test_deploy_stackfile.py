@@ -61,6 +61,9 @@ def test_testbed_stack_is_the_papers_testbed():
     arbiters = [s for s in stack.services if "services.stop_arbiter" in s.command]
     assert len(arbiters) == 1 and stack.ready_target(arbiters[0])[1].endswith("/stop_arbiter/main")
     assert [s.name for s in stack.on_host("all")] == names
+    # the simulated testbed runs only when the whole cell is simulated on one machine
+    assert "sim" in names and stack.service("sim").simulation_only
+    assert "sim" not in by_host["workstation"]
 
 
 def test_testbed_commands_resolve_to_this_interpreter_and_the_router():
@@ -168,6 +171,8 @@ BAD = [
     ('[[services]]\nname = "router"\nhost = "here"\ncommand = ["a"]\n', "services[router].name", "router"),
     ('[[services]]\nname = "x y"\nhost = "here"\ncommand = ["a"]\n', "services[x y].name", "x y"),
     ('[[services]]\nname = "x"\nhost = "here"\ncommand = ["a"]\nrestart_backoff_s = 5\nrestart_backoff_max_s = 1\n', "services[x].restart_backoff_max_s", 1.0),
+    ('[[services]]\nname = "sim"\nhost = "here"\ncommand = ["a"]\nsimulation_only = true\n'
+     '[[services]]\nname = "x"\nhost = "here"\ncommand = ["a"]\ndepends_on = ["sim"]\n', "services[x].depends_on", "sim"),
     ('[[services]]\nname = "x"\nhost = "here"\ncommand = ["a"]\ndepends_on = ["y"]\n'
      '[[services]]\nname = "y"\nhost = "here"\ncommand = ["a"]\ndepends_on = ["x"]\n', "depends_on", None),
 ]

@@ -100,7 +100,7 @@ def test_each_host_gets_its_units(rendered):
     assert set(by_host["pi-red"].units) == {"plcsafe-curtain-planner@plc-red.service", "plcsafe-plc-driver@plc-red.service"}
     assert set(by_host["workstation"].units) == {"plcsafe-router.service", "plcsafe-stop-arbiter@main.service",
                                                  "plcsafe-reconstructor@main.service"}
-    assert by_host["workstation"].skipped == ("sim",)
+    assert by_host["workstation"].skipped == ()  # the simulator is never deployed
     for r in by_host.values():
         assert (r.out / "units.txt").read_text().split() == list(r.units)
         script = (r.out / "install.sh").read_text()
