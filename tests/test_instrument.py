@@ -287,6 +287,7 @@ def _base_layout() -> dict:
         (lambda d: d["robots"][0].update(corners_xy_m=[[3, 3], [5, 3], [5, 4], [3, 4]]), "robots[0].corners_xy_m", "[5.0, 3.0]", "inside the 4 x 4 m cell"),
         (lambda d: d["robots"][1].update(id="a"), "robots[1].id", "'a'", "unique"),
         (lambda d: d.pop("cell"), "cell", "(missing)", "field required"),
+        (lambda d: d["cell"].update(size_m=[4.0]), "cell.size_m", "[4.0]", "at least 2 items, got 1"),
     ],
 )
 def test_layout_errors_name_the_file_the_field_the_value_and_the_fix(edit, field, value, expected):
@@ -344,6 +345,16 @@ def test_cli_sensor_tables_are_valid_cell_config_sensors_looking_along_the_headi
         assert world_from_sensor[:3, 2] == pytest.approx([math.cos(yaw), math.sin(yaw), 0.0], abs=1e-9)
         assert world_from_sensor[:3, 1] == pytest.approx([0.0, 0.0, -1.0], abs=1e-9)  # image rows go down
         assert world_from_sensor[:2, 3] == pytest.approx(sensor["world_xy_m"])
+
+
+@pytest.mark.parametrize("method", ["paper", "fast", "anneal"])
+def test_cli_methods_report_what_the_core_finds(method, capsys):
+    assert cli.main([str(TINY), "--plcs", "2", "--method", method, "--iters", "3000", "--seed", "4", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    problem = to_problem(load_layout(TINY))
+    result, _ = cli.run_search(problem, method, 2, 3000, 4)
+    assert out["score"] == result.score and out["evaluations"] == result.evaluations
+    assert out["method"] == method and out["objective"] == "paper"
 
 
 def test_cli_rejects_a_bad_layout_with_the_reason(tmp_path, capsys):

@@ -109,6 +109,11 @@ def parse_layout(data: dict[str, Any], path: str | Path = "<layout>") -> Layout:
         err = exc.errors()[0]
         loc = tuple(err["loc"])
         value = err.get("input") if err["type"] != "missing" else "(missing)"
+        if err["type"] == "missing" and loc and isinstance(loc[-1], int):
+            # A short tuple such as size_m = [8]: show the whole list, not the missing item.
+            need = loc[-1] + 1
+            loc, value = loc[:-1], _lookup(data, loc[:-1])
+            err = {**err, "msg": f"a list with at least {need} items, got {len(value)}"}
         if err["type"] == "extra_forbidden":
             expected = "unknown field; see docs/instrumentation.md for the layout format"
         else:
