@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +25,7 @@ FULL_W = 512
 
 
 def _cell(tmp_path_factory, columns: str = "[488, 512]", extra: str = ""):
-    text = TESTBED.read_text().replace("columns = [0, 24]", f"columns = {columns}")
+    text = re.sub(r"columns = \[\d+, \d+\]", f"columns = {columns}", TESTBED.read_text())
     text = text.replace('[[sensors]]\nid = "plc-blue"', '[[sensors]]\nid = "plc-blue"' + extra, 1)
     path = tmp_path_factory.mktemp("cell") / "testbed.toml"
     path.write_text(text)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import math
 from pathlib import Path
 
@@ -23,7 +24,7 @@ TESTBED = Path(__file__).resolve().parent.parent / "deploy" / "cells" / "testbed
 @pytest.fixture(scope="module")
 def cell(tmp_path_factory):
     """The testbed with the reference sheet where the laser reaches it (columns 488..512)."""
-    text = TESTBED.read_text().replace("columns = [0, 24]", "columns = [488, 512]")
+    text = re.sub(r"columns = \[\d+, \d+\]", "columns = [488, 512]", TESTBED.read_text())
     path = tmp_path_factory.mktemp("cell") / "testbed.toml"
     path.write_text(text)
     return load_cell(path)
