@@ -190,8 +190,9 @@ class Feeder:
     planner, and robot stand-ins that report 'stopped' whenever they hold no valid run permit
     (as a robot bridge must). Records permits, states, incidents and reset replies."""
 
-    def __init__(self, cell: Cell, opts: ZenohOptions, *, rate_hz: float = 60.0, tokens: bool = True):
+    def __init__(self, cell: Cell, opts: ZenohOptions, *, rate_hz: float = 60.0, tokens: bool = True, robots: bool = True):
         self.cell, self.keys = cell, cell.keys
+        self.play_robots = robots  # False: the robots are someone else's (testbed_sim)
         self.period_s = 1.0 / rate_hz
         self.session = zenoh.open(zenoh_config(opts))
         self.tokens = {}
@@ -208,7 +209,9 @@ class Feeder:
         self.incidents: list[Incident] = []
         self.replies: list[ResetReply] = []
         self.stopped_at: dict[str, int] = {}
+        self.statuses: list[RobotStatus] = []
         self._subs = [
+            *(self.session.declare_subscriber(self.keys.status(r.id), lambda s: self._store(self.statuses, s)) for r in cell.robots),
             *(self.session.declare_subscriber(self.keys.permit(r.id), self._on_permit) for r in cell.robots),
             self.session.declare_subscriber(self.keys.arbiter_state, lambda s: self._store(self.states, s)),
             self.session.declare_subscriber(self.keys.arbiter_incident, lambda s: self._store(self.incidents, s)),
@@ -241,6 +244,14 @@ class Feeder:
         payload = msg_or_bytes if isinstance(msg_or_bytes, bytes) else _encode(msg_or_bytes)
         self.session.put(key, payload, **SAFETY)
 
+    def mode(self, robot: str) -> Optional[str]:
+        """The robot's latest reported mode."""
+        with self.lock:
+            for st in reversed(self.statuses):
+                if st.robot == robot:
+                    return st.mode
+        return None
+
     def holds_permit(self, robot: str) -> bool:
         with self.lock:
             p = self.permits.get(robot)
@@ -251,7 +262,7 @@ class Feeder:
         while not self._stop.is_set():
             self.seq += 1
             t = now_ns()
-            for r in self.cell.robots:
+            for r in self.cell.robots if self.play_robots else ():
                 self.session.put(self.keys.joints(r.id), _encode(joints(r.id, t, seq=self.seq)), **SAFETY)
                 moving = self.holds_permit(r.id)
                 if not moving and r.id not in self.stopped_at:
@@ -317,11 +328,17 @@ def arbiter_thread(cell: Cell, opts: ZenohOptions, incident_log, **kw):
         assert not errors, errors
 
 
-def cell_file(tmp_path, *, resume: str = "auto", strict: bool = False) -> str:
-    """A copy of the testbed cell file with its resume policy / strict mode replaced."""
+def cell_file(tmp_path, *, resume: str = "auto", strict: bool = False, wide: bool = False) -> str:
+    """A copy of the testbed cell file with its resume policy / strict mode replaced; ``wide``
+    widens the detection and joint deadlines (fake sensors in a test process jitter)."""
     text = base_cell().path.read_text()
-    text = text.replace('resume = "auto"', f'resume = "{resume}"')
-    text = text.replace("strict = false", f"strict = {'true' if strict else 'false'}")
+    for old, new in [
+        ('resume = "auto"', f'resume = "{resume}"'),
+        ("strict = false", f"strict = {'true' if strict else 'false'}"),
+        *([("detection_deadline_frames = 3", "detection_deadline_frames = 15"), ("joint_timeout_s = 0.1", "joint_timeout_s = 0.5")] if wide else []),
+    ]:
+        assert old in text, old
+        text = text.replace(old, new)
     path = tmp_path / f"cell-{resume}-{strict}.toml"
     path.write_text(text)
     return str(path)

@@ -121,24 +121,33 @@ class _Player:
             self.session.put(self.keys.status(r.id), encode(st), **STATE)
 
 
-def run_bench(cell_path: str, trials: int, frame_period_s: float, hits_per_frame: int, seed: int = 0) -> dict:
+def run_bench(cell_path: str, trials: int, frame_period_s: float, hits_per_frame: int, seed: int = 0, realtime_priority: int = 0) -> dict:
     import zenoh
+
+    if realtime_priority:  # this process too (the router and the measuring subscriber live here)
+        from services.stop_arbiter.__main__ import set_realtime
+
+        set_realtime(realtime_priority)
 
     cell = load_cell(cell_path)
     port = _free_port()
     router = zenoh.open(zenoh_config(loopback(port, mode="router")))
     client = loopback(port)
     proc = None
+    internal: dict = {}
     tmp = tempfile.TemporaryDirectory(prefix="plcsafe-bench-arbiter-")
     try:
         session = zenoh.open(zenoh_config(client))
         tokens = [session.liveliness().declare_token(cell.keys.alive(svc, s.id)) for s in cell.sensors for svc in WATCHED_SERVICES]
         player = _Player(session, cell, hits_per_frame, np.random.default_rng(seed))
         cmd = [sys.executable, "-m", "services.stop_arbiter", "--cell", str(cell.path), "--id", "bench",
-               "--incident-log", os.path.join(tmp.name, "incidents.jsonl"), "--log-level", "ERROR", *client.to_argv()]
-        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+               "--incident-log", os.path.join(tmp.name, "incidents.jsonl"), "--log-level", "INFO",
+               "--realtime-priority", str(realtime_priority), *client.to_argv()]
+        log_path = os.path.join(tmp.name, "arbiter.log")
+        with open(log_path, "wb") as log_file:
+            proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=log_file)
         if not wait_for_liveliness(session, cell.keys.alive("stop_arbiter", "bench"), 20.0):
-            raise RuntimeError("stop arbiter did not come up: " + (proc.stderr.read().decode() if proc.poll() is not None else "no liveliness token"))
+            raise RuntimeError("stop arbiter did not come up: " + Path(log_path).read_text()[-2000:])
         robot = player.robot
         strict = cell.strict(robot)
         k = cell.debounce_frames(robot)
@@ -180,6 +189,7 @@ def run_bench(cell_path: str, trials: int, frame_period_s: float, hits_per_frame
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+            internal = _internal_latency(Path(tmp.name, "arbiter.log"))
         router.close()
         tmp.cleanup()
     lat = np.array(latencies)
@@ -192,7 +202,21 @@ def run_bench(cell_path: str, trials: int, frame_period_s: float, hits_per_frame
         "hits_per_frame": hits_per_frame,
         "debounce_frames_sent": tolerated + 1,
         "cell": cell.name,
+        "realtime_priority": realtime_priority,
+        **internal,
     }
+
+
+def _internal_latency(log_path: Path) -> dict:
+    """The arbiter's own figure (input received -> stop permit sent), from its shutdown log line."""
+    import re
+
+    try:
+        text = log_path.read_text()
+    except OSError:
+        return {}
+    m = re.search(r"stop permit sent: p50 ([0-9.]+) ms, p99 ([0-9.]+) ms", text)
+    return {"arbiter_internal_p50_ms": float(m.group(1)), "arbiter_internal_p99_ms": float(m.group(2))} if m else {}
 
 
 def main(argv: list[str]) -> int:
@@ -201,13 +225,14 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--trials", type=int, default=1000)
     ap.add_argument("--frame-period-ms", type=float, default=4.0)
     ap.add_argument("--hits", type=int, default=64, help="hit points per frame (default 64)")
+    ap.add_argument("--realtime-priority", type=int, default=0, metavar="N", help="run the arbiter and this process under SCHED_FIFO priority N (default 0: normal scheduling)")
     ap.add_argument("--json", action="store_true", help="print the result as one JSON object")
     args = ap.parse_args(argv)
     if args.trials < 1 or args.hits < 1 or args.frame_period_ms <= 0:
         print("error: --trials and --hits must be >= 1 and --frame-period-ms > 0", file=sys.stderr)
         return 2
     try:
-        result = run_bench(args.cell, args.trials, args.frame_period_ms / 1e3, args.hits)
+        result = run_bench(args.cell, args.trials, args.frame_period_ms / 1e3, args.hits, realtime_priority=args.realtime_priority)
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

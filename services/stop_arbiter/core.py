@@ -653,7 +653,6 @@ class Arbiter:
             robot.incident = None  # a stop that never reported 'stopped' stays as first logged
             acts.state_changed = True
             acts.permits.append(self.permit(robot.id, now_ns))
-            log.info("%s resumed", robot.id)
         return acts
 
     def _stop(self, robot: _Robot, now_ns: int, acts: Actions) -> None:
@@ -682,8 +681,7 @@ class Arbiter:
             detail=detail,
         )
         robot.incident = incident
-        acts.incidents.append(incident)
-        log.warning("%s stopped: %s", robot.id, detail)
+        acts.incidents.append(incident)  # the adapter logs it, once the permit is out
 
     def _reply(self, req: ResetRequest, now_ns: int, accepted: bool, reason: str) -> ResetReply:
         self._reply_seq += 1

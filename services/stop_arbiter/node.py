@@ -14,6 +14,7 @@ decode error on that key: on a safety key that stops the robots concerned.
 from __future__ import annotations
 
 import logging
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -32,6 +33,7 @@ __all__ = ["SERVICE", "STATE_PERIOD_S", "run_arbiter"]
 
 SERVICE = "stop_arbiter"
 STATE_PERIOD_S = 0.5
+SWITCH_INTERVAL_S = 0.0005
 
 
 @dataclass(frozen=True)
@@ -53,6 +55,9 @@ def run_arbiter(
 ) -> int:
     """Run the arbiter until shutdown; returns the exit code."""
     shutdown = shutdown or Shutdown(install=False)
+    # Zenoh's callback threads need the GIL to enqueue a sample; with the default 5 ms switch
+    # interval a sample arriving while the loop computes waits up to 5 ms for it.
+    sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
     keys = cell.keys
     path = Path(incident_log or cell.safety.incident_log)
     extra = {} if mapping_tolerance_m is None else {"mapping_tolerance_m": mapping_tolerance_m}
@@ -102,16 +107,24 @@ def run_arbiter(
                 return arbiter.on_decode_error(item.key, item.recv_ns, f"expected {route.type.__name__} of {route.ident}, got {type(msg).__name__}")
             return handlers[route.kind](msg, item.recv_ns)
 
-        def handle(acts: Actions) -> None:
+        internal_ms: list[float] = []  # receipt of the input -> stop permit handed to zenoh
+
+        def handle(acts: Actions, recv_ns: int = 0) -> None:
             published: dict[str, int] = {}
             for permit in acts.permits:  # the latency-critical step: nothing before it
                 permit_pubs[permit.robot].put(permit)
                 published[permit.robot] = now_ns()
+            if recv_ns and any(i.robot_stopped_ns == 0 for i in acts.incidents) and len(internal_ms) < 100_000:
+                internal_ms.append((now_ns() - recv_ns) / 1e6)
+            for permit in acts.permits:
+                if permit.allowed:
+                    log.info("%s resumed", permit.robot)
             for incident in acts.incidents:
                 if incident.robot_stopped_ns == 0:
                     t = published.get(incident.robot)
                     incident = (arbiter.set_withdrawn(incident.incident_id, t) if t else None) or incident
                     event = "stop"
+                    log.warning("%s stopped: %s", incident.robot, incident.detail)
                 else:
                     event = "stopped"
                 try:
@@ -138,7 +151,7 @@ def run_arbiter(
             for item in bus.poll(max(0.0, next_beat - time.monotonic())):
                 acts = dispatch(item)
                 if acts:
-                    handle(acts)
+                    handle(acts, item.recv_ns)
             acts = arbiter.tick(now_ns())
             if acts:
                 handle(acts)
@@ -160,6 +173,10 @@ def run_arbiter(
             if permit.allowed:
                 permit = permit.model_copy(update={"allowed": False, "reason": "arbiter shutting down"})
             pub.put(permit)
+        if internal_ms:
+            lat = sorted(internal_ms)
+            log.info("stops: %d; input received -> stop permit sent: p50 %.2f ms, p99 %.2f ms, max %.2f ms",
+                     len(lat), lat[len(lat) // 2], lat[min(len(lat) - 1, int(0.99 * len(lat)))], lat[-1])
         log.info("stop arbiter %s down", node_id)
     return 0
 
