@@ -24,7 +24,12 @@ from deploy.instrument import core
 from deploy.instrument.layout import layout_path, load_layout, to_problem
 
 # The paper's Fig. 5: layout -> number of PLCs it used (and the coverage it reported, %).
-PAPER_COVERAGE = {"grid": ("grid6", 2, 67.0), "staggered": ("staggered6", 2, 100.0), "random": ("random7", 3, 86.0), "octagon": ("octagon8", 4, 87.5)}
+PAPER_COVERAGE = {
+    "grid": ("grid6", 2, 67.0),
+    "staggered": ("staggered6", 2, 100.0),
+    "random": ("random7", 3, 86.0),
+    "octagon": ("octagon8", 4, 87.5),
+}
 SEED = 0
 # Annealing budgets: 1/20 of exhaustive's 2,001,000 on the small grid; on the 50 x 50 x 20
 # layouts the paper's own budget of 10^6 samples.
@@ -94,7 +99,9 @@ def measure() -> dict[str, Any]:
         "coverage": coverage,
         # Supporting figures: checks and the other readings of coverage.
         "paper_1e4_score": paper.score,
-        "fast_matches_paper_1e4": bool(paper.score == fast_small.score and list(paper.pose_indices) == list(fast_small.pose_indices)),
+        "fast_matches_paper_1e4": bool(
+            paper.score == fast_small.score and paper.pose_indices.tolist() == fast_small.pose_indices.tolist()
+        ),
         "fast_1e6_score": fast.score,
         "anneal_evaluations": anneal.evaluations,
         "exhaustive_evaluations": exhaustive.evaluations,
@@ -115,10 +122,20 @@ def main(argv: list[str]) -> int:
     if args.json:
         print(json.dumps(figures, indent=2))
         return 0
-    print(f"paper   10^4 samples, 50x50x20, 2 PLCs: {figures['paper_1e4_s']:8.2f} s  (score {figures['paper_1e4_score']:.4f})")
-    print(f"fast    10^6 samples, 50x50x20, 2 PLCs: {figures['fast_1e6_s']:8.2f} s  (score {figures['fast_1e6_score']:.4f}; matches paper at 10^4: {figures['fast_matches_paper_1e4']})")
-    print(f"exhaustive 10x10x20, 2 PLCs:            {figures['exhaustive_10x10x20_m2_s']:8.2f} s  (score {figures['exhaustive_score']:.4f}, {figures['exhaustive_evaluations']} evaluations)")
-    print(f"anneal     10x10x20, 2 PLCs:            {figures['anneal_s']:8.2f} s  (score {figures['anneal_score']:.4f}, {figures['anneal_evaluations']} evaluations)")
+    f = figures
+    print(f"paper   10^4 samples, 50x50x20, 2 PLCs: {f['paper_1e4_s']:8.2f} s  (score {f['paper_1e4_score']:.4f})")
+    print(
+        f"fast    10^6 samples, 50x50x20, 2 PLCs: {f['fast_1e6_s']:8.2f} s  (score {f['fast_1e6_score']:.4f};"
+        f" matches paper at 10^4: {f['fast_matches_paper_1e4']})"
+    )
+    print(
+        f"exhaustive 10x10x20, 2 PLCs:            {f['exhaustive_10x10x20_m2_s']:8.2f} s"
+        f"  (score {f['exhaustive_score']:.4f}, {f['exhaustive_evaluations']} evaluations)"
+    )
+    print(
+        f"anneal     10x10x20, 2 PLCs:            {f['anneal_s']:8.2f} s"
+        f"  (score {f['anneal_score']:.4f}, {f['anneal_evaluations']} evaluations)"
+    )
     print("coverage, % of robot corners visible [paper's figure]:")
     print("              coverage objective | paper objective: visible, score-counted, if transparent")
     for key in PAPER_COVERAGE:

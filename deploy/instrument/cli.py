@@ -36,9 +36,23 @@ def progress_bar(label: str, enabled: bool) -> Iterator[core.Progress | None]:
         yield None
         return
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
-    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn())
+    columns = (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+    )
     with Progress(*columns, console=Console(stderr=True), transient=True) as bar:
         task = bar.add_task(label, total=None)
 
@@ -164,15 +178,22 @@ def _parser() -> argparse.ArgumentParser:
         "--iters",
         type=int,
         metavar="N",
-        help="samples for paper/fast, annealing evaluations for anneal (default: 1e4, 1e6, 3e5); ignored by exhaustive",
+        help="samples for paper/fast, annealing evaluations for anneal (default: 1e4, 1e6, 3e5);"
+        " ignored by exhaustive",
     )
     p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default: 0)")
     p.add_argument("--grid", type=int, nargs=3, metavar=("NX", "NY", "NT"), help="override the layout's pose grid")
-    p.add_argument("--occlusion", action=argparse.BooleanOptionalAction, default=None, help="let robots hide corners behind them in the score (default: the layout's [score] occlusion)")
+    p.add_argument(
+        "--occlusion",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="let robots hide corners behind them in the score (default: the layout's [score] occlusion)",
+    )
     p.add_argument(
         "--objective",
         choices=core.OBJECTIVES,
-        help="maximise the paper's score, or the corners truly visible with the paper's score breaking ties (default: the layout's [score] objective)",
+        help="maximise the paper's score, or the corners truly visible with the paper's score breaking ties"
+        " (default: the layout's [score] objective)",
     )
     p.add_argument("--plot", type=Path, metavar="OUT.png", help="write a top-down plot of the result")
     p.add_argument("--json", action="store_true", help="print JSON instead of TOML")
@@ -184,7 +205,8 @@ def main(argv: list[str]) -> int:
     args = _parser().parse_args(argv)
     try:
         layout = load_layout(args.layout)
-        problem = to_problem(layout, grid_steps=tuple(args.grid) if args.grid else None, occlusion=args.occlusion, objective=args.objective)
+        grid_steps = tuple(args.grid) if args.grid else None
+        problem = to_problem(layout, grid_steps=grid_steps, occlusion=args.occlusion, objective=args.objective)
     except (LayoutError, core.InstrumentError) as exc:
         print(f"plcsafe instrument: {exc}", file=sys.stderr)
         return 2
@@ -218,13 +240,16 @@ def main(argv: list[str]) -> int:
     header = (
         f"plcsafe instrument {args.layout} --plcs {args.plcs} --method {args.method}"
         + (f" --iters {iters}" if args.method != "exhaustive" else "")
-        + f" --seed {args.seed} --objective {problem.objective}  (grid {nx} x {ny} x {nt}, {result.evaluations} evaluations, {elapsed_s:.2f} s)"
+        + f" --seed {args.seed} --objective {problem.objective}"
+        + f"  (grid {nx} x {ny} x {nt}, {result.evaluations} evaluations, {elapsed_s:.2f} s)"
     )
     if args.plot:
         from deploy.instrument import plot
 
-        title = f"{layout.cell.name or args.layout.stem}: {args.method}, {args.plcs} PLCs, score {result.score:.2f}, coverage {cov.visible_pct:.0f} %"
-        plot.write_plot(args.plot, problem, result.pose_indices, cov, title=title, robot_ids=[r.id for r in layout.robots])
+        name = layout.cell.name or args.layout.stem
+        title = f"{name}: {args.method}, {args.plcs} PLCs, score {result.score:.2f}, coverage {cov.visible_pct:.0f} %"
+        ids = [r.id for r in layout.robots]
+        plot.write_plot(args.plot, problem, result.pose_indices, cov, title=title, robot_ids=ids)
     if args.json:
         out = {
             "layout": str(args.layout),
