@@ -34,7 +34,7 @@ from typing import Any, Literal, Optional
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from common.errors import ConfigError
-from common.keys import check_id, default_prefix
+from common.keys import check_id
 
 STACKS_DIR = Path(__file__).resolve().parent / "stacks"
 
