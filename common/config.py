@@ -131,7 +131,7 @@ class ReferenceConfig(_Strict):
     """The white reference sheet for the eye-safety check (paper V-A)."""
 
     range_m: float = Field(0.25, gt=0.05, le=2.0, description="sheet distance along the optical axis")
-    columns: tuple[int, int] = Field((0, 24), description="column span the sheet covers [start, stop)")
+    columns: tuple[int, int] = Field((488, 512), description="column span the sheet covers [start, stop); must be columns the laser reaches at range_m")
     expected_intensity: float = Field(0.0, ge=0, description="expected mean return; 0 = learn at start-up")
     tolerance: float = Field(0.25, gt=0, lt=1, description="relative deviation that counts as a fault")
     period_s: float = Field(1.0, gt=0, le=10.0)
