@@ -419,3 +419,28 @@ def test_sensor_inside_a_grown_hull_flags_the_robot(tmp_path):
     assert "inside" in plan.flagged["box"]
     assert np.all(plan.owners == -1)
     assert grown_entry_ranges(sensor.column_dirs_xz, hull_xz(plan.points_xz[0]), 0.6) is None
+
+
+# ----------------------------------------------------------------------------- speed bound
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_speed_bound_equals_the_robot_model_bound(seed):
+    """The planner's fast v_r (on the extreme samples only) is RobotModel's bound, exactly."""
+    from services.curtain_planner.core import extreme_point_index
+    from services.curtain_planner.speed import SpeedBound
+
+    rng = np.random.default_rng(seed)
+    extreme = extreme_point_index(GP4)
+    assert 0 < len(extreme) < GP4.n_points
+    bound = SpeedBound(GP4, extreme)
+    base = pose_matrix(rng.uniform(-2, 2, 3), rng.uniform(-math.pi, math.pi, 3))
+    q = rng.uniform(GP4.lower_rad, GP4.upper_rad)
+    qdot = rng.normal(0.0, 2.0, 6)
+    points = GP4.collision_points_in_world(q, base)
+    assert bound.bound_mps(q, qdot, points[extreme], base) == pytest.approx(GP4.point_velocity_bound_mps(q, qdot), rel=1e-9)
+    # and it is a bound: no sample moves faster over a short step
+    dt = 1e-6
+    moved = GP4.collision_points_in_world(np.clip(q + qdot * dt, GP4.lower_rad, GP4.upper_rad), base)
+    assert np.max(np.linalg.norm(moved - points, axis=1)) / dt <= bound.bound_mps(q, qdot, points[extreme], base) * (1 + 1e-3) + 1e-6

@@ -29,12 +29,8 @@ import numpy as np
 from common.config import Cell
 from common.robot import JointError, RobotModel, collision_points_many
 from common.sensor import SensorModel
-from services.curtain_planner.geometry import (
-    column_window,
-    grown_entry_ranges,
-    hull_xz,
-    origin_in_grown_hull,
-)
+from services.curtain_planner.geometry import cast_grown_hulls, hull_xz
+from services.curtain_planner.speed import SpeedBound
 from services.curtain_planner.galvo import make_feasible
 from services.curtain_planner.margin import MarginBreakdown, ResponseTimes, protective_margin, response_times
 
@@ -47,6 +43,7 @@ __all__ = [
     "CurtainPlanner",
     "static_fallback_ranges",
     "to_float32_conservative",
+    "extreme_point_index",
 ]
 
 Fallback = Literal["off", "fixed", "floor"]
@@ -159,6 +156,26 @@ def static_fallback_ranges(sensor: SensorModel, floor_z_m: float, boxes: Sequenc
     return np.where(best <= sensor.max_range_m, best, np.nan)
 
 
+def extreme_point_index(model: RobotModel) -> np.ndarray:
+    """Indices of the collision samples that can be extreme: every sample of a sphere, the end
+    rings of a cylinder (its middle rings are convex combinations of them), a box's corners.
+
+    A convex function of the point (such as a point's speed) has its maximum over the samples
+    on this subset, so the speed bound evaluates it there only."""
+    q0 = np.clip(np.zeros(len(model.joint_names)), model.lower_rad, model.upper_rad)
+    points = model.collision_points_in_world(q0, np.eye(4))
+    keep = []
+    for k, (prim, world_from_prim) in enumerate(model.primitive_poses_in_world(q0, np.eye(4))):
+        idx = np.flatnonzero(model.point_primitive_index == k)
+        local = (points[idx] - world_from_prim[:3, 3]) @ world_from_prim[:3, :3]
+        if prim.kind == "cylinder":
+            idx = idx[np.abs(np.abs(local[:, 2]) - 0.5 * prim.length_m) < 1e-9]
+        elif prim.kind == "box":
+            idx = idx[np.all(np.abs(np.abs(local) - 0.5 * np.asarray(prim.size_m)) < 1e-9, axis=1)]
+        keep.append(idx)
+    return np.sort(np.concatenate(keep)) if keep else np.zeros(0, dtype=np.intp)
+
+
 class CurtainPlanner:
     """Plans the safety curtain of one sensor. Build once, call :meth:`plan` per frame."""
 
@@ -169,7 +186,17 @@ class CurtainPlanner:
         self.options = options
         self._dirs = np.ascontiguousarray(sensor.column_dirs_xz)
         self._angles = np.arctan2(self._dirs[:, 0], self._dirs[:, 1])
-        self._sensor_from_world = sensor.sensor_from_world
+        sfw = sensor.sensor_from_world
+        self._rot_xz_t = np.ascontiguousarray(sfw[[0, 2], :3].T)  # world point @ this + trans = (x, z)
+        self._trans_xz = sfw[[0, 2], 3].copy()
+        speed_of_model: dict[int, SpeedBound] = {}
+        extreme_of_model: dict[int, np.ndarray] = {}
+        for r in self.robots:
+            if id(r.model) not in speed_of_model:
+                extreme_of_model[id(r.model)] = extreme_point_index(r.model)
+                speed_of_model[id(r.model)] = SpeedBound(r.model, extreme_of_model[id(r.model)])
+        self._speed = [speed_of_model[id(r.model)] for r in self.robots]
+        self._extreme = [extreme_of_model[id(r.model)] for r in self.robots]
         w = sensor.width
         if options.fallback == "off":
             fallback = np.full(w, np.nan)
@@ -276,16 +303,18 @@ class CurtainPlanner:
             world_points = collision_points_many(
                 [self.robots[i].model for i in valid], qs, [self.robots[i].world_from_base for i in valid]
             )
-            rot, trans = self._sensor_from_world[:3, :3], self._sensor_from_world[:3, 3]
-            rot_xz, trans_xz = rot[[0, 2]], trans[[0, 2]]
+            cast_ids: list[int] = []
+            cast_hulls: list[np.ndarray] = []
+            cast_margins: list[float] = []
             for k, i in enumerate(valid):
                 robot = self.robots[i]
-                xz = world_points[k] @ rot_xz.T + trans_xz
+                xz = world_points[k] @ self._rot_xz_t + self._trans_xz
                 points_out[i] = xz
                 speed = 0.0
                 if opts.fixed_margin_m is None:
                     try:
-                        speed = robot.model.point_velocity_bound_mps(qs[k], qdots[k])
+                        extreme = self._extreme[i]
+                        speed = self._speed[i].bound_mps(qs[k], qdots[k], world_points[k][extreme], robot.world_from_base)
                     except Exception as exc:  # no speed bound, no margin we can trust: fail closed
                         flagged[robot.robot_id] = f"robot speed bound failed: {type(exc).__name__}: {exc}"
                         continue
@@ -305,19 +334,18 @@ class CurtainPlanner:
                     flagged[robot.robot_id] = f"convex hull failed: {type(exc).__name__}"
                     continue
                 hulls[i] = vertices
-                m = margin.total_m
-                if origin_in_grown_hull(vertices, m):
-                    flagged[robot.robot_id] = f"sensor inside the robot's grown hull (margin {m:.3f} m): unguardable"
-                    hulls[i] = None
-                    continue
-                window = column_window(self._angles, vertices, m)
-                if window.stop <= window.start:
-                    continue
-                t = grown_entry_ranges(self._dirs[window], vertices, m)
-                seg = ranges[window]
-                closer = t < seg
-                seg[closer] = t[closer]
-                owners[window][closer] = i
+                cast_ids.append(i)
+                cast_hulls.append(vertices)
+                cast_margins.append(margin.total_m)
+            if cast_ids:
+                entry, inside = cast_grown_hulls(self._dirs, cast_hulls, cast_margins)
+                for i, is_inside, m in zip(cast_ids, inside, cast_margins):
+                    if is_inside:
+                        flagged[self.robot_ids[i]] = f"sensor inside the robot's grown hull (margin {m:.3f} m): unguardable"
+                        hulls[i] = None
+                best = entry.argmin(axis=0)
+                ranges = entry[best, np.arange(len(best))]
+                owners = np.where(np.isfinite(ranges), np.asarray(cast_ids, dtype=np.int16)[best], np.int16(-1)).astype(np.int16)
 
         hit = np.isfinite(ranges)
         raw = np.where(hit, np.minimum(ranges, self.sensor.max_range_m), self.fallback_ranges_m)

@@ -103,22 +103,47 @@ def feasible_angles(theta: np.ndarray, max_step_rad: float, max_step_change_rad:
     return _peaks(out, a)
 
 
+def _violations(theta: np.ndarray, v: float, a: float) -> bool:
+    """Any step or change of step beyond the limits (NaN columns break the chain)."""
+    step = np.diff(theta)
+    if (np.abs(step) > v).any():
+        return True
+    return bool((np.abs(np.diff(step)) > a).any())
+
+
 def make_feasible(sensor: SensorModel, ranges_m: np.ndarray) -> tuple[np.ndarray, bool, np.ndarray]:
     """(ranges (W,), feasible, lit (W,) bool) for planned ranges (W,) float64 (NaN = off).
 
     The result is never further from the sensor than the input, column by column; ``lit``
-    is False where a planned point could not be lit (outside the laser fan)."""
-    theta = sensor.laser_angles_rad(ranges_m)
+    is False where a column has no control point (off, or could not be lit)."""
+    dx, dz = sensor.column_dirs_xz[:, 0], sensor.column_dirs_xz[:, 1]
+    b = sensor.baseline_m
+    v, a = sensor.max_step_rad, sensor.max_step_change_rad
+    theta = np.arctan2(ranges_m * dx - b, ranges_m * dz)
     half = sensor.laser_half_fov_rad
-    theta = np.where(theta > half, half, theta)
-    theta[theta < -half] = np.nan
-    out = theta.copy()
-    for start, stop in _segments(np.isfinite(theta)):
-        if stop - start >= 2:
-            out[start:stop] = feasible_angles(theta[start:stop], sensor.max_step_rad, sensor.max_step_change_rad)
-    out[out < -half] = np.nan
-    ranges = sensor.ranges_from_laser_angles(out)
+    clamped = theta > half
+    changed = bool(clamped.any())
+    if changed:
+        theta[clamped] = half
     with np.errstate(invalid="ignore"):
-        ranges = np.where(ranges > ranges_m, ranges_m, ranges)  # rounding only: never further out
-    lit = np.isfinite(ranges)
-    return ranges, sensor.galvo_feasible(ranges), lit
+        off = theta < -half
+    if off.any():
+        theta[off] = np.nan
+        changed = True
+    if _violations(theta, v, a):
+        changed = True
+        for start, stop in _segments(np.isfinite(theta)):
+            if stop - start >= 2:
+                theta[start:stop] = feasible_angles(theta[start:stop], v, a)
+        with np.errstate(invalid="ignore"):
+            theta[theta < -half] = np.nan
+    if changed:
+        cos, sin = np.cos(theta), np.sin(theta)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out = b * cos / (dx * cos - dz * sin)
+            out[~(out > 0.0)] = np.nan
+            out = np.where(out > ranges_m, ranges_m, out)  # rounding only: never further out
+    else:
+        out = ranges_m.copy()
+    feasible = not _violations(theta, v * (1.0 + 1e-9), a * (1.0 + 1e-9))
+    return out, feasible, np.isfinite(out)

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import ConvexHull
 
-__all__ = ["hull_xz", "grown_entry_ranges", "origin_in_grown_hull", "column_window", "distance_to_polygon"]
+__all__ = ["hull_xz", "grown_entry_ranges", "cast_grown_hulls", "origin_in_grown_hull", "column_window", "distance_to_polygon"]
 
 
 def hull_xz(points_xz: np.ndarray) -> np.ndarray:
@@ -99,3 +99,65 @@ def grown_entry_ranges(dirs_xz: np.ndarray, vertices: np.ndarray, margin_m: floa
         tc[(disc < 0.0) | (b <= 0.0)] = np.inf
         np.minimum(best, tc.min(axis=1), out=best)
     return best
+
+
+def cast_grown_hulls(dirs_xz: np.ndarray, hulls: list[np.ndarray], margins_m: list[float]) -> tuple[np.ndarray, list[bool]]:
+    """Entry ranges (R, W) of every ray into each of R grown hulls (inf on a miss), and per hull
+    whether the sensor origin lies inside it (its row is then all inf).
+
+    The computation of :func:`grown_entry_ranges`, batched over the hulls and laid out
+    (pieces, columns) so that every reduction runs along contiguous memory. Only the pieces
+    that face the origin can be entered: offset edges with h = n·v + m < 0, and vertex arcs
+    whose lowest support value over their cone of normals, min ν·v + m, is negative (the
+    minimum is -|v| + m when the cone contains -v/|v|, else at one of the two edge normals)."""
+    sizes = [len(h) for h in hulls]
+    vertices = np.concatenate(hulls)
+    offsets = np.concatenate(([0], np.cumsum(sizes)))
+    nxt = np.arange(len(vertices)) + 1
+    nxt[offsets[1:] - 1] = offsets[:-1]  # each hull's last vertex wraps to its first
+    prv = np.empty_like(nxt)
+    prv[nxt] = np.arange(len(vertices))
+    margin = np.repeat(np.asarray(margins_m, dtype=np.float64), sizes)
+    edge = vertices[nxt] - vertices
+    length = np.sqrt((edge * edge).sum(axis=1))
+    tangent = edge / length[:, None]
+    normal = np.column_stack([tangent[:, 1], -tangent[:, 0]])
+    nv = (normal * vertices).sum(axis=1)
+    h = nv + margin  # edge k runs from vertex k to nxt[k]
+    face = h < 0.0
+    robot_of = np.repeat(np.arange(len(hulls)), sizes)
+    inside = [False] * len(hulls)
+    for i in range(len(hulls)):
+        if not face[offsets[i]:offsets[i + 1]].any():
+            inside[i] = distance_to_polygon(np.zeros(2), hulls[i]) <= margins_m[i]
+    # vertex arcs: normals from the previous edge's to the next edge's (counter-clockwise)
+    n_in, n_out = normal[prv], normal
+    back = -vertices
+    contains = (n_in[:, 0] * back[:, 1] - n_in[:, 1] * back[:, 0] >= 0.0) & (back[:, 0] * n_out[:, 1] - back[:, 1] * n_out[:, 0] >= 0.0)
+    lowest = np.where(contains, -np.sqrt((vertices * vertices).sum(axis=1)), np.minimum((n_in * vertices).sum(axis=1), nv)) + margin
+    arc = (lowest < 0.0) & (margin > 0.0)
+    out = np.full((len(hulls), len(dirs_xz)), np.inf)
+    dx, dz = dirs_xz[:, 0], dirs_xz[:, 1]
+    if face.any():
+        n, u, L, hf, m = normal[face], tangent[face], length[face], h[face], margin[face]
+        start = vertices[face] + m[:, None] * n
+        nd = n[:, 0:1] * dx + n[:, 1:2] * dz  # (E, W); entering rays have nd < 0, t = h / nd > 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = hf[:, None] / nd
+        s = t * (u[:, 0:1] * dx + u[:, 1:2] * dz) - (u * start).sum(axis=1)[:, None]
+        t = np.where((nd < 0.0) & (s >= 0.0) & (s <= L[:, None]), t, np.inf)
+        owner = robot_of[face]
+        for i in np.unique(owner):
+            np.minimum(out[i], t[owner == i].min(axis=0), out=out[i])
+    if arc.any():
+        v, m = vertices[arc], margin[arc]
+        b = v[:, 0:1] * dx + v[:, 1:2] * dz  # (V, W)
+        disc = b * b - ((v * v).sum(axis=1) - m * m)[:, None]
+        tc = np.where((disc >= 0.0) & (b > 0.0), b - np.sqrt(np.maximum(disc, 0.0)), np.inf)
+        owner = robot_of[arc]
+        for i in np.unique(owner):
+            np.minimum(out[i], tc[owner == i].min(axis=0), out=out[i])
+    for i in range(len(hulls)):
+        if inside[i]:
+            out[i] = np.inf
+    return out, inside

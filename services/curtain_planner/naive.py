@@ -14,7 +14,7 @@ from typing import Sequence
 import numpy as np
 from scipy.spatial import ConvexHull
 
-__all__ = ["project_xz", "hull_ccw", "entry_range", "plan_ranges"]
+__all__ = ["project_xz", "hull_ccw", "entry_range", "plan_ranges", "naive_plan"]
 
 
 def project_xz(points_world: Sequence[Sequence[float]], sensor_from_world: np.ndarray) -> list[tuple[float, float]]:
@@ -85,3 +85,42 @@ def plan_ranges(
         ranges.append(min(best, max_range_m) if owner >= 0 else float(fallback[c]))
         owners.append(owner)
     return ranges, owners
+
+
+def naive_plan(planner, joints, now_ns: int, target_capture_ns: int) -> tuple[list[float], list[int], list[float]]:
+    """The whole pipeline the straightforward way, for the same planner and inputs:
+    (raw ranges before the galvo stage, owners, margins). Kinematics, the speed bound and the
+    hull are the same library calls as the core; projection, prediction and the ray cast are
+    Python loops. Joints must be valid and fresh (the bench feeds only such)."""
+    from services.curtain_planner.margin import protective_margin
+
+    opts = planner.options
+    sfw = planner.sensor.sensor_from_world
+    hulls: list[list[tuple[float, float]] | None] = []
+    margins: list[float] = []
+    for robot in planner.robots:
+        sample = joints[robot.robot_id]
+        model = robot.model
+        q = model.check_joints(sample.names, sample.position_rad)
+        dt_s = (target_capture_ns - sample.stamp_ns) * 1e-9
+        q_pred = [
+            min(max(qi + vi * dt_s, lo), hi)
+            for qi, vi, lo, hi in zip(q.tolist(), list(sample.velocity_rad_s), model.lower_rad.tolist(), model.upper_rad.tolist())
+        ]
+        points = model.collision_points_in_world(np.array(q_pred), robot.world_from_base).tolist()
+        xz = project_xz(points, sfw)
+        hulls.append(hull_ccw(xz))
+        speed = 0.0 if opts.fixed_margin_m is not None else model.point_velocity_bound_mps(np.array(q_pred), np.asarray(sample.velocity_rad_s))
+        margins.append(
+            protective_margin(
+                robot.times,
+                human_speed_mps=opts.human_speed_mps,
+                robot_speed_mps=speed,
+                intrusion_allowance_m=opts.intrusion_allowance_m,
+                position_uncertainty_m=opts.position_uncertainty_m,
+                sampling_error_m=model.sampling_error_m,
+                fixed_margin_m=opts.fixed_margin_m,
+            ).total_m
+        )
+    ranges, owners = plan_ranges(planner.sensor.column_dirs_xz.tolist(), hulls, margins, planner.fallback_ranges_m.tolist(), planner.sensor.max_range_m)
+    return ranges, owners, margins
