@@ -261,3 +261,29 @@ def test_down_after_the_supervisor_was_killed_stops_its_leftovers(tmp_path):
         assert not any(pid_alive(p) for p in pids)
     finally:
         kill_everything(run)
+
+
+def test_a_real_service_killed_is_restarted_and_ready_again(tmp_path):
+    """The stop arbiter itself (a real plcsafe service), SIGKILLed under the supervisor."""
+    incidents = tmp_path / "incidents.jsonl"
+    stack, port = make_stack(tmp_path, (
+        '[[services]]\nname = "arbiter"\nhost = "here"\n'
+        f'command = ["python", "-m", "services.stop_arbiter", "--cell", "{{cell}}", "--id", "main", "--incident-log", "{incidents}"]\n'
+        'ready = "alive/stop_arbiter/main"\ndepends_on = ["router"]\nrestart_backoff_s = 0.2\nready_timeout_s = 60\n'
+    ))
+    run = tmp_path / "run"
+    try:
+        up = plcsafe("up", str(stack), "--host", "all", "--run-dir", str(run), "--detach", "--wait-timeout", "90", timeout=120)
+        assert up.returncode == 0, up.stdout + up.stderr + (run / "logs" / "arbiter.log").read_text()
+        old = svc_state(run, "arbiter")
+        os.kill(old["pid"], signal.SIGKILL)
+        assert wait_until(lambda: svc_state(run, "arbiter").get("restarts") == 1 and svc_state(run, "arbiter").get("ready"),
+                          timeout_s=60, period_s=0.05), services(run)
+        assert svc_state(run, "arbiter")["pid"] != old["pid"]
+        with zenoh.open(zenoh_config(loopback(port))) as session:
+            assert wait_for_liveliness(session, f"{PREFIX}/alive/stop_arbiter/main", 5.0)
+        assert plcsafe("down", "--run-dir", str(run)).returncode == 0
+        assert svc_state(run, "arbiter")["status"] == "stopped"
+        assert svc_state(run, "arbiter")["exit_code"] == 0  # it honoured SIGTERM
+    finally:
+        kill_everything(run)
