@@ -423,19 +423,25 @@ def _describe(code: int | None) -> str:
 # --------------------------------------------------------------------------- processes
 
 
-def _proc_state(pid: int) -> str | None:
-    """The /proc state letter of pid (None: no such process)."""
+def _proc_stat(pid: int) -> list[str] | None:
+    """The fields of /proc/<pid>/stat after the command name (None: no such process)."""
     try:
         stat = Path(f"/proc/{pid}/stat").read_text()
     except OSError:
         return None
-    return stat.rsplit(")", 1)[1].split()[0]
+    return stat.rsplit(")", 1)[1].split()
 
 
 def pid_alive(pid: int) -> bool:
     """A running (not zombie) process with this pid exists."""
-    state = _proc_state(pid)
-    return state is not None and state not in ("Z", "X")
+    fields = _proc_stat(pid)
+    return fields is not None and fields[0] not in ("Z", "X")
+
+
+def _start_ticks(pid: int) -> int | None:
+    """When the process started (clock ticks since boot): with the pid, its identity."""
+    fields = _proc_stat(pid)
+    return int(fields[19]) if fields is not None else None
 
 
 def _cmdline(pid: int) -> list[str]:
@@ -446,15 +452,14 @@ def _cmdline(pid: int) -> list[str]:
 
 
 def supervisor_pid(run_dir: Path) -> int | None:
-    """The pid of the live supervisor of run_dir, or None (a stale pid file is ignored)."""
+    """The pid of the live supervisor of run_dir, or None. The pid file holds the pid and the
+    process's start time, so a stale file whose pid was reused is recognised as stale."""
     try:
-        pid = int((run_dir / "supervisor.pid").read_text().split()[0])
-    except (OSError, ValueError, IndexError):
+        pid_text, ticks_text = (run_dir / "supervisor.pid").read_text().split()[:2]
+        pid, ticks = int(pid_text), int(ticks_text)
+    except (OSError, ValueError):
         return None
-    if not pid_alive(pid):
-        return None
-    cmd = " ".join(_cmdline(pid))
-    return pid if ("plcsafe" in cmd or "deploy.stack" in cmd) and " up" in cmd else None
+    return pid if pid_alive(pid) and _start_ticks(pid) == ticks else None
 
 
 def read_state(run_dir: Path) -> dict[str, Any] | None:
@@ -542,7 +547,7 @@ def _serve(stack: Stack, host: str, run_dir: Path, *, detached: bool) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, on_signal)
     pid_file = run_dir / "supervisor.pid"
-    pid_file.write_text(f"{os.getpid()}\n")
+    pid_file.write_text(f"{os.getpid()} {_start_ticks(os.getpid())}\n")
     try:
         Supervisor(stack, host, run_dir).run(stop, kill_now)
     finally:

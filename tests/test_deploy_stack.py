@@ -133,7 +133,7 @@ def test_detached_stack_restarts_a_killed_service_and_gives_up_on_a_crashing_one
         # up --detach returned: the supervisor runs on, everything was ready
         sup = supervisor_pid(run)
         assert sup is not None
-        assert (run / "supervisor.pid").read_text().strip() == str(sup)
+        assert (run / "supervisor.pid").read_text().split()[0] == str(sup)
         first = services(run)
         assert first["router"]["ready"] and first["steady"]["ready"]
 
@@ -287,3 +287,14 @@ def test_a_real_service_killed_is_restarted_and_ready_again(tmp_path):
         assert svc_state(run, "arbiter")["exit_code"] == 0  # it honoured SIGTERM
     finally:
         kill_everything(run)
+
+
+def test_a_stale_pid_file_is_not_a_supervisor(tmp_path):
+    me = os.getpid()
+    ticks = int(Path(f"/proc/{me}/stat").read_text().rsplit(")", 1)[1].split()[19])
+    (tmp_path / "supervisor.pid").write_text(f"{me} {ticks}\n")
+    assert supervisor_pid(tmp_path) == me
+    (tmp_path / "supervisor.pid").write_text(f"{me} {ticks + 1}\n")  # same pid, another process
+    assert supervisor_pid(tmp_path) is None
+    (tmp_path / "supervisor.pid").write_text("garbage\n")
+    assert supervisor_pid(tmp_path) is None
