@@ -39,7 +39,6 @@ log = logging.getLogger("plcsafe.stack")
 
 STEP_S = 0.05  # supervision loop period
 STATE_PERIOD_S = 1.0  # state.json is rewritten at least this often (and on every change)
-TERMINAL = ("failed", "exited", "stopped")
 
 
 def _iso(t: float) -> str:

@@ -88,6 +88,7 @@ class SystemdSection(_Strict):
     unit: Optional[str] = Field(None, description="unit template and instance, e.g. plcsafe-plc-driver@plc-blue")
     devices: list[str] = Field(default_factory=list, description="DeviceAllow= entries (device node or char-<class>), read-write")
     groups: list[str] = Field(default_factory=list, description="SupplementaryGroups= (e.g. video for the camera)")
+    realtime_priority: Optional[int] = Field(None, ge=1, le=99, description="run under SCHED_FIFO at this priority (CPUSchedulingPolicy=fifo); set by systemd, no capability needed")
 
     @field_validator("unit")
     @classmethod

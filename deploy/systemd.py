@@ -141,6 +141,10 @@ def render_dropin(svc: ServiceSpec, stack: Stack, *, prefix: str) -> str:
         lines.append(f"DeviceAllow={dev} rw")
     if svc.systemd.groups:
         lines.append("SupplementaryGroups=" + " ".join(svc.systemd.groups))
+    if svc.systemd.realtime_priority is not None:
+        # systemd sets the policy before dropping privileges; RestrictRealtime=no so that no
+        # seccomp rule stands between the unit and the scheduling class it was given
+        lines += ["CPUSchedulingPolicy=fifo", f"CPUSchedulingPriority={svc.systemd.realtime_priority}", "RestrictRealtime=no"]
     return "\n".join(lines) + "\n"
 
 

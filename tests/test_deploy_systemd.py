@@ -33,7 +33,7 @@ KNOWN = {
         "CapabilityBoundingSet", "AmbientCapabilities", "ProtectSystem", "ProtectHome", "PrivateTmp", "PrivateDevices",
         "DevicePolicy", "DeviceAllow", "SupplementaryGroups", "ProtectKernelTunables", "ProtectKernelModules",
         "ProtectKernelLogs", "ProtectControlGroups", "ProtectClock", "ProtectHostname", "ProtectProc",
-        "RestrictAddressFamilies", "RestrictNamespaces", "RestrictRealtime", "RestrictSUIDSGID", "LockPersonality",
+        "RestrictAddressFamilies", "RestrictNamespaces", "CPUSchedulingPolicy", "CPUSchedulingPriority", "RestrictRealtime", "RestrictSUIDSGID", "LockPersonality",
         "RemoveIPC", "SystemCallArchitectures", "SystemCallFilter", "SystemCallErrorNumber", "UMask",
     },
     "Install": {"WantedBy"},
@@ -131,7 +131,8 @@ def test_units_parse_with_the_required_keys(rendered):
             assert last(eff, "Service", "StateDirectory") == "plcsafe"
             for key, value in [("NoNewPrivileges", "yes"), ("ProtectSystem", "strict"), ("ProtectHome", "yes"),
                                ("PrivateTmp", "yes"), ("ProtectKernelTunables", "yes"), ("ProtectKernelModules", "yes"),
-                               ("ProtectControlGroups", "yes"), ("LockPersonality", "yes"), ("RestrictSUIDSGID", "yes")]:
+                               ("ProtectControlGroups", "yes"), ("LockPersonality", "yes"), ("RestrictSUIDSGID", "yes"),
+                               ("RestrictRealtime", "yes")]:
                 assert last(eff, "Service", key) == value, (unit, key)
             assert eff[("Service", "CapabilityBoundingSet")] == [""]  # no capabilities at all
             families = set(last(eff, "Service", "RestrictAddressFamilies").split())
@@ -215,12 +216,15 @@ restart_backoff_s = 1.5
 systemd.unit = "plcsafe-plc-driver@plc-blue"
 systemd.devices = ["/dev/video0", "char-spidev"]
 systemd.groups = ["video"]
+systemd.realtime_priority = 30
 """)
     stack = load_stack(stack_file)
     r = render_host(stack, "pi", tmp_path / "out", prefix=str(REPO))
     eff = effective(unit_entries(r.out, "plcsafe-plc-driver@plc-blue.service"))
     assert eff[("Service", "DeviceAllow")] == ["/dev/video0 rw", "char-spidev rw"]
     assert last(eff, "Service", "SupplementaryGroups") == "video"
+    assert last(eff, "Service", "CPUSchedulingPolicy") == "fifo" and last(eff, "Service", "CPUSchedulingPriority") == "30"
+    assert last(eff, "Service", "RestrictRealtime") == "no"
     assert last(eff, "Service", "Restart") == "always"
     assert last(eff, "Service", "RestartSec") == "1500ms"
     assert last(eff, "Unit", "StartLimitBurst") == "3" and last(eff, "Unit", "StartLimitIntervalSec") == "30s"
