@@ -241,13 +241,26 @@ def test_naive_reference_agrees_with_the_vectorised_core():
 
 
 def test_floor_fallback_follows_the_floor_and_the_table():
+    """Straight down from 3.35 m over a 0.7 m high table: the centre column meets the table top
+    at 2.65 m, a column beyond the table's edge meets the floor."""
+    sensor = sensor_model(xyz=(0.0, 0.0, 3.35), width=128)
+    table = (pose_matrix((0.0, 0.0, 0.35), (0, 0, 0)), np.array([1.0, 0.8, 0.7]))
+    ranges = static_fallback_ranges(sensor, 0.0, [table])
+    floor = static_fallback_ranges(sensor, 0.0, [])
+    dz = sensor.column_dirs_xz[:, 1]
+    x_at_top = sensor.column_dirs_xz[:, 0] / dz * 2.65
+    on_table = np.abs(x_at_top) < 0.5 - 1e-6
+    off_table = np.abs(x_at_top) > 0.5 + 1e-6  # passes outside the table top, so outside the table
+    assert on_table.any() and off_table.any()
+    np.testing.assert_allclose(floor, 3.35 / dz, rtol=1e-12)
+    np.testing.assert_allclose(ranges[on_table], 2.65 / dz[on_table], rtol=1e-12)
+    np.testing.assert_allclose(ranges[off_table], 3.35 / dz[off_table], rtol=1e-12)
+    # the testbed planner's fallback is never beyond the floor, and nearer where the table is
     planner = CurtainPlanner.from_cell(CELL, "plc-blue", fallback="floor")
-    sensor = planner.sensor
-    floor = static_fallback_ranges(sensor, CELL.static.floor_z_m, [])
-    # Straight down the optical axis the floor is 3.35 m away; the table top (0.7 m) is nearer.
-    centre = int(np.argmin(np.abs(sensor.column_dirs_xz[:, 0])))
-    assert floor[centre] == pytest.approx(3.35 / sensor.column_dirs_xz[centre, 1], rel=1e-9)
-    assert planner.fallback_ranges_m[centre] == pytest.approx(2.65 / sensor.column_dirs_xz[centre, 1], rel=1e-9)
+    bare = static_fallback_ranges(planner.sensor, CELL.static.floor_z_m, [])
+    both = np.isfinite(bare) & np.isfinite(planner.fallback_ranges_m)
+    assert np.all(planner.fallback_ranges_m[both] <= bare[both] + 1e-12)
+    assert np.any(planner.fallback_ranges_m[both] < bare[both] - 0.5)
     plan = planner.plan({}, NOW_NS)  # no joints: every robot flagged, the floor/table curtain only
     assert set(plan.flagged) == {"gp4-a1", "gp4-a2"}
     assert np.all(plan.owners == -1)
@@ -440,6 +453,13 @@ def test_speed_bound_equals_the_robot_model_bound(seed):
     qdot = rng.normal(0.0, 2.0, 6)
     points = GP4.collision_points_in_world(q, base)
     assert bound.bound_mps(q, qdot, points[extreme], base) == pytest.approx(GP4.point_velocity_bound_mps(q, qdot), rel=1e-9)
+    base2 = pose_matrix(rng.uniform(-2, 2, 3), rng.uniform(-math.pi, math.pi, 3))
+    q2, qdot2 = rng.uniform(GP4.lower_rad, GP4.upper_rad), rng.normal(0.0, 2.0, 6)
+    many = bound.bound_many_mps(
+        np.stack([q, q2]), np.stack([qdot, qdot2]),
+        np.stack([points[extreme], GP4.collision_points_in_world(q2, base2)[extreme]]), np.stack([base, base2]),
+    )
+    np.testing.assert_allclose(many, [GP4.point_velocity_bound_mps(q, qdot), GP4.point_velocity_bound_mps(q2, qdot2)], rtol=1e-9)
     # and it is a bound: no sample moves faster over a short step
     dt = 1e-6
     moved = GP4.collision_points_in_world(np.clip(q + qdot * dt, GP4.lower_rad, GP4.upper_rad), base)

@@ -266,6 +266,31 @@ class CurtainPlanner:
         q_target = np.clip(q + qdot * dt_s, model.lower_rad, model.upper_rad)
         return q_target, qdot
 
+    def _speed_bounds(self, valid: list[int], qs: list[np.ndarray], qdots: list[np.ndarray], world_points: list[np.ndarray], flagged: dict[str, str]) -> np.ndarray:
+        """v_r (m/s) per valid robot, batched over robots that share a model; a robot whose bound
+        cannot be computed is flagged (no speed bound, no margin we can trust)."""
+        speeds = np.zeros(len(valid))
+        groups: dict[int, list[int]] = {}
+        for k, i in enumerate(valid):
+            groups.setdefault(id(self.robots[i].model), []).append(k)
+        for ks in groups.values():
+            first = valid[ks[0]]
+            extreme = self._extreme[first]
+            try:
+                speeds[ks] = self._speed[first].bound_many_mps(
+                    np.stack([qs[k] for k in ks]),
+                    np.stack([qdots[k] for k in ks]),
+                    np.stack([world_points[k][extreme] for k in ks]),
+                    np.stack([self.robots[valid[k]].world_from_base for k in ks]),
+                )
+            except Exception as exc:
+                for k in ks:
+                    flagged[self.robot_ids[valid[k]]] = f"robot speed bound failed: {type(exc).__name__}: {exc}"
+        bad = ~np.isfinite(speeds)
+        for k in np.flatnonzero(bad):
+            flagged[self.robot_ids[valid[k]]] = "robot speed bound is not finite (a joint without a velocity limit?)"
+        return speeds
+
     # ------------------------------------------------------------------ plan
 
     def plan(self, joints: Mapping[str, JointSample | str | None], now_ns: int, *, target_capture_ns: int | None = None) -> CurtainPlan:
@@ -303,6 +328,9 @@ class CurtainPlanner:
             world_points = collision_points_many(
                 [self.robots[i].model for i in valid], qs, [self.robots[i].world_from_base for i in valid]
             )
+            speeds = np.zeros(len(valid))
+            if opts.fixed_margin_m is None:
+                speeds = self._speed_bounds(valid, qs, qdots, world_points, flagged)
             cast_ids: list[int] = []
             cast_hulls: list[np.ndarray] = []
             cast_margins: list[float] = []
@@ -310,18 +338,12 @@ class CurtainPlanner:
                 robot = self.robots[i]
                 xz = world_points[k] @ self._rot_xz_t + self._trans_xz
                 points_out[i] = xz
-                speed = 0.0
-                if opts.fixed_margin_m is None:
-                    try:
-                        extreme = self._extreme[i]
-                        speed = self._speed[i].bound_mps(qs[k], qdots[k], world_points[k][extreme], robot.world_from_base)
-                    except Exception as exc:  # no speed bound, no margin we can trust: fail closed
-                        flagged[robot.robot_id] = f"robot speed bound failed: {type(exc).__name__}: {exc}"
-                        continue
+                if robot.robot_id in flagged:
+                    continue
                 margin = protective_margin(
                     robot.times,
                     human_speed_mps=opts.human_speed_mps,
-                    robot_speed_mps=speed,
+                    robot_speed_mps=float(speeds[k]),
                     intrusion_allowance_m=opts.intrusion_allowance_m,
                     position_uncertainty_m=opts.position_uncertainty_m,
                     sampling_error_m=robot.model.sampling_error_m,

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import ConvexHull
 
-__all__ = ["hull_xz", "grown_entry_ranges", "cast_grown_hulls", "origin_in_grown_hull", "column_window", "distance_to_polygon"]
+__all__ = ["hull_xz", "grown_entry_ranges", "cast_grown_hulls", "distance_to_polygon"]
 
 
 def hull_xz(points_xz: np.ndarray) -> np.ndarray:
@@ -43,27 +43,6 @@ def distance_to_polygon(point: np.ndarray, vertices: np.ndarray) -> float:
     s = np.clip(np.einsum("ij,ij->i", rel, tangent), 0.0, length)
     foot = vertices + tangent * s[:, None]
     return float(np.min(np.hypot(point[0] - foot[:, 0], point[1] - foot[:, 1])))
-
-
-def origin_in_grown_hull(vertices: np.ndarray, margin_m: float) -> bool:
-    """True when the sensor origin lies in the hull grown by margin_m (every ray starts inside)."""
-    return distance_to_polygon(np.zeros(2), vertices) <= margin_m
-
-
-def column_window(column_angles_rad: np.ndarray, vertices: np.ndarray, margin_m: float) -> slice:
-    """The slice of columns whose rays can meet the grown hull.
-
-    ``column_angles_rad`` (W,) increasing, atan2(x, z) of each column ray. Conservative: the
-    angular span of the discs of radius margin_m around the vertices; every column if a vertex
-    is not in front of the camera (where the angles would wrap)."""
-    if np.any(vertices[:, 1] <= margin_m):
-        return slice(0, len(column_angles_rad))
-    dist = np.hypot(vertices[:, 0], vertices[:, 1])
-    angle = np.arctan2(vertices[:, 0], vertices[:, 1])
-    half = np.arcsin(np.minimum(1.0, margin_m / dist))
-    lo = np.searchsorted(column_angles_rad, np.min(angle - half), side="left")
-    hi = np.searchsorted(column_angles_rad, np.max(angle + half), side="right")
-    return slice(int(lo), int(hi))
 
 
 def grown_entry_ranges(dirs_xz: np.ndarray, vertices: np.ndarray, margin_m: float) -> np.ndarray | None:
@@ -161,3 +140,4 @@ def cast_grown_hulls(dirs_xz: np.ndarray, hulls: list[np.ndarray], margins_m: li
         if inside[i]:
             out[i] = np.inf
     return out, inside
+

@@ -62,3 +62,20 @@ class SpeedBound:
         reach = np.sqrt(np.maximum(np.where(self._moved_t, speed2, 0.0).max(axis=0, initial=0.0), 0.0))
         reach = reach + np.sqrt((w * w).sum(axis=1)) * self._widen
         return float(np.abs(qdot) @ reach)
+
+    def bound_many_mps(self, qs: np.ndarray, qdots: np.ndarray, points_world: np.ndarray, world_from_bases: np.ndarray) -> np.ndarray:
+        """:meth:`bound_mps` for R robots of this model at once: qs, qdots (R, n), points (R, P, 3),
+        poses (R, 4, 4) -> (R,) m/s. One Jacobian pass per robot, the rest batched."""
+        if not self._simple:
+            return np.array([self.model.point_velocity_bound_mps(q, qd) for q, qd in zip(qs, qdots)])
+        pm, data = self.model.pin_model, self._data
+        jac = np.stack([pin.computeJointJacobians(pm, data, q)[:, self._idx_v] for q in qs])  # (R, 6, n)
+        v, w = np.swapaxes(jac[:, :3], 1, 2), np.swapaxes(jac[:, 3:], 1, 2)  # (R, n, 3)
+        points = np.matmul(points_world - world_from_bases[:, None, :3, 3], world_from_bases[:, :3, :3])  # (R, P, 3)
+        wp = np.matmul(points, np.swapaxes(w, 1, 2))  # (R, P, n)
+        vxw = v[..., [1, 2, 0]] * w[..., [2, 0, 1]] - v[..., [2, 0, 1]] * w[..., [1, 2, 0]]
+        ww = (w * w).sum(axis=2)  # (R, n)
+        speed2 = (v * v).sum(axis=2)[:, None, :] + ww[:, None, :] * (points * points).sum(axis=2)[:, :, None] - wp * wp + 2.0 * np.matmul(points, np.swapaxes(vxw, 1, 2))
+        reach = np.sqrt(np.maximum(np.where(self._moved_t, speed2, 0.0).max(axis=1, initial=0.0), 0.0))  # (R, n)
+        reach = reach + np.sqrt(ww) * self._widen
+        return (np.abs(qdots) * reach).sum(axis=1)
