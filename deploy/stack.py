@@ -204,7 +204,8 @@ class Supervisor:
         self.cwd = (cwd or Path.cwd()).resolve()
         self.logs_dir = self.run_dir / "logs"
         self.state_path = self.run_dir / "state.json"
-        self.readiness = Readiness(stack.router, stack.prefix)
+        # one watcher per router this host's services use (each host's own, or the central one)
+        self._readiness: dict[str, Readiness] = {}
         base_env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         self.children: list[Child] = [
             Child(s, stack.argv(s), {**base_env, **stack.environment(s)}, self.logs_dir / f"{s.name}.log", stack.ready_target(s))
@@ -231,7 +232,7 @@ class Supervisor:
         finally:
             self.stop_all(kill_now)
             self.write_state(force=True)
-            self.readiness.close()
+            self.close()
 
     def step(self) -> None:
         """One pass over every service: reap, start, check readiness, escalate stops."""
@@ -250,7 +251,7 @@ class Supervisor:
                 else:
                     self._set(c, "waiting", f"waiting for {', '.join(missing)}")
             if c.status == "starting":
-                if self.readiness.check(c.target, c.started_mono):
+                if self.readiness(c.spec.host).check(c.target, c.started_mono):
                     c.ready, c.ready_at = True, time.time()
                     self._set(c, "running", "")
                     log.info("%s: ready after %.2f s (pid %d)", c.name, c.ready_at - (c.started_at or c.ready_at), c.proc.pid if c.proc else -1)
@@ -260,11 +261,25 @@ class Supervisor:
                     self._log_line(c, msg)
                     self._terminate(c, "ready-timeout")
             elif c.status == "running" and c.target is not None:
-                ready = self.readiness.check(c.target, c.started_mono, max_age_s=1.0)
+                ready = self.readiness(c.spec.host).check(c.target, c.started_mono, max_age_s=1.0)
                 if ready != c.ready:
                     c.ready = ready
                     self._dirty = True
                     (log.info if ready else log.warning)("%s: %s", c.name, "ready again" if ready else f"lost its ready signal ({c.target[1]})")
+
+    def readiness(self, host: str) -> Readiness:
+        """The readiness watcher on the router the clients of host use."""
+        router = self.stack.router_of(host)
+        r = self._readiness.get(router)
+        if r is None:
+            r = self._readiness[router] = Readiness(router, self.stack.prefix)
+        return r
+
+    def close(self) -> None:
+        """Close the readiness sessions."""
+        for r in self._readiness.values():
+            r.close()
+        self._readiness.clear()
 
     def _missing_deps(self, c: Child) -> list[str]:
         """The dependencies of c that are not ready (a service of another host is ready when
@@ -275,7 +290,7 @@ class Supervisor:
             if local is not None:
                 if not (local.status == "running" and local.ready):
                     missing.append(dep)
-            elif not self.readiness.check(self.stack.ready_target(self.stack.service(dep)), max_age_s=1.0):
+            elif not self.readiness(c.spec.host).check(self.stack.ready_target(self.stack.service(dep)), max_age_s=1.0):
                 missing.append(dep)
         return missing
 

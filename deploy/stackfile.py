@@ -7,13 +7,14 @@ A stack file is TOML (``deploy/stacks/<name>.toml``), compose-like::
     cell = "testbed"                    # a cell name (deploy/cells) or a path to a cell file
     router = "tcp/127.0.0.1:7447"       # the central router every client connects to
 
-    [hosts.workstation]
-    address = "192.168.10.1"            # informational
+    [hosts.pi-blue]
+    address = "192.168.10.11"           # informational
+    # router = "tcp/192.168.10.11:7447" # optional: this host's own router; its clients use it
 
     [[services]]
     name = "driver-blue"
     host = "pi-blue"
-    command = ["python", "-m", "services.plc_driver", "--cell", "{cell}", "--id", "plc-blue"]
+    command = ["python", "-m", "services.plc_driver", "--cell", "{cell}", "--sensor", "plc-blue"]
     ready = "alive/plc_driver/plc-blue" # liveliness key under the cell prefix, "tcp/HOST:PORT", or "none"
     depends_on = ["router", "planner-blue"]
 
@@ -42,7 +43,7 @@ STACKS_DIR = Path(__file__).resolve().parent / "stacks"
 # stack's router only, never discover peers by multicast.
 CLIENT_FLAGS = ("--connect", "{router}", "--no-multicast-scouting")
 
-_PLACEHOLDERS = ("cell", "router", "host", "stack", "prefix")
+_PLACEHOLDERS = ("cell", "router", "central_router", "host", "stack", "prefix")
 _ENDPOINT = re.compile(r"^tcp/(?:\[(?P<v6>[0-9A-Fa-f:.]+)\]|(?P<host>[A-Za-z0-9_.-]+)):(?P<port>\d{1,5})$")
 
 
@@ -80,6 +81,14 @@ class StackSection(_Strict):
 class HostSection(_Strict):
     address: str = Field("", description="informational: where the host is reached")
     description: str = ""
+    router: Optional[str] = Field(None, description="this host's own router: its clients connect here ({router}); it connects to the central one ({central_router})")
+
+    @field_validator("router")
+    @classmethod
+    def _router(cls, v: Optional[str]) -> Optional[str]:
+        if v is not None:
+            parse_endpoint(v)
+        return v
 
 
 class SystemdSection(_Strict):
@@ -170,8 +179,13 @@ class Stack:
             raise ConfigError(self.path, "--host", host, f"one of {sorted(self.hosts)} or 'all'")
         return tuple(s for s in self.services if s.host == host and not s.simulation_only)
 
+    def router_of(self, host: str) -> str:
+        """The router the clients of a host connect to: the host's own, else the central one."""
+        own = self.hosts[host].router if host in self.hosts else None
+        return own or self.router
+
     def with_router(self, router: str) -> "Stack":
-        """The same stack attached to another router endpoint (``plcsafe up --router``)."""
+        """The same stack attached to another central router endpoint (``plcsafe up --router``)."""
         try:
             parse_endpoint(router)
         except ValueError as exc:
@@ -180,7 +194,8 @@ class Stack:
 
     def values(self, host: str) -> dict[str, str]:
         """What the ``{placeholders}`` of a command stand for."""
-        return {"cell": self.cell, "router": self.router, "host": host, "stack": self.name, "prefix": self.prefix}
+        return {"cell": self.cell, "router": self.router_of(host), "central_router": self.router, "host": host,
+                "stack": self.name, "prefix": self.prefix}
 
     def argv(self, svc: ServiceSpec, *, python: str | None = None) -> list[str]:
         """The service's command line: placeholders filled, ``python``/``plcsafe`` resolved,

@@ -76,7 +76,7 @@ def template_name(unit: str) -> str:
     return f"{base}{at}.service"
 
 
-def render_template(name: str, stack: Stack, *, prefix: str, user: str) -> str:
+def render_template(name: str, stack: Stack, host: str, *, prefix: str, user: str) -> str:
     """A unit template from deploy/systemd with its @PLACEHOLDERS@ filled."""
     path = TEMPLATES_DIR / name
     try:
@@ -88,7 +88,7 @@ def render_template(name: str, stack: Stack, *, prefix: str, user: str) -> str:
         "@PREFIX@": prefix,
         "@BIN@": f"{prefix}/.venv/bin",
         "@CELL@": quote_word(stack.cell),
-        "@ROUTER@": quote_word(stack.router),
+        "@ROUTER@": quote_word(stack.router_of(host)),
         "@USER@": user,
         "@GROUP@": user,
         "@STACK@": stack.name,
@@ -196,7 +196,7 @@ def render_host(stack: Stack, host: str, out: Path, *, prefix: str = DEFAULT_PRE
         tname = template_name(unit)
         if tname not in templates:
             path = out / tname
-            path.write_text(render_template(tname, stack, prefix=prefix, user=user))
+            path.write_text(render_template(tname, stack, host, prefix=prefix, user=user))
             files.append(path)
             templates.add(tname)
         dropin_dir = out / f"{unit}.service.d"

@@ -298,3 +298,28 @@ def test_a_stale_pid_file_is_not_a_supervisor(tmp_path):
     assert supervisor_pid(tmp_path) is None
     (tmp_path / "supervisor.pid").write_text("garbage\n")
     assert supervisor_pid(tmp_path) is None
+
+
+def test_a_host_router_relays_readiness_to_the_central_one(tmp_path):
+    """Host 'edge' has its own router (connected to the central one); its service's token is
+    seen by the supervisor through the edge router and by a client of the central router."""
+    edge_port = free_port()
+    stack, port = make_stack(tmp_path, (
+        '[hosts.edge]\nrouter = "tcp/127.0.0.1:%d"\n' % edge_port
+        + '[[services]]\nname = "edge-router"\nhost = "edge"\n'
+          'command = ["python", "-m", "plcsafe", "router", "--listen", "{router}", "--connect", "{central_router}", "--no-multicast-scouting"]\n'
+          'zenoh_client = false\nready = "{router}"\ndepends_on = ["router"]\n'
+        + service("far", depends_on=["edge-router"]).replace('host = "here"', 'host = "edge"')
+        + service("near", depends_on=["far"])  # on the central router, waits for the edge's token
+    ))
+    run = tmp_path / "run"
+    try:
+        up = plcsafe("up", str(stack), "--host", "all", "--run-dir", str(run), "--detach")
+        assert up.returncode == 0, up.stdout + up.stderr
+        assert f"--connect tcp/127.0.0.1:{edge_port}" in " ".join(svc_state(run, "far")["argv"])
+        assert f"--connect tcp/127.0.0.1:{port}" in " ".join(svc_state(run, "near")["argv"])
+        with zenoh.open(zenoh_config(loopback(port))) as session:
+            assert wait_for_liveliness(session, f"{PREFIX}/alive/stand_in/far", 5.0)
+        assert plcsafe("down", "--run-dir", str(run)).returncode == 0
+    finally:
+        kill_everything(run)

@@ -324,3 +324,44 @@ def test_old_restarts_leave_the_window():
     s = spec(max_restarts=2, restart_window_s=10.0)
     assert not decide_restart(s, 1, False, [1.0, 2.0], 5.0).restart
     assert decide_restart(s, 1, False, [1.0, 2.0], 11.5).restart
+
+
+def test_a_host_with_its_own_router(tmp_path):
+    stack = load_stack(write(tmp_path, BASE.replace("[hosts.there]", '[hosts.there]\nrouter = "tcp/127.0.0.1:7500"') + ROUTER + """
+[[services]]
+name = "edge-router"
+host = "there"
+command = ["plcsafe", "router", "--listen", "{router}", "--connect", "{central_router}"]
+zenoh_client = false
+ready = "{router}"
+depends_on = ["router"]
+
+[[services]]
+name = "far"
+host = "there"
+command = ["plcsafe", "planner"]
+ready = "alive/curtain_planner/x"
+depends_on = ["edge-router"]
+
+[[services]]
+name = "near"
+host = "here"
+command = ["plcsafe", "arbiter"]
+depends_on = ["router"]
+"""))
+    assert stack.router_of("there") == "tcp/127.0.0.1:7500" and stack.router_of("here") == "tcp/127.0.0.1:7447"
+    edge = stack.argv(stack.service("edge-router"))
+    assert edge[-4:] == ["--listen", "tcp/127.0.0.1:7500", "--connect", "tcp/127.0.0.1:7447"]
+    assert stack.ready_target(stack.service("edge-router")) == ("tcp", "tcp/127.0.0.1:7500")
+    assert stack.argv(stack.service("far"))[-3:] == ["--connect", "tcp/127.0.0.1:7500", "--no-multicast-scouting"]
+    assert stack.argv(stack.service("near"))[-3:] == ["--connect", "tcp/127.0.0.1:7447", "--no-multicast-scouting"]
+    # --router moves the central router only
+    moved = stack.with_router("tcp/127.0.0.1:7600")
+    assert moved.argv(moved.service("edge-router"))[-1] == "tcp/127.0.0.1:7600"
+    assert moved.router_of("there") == "tcp/127.0.0.1:7500"
+
+
+def test_bad_host_router(tmp_path):
+    with pytest.raises(ConfigError) as exc:
+        load_stack(write(tmp_path, BASE.replace("[hosts.there]", '[hosts.there]\nrouter = "7500"')))
+    assert exc.value.field == "hosts.there.router" and exc.value.value == "7500"
