@@ -21,10 +21,13 @@ def test_testbed_loads_with_the_papers_layout():
     assert cell.doc.cell.size_m == (9.3, 5.9)
     assert [r.id for r in cell.robots] == ["gp4-a1", "gp4-a2", "gp4-b1", "gp4-b2"]
     assert [s.guards for s in cell.sensors] == [["gp4-a1", "gp4-a2"], ["gp4-b1", "gp4-b2"]]
-    for s in cell.sensors:  # on the ceiling at 3.35 m, looking down (tilted 10 deg)
+    for s in cell.sensors:  # on the ceiling grid at 3.35 m, looking down at their pair
         wfs = s.world_from_sensor
         assert wfs[2, 3] == pytest.approx(3.35)
-        assert wfs[2, 2] == pytest.approx(-np.cos(np.radians(10)))
+        assert wfs[2, 2] < -0.5
+        pair = np.mean([cell.robot(r).world_from_base[:3, 3] for r in s.guards], axis=0)
+        to_pair = (pair - wfs[:3, 3]) / np.linalg.norm(pair - wfs[:3, 3])
+        assert to_pair @ wfs[:3, 2] > np.cos(np.radians(10))
     assert all(b.size_m[2] == pytest.approx(0.7) for b in cell.static.boxes)
     assert set(cell.robot_models) == {r.id for r in cell.robots}
     assert cell.robot_models["gp4-a1"].name == "gp4-a1"
