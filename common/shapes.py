@@ -1,0 +1,48 @@
+"""Distances from points to the simulated world's shapes (``common.messages.Shape``).
+
+Used by evaluation tools to attribute a detection's hit points to the actor that caused them
+(ground truth); pure numpy, analytic for every shape kind.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.messages import Shape
+
+
+def distance_to_shape(points_world: np.ndarray, shape: Shape) -> np.ndarray:
+    """(K, 3) points -> (K,) signed distance to the shape's surface (negative inside), m.
+
+    Capsules and cylinders lie along their local z, centred, with ``size_m = (r, length, 0)``
+    (a capsule's length is between its hemisphere centres); spheres have ``size_m[0] = r``;
+    boxes ``size_m`` = full extents."""
+    pts = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+    pose = np.asarray(shape.world_from_shape, dtype=np.float64)
+    local = (pts - pose[:3, 3]) @ pose[:3, :3]
+    r = float(shape.size_m[0])
+    if shape.kind == "sphere":
+        return np.linalg.norm(local, axis=1) - r
+    if shape.kind == "capsule":
+        half = float(shape.size_m[1]) / 2.0
+        z = np.clip(local[:, 2], -half, half)
+        return np.linalg.norm(local - np.stack([np.zeros_like(z), np.zeros_like(z), z], axis=1), axis=1) - r
+    if shape.kind == "cylinder":
+        half = float(shape.size_m[1]) / 2.0
+        radial = np.hypot(local[:, 0], local[:, 1]) - r
+        axial = np.abs(local[:, 2]) - half
+        outside = np.hypot(np.maximum(radial, 0.0), np.maximum(axial, 0.0))
+        return outside + np.minimum(np.maximum(radial, axial), 0.0)
+    half_e = np.asarray(shape.size_m, dtype=np.float64) / 2.0  # box
+    q = np.abs(local) - half_e
+    return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+
+
+def nearest_owner(points_world: np.ndarray, shapes: list[Shape]) -> tuple[list[str], np.ndarray]:
+    """For each point, the owner of the nearest shape and the distance to it (inf with no shapes)."""
+    pts = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+    if not shapes or pts.shape[0] == 0:
+        return [""] * pts.shape[0], np.full(pts.shape[0], np.inf)
+    d = np.stack([distance_to_shape(pts, s) for s in shapes], axis=1)
+    idx = d.argmin(axis=1)
+    return [shapes[i].owner for i in idx], d[np.arange(pts.shape[0]), idx]
