@@ -4,8 +4,11 @@ Plans the curtain of one sensor of the testbed (2 robots, 512 columns) for many 
 states (positions uniform within the limits, velocities up to a quarter of the limits, stamps
 up to 25 ms old) and times the whole pipeline: input checks, prediction, forward kinematics,
 projection, hulls, margins, ray casts, fallback and the galvo stage. The naive reference
-(naive.py: per-ray, per-edge Python, like the paper's planner) runs on a subset of the same
-states in the same process, and its ranges are checked against the core's.
+(naive.py: per-ray, per-edge Python, like the paper's planner) runs on the first ``--naive-n``
+states right after the core on each (so both see the same machine load), and its ranges and
+owners are checked against the core's; the ray-cast step alone is also timed both ways.
+``cpu_*`` figures are thread CPU time, which leaves out time the process was preempted on a
+busy machine.
 
 Prints a summary, or with ``--json`` one JSON object whose required keys are
 ``p50_ms, p99_ms, naive_p50_ms, speedup, columns, robots`` (tooling reads those names).
@@ -36,7 +39,8 @@ def main(argv: list[str]) -> int:
 
     from common.config import load_cell
     from services.curtain_planner.core import CurtainPlanner, JointSample
-    from services.curtain_planner.naive import naive_plan
+    from services.curtain_planner.geometry import cast_grown_hulls
+    from services.curtain_planner.naive import naive_plan, plan_ranges
 
     cell = load_cell(args.cell)
     planner = CurtainPlanner.from_cell(cell, args.sensor, fallback=args.fallback)
@@ -56,39 +60,54 @@ def main(argv: list[str]) -> int:
     for joints in states[:50]:  # warm caches and allocators
         planner.plan(joints, now_ns)
     times_ns = np.empty(args.n)
+    cpu_ns = np.empty(args.n)
     margins, feasible, flagged = [], 0, 0
-    plans = []
+    naive_ns, naive_cast_ns, cast_ns, paired = [], [], [], []
+    max_diff = 0.0
+    owners_agree = True
+    dirs = planner.sensor.column_dirs_xz
+    dirs_list = dirs.tolist()
+    fallback_list = planner.fallback_ranges_m.tolist()
     for k, joints in enumerate(states):
+        c0 = time.thread_time_ns()
         t0 = time.perf_counter_ns()
         plan = planner.plan(joints, now_ns)
         times_ns[k] = time.perf_counter_ns() - t0
+        cpu_ns[k] = time.thread_time_ns() - c0
         margins.append(plan.margin_m)
         feasible += plan.feasible
         flagged += bool(plan.flagged)
-        if k < args.naive_n:
-            plans.append(plan)
-
-    naive_ns = np.empty(len(plans))
-    max_diff = 0.0
-    owners_agree = True
-    for k, plan in enumerate(plans):
-        joints = states[k]
+        if k >= args.naive_n or plan.flagged:  # the naive path assumes valid, guardable inputs
+            continue
+        # the naive pipeline on the same state, right after the core's (same machine load)
         t0 = time.perf_counter_ns()
         ranges, owners, _ = naive_plan(planner, joints, now_ns, plan.target_capture_ns)
-        naive_ns[k] = time.perf_counter_ns() - t0
-        if plan.flagged:  # the naive path assumes valid inputs; compare only what both planned
-            continue
+        naive_ns.append(time.perf_counter_ns() - t0)
+        paired.append(naive_ns[-1] / times_ns[k])
         ranges = np.array(ranges)
-        both = np.isfinite(ranges) & np.isfinite(plan.raw_ranges_m)
         if not np.array_equal(np.isfinite(ranges), np.isfinite(plan.raw_ranges_m)):
             max_diff = math.inf
-        elif both.any():
-            max_diff = max(max_diff, float(np.max(np.abs(ranges[both] - plan.raw_ranges_m[both]))))
+        else:
+            both = np.isfinite(ranges)
+            if both.any():
+                max_diff = max(max_diff, float(np.max(np.abs(ranges[both] - plan.raw_ranges_m[both]))))
         owners_agree &= bool(np.array_equal(np.array(owners), plan.owners))
+        # the ray-cast step alone, both ways, on the same hulls and margins
+        hulls = [h for h in plan.hulls_xz]
+        margin_list = [m.total_m for m in plan.margins]
+        t0 = time.perf_counter_ns()
+        cast_grown_hulls(dirs, hulls, margin_list)
+        cast_ns.append(time.perf_counter_ns() - t0)
+        py_hulls = [[(float(x), float(z)) for x, z in h.tolist()] for h in hulls]  # plain floats, as naive_plan has
+        t0 = time.perf_counter_ns()
+        plan_ranges(dirs_list, py_hulls, margin_list, fallback_list, planner.sensor.max_range_m)
+        naive_cast_ns.append(time.perf_counter_ns() - t0)
 
     p50 = float(np.percentile(times_ns, 50)) / 1e6
     p99 = float(np.percentile(times_ns, 99)) / 1e6
     naive_p50 = float(np.percentile(naive_ns, 50)) / 1e6 if len(naive_ns) else math.nan
+    cast_p50 = float(np.percentile(cast_ns, 50)) / 1e6 if cast_ns else math.nan
+    naive_cast_p50 = float(np.percentile(naive_cast_ns, 50)) / 1e6 if naive_cast_ns else math.nan
     result = {
         "p50_ms": round(p50, 4),
         "p99_ms": round(p99, 4),
@@ -97,8 +116,14 @@ def main(argv: list[str]) -> int:
         "columns": planner.sensor.width,
         "robots": len(planner.robots),
         "max_ms": round(float(times_ns.max()) / 1e6, 3),
+        "cpu_p50_ms": round(float(np.percentile(cpu_ns, 50)) / 1e6, 4),
+        "cpu_p99_ms": round(float(np.percentile(cpu_ns, 99)) / 1e6, 4),
+        "speedup_paired_p50": round(float(np.median(paired)), 1) if paired else math.nan,
+        "raycast_p50_ms": round(cast_p50, 4),
+        "naive_raycast_p50_ms": round(naive_cast_p50, 3),
+        "raycast_speedup": round(naive_cast_p50 / cast_p50, 1),
         "n": args.n,
-        "naive_n": len(plans),
+        "naive_n": len(naive_ns),
         "naive_max_abs_diff_m": max_diff,
         "naive_owners_agree": owners_agree,
         "margin_m_p50": round(float(np.median(margins)), 4),
@@ -112,7 +137,9 @@ def main(argv: list[str]) -> int:
     else:
         print(f"curtain planning, {result['robots']} robots x {result['columns']} columns, {args.n} random joint states")
         print(f"  core : p50 {p50:.3f} ms  p99 {p99:.3f} ms  max {result['max_ms']:.3f} ms")
-        print(f"  naive: p50 {naive_p50:.2f} ms  -> speedup {result['speedup']}x  (agree to {max_diff:.2e} m, owners {'agree' if owners_agree else 'DIFFER'})")
+        print(f"  core CPU time: p50 {result['cpu_p50_ms']:.3f} ms  p99 {result['cpu_p99_ms']:.3f} ms (excludes time preempted)")
+        print(f"  naive: p50 {naive_p50:.2f} ms  -> speedup {result['speedup']}x, paired {result['speedup_paired_p50']}x  (agree to {max_diff:.2e} m, owners {'agree' if owners_agree else 'DIFFER'})")
+        print(f"  ray cast alone: {cast_p50:.3f} ms vs naive {naive_cast_p50:.2f} ms -> {result['raycast_speedup']}x")
         print(f"  margin p50 {result['margin_m_p50']:.3f} m, feasible {result['feasible_fraction']:.1%}, flagged {result['flagged_fraction']:.1%}, load {result['loadavg_1min']}")
     return 0 if (max_diff <= 1e-6 and owners_agree) else 1
 
