@@ -40,8 +40,10 @@ from common.keys import check_id
 STACKS_DIR = Path(__file__).resolve().parent / "stacks"
 
 # The flags appended to every Zenoh client service (zenoh_client = true): attach to the
-# stack's router only, never discover peers by multicast.
-CLIENT_FLAGS = ("--connect", "{router}", "--no-multicast-scouting")
+# host's router only, never discover peers by multicast, and wait for the router rather than
+# exit when it is not up yet (connect/timeout_ms = -1: retry until connected) — a sensor Pi
+# that boots before the workstation must not crash-loop into its start limit.
+CLIENT_FLAGS = ("--connect", "{router}", "--no-multicast-scouting", "--cfg", "connect/timeout_ms:-1")
 
 _PLACEHOLDERS = ("cell", "router", "central_router", "host", "stack", "prefix")
 _ENDPOINT = re.compile(r"^tcp/(?:\[(?P<v6>[0-9A-Fa-f:.]+)\]|(?P<host>[A-Za-z0-9_.-]+)):(?P<port>\d{1,5})$")
@@ -121,7 +123,7 @@ class ServiceSpec(_Strict):
     restart_backoff_max_s: float = Field(10.0, ge=0, le=3600)
     stop_timeout_s: float = Field(5.0, gt=0, le=300, description="SIGTERM, then SIGKILL after this")
     no_restart_exit_codes: list[int] = Field([2], description="exit codes that mean 'restarting will not help' (2: usage or configuration error)")
-    zenoh_client: bool = Field(True, description="append --connect {router} --no-multicast-scouting")
+    zenoh_client: bool = Field(True, description="append --connect {router} --no-multicast-scouting --cfg connect/timeout_ms:-1")
     simulation_only: bool = Field(False, description="run only with --host all (the cell simulated on one machine); never on a named host, never as a systemd unit")
     env: dict[str, str] = Field(default_factory=dict)
     systemd: SystemdSection = Field(default_factory=SystemdSection)

@@ -323,3 +323,28 @@ def test_a_host_router_relays_readiness_to_the_central_one(tmp_path):
         assert plcsafe("down", "--run-dir", str(run)).returncode == 0
     finally:
         kill_everything(run)
+
+
+def test_a_client_started_before_its_router_waits_for_it(tmp_path):
+    """The appended --cfg connect/timeout_ms:-1: no crash loop when the router comes up late
+    (as on a sensor Pi that boots before the workstation)."""
+    gate_port = free_port()
+    gate = f"import socket, time; time.sleep(2); s = socket.socket(); s.bind(('127.0.0.1', {gate_port})); s.listen(); time.sleep(600)"
+    stack, _port = make_stack(tmp_path, (
+        f'[[services]]\nname = "gate"\nhost = "here"\ncommand = ["python", "-c", "{gate}"]\n'
+        f'zenoh_client = false\nready = "tcp/127.0.0.1:{gate_port}"\nstop_timeout_s = 1\n'
+        + service("early", depends_on=[])
+    ))
+    text = stack.read_text()
+    stack.write_text(text.replace('name = "router"\nhost = "here"\n', 'name = "router"\nhost = "here"\ndepends_on = ["gate"]\n'))
+    run = tmp_path / "run"
+    try:
+        up = plcsafe("up", str(stack), "--host", "all", "--run-dir", str(run), "--detach")
+        assert up.returncode == 0, up.stdout + up.stderr
+        s = services(run)
+        assert s["early"]["restarts"] == 0, (run / "logs" / "early.log").read_text()
+        assert s["early"]["started_at_s"] < s["router"]["started_at_s"]  # it really started first
+        assert s["early"]["ready"] and s["early"]["ready_at_s"] >= s["router"]["ready_at_s"]
+        assert plcsafe("down", "--run-dir", str(run)).returncode == 0
+    finally:
+        kill_everything(run)

@@ -76,7 +76,7 @@ def test_testbed_commands_resolve_to_this_interpreter_and_the_router():
             assert "--connect" not in argv and argv[argv.index("--listen") + 1] == stack.router
             assert stack.ready_target(svc) == ("tcp", stack.router)
         else:
-            assert argv[-3:] == ["--connect", stack.router, "--no-multicast-scouting"]
+            assert argv[-5:] == ["--connect", stack.router, "--no-multicast-scouting", "--cfg", "connect/timeout_ms:-1"]
             assert "router" in svc.depends_on
             if "--cell" in argv:
                 assert argv[argv.index("--cell") + 1] == "testbed"
@@ -353,8 +353,8 @@ depends_on = ["router"]
     edge = stack.argv(stack.service("edge-router"))
     assert edge[-4:] == ["--listen", "tcp/127.0.0.1:7500", "--connect", "tcp/127.0.0.1:7447"]
     assert stack.ready_target(stack.service("edge-router")) == ("tcp", "tcp/127.0.0.1:7500")
-    assert stack.argv(stack.service("far"))[-3:] == ["--connect", "tcp/127.0.0.1:7500", "--no-multicast-scouting"]
-    assert stack.argv(stack.service("near"))[-3:] == ["--connect", "tcp/127.0.0.1:7447", "--no-multicast-scouting"]
+    assert stack.argv(stack.service("far"))[-5:-2] == ["--connect", "tcp/127.0.0.1:7500", "--no-multicast-scouting"]
+    assert stack.argv(stack.service("near"))[-5:-2] == ["--connect", "tcp/127.0.0.1:7447", "--no-multicast-scouting"]
     # --router moves the central router only
     moved = stack.with_router("tcp/127.0.0.1:7600")
     assert moved.argv(moved.service("edge-router"))[-1] == "tcp/127.0.0.1:7600"

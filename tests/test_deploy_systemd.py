@@ -231,7 +231,7 @@ systemd.realtime_priority = 30
     env = [shlex.split(v)[0].replace("%%", "%") for v in eff[("Service", "Environment")]]
     assert "PLCSAFE_SITE=bay 3 (50% duty)" in env
     argv = [w.replace("%%", "%").replace("$$", "$") for w in shlex.split(last(eff, "Service", "ExecStart"))]
-    assert argv[-5:-2] == ["--note", 'a "quoted" $word', "--connect"] and "tcp/10.0.0.1:7447" in argv
+    assert argv[-7:-4] == ["--note", 'a "quoted" $word', "--connect"] and "tcp/10.0.0.1:7447" in argv
     if SYSTEMD_ANALYZE is not None:
         code, text = verify(r)
         assert code == 0 and text == "", text
