@@ -53,6 +53,9 @@ def test_fails_closed_then_permits_with_a_heartbeat(router, tmp_path):
             recent = [p for _, p in feeder.permit_log[start:]]
         validity_ns = int(cell.safety.permit_validity_s * 1e9)
         assert all(p.valid_until_ns - p.stamp_ns == validity_ns for p in recent)
+        stamps = [p.stamp_ns for p in recent if p.robot == "gp4-a1"]
+        period_ns = 1e9 / cell.safety.permit_rate_hz
+        assert np.median(np.diff(stamps)) <= 1.1 * period_ns  # the heartbeat schedule (median: robust to jitter)
         assert wait_until(lambda: feeder.states[-1].states == ["RUNNING"] * 4, 3)
 
 

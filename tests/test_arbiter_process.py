@@ -144,3 +144,22 @@ def test_incident_log_holds_the_stop_after_a_sigkill_right_after_it(router, tmp_
     assert 0 < record["first_hit_capture_ns"] < record["detection_ns"] <= record["permit_withdrawn_ns"]
     assert record["permit_withdrawn_ns"] == incident.permit_withdrawn_ns
     assert np.allclose(record["hit_points_world"], [NEAR_A1_ONLY])
+
+
+def test_sigterm_withdraws_every_permit_and_exits_cleanly(router, tmp_path):
+    path = cell_file(tmp_path, wide=True)
+    cell = load_cell(path)
+    cell.__dict__["robot_models"] = base_cell().robot_models
+    opts = router.client()
+    arbiter = None
+    with Feeder(cell, opts) as feeder:
+        try:
+            arbiter = _start("services.stop_arbiter", ["--cell", path, "--incident-log", str(tmp_path / "inc.jsonl"), *opts.to_argv()], tmp_path / "arbiter.log")
+            assert _wait_alive(router, cell.keys.alive("stop_arbiter", "main")), (tmp_path / "arbiter.log").read_text()
+            assert wait_until(lambda: all(feeder.holds_permit(r) for r in ALL), 15)
+            arbiter.send_signal(signal.SIGTERM)
+            assert arbiter.wait(5) == 0
+            assert wait_until(lambda: all(not feeder.permits[r].allowed for r in ALL), 2)
+            assert all(feeder.permits[r].reason == "arbiter shutting down" for r in ALL)
+        finally:
+            _stop(arbiter)

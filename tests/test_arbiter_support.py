@@ -52,7 +52,21 @@ def distance(robot: str, points, q=HOME) -> np.ndarray:
 # Points of the testbed used throughout (checked geometrically in test_arbiter_core).
 NEAR_A1_ONLY = np.array([2.2, 2.95, 1.0])  # behind gp4-a1, away from gp4-a2
 NEAR_BOTH_A = np.array([3.0, 2.95, 1.45])  # between the two tool flanges of workstation A
-FAR_ALONG_Y = np.array([2.75, 0.4, 0.9])  # on plc-blue's curtain sheet, 2.5 m from every arm
+
+
+def far_along_y(sensor: str, start: np.ndarray, clearance_m: float = 1.6) -> np.ndarray:
+    """A point on the ruled line through ``start`` along the sensor's y axis (where a curtain
+    column extends) that is above the floor and more than ``clearance_m`` from every robot."""
+    cell = base_cell()
+    y_axis = cell.sensor(sensor).world_from_sensor[:3, 1]
+    for d in sorted(np.arange(-4.0, 4.01, 0.1), key=abs):
+        p = start + d * y_axis
+        if p[2] >= 0.05 and all(distance(r.id, p)[0] > clearance_m for r in cell.robots):
+            return p
+    raise AssertionError(f"no point along {sensor}'s y axis through {start} clears every robot by {clearance_m} m")
+
+
+FAR_ALONG_Y = far_along_y("plc-blue", NEAR_A1_ONLY)  # on gp4-a1's curtain column, far from every arm
 
 
 def detection(sensor: str, seq: int, now_ns: int, points=(), owners=None, *, kind="safety", healthy=True,

@@ -124,6 +124,7 @@ class _Player:
 def run_bench(cell_path: str, trials: int, frame_period_s: float, hits_per_frame: int, seed: int = 0, realtime_priority: int = 0) -> dict:
     import zenoh
 
+    sys.setswitchinterval(5e-4)  # as in the arbiter: callback threads must not wait 5 ms for the GIL
     if realtime_priority:  # this process too (the router and the measuring subscriber live here)
         from services.stop_arbiter.__main__ import set_realtime
 
