@@ -160,8 +160,10 @@ def extreme_point_index(model: RobotModel) -> np.ndarray:
     """Indices of the collision samples that can be extreme: every sample of a sphere, the end
     rings of a cylinder (its middle rings are convex combinations of them), a box's corners.
 
-    A convex function of the point (such as a point's speed) has its maximum over the samples
-    on this subset, so the speed bound evaluates it there only."""
+    Every other sample is a convex combination of these (a middle-ring sample lies between the
+    two end-ring samples at its angle), so the convex hull of this subset, in 3D or projected, is
+    the hull of all samples, and a convex function of the point (such as a point's speed) has its
+    maximum over the samples here. Qhull and the speed bound get this subset only."""
     q0 = np.clip(np.zeros(len(model.joint_names)), model.lower_rad, model.upper_rad)
     points = model.collision_points_in_world(q0, np.eye(4))
     keep = []
@@ -351,7 +353,7 @@ class CurtainPlanner:
                 )
                 margins[i] = margin
                 try:
-                    vertices = hull_xz(xz)
+                    vertices = hull_xz(xz[self._extreme[i]])  # the same hull, from far fewer points
                 except Exception as exc:  # Qhull on degenerate input: no hull we can trust
                     flagged[robot.robot_id] = f"convex hull failed: {type(exc).__name__}"
                     continue
