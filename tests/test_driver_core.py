@@ -115,7 +115,7 @@ def test_reference_once_a_period_and_safety_never_delayed_more_than_a_frame(cell
 
 def test_sweeps_step_planar_curtains_and_restart_gets_a_new_id(cell, full_model):
     cfg = cell.sensor(SENSOR).model_copy(update={"schedule": ["safety", "sweep"]})
-    slots, _ = _kinds(cfg, full_model, 400, start_ns=10**18)
+    slots, _ = _kinds(cfg, full_model, 1200, start_ns=10**18)
     sweeps = [s for s in slots if s.kind == "sweep"]
     size = sweeps[0].sweep_size
     assert size == round((cfg.sweep_max_m - cfg.sweep_min_m) / cfg.sweep_step_m) + 1
@@ -148,17 +148,15 @@ def test_empty_cell_has_no_false_hits_over_1000_frames(cell, full_model):
     cfg = cell.sensor(SENSOR)
     dev = SimDevice(full_model, cell, seed=11, decimate=4)
     core = DriverCore(cell, SENSOR, dev, seed=3)
-    table_z = 3.35 - 0.7
-    curtains = [
-        planar_ranges(full_model, table_z),  # the foot on the whole table top
-        planar_ranges(full_model, 3.35),  # on the floor
-        smooth_profile(full_model, table_z, 3.35, 200, 330, 60),  # table in some columns, floor in others
-    ]
+    # planar curtains over the depths of the table top and the floor (the sensor is tilted, so
+    # each lights a strip of them), and one curtain low over some columns and deep over others
+    curtains = [planar_ranges(full_model, z) for z in np.arange(2.5, 3.8, 0.1)]
+    curtains.append(smooth_profile(full_model, 2.7, 3.4, 200, 330, 60))
     assert all(full_model.galvo_feasible(r) for r in curtains)
     period = int(1e9 / cfg.fps)
     hits = detections = explained = i = 0
     while detections < 1000:
-        core.on_curtain(curtain(curtains[i % 3], seq=i + 1, stamp_ns=i * period))
+        core.on_curtain(curtain(curtains[i % len(curtains)], seq=i + 1, stamp_ns=i * period))
         out = core.step(i * period)
         i += 1
         if out.detection is not None:
@@ -167,7 +165,7 @@ def test_empty_cell_has_no_false_hits_over_1000_frames(cell, full_model):
             explained += core.last_hits.static_explained
             assert out.detection.healthy and out.detection.curtain_age_ns == out.detection.capture_ns - (i - 1) * period
     assert hits == 0
-    assert explained > 1000 * 100  # the static scene really was lit, and discounted, every frame
+    assert explained > 1000 * 50  # the static scene really was lit, and discounted, frame after frame
 
 
 def person(x_m, y_m, reflectance=0.5):
@@ -181,6 +179,31 @@ def person(x_m, y_m, reflectance=0.5):
     torso = Shape(owner="person", kind="capsule", world_from_shape=pose(1.2), size_m=[0.16, 0.5, 0.0], reflectance=reflectance)
     head = Shape(owner="person", kind="sphere", world_from_shape=pose(1.68), size_m=[0.11, 0.0, 0.0], reflectance=reflectance)
     return [*legs, torso, head]
+
+
+def person_spot(model, cell):
+    """World (x, y) where a standing person's torso is in view and in the laser's reach, clear of the tables."""
+    wfs = model.world_from_sensor
+    for s_row in (-0.5, 0.5, -0.4, 0.4, -0.3, 0.3):
+        for u in (0.05, 0.0, 0.1, -0.05, 0.15):
+            d = wfs[:3, :3] @ np.array([u, s_row, 1.0])
+            o = wfs[:3, 3]
+            p = o + (1.2 - o[2]) / d[2] * d  # where that pixel's ray meets torso height
+            clear = all(
+                abs(p[0] - b.center_xyz_m[0]) > 0.5 * b.size_m[0] + 0.45 or abs(p[1] - b.center_xyz_m[1]) > 0.5 * b.size_m[1] + 0.45
+                for b in cell.static.boxes
+            )
+            if clear:
+                return float(p[0]), float(p[1])
+    raise AssertionError("no clear spot for a person in this sensor's view")
+
+
+def torso_curtain(model, x, y):
+    """(ranges (W,), torso column): a curtain through the torso's front half in the person's
+    columns, deeper elsewhere, smooth enough for the galvo."""
+    t = model.to_sensor(np.array([[x, y, 1.2]]))[0]
+    col = int(round(model.fx * t[0] / t[2] + model.cx))
+    return smooth_profile(model, t[2] - 0.08, t[2] + 0.6, col - 80, col + 80, 60), col
 
 
 def distance_to_shapes(points, shapes):
@@ -204,12 +227,10 @@ def test_person_in_the_curtain_gives_points_on_the_person(cell, full_model):
     cfg = cell.sensor(SENSOR)
     dev = SimDevice(full_model, cell, seed=5, decimate=4)
     core = DriverCore(cell, SENSOR, dev, seed=3)
-    body = person(3.1, 1.95)
+    x, y = person_spot(full_model, cell)
+    body = person(x, y)
     dev.set_world(WorldState(stamp_ns=0, seq=0, sim_time_ns=0, robots=[], positions=[], shapes=body))
-    # a curtain through the torso in the person's columns, its foot on the floor elsewhere
-    px = full_model.to_sensor(np.array([[3.1, 1.95, 1.2]]))[0]
-    col = int(round(full_model.fx * px[0] / px[2] + full_model.cx))
-    ranges = smooth_profile(full_model, 2.2, 3.35, col - 80, col + 80, 60)
+    ranges, col = torso_curtain(full_model, x, y)
     assert full_model.galvo_feasible(ranges)
     owners = np.where(np.arange(FULL_W) < col, 0, 1).astype(np.int16)
     period = int(1e9 / cfg.fps)
@@ -231,7 +252,7 @@ def test_person_in_the_curtain_gives_points_on_the_person(cell, full_model):
     cols = np.round(full_model.fx * full_model.to_sensor(np.asarray(det.points_world, dtype=np.float64))[:, 0] / full_model.to_sensor(np.asarray(det.points_world, dtype=np.float64))[:, 2] + full_model.cx)
     assert np.all(det.owners[cols < col - 4] == 0) and np.all(det.owners[cols > col + 4] == 1)
     # a darker person is still seen, but returns less
-    dark = person(3.1, 1.95, reflectance=0.15)
+    dark = person(x, y, reflectance=0.15)
     dev.set_world(WorldState(stamp_ns=0, seq=0, sim_time_ns=0, robots=[], positions=[], shapes=dark))
     out = [core.step((100 + i) * period) for i in range(20)]
     det_dark = [o.detection for o in out if o.detection is not None]
@@ -241,9 +262,10 @@ def test_person_in_the_curtain_gives_points_on_the_person(cell, full_model):
 def test_static_map_discounts_returns_it_explains(cell, full_model):
     dev = SimDevice(full_model, cell, seed=5, decimate=4)
     core = DriverCore(cell, SENSOR, dev, seed=3)
-    body = person(3.1, 1.95)
+    x, y = person_spot(full_model, cell)
+    body = person(x, y)
     dev.set_world(WorldState(stamp_ns=0, seq=0, sim_time_ns=0, robots=[], positions=[], shapes=body))
-    ranges = planar_ranges(full_model, 2.2)
+    ranges, _ = torso_curtain(full_model, x, y)
     period = int(1e9 / 60)
     for i in range(3):
         core.step(i * period)  # reference frames
@@ -277,7 +299,7 @@ def test_no_curtain_stale_curtain_and_malformed_curtain(cell, full_model):
     assert sorted(det.uncovered_robots) == sorted(cell.sensor(SENSOR).guards)
     good = curtain(planar_ranges(full_model, 2.2), seq=5, stamp_ns=8 * period, flagged=("gp4-a2",))
     assert core.on_curtain(good)
-    bad = curtain(planar_ranges(full_model, 2.2)[:-1].tolist() + [2.2] * 0, seq=6, stamp_ns=9 * period, owners=np.zeros(FULL_W - 1, np.int16))
+    bad = curtain(planar_ranges(full_model, 2.2)[:-1], seq=6, stamp_ns=9 * period, owners=np.zeros(FULL_W - 1, np.int16))
     assert not core.on_curtain(bad)  # 511 columns: rejected, the previous curtain stays
     late = 8 * period + int(cell.safety.curtain_max_age_s * 1e9) + 5 * period
     det = core.step(late).detection
@@ -377,3 +399,22 @@ def test_hit_points_lie_on_the_imaged_curtain(cell, depth_m, col0):
     # the same surface at the static depth is explained away
     static[:] = depth_m + 0.01
     assert find_hits(img, ranges, m, static, noise_floor=0.05, tolerance_m=0.02).rows.size == 0
+
+
+def test_same_scenario_and_seed_same_outputs(cell, full_model):
+    def play(seed):
+        dev = SimDevice(full_model, cell, seed=seed, decimate=4)
+        core = DriverCore(cell, SENSOR, dev, seed=seed, start_ns=10**18)
+        x, y = person_spot(full_model, cell)
+        dev.set_world(WorldState(stamp_ns=0, seq=0, sim_time_ns=0, robots=["gp4-a1"], positions=[np.zeros(6)], shapes=person(x, y)))
+        core.on_curtain(curtain(torso_curtain(full_model, x, y)[0]))
+        outs = run(core, 60, int(1e9 / 60), t0=10**18)
+        dets = [encode(o.detection) for o in outs if o.detection is not None]
+        frames = [encode(o.frame) for o in outs if o.frame is not None]
+        images = [o.device_frame.intensity for o in outs]
+        return dets, frames, images
+
+    a, b, c = play(4), play(4), play(5)
+    assert a[0] == b[0] and a[1] == b[1]
+    assert all(np.array_equal(x, y) for x, y in zip(a[2], b[2]))
+    assert not all(np.array_equal(x, y) for x, y in zip(a[2], c[2]))

@@ -43,9 +43,10 @@ def make_curtain(model, seq, owner=1):
     )
 
 
-def person_world():
+def person_world(model):
+    """A standing body (a capsule) in front of the static scene, where the 2.2 m curtain cuts it."""
     pose = np.eye(4)
-    pose[:3, 3] = (3.1, 1.95, 1.0)
+    pose[:3, 3] = model.to_world(np.array([[0.05, -0.9, 2.3]]))[0]
     return WorldState(stamp_ns=now_ns(), seq=1, sim_time_ns=0, robots=[], positions=[],
                       shapes=[Shape(owner="person", kind="capsule", world_from_shape=pose, size_m=[0.18, 1.2, 0.0], reflectance=0.5)])
 
@@ -80,7 +81,7 @@ def test_curtain_in_detections_out_at_the_frame_rate(router, cell_path):
             world_pub = bus.publisher(keys.sim_world, SAFETY)
             assert wait_for_liveliness(bus.session, keys.alive("plc_driver", SENSOR), 5.0)
             time.sleep(0.3)  # declarations propagate through the router
-            world_pub.put(person_world())
+            world_pub.put(person_world(model))
             seq = 40
             got: list = []
             deadline = time.monotonic() + 8.0

@@ -42,6 +42,18 @@ def plate(depth_m: float, half_m: float = 0.6, reflectance: float = 0.8, x_m: fl
     return Solid("box", pose, (2 * half_m, 2 * half_m, 0.01), reflectance, "target")
 
 
+def clear_y(dev, z_t: float, half_m: float) -> float:
+    """A sensor-frame y for a plate at depth z_t on the optical axis with nothing static in front of it."""
+    m = dev.model
+    for y in (0.0, 1.0, -1.0, 0.5, -0.5, 1.5, -1.5):
+        cols = slice(max(0, int(m.cx - m.fx * half_m / z_t)), int(m.cx + m.fx * half_m / z_t) + 1)
+        rows = slice(max(0, int(m.cy + m.fy * (y - half_m) / z_t)), int(m.cy + m.fy * (y + half_m) / z_t) + 1)
+        patch = dev.static_depth_m[rows, cols]
+        if patch.size and patch.min() > z_t + 0.1:
+            return y
+    raise AssertionError(f"no clear spot at depth {z_t}")
+
+
 def ball(center, radius_m: float, reflectance: float) -> Solid:
     pose = np.eye(4)
     pose[:3, 3] = center
@@ -77,8 +89,8 @@ def test_depth_agrees_with_open3d_raycasting(cell, model):
     depth, _ = dev.depth_m()
     m = dev.model
     scene = o3d.t.geometry.RaycastingScene()
-    floor = o3d.geometry.TriangleMesh.create_box(20.0, 20.0, 0.001)
-    floor.translate((-8.0, -8.0, cell.static.floor_z_m - 0.001))
+    floor = o3d.geometry.TriangleMesh.create_box(200.0, 200.0, 0.001)
+    floor.translate((-100.0, -100.0, cell.static.floor_z_m - 0.001))
     scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(floor))
     for bx in cell.static.boxes:
         mesh = o3d.geometry.TriangleMesh.create_box(*bx.size_m)
@@ -95,16 +107,18 @@ def test_depth_agrees_with_open3d_raycasting(cell, model):
     a, b = dev.reference_columns
     mask = np.ones_like(depth, dtype=bool)
     mask[:, a:b] = False  # the reference sheet is not in the Open3D scene
+    mask &= depth < 30.0  # grazing rays far away: float32 in Open3D
     np.testing.assert_allclose(depth[mask], t_hit[mask], atol=2e-3)  # t along (u, s, 1) is depth
 
 
 @pytest.mark.parametrize("z_t", [1.5, 2.5, 3.2])
 def test_measured_thickness_follows_the_formula(cell, model, z_t):
     dev = SimDevice(model, cell, seed=0, decimate=4, noise_sigma=0.0, ambient=0.0)
-    dev.set_solids([plate(z_t, 0.3, y_m=1.0)])  # beside the table, which would hide it
+    y = clear_y(dev, z_t, 0.3)  # where the static scene does not hide it
+    dev.set_solids([plate(z_t, 0.3, y_m=y)])
     m = dev.model
     col = int(np.argmin(np.abs(m.column_dirs_xz[:, 0])))  # the column on the optical axis
-    row = int(round(m.cy + m.fy * 1.0 / z_t))
+    row = int(round(m.cy + m.fy * y / z_t))
     expected = float(m.thickness_m(z_t))
     steps = np.linspace(z_t - expected, z_t + expected, 801)
     lit = [dev.image(planar_ranges(m, z), 0).intensity[row, col] > 0 for z in steps]
@@ -119,8 +133,9 @@ def test_thickness_grows_with_depth(cell, model):
     col = int(np.argmin(np.abs(m.column_dirs_xz[:, 0])))
     widths = []
     for z_t in (1.5, 2.5, 3.2):
-        row = int(round(m.cy + m.fy * 1.0 / z_t))
-        dev.set_solids([plate(z_t, 0.3, y_m=1.0)])
+        y = clear_y(dev, z_t, 0.3)
+        row = int(round(m.cy + m.fy * y / z_t))
+        dev.set_solids([plate(z_t, 0.3, y_m=y)])
         steps = np.linspace(z_t - 0.2, z_t + 0.2, 801)
         lit = [dev.image(planar_ranges(m, z), 0).intensity[row, col] > 0 for z in steps]
         widths.append(np.ptp(steps[np.flatnonzero(lit)]))
@@ -177,11 +192,10 @@ def test_infeasible_curtain_is_clamped_and_flagged(cell, model):
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.floats(-0.35, 0.35), min_size=8, max_size=60), st.floats(1e-4, 0.01), st.floats(1e-6, 1e-3))
 def test_galvo_never_exceeds_its_limits(targets, vmax, amax):
-    out = track_galvo(np.array(targets), vmax, amax, 0.35)
+    out = track_galvo(np.array(targets), vmax, amax)
     step = np.diff(out)
     assert np.all(np.abs(step) <= vmax + 1e-12)
     assert np.all(np.abs(np.diff(step)) <= amax + 1e-12)
-    assert np.all(np.abs(out) <= 0.35 + 1e-12)
 
 
 @settings(max_examples=40, deadline=None)
@@ -194,42 +208,37 @@ def test_galvo_follows_feasible_paths_exactly(start, step0, accel, n):
     vmax, amax = 2e-3, 2e-5
     if np.any(np.abs(steps) > vmax) or np.any(np.abs(np.diff(steps)) > amax):
         return  # not a feasible path for these limits
-    np.testing.assert_allclose(track_galvo(targets, vmax, amax, 0.35), targets, atol=1e-12)
+    np.testing.assert_allclose(track_galvo(targets, vmax, amax), targets, atol=1e-12)
 
 
 def test_laser_shadow(cell, model):
-    """A box near the laser shadows floor points the camera still sees."""
+    """A box near the laser shadows points of a screen behind it that the camera still sees."""
     dev = SimDevice(model, cell, seed=0, decimate=4, noise_sigma=0.0)
     m = dev.model
-    occluder = Solid("box", np.array([[1, 0, 0, 0.45], [0, 1, 0, 0.0], [0, 0, 1, 1.0], [0, 0, 0, 1.0]]), (0.1, 0.6, 0.1), 0.5, "occluder")
-    dev.set_solids([occluder])
-    z_floor = 3.35
-    f = dev.image(planar_ranges(m, z_floor), 0)
+    z_screen = 2.2
+    occ_c, occ_h = np.array([0.45, 0.0, 1.0]), np.array([0.05, 0.3, 0.05])
+    occluder_pose = np.eye(4)
+    occluder_pose[:3, 3] = occ_c
+    dev.set_solids([plate(z_screen, 1.5, 0.8), Solid("box", occluder_pose, tuple(2 * occ_h), 0.5, "occluder")])
+    f = dev.image(planar_ranges(m, z_screen), 0)
     depth, _ = dev.depth_m()
     u = (np.arange(m.width) - m.cx) / m.fx
     s = (np.arange(m.height) - m.cy) / m.fy
-    rows, cols = np.nonzero(np.abs(depth - z_floor) < 1e-3)  # camera sees the floor here
-    p = np.stack([u[cols] * z_floor, s[rows] * z_floor, np.full(rows.size, z_floor)], axis=1)
+    rows, cols = np.nonzero(np.abs(depth - z_screen) < 1e-3)  # the camera sees the screen here
+    p = np.stack([u[cols] * z_screen, s[rows] * z_screen, np.full(rows.size, z_screen)], axis=1)
     laser = np.array([m.baseline_m, 0.0, 0.0])
     k = np.linspace(0.0, 1.0, 400)[None, :, None]
-    seg = laser + k * (p[:, None, :] - laser)  # points along laser -> floor point
+    seg = laser + k * (p[:, None, :] - laser)  # points along laser -> screen point
 
-    table = cell.static.boxes[0]
-    table_c = m.to_sensor(np.array([table.center_xyz_m]))[0]
-    table_h = 0.5 * np.array(table.size_m)  # the sensor looks straight down: axes stay aligned
-
-    def blocked(grow_m: float, c=np.array([0.45, 0.0, 1.0]), h=np.array([0.05, 0.3, 0.05])) -> np.ndarray:
-        inside = np.all(np.abs(seg - c) < h + grow_m, axis=-1)
-        return inside.any(axis=1)
-
-    by_table = blocked(0.03, table_c, table_h)  # the table shadows the floor beside it too
+    def blocked(grow_m: float) -> np.ndarray:
+        return np.all(np.abs(seg - occ_c) < occ_h + grow_m, axis=-1).any(axis=1)
 
     in_fov = np.isfinite(f.imaged_ranges_m[cols])
     lit = f.intensity[rows, cols] > 0.05
     # the shadow map has a coarse texel (about 2 cm at the occluder here): judge away from the edge
     deep_shadow = blocked(-0.03) & in_fov
-    clear = ~blocked(0.03) & ~by_table & in_fov
-    assert deep_shadow.sum() > 20  # the scene does cast a shadow the camera can see
+    clear = ~blocked(0.03) & in_fov
+    assert deep_shadow.sum() > 20 and clear.sum() > 1000  # the camera does see a shadow, and light
     assert not lit[deep_shadow].any()
     assert lit[clear].all()
 
@@ -246,24 +255,27 @@ def test_same_seed_same_frames(cell, model):
 
 def test_world_state_robots_and_actors_are_rendered(cell, model):
     dev = SimDevice(model, cell, seed=0, decimate=4)
-    empty, _ = dev.depth_m()
-    empty = empty.copy()
+    m = dev.model
+    empty = dev.depth_m()[0].copy()
+    robots_only = WorldState(stamp_ns=1, seq=1, sim_time_ns=1, robots=["gp4-a1", "gp4-a2", "unknown-robot"],
+                             positions=[np.zeros(6), np.zeros(6), np.zeros(6)], shapes=[])
+    dev.set_world(robots_only)
+    assert (dev.depth_m()[0] < empty - 0.05).sum() > 50  # the arms stand above the table
+    centre_sensor = np.array([0.1, -0.3, 2.0])
     pose = np.eye(4)
-    pose[:3, 3] = (3.0, 2.0, 1.0)
-    world = WorldState(
-        stamp_ns=1, seq=1, sim_time_ns=1, robots=["gp4-a1", "gp4-a2", "unknown-robot"],
-        positions=[np.zeros(6), np.zeros(6), np.zeros(6)],
-        shapes=[Shape(owner="person", kind="capsule", world_from_shape=pose, size_m=[0.2, 0.6, 0.0], reflectance=0.5)],
-    )
-    dev.set_world(world)
-    depth, _ = dev.depth_m()
-    nearer = depth < empty - 0.05
-    assert nearer.sum() > 100
-    # the capsule's top (world z = 1.0 + 0.3 + 0.2) is the nearest point of the actor: depth 3.35 - 1.5
-    pix = dev.model.to_sensor(np.array([[3.0, 2.0, 1.5]]))[0]
-    col = int(round(dev.model.fx * pix[0] / pix[2] + dev.model.cx))
-    row = int(round(dev.model.fy * pix[1] / pix[2] + dev.model.cy))
-    assert abs(depth[row, col] - 1.85) < 0.02
+    pose[:3, 3] = m.to_world(centre_sensor[None])[0]
+    r = 0.2
+    ball_world = WorldState(stamp_ns=2, seq=2, sim_time_ns=2, robots=[], positions=[],
+                            shapes=[Shape(owner="ball", kind="sphere", world_from_shape=pose, size_m=[r, 0.0, 0.0], reflectance=0.5)])
+    dev.set_world(ball_world)
+    depth = dev.depth_m()[0]
+    col = int(round(m.fx * centre_sensor[0] / centre_sensor[2] + m.cx))
+    row = int(round(m.fy * centre_sensor[1] / centre_sensor[2] + m.cy))
+    ray = np.array([(col - m.cx) / m.fx, (row - m.cy) / m.fy, 1.0])
+    # analytic nearest hit of that pixel's ray on the ball: |t ray - c| = r, depth = t
+    a, b, c = ray @ ray, ray @ centre_sensor, centre_sensor @ centre_sensor - r * r
+    t = (b - np.sqrt(b * b - a * c)) / a
+    assert abs(depth[row, col] - t) < 1e-4
 
 
 def test_reference_sheet_returns_its_level(cell, model):
@@ -276,3 +288,39 @@ def test_reference_sheet_returns_its_level(cell, model):
     outside[a:b] = False
     assert float(f.intensity[:, outside].max()) < 0.05  # laser off elsewhere: noise only
     assert math.isclose(f.capture_ns - f.start_ns, 0.5 * (model.width - 1) * model.column_time_s * 1e9, abs_tol=1)
+
+
+def test_rolling_shutter_images_each_column_block_at_its_own_time(cell, model):
+    """A fast ball (20 m/s along the columns) is imaged where it is when each column is exposed."""
+    dev = SimDevice(model, cell, seed=0, decimate=2, noise_sigma=0.0)
+    m = dev.model
+    z, r, v = 2.3, 0.1, 20.0
+    sfw = m.sensor_from_world
+
+    def world(t_ns, x_sensor):
+        p_world = m.to_world(np.array([[x_sensor, 1.0, z]]))[0]
+        pose = np.eye(4)
+        pose[:3, 3] = p_world
+        return WorldState(stamp_ns=t_ns, seq=1, sim_time_ns=t_ns, robots=[], positions=[],
+                          shapes=[Shape(owner="ball", kind="sphere", world_from_shape=pose, size_m=[r, 0.0, 0.0], reflectance=0.9)])
+
+    t0, t1 = 1_000_000_000, 1_010_000_000
+    x0 = -0.55
+    dev.set_world(world(t0, x0))
+    dev.set_world(world(t1, x0 + v * (t1 - t0) / 1e9))
+    start = t1
+    f = dev.image(planar_ranges(m, z - 0.5 * r), start)  # a ring on the ball's near half
+    row = int(round(m.cy + m.fy * 1.0 / z))
+    lit_cols = np.flatnonzero(f.intensity[row] > 0.05)
+    ct = m.column_time_s
+    # column c is exposed at start + c*ct; the ball's centre is then at x0 + v*(start - t0 + c*ct)
+    c_expected = (x0 + v * (start - t0) / 1e9 + m.cx * z / m.fx) / (z / m.fx - v * ct)
+    block_motion_cols = v * ct * (m.width / dev.motion_blocks) / (z / m.fx)  # how far it moves in a block, in columns
+    assert lit_cols.size > 3
+    assert abs(lit_cols.mean() - c_expected) < block_motion_cols
+    # rendered at the last snapshot instead (no motion history), it would be elsewhere
+    still = SimDevice(model, cell, seed=0, decimate=2, noise_sigma=0.0)
+    still.set_world(world(t1, x0 + v * (t1 - t0) / 1e9))
+    lit_still = np.flatnonzero(still.image(planar_ranges(m, z - 0.5 * r), start).intensity[row] > 0.05)
+    assert abs(lit_still.mean() - c_expected) > 2 * block_motion_cols
+    del sfw

@@ -2,8 +2,8 @@
 
 Full resolution by default (640 rows x 512 columns), the testbed's sensor plc-blue, all four GP4
 arms in motion (a new world every frame, their links from their joints) and a person standing in
-view, imaging a planar safety-like curtain at the arms' height (the worst case for the renderer:
-every column's slab crosses the arms). Reports the median time of ``SimDevice.image()`` (fps =
+view, imaging a planar curtain through the arms' shoulders (the worst case for the renderer: every
+column's slab crosses the arms). Reports the median time of ``SimDevice.image()`` (fps =
 1000 / ms_p50) and, separately, of ``set_world()``. JSON names (fps, rows, cols, ms_p50) are read
 by tooling: keep them.
 """
@@ -42,6 +42,26 @@ def person_shapes(x_m: float, y_m: float, reflectance: float = 0.5) -> list[Shap
     return [Shape(owner="person", kind=k, world_from_shape=_pose(p), size_m=list(s), reflectance=reflectance) for k, p, s in parts]
 
 
+def person_spot(model: SensorModel, cell) -> tuple[float, float]:
+    """World (x, y) where a standing person's torso is in view and in the laser's reach, clear of the tables."""
+    wfs = model.world_from_sensor
+    for s_row in (-0.5, 0.5, -0.4, 0.4, -0.3, 0.3):
+        for u in (0.05, 0.0, 0.1, -0.05, 0.15):
+            d = wfs[:3, :3] @ np.array([u, s_row, 1.0])
+            o = wfs[:3, 3]
+            p = o + (1.2 - o[2]) / d[2] * d
+            if all(abs(p[0] - b.center_xyz_m[0]) > 0.5 * b.size_m[0] + 0.45 or abs(p[1] - b.center_xyz_m[1]) > 0.5 * b.size_m[1] + 0.45 for b in cell.static.boxes):
+                return float(p[0]), float(p[1])
+    return float(wfs[0, 3]), float(wfs[1, 3])
+
+
+def arms_depth_m(model: SensorModel, cell) -> float:
+    """Sensor depth of the guarded arms' shoulders (0.33 m above their bases): a curtain there cuts them."""
+    guards = cell.sensor(model.sensor_id).guards
+    pts = np.array([cell.robot(r).world_from_base[:3, 3] + (0.0, 0.0, 0.33) for r in guards])
+    return float(np.median(model.to_sensor(pts)[:, 2]))
+
+
 def moving_world(cell, frame: int, fps: float, person: list[Shape]) -> WorldState:
     """The cell's robots on smooth pick-and-place-like joint paths at frame `frame`."""
     t = frame / fps
@@ -63,19 +83,21 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--sensor", default="plc-blue")
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--decimate", type=int, default=1)
-    ap.add_argument("--depth-m", type=float, default=2.35, help="depth of the planar curtain (default 2.35: through the arms)")
+    ap.add_argument("--depth-m", type=float, default=None, help="depth of the planar curtain (default: through the guarded arms' shoulders)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--motion-blocks", type=int, default=None, help="rolling-shutter column blocks (default: the device's)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     from services.plc_driver.devices.sim import SimDevice
 
     cell = load_cell(args.cell)
     cfg = cell.sensor(args.sensor)
-    dev = SimDevice(SensorModel.from_config(cfg), cell, seed=args.seed, decimate=args.decimate)
+    extra = {} if args.motion_blocks is None else {"motion_blocks": args.motion_blocks}
+    dev = SimDevice(SensorModel.from_config(cfg), cell, seed=args.seed, decimate=args.decimate, **extra)
     fps_cam = cfg.fps
-    wx, wy = cfg.xyz_m[0], cfg.xyz_m[1]
-    person = person_shapes(wx + 0.2, wy - 1.0)
-    ranges = planar_ranges(dev.model, args.depth_m)
+    person = person_shapes(*person_spot(dev.model, cell))
+    depth_m = args.depth_m if args.depth_m is not None else round(arms_depth_m(dev.model, cell), 3)
+    ranges = planar_ranges(dev.model, depth_m)
     worlds = [moving_world(cell, i, fps_cam, person) for i in range(args.frames)]
     for i in range(5):  # warm-up (Pinocchio data, caches)
         dev.set_world(worlds[i])
@@ -107,7 +129,8 @@ def main(argv: list[str]) -> int:
             "robots_in_motion": len(cell.robots),
             "person_primitives": len(person),
             "dynamic_primitives": len(dev._solids),
-            "curtain": f"planar at depth {args.depth_m} m",
+            "curtain": f"planar at depth {depth_m} m",
+            "motion_blocks": dev.motion_blocks,
             "lit_pixels_p50": int(np.median(lit)),
         },
     }

@@ -82,35 +82,29 @@ def solid_from_world(kind: str, world_from_shape: np.ndarray, size_m, reflectanc
 _SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
 
 
-def pixel_rects(view: View, solids: list[Solid]) -> tuple[list[tuple[int, int, int, int] | None], np.ndarray]:
-    """pixel_rect for many solids at once (one vectorised projection), and (N, 2) bounds of each
-    solid's depth in the view (from its bounding box corners)."""
-    if not solids:
-        return [], np.zeros((0, 2))
-    e = np.stack([s.half_extents() for s in solids])  # (N, 3)
-    pose = np.stack([s.sensor_from_shape for s in solids])  # (N, 4, 4)
-    local = _SIGNS[None, :, :] * e[:, None, :]  # (N, 8, 3)
-    corners = np.einsum("nij,nkj->nki", pose[:, :3, :3], local) + (pose[:, None, :3, 3] - view.origin_sensor)
+def pixel_rects(view: View, poses: np.ndarray, half_extents: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vectorised pixel_rect for N solids given their poses (N, 4, 4) (sensor_from_shape) and
+    bounding-box half extents (N, 3): rects (N, 4) int (row0, row1, col0, col1), ok (N,) bool
+    (False: outside the image), and (N, 2) bounds of each solid's depth in the view."""
+    n = poses.shape[0]
+    if n == 0:
+        return np.zeros((0, 4), dtype=np.int64), np.zeros(0, dtype=bool), np.zeros((0, 2))
+    local = _SIGNS[None, :, :] * half_extents[:, None, :]  # (N, 8, 3)
+    corners = np.einsum("nij,nkj->nki", poses[:, :3, :3], local) + (poses[:, None, :3, 3] - view.origin_sensor)
     z = corners[..., 2]
     zmin, zmax = z.min(axis=1), z.max(axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = corners[..., 0] / z
-        s = corners[..., 1] / z
-    c0 = np.floor(view.fx * u.min(axis=1) + view.cx)
-    c1 = np.ceil(view.fx * u.max(axis=1) + view.cx) + 1
-    r0 = np.floor(view.fy * s.min(axis=1) + view.cy)
-    r1 = np.ceil(view.fy * s.max(axis=1) + view.cy) + 1
-    out: list[tuple[int, int, int, int] | None] = []
-    for n in range(len(solids)):
-        if zmax[n] <= _NEAR_M:
-            out.append(None)
-        elif zmin[n] <= _NEAR_M:
-            out.append((0, view.rows, 0, view.cols))
-        else:
-            a, b = max(0, int(c0[n])), min(view.cols, int(c1[n]))
-            c, d = max(0, int(r0[n])), min(view.rows, int(r1[n]))
-            out.append((c, d, a, b) if a < b and c < d else None)
-    return out, np.stack([zmin, zmax], axis=1)
+    zs = np.maximum(z, _NEAR_M)
+    u = corners[..., 0] / zs
+    s = corners[..., 1] / zs
+    rects = np.empty((n, 4), dtype=np.int64)
+    rects[:, 0] = np.clip(np.floor(view.fy * s.min(axis=1) + view.cy), 0, view.rows)
+    rects[:, 1] = np.clip(np.ceil(view.fy * s.max(axis=1) + view.cy) + 1, 0, view.rows)
+    rects[:, 2] = np.clip(np.floor(view.fx * u.min(axis=1) + view.cx), 0, view.cols)
+    rects[:, 3] = np.clip(np.ceil(view.fx * u.max(axis=1) + view.cx) + 1, 0, view.cols)
+    near = zmin <= _NEAR_M
+    rects[near] = (0, view.rows, 0, view.cols)  # reaches behind or too near the origin: whole image
+    ok = (zmax > _NEAR_M) & (rects[:, 0] < rects[:, 1]) & (rects[:, 2] < rects[:, 3])
+    return rects, ok, np.stack([zmin, zmax], axis=1)
 
 
 def pixel_rect(view: View, solid: Solid) -> tuple[int, int, int, int] | None:

@@ -53,7 +53,10 @@ Z_REF_M = 2.0  # a white surface at this depth returns ~1 on the curtain's centr
 AMBIENT = 0.01  # ambient light left after the sensor's ambient subtraction
 NOISE_SIGMA = 0.006  # read noise, in intensity units
 REFERENCE_LEVEL = 0.7
-SHADOW_EPS_M = 0.03  # a point is shadowed when the laser sees something this much nearer
+SHADOW_EPS_M = 0.03
+MOTION_BLOCKS = 8  # column blocks of the rolling shutter, each rendered at its own exposure time
+MAX_EXTRAPOLATION_S = 0.05
+SLOW_MOTION_M = 0.005  # solids moving less than this during a frame are rendered once, at mid-exposure  # a point is shadowed when the laser sees something this much nearer
 
 
 def decimated_config(cfg: SensorConfig, factor: int) -> SensorConfig:
@@ -72,11 +75,12 @@ def decimated_config(cfg: SensorConfig, factor: int) -> SensorConfig:
     return cfg.model_copy(update=dict(intrinsics=intr, reference=ref))
 
 
-def track_galvo(angles_rad: np.ndarray, max_step_rad: float, max_step_change_rad: float, half_fov_rad: float) -> np.ndarray:
+def track_galvo(angles_rad: np.ndarray, max_step_rad: float, max_step_change_rad: float) -> np.ndarray:
     """Beam angles (W,) a galvo produces when commanded angles_rad (NaN = laser off, which breaks
     the chain: the galvo is free to reposition while the laser is off). A chain that satisfies the
     limits is followed exactly; otherwise the galvo moves toward each target as fast as its
-    velocity and acceleration limits allow."""
+    velocity and acceleration limits allow (it may overshoot; the mirror's travel exceeds the
+    laser's usable FOV, and the caller blanks the laser outside it)."""
     out = np.array(angles_rad, dtype=np.float64)
     prev = math.nan
     step = 0.0
@@ -96,9 +100,28 @@ def track_galvo(angles_rad: np.ndarray, max_step_rad: float, max_step_change_rad
         want = max(step - max_step_change_rad, min(step + max_step_change_rad, want))
         want = max(-max_step_rad, min(max_step_rad, want))
         step = want
-        prev = max(-half_fov_rad, min(half_fov_rad, prev + step))
+        prev = prev + step
         out[c] = prev
     return out
+
+
+class _Scene:
+    """The dynamic solids of one instant (or one block of columns) with their pixel rectangles
+    in the camera and laser views, as arrays."""
+
+    def __init__(self, base: list[Solid], poses: np.ndarray, cam, laser):
+        self.base = base  # kind, size, reflectance, owner of each solid
+        self.poses = poses  # (N, 4, 4) sensor_from_shape
+        self.cam_rects, self.cam_ok, self.cam_zrange = cam
+        self.laser_rects, self.laser_ok, self.laser_zrange = laser
+
+    def solid(self, n: int) -> Solid:
+        b = self.base[n]
+        return b if b.sensor_from_shape is self.poses[n] else Solid(b.kind, self.poses[n], b.size_m, b.reflectance, b.owner)
+
+
+def _same_structure(a: list[Solid], b: list[Solid]) -> bool:
+    return len(a) == len(b) and all(x.kind == y.kind and x.owner == y.owner and x.size_m == y.size_m for x, y in zip(a, b))
 
 
 class SimDevice:
@@ -113,6 +136,7 @@ class SimDevice:
         decimate: int = 1,
         noise_sigma: float = NOISE_SIGMA,
         ambient: float = AMBIENT,
+        motion_blocks: int = MOTION_BLOCKS,
     ):
         if decimate < 1 or sensor_model.width // decimate < 2:
             raise ValueError(f"decimate must be >= 1 and leave >= 2 columns, got {decimate}")
@@ -152,6 +176,7 @@ class SimDevice:
         self._s = self.camera.s.astype(np.float32)
         self._dz = m.column_dirs_xz[:, 1].copy()
         self._robot_bases: dict[str, np.ndarray] = {}
+        self.motion_blocks = int(motion_blocks)
         self.set_solids([])
         self.world_stamp_ns = 0
 
@@ -221,15 +246,75 @@ class SimDevice:
                 solids.append(solid_from_world(prim.kind, wfp, size, ROBOT_REFLECTANCE, sfw, owner=robot_id))
         for shape in world.shapes:
             solids.append(solid_from_world(shape.kind, shape.world_from_shape, shape.size_m, shape.reflectance, sfw, owner=shape.owner))
-        self.set_solids(solids)
+        prev = self._solids if self._world_stamp is not None and world.stamp_ns > self._world_stamp else None
+        if prev is not None and _same_structure(prev, solids):
+            self._prev = (self._world_stamp, np.stack([x.sensor_from_shape for x in prev]) if prev else np.zeros((0, 4, 4)))
+        else:
+            self._prev = None
+        self._set(solids)
+        self._world_stamp = int(world.stamp_ns)
         self.world_stamp_ns = world.stamp_ns
 
     def set_solids(self, solids: list[Solid]) -> None:
-        """Replace the dynamic world with primitives already in the sensor frame (tests, benches)."""
-        self._solids = list(solids)
-        self._cam_rects, self._cam_zrange = pixel_rects(self.camera, self._solids)
-        self._laser_rects, self._laser_zrange = pixel_rects(self.laser_view, self._solids)
+        """Replace the dynamic world with primitives already in the sensor frame (tests, benches);
+        no motion history: the frame shows them as given."""
+        self._prev = None
+        self._world_stamp = None
+        self._set(list(solids))
+
+    def _set(self, solids: list[Solid]) -> None:
+        self._solids = solids
+        self._half = np.stack([x.half_extents() for x in solids]) if solids else np.zeros((0, 3))
+        poses = np.stack([x.sensor_from_shape for x in solids]) if solids else np.zeros((0, 4, 4))
+        self._poses = poses
+        self._scene = _Scene(solids, poses, pixel_rects(self.camera, poses, self._half), pixel_rects(self.laser_view, poses, self._half))
+        self._scene.poses = [x.sensor_from_shape for x in solids]  # identity with base: no copies
         self._cache_depth: tuple[np.ndarray, np.ndarray] | None = None
+
+    def _scenes(self, start_ns: int) -> list[tuple[int, int, _Scene]]:
+        """(col0, col1, scene) per block of columns: the world at each block's exposure time,
+        moved linearly from the two latest world snapshots (extrapolated up to MAX_EXTRAPOLATION_S
+        past the latest); a single block showing the latest world when there is no history."""
+        w = self.model.width
+        if self._prev is None or self.motion_blocks <= 1 or not self._solids:
+            return [(0, w, self._scene)]
+        t0, p0 = self._prev
+        t1 = self._world_stamp
+        p1 = self._poses
+        span = t1 - t0
+        alpha_max = 1.0 + MAX_EXTRAPOLATION_S * 1e9 / span
+        turned = np.abs(p1[:, :3, :3] - p0[:, :3, :3]).max(axis=(1, 2)) > 0.3  # > ~17 deg: do not blend
+        edges = np.linspace(0, w, self.motion_blocks + 1).round().astype(int)
+        ct_ns = self.model.column_time_s * 1e9
+        mids = start_ns + 0.5 * (edges[:-1] + edges[1:] - 1) * ct_ns
+        alpha = np.clip((mids - t0) / span, 0.0, alpha_max)  # (B,)
+        alpha_mid = float(np.clip((start_ns + 0.5 * (w - 1) * ct_ns - t0) / span, 0.0, alpha_max))
+        p0 = p0.copy()
+        p0[turned, :3, :3] = p1[turned, :3, :3]
+        delta = p1 - p0
+        # how far each solid moves during the frame (translation plus rotation times its size)
+        sweep = (alpha[-1] - alpha[0]) * (np.linalg.norm(delta[:, :3, 3], axis=1) + np.abs(delta[:, :3, :3]).max(axis=(1, 2)) * self._half.max(axis=1))
+        slow = sweep < SLOW_MOTION_M
+        out = []
+        idx_slow = np.flatnonzero(slow)
+        if idx_slow.size:
+            poses = p0[idx_slow] + alpha_mid * delta[idx_slow]
+            half = self._half[idx_slow]
+            base = [self._solids[i] for i in idx_slow]
+            out.append((0, w, _Scene(base, poses, pixel_rects(self.camera, poses, half), pixel_rects(self.laser_view, poses, half))))
+        idx_fast = np.flatnonzero(~slow)
+        if idx_fast.size:
+            n = idx_fast.size
+            poses = p0[idx_fast][None] + alpha[:, None, None, None] * delta[idx_fast][None]  # (B, n, 4, 4)
+            flat = poses.reshape(-1, 4, 4)
+            half = np.tile(self._half[idx_fast], (self.motion_blocks, 1))
+            cam = pixel_rects(self.camera, flat, half)
+            las = pixel_rects(self.laser_view, flat, half)
+            base = [self._solids[i] for i in idx_fast]
+            for k in range(self.motion_blocks):
+                sl = slice(k * n, (k + 1) * n)
+                out.append((int(edges[k]), int(edges[k + 1]), _Scene(base, poses[k], tuple(a[sl] for a in cam), tuple(a[sl] for a in las))))
+        return out
 
     # ------------------------------------------------------------------ imaging
 
@@ -242,7 +327,8 @@ class SimDevice:
             return cmd, np.where(np.isfinite(cmd), self._stuck_angle, np.nan)
         if m.galvo_feasible(np.where(np.isfinite(cmd), ranges_m, np.nan)):
             return cmd, cmd
-        return cmd, track_galvo(cmd, m.max_step_rad, m.max_step_change_rad, m.laser_half_fov_rad)
+        actual = track_galvo(cmd, m.max_step_rad, m.max_step_change_rad)
+        return cmd, np.where(np.abs(actual) <= m.laser_half_fov_rad, actual, np.nan)  # blanked outside the FOV
 
     def depth_m(self) -> tuple[np.ndarray, np.ndarray]:
         """Camera depth (H, W) f4 (inf = nothing) and reflectance (H, W) f4 of the current world
@@ -250,11 +336,11 @@ class SimDevice:
         if self._cache_depth is None:
             depth = self.static_depth_m.copy()
             refl = self._static_refl.copy()
-            for solid, rect in zip(self._solids, self._cam_rects):
-                if rect is None:
-                    continue
-                r0, r1, c0, c1 = rect
-                t = cast_solid(self.camera, solid, rect)
+            sc = self._scene
+            for n in np.flatnonzero(sc.cam_ok):
+                solid = sc.solid(n)
+                r0, r1, c0, c1 = (int(v) for v in sc.cam_rects[n])
+                t = cast_solid(self.camera, solid, (r0, r1, c0, c1))
                 d = depth[r0:r1, c0:c1]
                 nearer = t < d
                 if nearer.any():
@@ -263,50 +349,52 @@ class SimDevice:
             self._cache_depth = (depth, refl)
         return self._cache_depth
 
-    def _shadowed(self, il: np.ndarray, jl: np.ndarray, z: np.ndarray) -> np.ndarray:
+    def _shadowed(self, scene: _Scene, il: np.ndarray, jl: np.ndarray, z: np.ndarray) -> np.ndarray:
         """For surface points seen at laser-view pixels (il, jl) with depth z: hidden from the laser."""
         hidden = self._static_shadow[il, jl] < z - SHADOW_EPS_M
         zmax = float(z.max())
-        for n, rect in enumerate(self._laser_rects):
-            if rect is None or self._laser_zrange[n, 0] >= zmax - SHADOW_EPS_M:
-                continue  # outside the laser's view, or wholly behind every point
-            r0, r1, c0, c1 = rect
+        for n in np.flatnonzero(scene.laser_ok & (scene.laser_zrange[:, 0] < zmax - SHADOW_EPS_M)):
+            # (solids wholly behind every point cannot shadow them)
+            r0, r1, c0, c1 = (int(v) for v in scene.laser_rects[n])
             k = np.flatnonzero((il >= r0) & (il < r1) & (jl >= c0) & (jl < c1) & ~hidden)
             if not k.size:
                 continue
             sub = (int(il[k].min()), int(il[k].max()) + 1, int(jl[k].min()), int(jl[k].max()) + 1)
-            t = cast_solid(self.laser_view, self._solids[n], sub)
+            t = cast_solid(self.laser_view, scene.solid(n), sub)
             hidden[k] = t[il[k] - sub[0], jl[k] - sub[2]] < z[k] - SHADOW_EPS_M
         return hidden
 
-    def _lit_depth(self, zc: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _lit_depth(self, scenes, zc: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Depth and reflectance (H, W), exact at every pixel whose surface may lie in the curtain's
         slab, and the mask of those pixels. A solid is cast only over the columns where it can
         matter: its depth range meets the column's slab, or it may hide a static surface that
-        lies in the slab."""
+        lies in the slab (and only over its scene's block of columns)."""
         depth = self.static_depth_m.copy()
         refl = self._static_refl.copy()
         lit = np.abs(depth - zc) < half
         lo, hi = zc - half, zc + half
         touched = []
-        for n, rect in enumerate(self._cam_rects):
-            if rect is None:
-                continue
-            r0, r1, c0, c1 = rect
-            zmin, zmax = self._cam_zrange[n]
-            cols = (lo[c0:c1] <= zmax) & (hi[c0:c1] >= zmin)
-            cols |= lit[r0:r1, c0:c1].any(axis=0)
-            k = np.flatnonzero(cols)
-            if not k.size:
-                continue
-            sub = (r0, r1, c0 + int(k[0]), c0 + int(k[-1]) + 1)
-            t = cast_solid(self.camera, self._solids[n], sub)
-            d = depth[sub[0]:sub[1], sub[2]:sub[3]]
-            nearer = t < d
-            if nearer.any():
-                np.copyto(d, t, where=nearer, casting="unsafe")
-                refl[sub[0]:sub[1], sub[2]:sub[3]][nearer] = self._solids[n].reflectance
-                touched.append(sub)
+        for b0, b1, scene in scenes:
+            for n in np.flatnonzero(scene.cam_ok & (scene.cam_rects[:, 2] < b1) & (scene.cam_rects[:, 3] > b0)):
+                r0, r1, c0, c1 = (int(v) for v in scene.cam_rects[n])
+                c0, c1 = max(c0, b0), min(c1, b1)
+                if c0 >= c1:
+                    continue
+                zmin, zmax = scene.cam_zrange[n]
+                cols = (lo[c0:c1] <= zmax) & (hi[c0:c1] >= zmin)
+                cols |= lit[r0:r1, c0:c1].any(axis=0)
+                k = np.flatnonzero(cols)
+                if not k.size:
+                    continue
+                sub = (r0, r1, c0 + int(k[0]), c0 + int(k[-1]) + 1)
+                solid = scene.solid(n)
+                t = cast_solid(self.camera, solid, sub)
+                d = depth[sub[0]:sub[1], sub[2]:sub[3]]
+                nearer = t < d
+                if nearer.any():
+                    np.copyto(d, t, where=nearer, casting="unsafe")
+                    refl[sub[0]:sub[1], sub[2]:sub[3]][nearer] = solid.reflectance
+                    touched.append(sub)
         for r0, r1, c0, c1 in touched:
             lit[r0:r1, c0:c1] = np.abs(depth[r0:r1, c0:c1] - zc[c0:c1]) < half[c0:c1]
         return depth, refl, lit
@@ -321,7 +409,8 @@ class SimDevice:
         finite = np.isfinite(actual)
         if finite.any():
             self._last_angle = float(actual[finite][-1])
-        clamped = bool(np.any(np.abs(actual[finite] - cmd[finite]) > 1e-6))
+        planned = np.isfinite(cmd)
+        clamped = bool(np.any(~finite[planned]) or np.any(np.abs(actual[planned & finite] - cmd[planned & finite]) > 1e-6))
         imaged = m.ranges_from_laser_angles(actual)
         commanded = np.where(np.isfinite(cmd), ranges, np.nan)
 
@@ -334,7 +423,8 @@ class SimDevice:
             off = ~np.isfinite(zc)
             zc[off] = -1e6  # laser-off columns: no surface is ever inside their slab
             half[off] = 0.0
-            depth, refl, lit_mask = self._lit_depth(zc, half)
+            scenes = self._scenes(int(start_ns))
+            depth, refl, lit_mask = self._lit_depth(scenes, zc, half)
             idx = np.flatnonzero(lit_mask)
             if idx.size:
                 rows, cols = np.divmod(idx, m.width)
@@ -348,8 +438,10 @@ class SimDevice:
                 inside = (jl >= 0) & (jl < lv.cols) & (il >= 0) & (il < lv.rows)
                 lit = on_sheet.copy()
                 test = inside & ~on_sheet
-                if test.any():
-                    lit[test] = ~self._shadowed(il[test], jl[test], z[test])
+                for b0, b1, scene in scenes:
+                    sel = test & (cols >= b0) & (cols < b1)
+                    if sel.any():
+                        lit[sel] = ~self._shadowed(scene, il[sel], jl[sel], z[sel])
                 signal = weight * refl.ravel()[idx] * np.float32(self.laser_power) * (np.float32(Z_REF_M) / z) ** 2
                 img.ravel()[idx[lit]] += signal[lit]
         np.clip(img, 0.0, 1.0, out=img)
