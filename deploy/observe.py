@@ -1,0 +1,189 @@
+"""Watching a running cell from the outside: a Zenoh session that records what the services
+publish (for ``deploy.report``) and keeps a live view of it (rich).
+
+It subscribes like any tool would (``plcsafe echo`` style) and never talks back to the
+services. Hits are attributed to actors with the simulator's ground truth (``sim/world``),
+which only a simulated cell has.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from typing import Any
+
+import numpy as np
+
+from common.bus import Bus, ZenohOptions
+from common.config import Cell
+from common.messages import (
+    ArbiterState,
+    Detection,
+    Health,
+    Incident,
+    IntrusionEvent,
+    RobotStatus,
+    SafetyCurtain,
+    WorldState,
+)
+from common.shapes import nearest_owner
+from deploy.report import CurtainRecord, DetectionRecord, Recording
+
+# A hit lies on an actor when it is within this distance of the actor's surface: the curtain
+# is up to ~0.2 m thick at the far end of the sweep range, and the hit point is the sheet's
+# centre, so it can sit half a thickness from the surface.
+ATTRIBUTION_M = 0.12
+
+
+class Observer:
+    """Records one run of a cell and summarises it for a live view."""
+
+    def __init__(self, cell: Cell, opts: ZenohOptions, *, sensor_modes: dict[str, str] | None = None,
+                 actor_kinds: dict[str, str] | None = None):
+        self.cell, self.opts = cell, opts
+        self.rec = Recording(
+            sensor_modes=dict(sensor_modes or {s.id: "dynamic" for s in cell.sensors}),
+            guards={s.id: list(s.guards) for s in cell.sensors},
+            actor_kinds=dict(actor_kinds or {}),
+        )
+        self._worlds: deque[WorldState] = deque(maxlen=120)
+        self.health: dict[str, Health] = {}
+        self.state: dict[str, tuple[str, str]] = {}
+        self.events: deque[str] = deque(maxlen=10)
+        self.bus: Bus | None = None
+
+    def __enter__(self) -> "Observer":
+        keys = self.cell.keys
+        self.bus = Bus(self.opts, keys, "observer", f"demo-{int(time.time())}").__enter__()
+        b = self.bus
+        b.subscribe(keys.sim_world)
+        b.subscribe(keys.sim_intrusion)
+        b.subscribe(keys.arbiter_state)
+        b.subscribe(keys.arbiter_incident)
+        for s in self.cell.sensors:
+            b.subscribe(keys.detections(s.id))
+            b.subscribe(keys.curtain(s.id))
+            b.subscribe(keys.health(s.id))
+        for r in self.cell.robots:
+            b.subscribe(keys.status(r.id))
+        self.rec.started_ns = time.time_ns()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.rec.ended_ns = time.time_ns()
+        if self.bus is not None:
+            self.bus.close()
+
+    # ------------------------------------------------------------------ recording
+
+    def pump(self, timeout_s: float) -> None:
+        """Take what arrived (waiting up to timeout_s) into the recording."""
+        assert self.bus is not None
+        for item in self.bus.poll(timeout_s):
+            msg = item.message
+            if msg is None:
+                continue
+            if isinstance(msg, WorldState):
+                self._worlds.append(msg)
+                for sh in msg.shapes:
+                    self.rec.actor_kinds.setdefault(sh.owner, "other")
+            elif isinstance(msg, Detection):
+                self._on_detection(msg, item.recv_ns)
+            elif isinstance(msg, SafetyCurtain):
+                self.rec.curtains.setdefault(msg.sensor, []).append(
+                    CurtainRecord(msg.stamp_ns, msg.plan_ns, msg.feasible, msg.margin_m, list(msg.flagged_robots)))
+            elif isinstance(msg, IntrusionEvent):
+                self.rec.intrusions.append(msg)
+                self.events.append(f"{_clock(msg.intrusion_ns)} {msg.actor} entered the zone of {msg.robot}")
+            elif isinstance(msg, Incident):
+                first = msg.incident_id not in self.rec.incidents
+                self.rec.incidents[msg.incident_id] = msg
+                if first:
+                    self.events.append(f"{_clock(msg.permit_withdrawn_ns)} STOP {msg.robot}: {msg.cause} ({msg.sensor})")
+            elif isinstance(msg, ArbiterState):
+                new = dict(zip(msg.robots, msg.states))
+                for r, s in new.items():
+                    old = self.state.get(r, ("", ""))[0]
+                    if old and old != s and s == "RUNNING":
+                        self.events.append(f"{_clock(msg.stamp_ns)} {r} resumed")
+                self.state = {r: (s, c) for r, s, c in zip(msg.robots, msg.states, msg.causes)}
+                self.rec.states.append((item.recv_ns, new))
+            elif isinstance(msg, RobotStatus):
+                self.rec.statuses.setdefault(msg.robot, []).append((msg.stamp_ns, msg.mode, msg.speed_mps))
+            elif isinstance(msg, Health):
+                self.health[msg.sensor] = msg
+
+    def _world_at(self, t_ns: int) -> WorldState | None:
+        if not self._worlds:
+            return None
+        return min(self._worlds, key=lambda w: abs(w.sim_time_ns - t_ns))
+
+    def _on_detection(self, det: Detection, recv_ns: int) -> None:
+        actor_hits: dict[str, int] = {}
+        if det.points_world.shape[0]:
+            world = self._world_at(det.capture_ns)
+            if world is not None and world.shapes:
+                owners, dist = nearest_owner(det.points_world, list(world.shapes))
+                for o, d in zip(owners, dist):
+                    if d <= ATTRIBUTION_M:
+                        actor_hits[o] = actor_hits.get(o, 0) + 1
+        self.rec.detections.setdefault(det.sensor, []).append(DetectionRecord(
+            det.capture_ns, recv_ns, int(det.points_world.shape[0]), actor_hits, det.curtain_age_ns, det.healthy))
+
+    # ------------------------------------------------------------------ live view
+
+    def _recent_rate(self, stamps: list[int], window_s: float = 2.0) -> float:
+        if not stamps:
+            return 0.0
+        hi = stamps[-1]
+        recent = [t for t in stamps[-400:] if hi - t <= window_s * 1e9]
+        return (len(recent) - 1) / window_s if len(recent) > 1 else 0.0
+
+    def renderable(self, title: str) -> Any:
+        """A rich renderable of the cell's state right now."""
+        from rich.console import Group
+        from rich.table import Table
+
+        robots = Table(title="robots", expand=True)
+        for col in ("robot", "arbiter", "robot mode", "speed m/s", "cause"):
+            robots.add_column(col)
+        for r in self.cell.robots:
+            st, cause = self.state.get(r.id, ("-", ""))
+            status = self.rec.statuses.get(r.id)
+            mode, speed = (status[-1][1], f"{status[-1][2]:.2f}") if status else ("-", "-")
+            style = {"RUNNING": "green", "STOPPING": "yellow", "STOPPED": "red"}.get(st, "")
+            robots.add_row(r.id, f"[{style}]{st}[/]" if style else st, mode, speed, cause[:70])
+        sensors = Table(title="sensors", expand=True)
+        for col in ("sensor", "mode", "curtains/s", "safety frames/s", "plan ms p50", "hits (2 s)", "health"):
+            sensors.add_column(col)
+        for s in self.cell.sensors:
+            cur = self.rec.curtains.get(s.id, [])
+            det = self.rec.detections.get(s.id, [])
+            plan = np.median([c.plan_ns for c in cur[-120:]]) / 1e6 if cur else float("nan")
+            hits = sum(d.hits for d in det[-120:] if det and det[-1].capture_ns - d.capture_ns <= 2e9)
+            h = self.health.get(s.id)
+            health = "-" if h is None else ("ok" if h.fault is None else f"[red]{h.fault}[/]")
+            sensors.add_row(s.id, self.rec.sensor_modes.get(s.id, "dynamic"), f"{self._recent_rate([c.stamp_ns for c in cur]):.1f}",
+                            f"{self._recent_rate([d.capture_ns for d in det]):.1f}", f"{plan:.2f}", str(hits), health)
+        events = Table(title="events", expand=True, show_header=False)
+        events.add_column("event")
+        for e in list(self.events)[-8:]:
+            events.add_row(e)
+        return Group(f"[bold]{title}[/]", robots, sensors, events)
+
+
+def scenario_actor_kinds(path: str) -> dict[str, str]:
+    """Actor id -> object class (human, hand, cap, paper_ball, lego_4x2) from a scenario file."""
+    import tomllib
+    from pathlib import Path
+
+    data = tomllib.loads(Path(path).read_text())
+    out = {}
+    for a in data.get("actors", []):
+        kind = a.get("kind")
+        out[a["id"]] = {"person": "human", "reach": "hand"}.get(kind, a.get("object", kind or "other"))
+    return out
+
+
+def _clock(t_ns: int) -> str:
+    return time.strftime("%H:%M:%S", time.localtime(t_ns / 1e9)) + f".{int(t_ns % 1e9 / 1e6):03d}"

@@ -1,0 +1,312 @@
+"""What a run of the system measured, from what it put on the wire: the paper's latency table,
+detections per object, false stops, curtain rates, and a timeline figure of one incident.
+
+Pure functions over a ``Recording`` (filled by ``deploy.observe.Observer`` during a run), so
+every figure in a report comes from the run itself; the paper's numbers appear only beside
+them, for comparison. Never imports a service.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.messages import Incident, IntrusionEvent
+
+# The paper's Table II (median ms from the intrusion) and Table I, for comparison only.
+PAPER_LATENCY_MS = {
+    "planar": {"detected": 42, "stop_issued": 91, "stopped": 374, "curtain_hz": 24},
+    "dynamic": {"detected": 143, "stop_issued": 192, "stopped": 475, "curtain_hz": 7},
+}
+PAPER_DETECTION = {"human": (20, 20), "cap": (20, 20), "paper_ball": (18, 20), "lego_4x2": (15, 20)}
+EVENTS = ("detected", "stop_issued", "stopped")
+
+
+@dataclass
+class DetectionRecord:
+    """One Detection as observed: when, how many hits, and which actors the hits lay on."""
+
+    capture_ns: int
+    recv_ns: int
+    hits: int
+    actor_hits: dict[str, int]
+    curtain_age_ns: int
+    healthy: bool
+
+
+@dataclass
+class CurtainRecord:
+    stamp_ns: int
+    plan_ns: int
+    feasible: bool
+    margin_m: float
+    flagged: list[str]
+
+
+@dataclass
+class Recording:
+    """Everything an observer saw during one run (wall-clock ns stamps)."""
+
+    started_ns: int = 0
+    ended_ns: int = 0
+    sensor_modes: dict[str, str] = field(default_factory=dict)  # sensor -> "dynamic" | "planar"
+    guards: dict[str, list[str]] = field(default_factory=dict)  # sensor -> robots
+    actor_kinds: dict[str, str] = field(default_factory=dict)  # actor -> human | hand | cap | paper_ball | lego_4x2
+    intrusions: list[IntrusionEvent] = field(default_factory=list)
+    incidents: dict[str, Incident] = field(default_factory=dict)  # latest version per incident id
+    detections: dict[str, list[DetectionRecord]] = field(default_factory=dict)
+    curtains: dict[str, list[CurtainRecord]] = field(default_factory=dict)
+    states: list[tuple[int, dict[str, str]]] = field(default_factory=list)  # (recv_ns, robot -> state)
+    statuses: dict[str, list[tuple[int, str, float]]] = field(default_factory=dict)  # robot -> (stamp, mode, speed)
+
+    def sensor_of(self, robot: str) -> str | None:
+        for s, robots in self.guards.items():
+            if robot in robots:
+                return s
+        return None
+
+
+# --------------------------------------------------------------------------- latency
+
+
+@dataclass
+class Trial:
+    """One intrusion matched to the stop it caused (ms from the intrusion)."""
+
+    actor: str
+    robot: str
+    mode: str
+    intrusion_ns: int
+    incident_id: str
+    detected_ms: float
+    stop_issued_ms: float
+    stopped_ms: float | None
+
+
+def match_trials(rec: Recording, *, window_s: float = 2.0) -> tuple[list[Trial], list[IntrusionEvent]]:
+    """Pair each intrusion with the intrusion stop of its robot that followed it.
+
+    ``detected`` is the capture time of the first frame of the run of hit frames that tripped
+    the stop (the incident's ``first_hit_capture_ns``); ``stop_issued`` the permit withdrawal;
+    ``stopped`` the robot's report of being at rest. Intrusions into a robot that was already
+    stopped, or that no stop followed within window_s, are returned separately."""
+    used: set[str] = set()
+    trials: list[Trial] = []
+    unmatched: list[IntrusionEvent] = []
+    stops = sorted((i for i in rec.incidents.values() if i.cause == "intrusion"), key=lambda i: i.permit_withdrawn_ns)
+    for ev in sorted(rec.intrusions, key=lambda e: e.intrusion_ns):
+        best = None
+        for inc in stops:
+            if inc.robot != ev.robot or inc.incident_id in used:
+                continue
+            dt = (inc.permit_withdrawn_ns - ev.intrusion_ns) / 1e9
+            if -0.5 <= dt <= window_s:
+                best = inc
+                break
+        if best is None:
+            unmatched.append(ev)
+            continue
+        used.add(best.incident_id)
+        sensor = rec.sensor_of(ev.robot) or ""
+        trials.append(Trial(
+            actor=ev.actor, robot=ev.robot, mode=rec.sensor_modes.get(sensor, "dynamic"), intrusion_ns=ev.intrusion_ns,
+            incident_id=best.incident_id,
+            detected_ms=(best.first_hit_capture_ns - ev.intrusion_ns) / 1e6,
+            stop_issued_ms=(best.permit_withdrawn_ns - ev.intrusion_ns) / 1e6,
+            stopped_ms=(best.robot_stopped_ns - ev.intrusion_ns) / 1e6 if best.robot_stopped_ns else None,
+        ))
+    return trials, unmatched
+
+
+def _stat(values: list[float], q: float) -> float | None:
+    vals = [v for v in values if v is not None and math.isfinite(v)]
+    return float(np.percentile(vals, q)) if vals else None
+
+
+def latency_table(trials: list[Trial], mode: str, curtain_hz: float | None) -> dict[str, Any]:
+    """``{"trials", "curtain_hz", "median_ms": {...}, "p95_ms": {...}}`` for one curtain mode."""
+    sel = [t for t in trials if t.mode == mode]
+    col = {"detected": [t.detected_ms for t in sel], "stop_issued": [t.stop_issued_ms for t in sel],
+           "stopped": [t.stopped_ms for t in sel]}
+    return {
+        "trials": len(sel),
+        "curtain_hz": curtain_hz,
+        "median_ms": {k: _stat(v, 50) for k, v in col.items()},
+        "p95_ms": {k: _stat(v, 95) for k, v in col.items()},
+    }
+
+
+# --------------------------------------------------------------------------- rates
+
+
+def curtain_rates(rec: Recording) -> dict[str, dict[str, Any]]:
+    """Per sensor: planned curtains/s, safety frames/s, curtain age and planning time."""
+    out: dict[str, dict[str, Any]] = {}
+    span_s = max(1e-9, (rec.ended_ns - rec.started_ns) / 1e9)
+    for sensor in sorted(set(rec.curtains) | set(rec.detections)):
+        cur = rec.curtains.get(sensor, [])
+        det = rec.detections.get(sensor, [])
+        cur_span = (cur[-1].stamp_ns - cur[0].stamp_ns) / 1e9 if len(cur) > 1 else span_s
+        det_span = (det[-1].capture_ns - det[0].capture_ns) / 1e9 if len(det) > 1 else span_s
+        ages = [d.curtain_age_ns / 1e6 for d in det]
+        gaps = np.diff([d.capture_ns for d in det]) / 1e6 if len(det) > 1 else np.zeros(0)
+        out[sensor] = {
+            "mode": rec.sensor_modes.get(sensor, "dynamic"),
+            "curtains_hz": (len(cur) - 1) / cur_span if len(cur) > 1 else 0.0,
+            "safety_frames_hz": (len(det) - 1) / det_span if len(det) > 1 else 0.0,
+            "plan_ms_p50": _stat([c.plan_ns / 1e6 for c in cur], 50),
+            "plan_ms_p99": _stat([c.plan_ns / 1e6 for c in cur], 99),
+            "curtain_age_ms_p50": _stat(ages, 50),
+            "curtain_age_ms_p99": _stat(ages, 99),
+            "frame_gap_ms_max": float(gaps.max()) if gaps.size else None,
+            "infeasible_curtains": sum(1 for c in cur if not c.feasible),
+            "margin_m_p50": _stat([c.margin_m for c in cur], 50),
+        }
+    return out
+
+
+# --------------------------------------------------------------------------- objects, stops
+
+
+def detections_per_actor(rec: Recording) -> dict[str, dict[str, Any]]:
+    """Per actor: its kind, whether any safety frame had hits on it, and in how many frames."""
+    frames: dict[str, int] = {a: 0 for a in rec.actor_kinds}
+    hits: dict[str, int] = {a: 0 for a in rec.actor_kinds}
+    for dets in rec.detections.values():
+        for d in dets:
+            for actor, n in d.actor_hits.items():
+                if actor in frames:
+                    frames[actor] += 1
+                    hits[actor] += n
+    return {a: {"kind": rec.actor_kinds[a], "detected": frames[a] > 0, "frames": frames[a], "hits": hits[a]}
+            for a in sorted(rec.actor_kinds)}
+
+
+def stops_summary(rec: Recording, trials: list[Trial]) -> dict[str, Any]:
+    """Every stop by cause; intrusion stops that no intrusion of any actor explains are false stops."""
+    matched = {t.incident_id for t in trials}
+    by_cause: dict[str, int] = {}
+    false_stops = []
+    for inc in rec.incidents.values():
+        by_cause[inc.cause] = by_cause.get(inc.cause, 0) + 1
+        if inc.cause == "intrusion" and inc.incident_id not in matched:
+            # an actor inside the robot's zone in the 3 s before the stop (or just after) explains it
+            near = [e for e in rec.intrusions if e.robot == inc.robot and -3e9 <= e.intrusion_ns - inc.permit_withdrawn_ns <= 0.5e9]
+            if not near:
+                false_stops.append({"incident_id": inc.incident_id, "robot": inc.robot, "sensor": inc.sensor,
+                                    "at_s": (inc.permit_withdrawn_ns - rec.started_ns) / 1e9, "detail": inc.detail})
+    return {"stops": len(rec.incidents), "by_cause": by_cause, "false_stops": false_stops}
+
+
+# --------------------------------------------------------------------------- report
+
+
+def build_report(rec: Recording) -> dict[str, Any]:
+    """The whole report as a JSON-able dict."""
+    trials, unmatched = match_trials(rec)
+    rates = curtain_rates(rec)
+    hz = {m: _stat([r["safety_frames_hz"] for r in rates.values() if r["mode"] == m], 50) for m in ("planar", "dynamic")}
+    return {
+        "duration_s": (rec.ended_ns - rec.started_ns) / 1e9,
+        "latency": {m: latency_table(trials, m, hz[m]) for m in ("planar", "dynamic")},
+        "paper_latency_ms": PAPER_LATENCY_MS,
+        "trials": [t.__dict__ for t in trials],
+        "intrusions_without_new_stop": [{"actor": e.actor, "robot": e.robot, "at_s": (e.intrusion_ns - rec.started_ns) / 1e9} for e in unmatched],
+        "detections_per_actor": detections_per_actor(rec),
+        "stops": stops_summary(rec, trials),
+        "curtain_rates": rates,
+    }
+
+
+def _fmt(v: Any) -> str:
+    return "-" if v is None else f"{v:.0f}"
+
+
+def render_markdown(report: dict[str, Any]) -> str:
+    """The report as markdown, the paper's figures beside ours."""
+    lat = report["latency"]
+    lines = [f"# plcsafe run report ({report['duration_s']:.0f} s)", "",
+             "## Latency (median ms from the intrusion; simulator ground truth)", "",
+             "| event | planar (ours) | planar (paper) | dynamic (ours) | dynamic (paper) |", "|---|---|---|---|---|",
+             "| object intruded | 0 | 0 | 0 | 0 |"]
+    names = {"detected": "intrusion detected", "stop_issued": "STOP issued", "stopped": "robot stopped"}
+    for ev in EVENTS:
+        lines.append(f"| {names[ev]} | {_fmt(lat['planar']['median_ms'][ev])} | {PAPER_LATENCY_MS['planar'][ev]} | "
+                     f"{_fmt(lat['dynamic']['median_ms'][ev])} | {PAPER_LATENCY_MS['dynamic'][ev]} |")
+    lines.append(f"| trials | {lat['planar']['trials']} | - | {lat['dynamic']['trials']} | - |")
+    lines.append(f"| safety curtain rate, Hz | {_fmt(lat['planar']['curtain_hz'])} | 24 | {_fmt(lat['dynamic']['curtain_hz'])} | 7 |")
+    lines += ["", "## Detections per object", "", "| actor | kind | detected | frames with hits | hits |", "|---|---|---|---|---|"]
+    for actor, d in report["detections_per_actor"].items():
+        lines.append(f"| {actor} | {d['kind']} | {'yes' if d['detected'] else 'no'} | {d['frames']} | {d['hits']} |")
+    st = report["stops"]
+    lines += ["", "## Stops", "", f"{st['stops']} stops; by cause: " + (", ".join(f"{k} {v}" for k, v in sorted(st["by_cause"].items())) or "none"),
+              f"False stops (intrusion stops no actor explains): {len(st['false_stops'])}"]
+    for f in st["false_stops"]:
+        lines.append(f"- {f['robot']} at {f['at_s']:.1f} s ({f['sensor']}): {f['detail']}")
+    if report["intrusions_without_new_stop"]:
+        lines.append(f"Intrusions into a robot already stopped (no new stop): {len(report['intrusions_without_new_stop'])}")
+    lines += ["", "## Curtains", "", "| sensor | mode | curtains/s | safety frames/s | plan ms p50 / p99 | curtain age ms p50 / p99 | max frame gap ms | margin m |",
+              "|---|---|---|---|---|---|---|---|"]
+    for s, r in report["curtain_rates"].items():
+        lines.append(f"| {s} | {r['mode']} | {r['curtains_hz']:.1f} | {r['safety_frames_hz']:.1f} | "
+                     f"{_fmt2(r['plan_ms_p50'])} / {_fmt2(r['plan_ms_p99'])} | {_fmt2(r['curtain_age_ms_p50'])} / {_fmt2(r['curtain_age_ms_p99'])} | "
+                     f"{_fmt2(r['frame_gap_ms_max'])} | {_fmt2(r['margin_m_p50'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def _fmt2(v: Any) -> str:
+    return "-" if v is None else f"{v:.2f}"
+
+
+def plot_incident_timeline(rec: Recording, trial: Trial, path: Path) -> None:
+    """A PNG of one incident: the robot's speed and mode, the hit counts of its sensor's frames,
+    and the intrusion -> detected -> STOP issued -> stopped markers."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t0 = trial.intrusion_ns
+    lo, hi = t0 - int(0.5e9), t0 + int(1.5e9)
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
+    st = [(t, m, v) for t, m, v in rec.statuses.get(trial.robot, []) if lo <= t <= hi]
+    if st:
+        ax1.step([(t - t0) / 1e6 for t, _, _ in st], [v for _, _, v in st], where="post", color="tab:blue", label="robot speed")
+    ax1.set_ylabel("fastest point, m/s")
+    ax1.set_title(f"{trial.robot}: {trial.actor} intrudes ({trial.mode} curtains)")
+    sensor = rec.sensor_of(trial.robot)
+    dets = [d for d in rec.detections.get(sensor or "", []) if lo <= d.capture_ns <= hi]
+    ax2.bar([(d.capture_ns - t0) / 1e6 for d in dets], [d.hits for d in dets], width=12, color="tab:orange", label="hits per safety frame")
+    ax2.set_ylabel("hits")
+    ax2.set_xlabel("ms from the intrusion (ground truth)")
+    marks = [("intruded", 0.0, "k"), ("detected", trial.detected_ms, "tab:orange"), ("STOP issued", trial.stop_issued_ms, "tab:red")]
+    if trial.stopped_ms is not None:
+        marks.append(("stopped", trial.stopped_ms, "tab:green"))
+    for label, x, color in marks:
+        for ax in (ax1, ax2):
+            ax.axvline(x, color=color, linestyle="--", linewidth=1)
+        ax1.annotate(f"{label}\n{x:.0f} ms", (x, ax1.get_ylim()[1] * 0.9), fontsize=8, color=color, ha="left")
+    ax1.legend(loc="lower left", fontsize=8)
+    ax2.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_report(rec: Recording, out_dir: Path) -> dict[str, Any]:
+    """Write report.json, report.md and (when a trial exists) timeline.png into out_dir."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    report = build_report(rec)
+    (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=float))
+    (out_dir / "report.md").write_text(render_markdown(report))
+    trials, _ = match_trials(rec)
+    with_stop = [t for t in trials if t.stopped_ms is not None] or trials
+    if with_stop:
+        plot_incident_timeline(rec, with_stop[0], out_dir / "timeline.png")
+        report["timeline_png"] = str(out_dir / "timeline.png")
+    return report

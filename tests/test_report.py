@@ -1,0 +1,85 @@
+"""The run report: latency matching, rates, per-object detections and false stops are computed
+from the recording, on a synthetic recording with known answers."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from common.messages import Incident, IntrusionEvent
+from deploy.report import CurtainRecord, DetectionRecord, Recording, build_report, match_trials, render_markdown, write_report
+
+MS = 1_000_000
+T0 = 1_800_000_000_000_000_000
+
+
+def _incident(iid, robot, cause, first_ms, withdrawn_ms, stopped_ms, sensor="plc-blue"):
+    return Incident(stamp_ns=T0, seq=0, incident_id=iid, robot=robot, cause=cause, sensor=sensor,
+                    first_hit_capture_ns=T0 + first_ms * MS, detection_ns=T0 + withdrawn_ms * MS,
+                    permit_withdrawn_ns=T0 + withdrawn_ms * MS, robot_stopped_ns=T0 + stopped_ms * MS if stopped_ms else 0,
+                    hit_points_world=np.zeros((1, 3)))
+
+
+def _recording() -> Recording:
+    rec = Recording(started_ns=T0, ended_ns=T0 + 10_000 * MS, sensor_modes={"plc-blue": "dynamic", "plc-red": "planar"},
+                    guards={"plc-blue": ["a1", "a2"], "plc-red": ["b1"]},
+                    actor_kinds={"hand": "hand", "cap": "cap", "lego": "lego_4x2"})
+    rec.intrusions = [
+        IntrusionEvent(stamp_ns=T0, seq=0, actor="hand", robot="a1", intrusion_ns=T0 + 1000 * MS, point_world=[0, 0, 0]),
+        IntrusionEvent(stamp_ns=T0, seq=1, actor="hand", robot="b1", intrusion_ns=T0 + 5000 * MS, point_world=[0, 0, 0]),
+        IntrusionEvent(stamp_ns=T0, seq=2, actor="cap", robot="a2", intrusion_ns=T0 + 8000 * MS, point_world=[0, 0, 0]),
+    ]
+    rec.incidents = {
+        "i1": _incident("i1", "a1", "intrusion", 1020, 1090, 1370),
+        "i2": _incident("i2", "b1", "intrusion", 5010, 5040, 5320, sensor="plc-red"),
+        "i3": _incident("i3", "a2", "stale_detections", 2000, 2000, 2280),
+        "i4": _incident("i4", "a2", "intrusion", 9600, 9650, 0),  # no intrusion explains it... 1.65 s after the cap
+        "i5": _incident("i5", "b1", "intrusion", 0, 20, 300, sensor="plc-red"),  # long before anything: false stop
+    }
+    det = []
+    for k in range(600):  # 60 Hz for 10 s
+        t = T0 + int(k * 1e9 / 60)
+        actor_hits = {"hand": 3} if 60 <= k < 70 else ({"cap": 1} if k == 480 else {})
+        det.append(DetectionRecord(t, t + 2 * MS, sum(actor_hits.values()), actor_hits, 10 * MS, True))
+    rec.detections = {"plc-blue": det}
+    rec.curtains = {"plc-blue": [CurtainRecord(T0 + int(k * 1e9 / 60), 400_000 + k, True, 0.6, []) for k in range(600)]}
+    return rec
+
+
+def test_trials_are_matched_to_the_stop_that_followed():
+    trials, unmatched = match_trials(_recording())
+    assert [(t.robot, t.mode) for t in trials] == [("a1", "dynamic"), ("b1", "planar"), ("a2", "dynamic")]
+    a1 = trials[0]
+    assert a1.detected_ms == pytest.approx(20) and a1.stop_issued_ms == pytest.approx(90) and a1.stopped_ms == pytest.approx(370)
+    assert trials[2].stopped_ms is None  # never reported stopped
+    assert unmatched == []
+
+
+def test_report_tables():
+    report = build_report(_recording())
+    assert report["latency"]["planar"]["trials"] == 1
+    assert report["latency"]["planar"]["median_ms"] == {"detected": pytest.approx(10), "stop_issued": pytest.approx(40), "stopped": pytest.approx(320)}
+    assert report["latency"]["dynamic"]["median_ms"]["stop_issued"] == pytest.approx((90 + 1650) / 2)
+    assert report["latency"]["dynamic"]["curtain_hz"] == pytest.approx(60, rel=0.01)
+    per = report["detections_per_actor"]
+    assert per["hand"] == {"kind": "hand", "detected": True, "frames": 10, "hits": 30}
+    assert per["cap"]["detected"] and not per["lego"]["detected"]
+    stops = report["stops"]
+    assert stops["stops"] == 5 and stops["by_cause"] == {"intrusion": 4, "stale_detections": 1}
+    assert [f["incident_id"] for f in stops["false_stops"]] == ["i5"]
+    rates = report["curtain_rates"]["plc-blue"]
+    assert rates["curtains_hz"] == pytest.approx(60, rel=0.01) and rates["safety_frames_hz"] == pytest.approx(60, rel=0.01)
+    assert rates["plan_ms_p50"] == pytest.approx(0.4, abs=0.001)
+    md = render_markdown(report)
+    assert "| STOP issued | 40 | 91 |" in md and "False stops (intrusion stops no actor explains): 1" in md
+
+
+def test_write_report_files(tmp_path):
+    report = write_report(_recording(), tmp_path)
+    assert json.loads((tmp_path / "report.json").read_text())["latency"]["planar"]["trials"] == 1
+    assert (tmp_path / "report.md").read_text().startswith("# plcsafe run report")
+    png = (tmp_path / "timeline.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    assert report["timeline_png"].endswith("timeline.png")
