@@ -479,3 +479,19 @@ def test_arbiter_start_time_is_the_withdrawal_of_every_robot():
     arb = Arbiter(base_cell(), T0)
     assert all(arb.state_of(r) == STOPPING for r in ALL)
     assert "no joint data yet" in arb.blocking("gp4-a1", T0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(gap_ns=st.integers(0, 200_000_000))
+def test_a_silent_sensor_stops_its_robots_exactly_when_its_deadline_passes(gap_ns):
+    clock = running(Clock())
+    arb = clock.arbiter
+    last = clock.now
+    deadline_ns = arb.sensors["plc-blue"].deadline_ns
+    t = last + gap_ns
+    for r in ALL:
+        arb.on_joints(joints(r, t), t)
+    arb.on_detection(detection("plc-red", 10_000, t), t)
+    arb.tick(t)
+    assert arb.permitted("gp4-a1") == (gap_ns <= deadline_ns)
+    assert arb.permitted("gp4-b1")

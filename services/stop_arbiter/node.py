@@ -72,9 +72,11 @@ def run_arbiter(
         for s in cell.sensors:
             routes[bus.subscribe(keys.detections(s.id))] = _Route("detections", s.id, Detection)
             routes[bus.subscribe(keys.health(s.id))] = _Route("health", s.id, Health)
-            routes[bus.subscribe(keys.curtain(s.id))] = _Route("curtain", s.id, SafetyCurtain)
+            # Latest-value streams: after a stall only the newest curtain and joints matter
+            # (every Detection counts towards a debounce run, so those stay FIFO).
+            routes[bus.subscribe(keys.curtain(s.id), depth=1)] = _Route("curtain", s.id, SafetyCurtain)
         for r in cell.robots:
-            routes[bus.subscribe(keys.joints(r.id))] = _Route("joints", r.id, JointState)
+            routes[bus.subscribe(keys.joints(r.id), depth=1)] = _Route("joints", r.id, JointState)
             routes[bus.subscribe(keys.status(r.id))] = _Route("status", r.id, RobotStatus)
         routes[bus.subscribe(keys.arbiter_reset)] = _Route("reset", "", ResetRequest)
         for service in WATCHED_SERVICES:
