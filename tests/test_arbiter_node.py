@@ -140,7 +140,7 @@ def test_manual_reset_over_the_bus(router, tmp_path):
         feeder.hits.clear()
         assert wait_until(lambda: "awaiting manual reset" in feeder.permits["gp4-a1"].reason, 5)
         assert not feeder.holds_permit("gp4-a1")
-        assert reset_main(["gp4-a1", "--operator", "bob", "--cell", path, *zflags]) == 0
+        assert reset_main(["gp4-a1", "--operator", "Bob O'Neil", "--cell", path, *zflags]) == 0
         assert wait_until(lambda: feeder.holds_permit("gp4-a1"), 3)
 
 

@@ -10,6 +10,7 @@ import sys
 from common.bus import Shutdown, ZenohOptions, add_zenoh_args
 from common.config import load_cell
 from common.errors import ConfigError
+from common.keys import check_id
 
 
 def set_realtime(priority: int) -> bool:
@@ -55,7 +56,16 @@ def main(argv: list[str]) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    return run_arbiter(cell, opts, node_id=args.id, incident_log=args.incident_log, shutdown=Shutdown(), mapping_tolerance_m=args.mapping_tolerance_m)
+    try:
+        check_id("node", args.id)
+    except ValueError as exc:
+        print(f"error: --id: {exc}", file=sys.stderr)
+        return 2
+    try:
+        return run_arbiter(cell, opts, node_id=args.id, incident_log=args.incident_log, shutdown=Shutdown(), mapping_tolerance_m=args.mapping_tolerance_m)
+    except OSError as exc:  # the incident log cannot be opened: refuse to run without it
+        print(f"error: incident log {args.incident_log or cell.safety.incident_log}: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

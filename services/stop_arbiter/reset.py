@@ -8,6 +8,7 @@ cause that still holds), 2 if no reply came before the deadline or the arguments
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
@@ -21,7 +22,7 @@ from common.messages import ResetReply, ResetRequest
 def request_reset(cell, opts: ZenohOptions, robot: str, operator: str, timeout_s: float) -> ResetReply | None:
     """Send one reset request and return the arbiter's reply (None on timeout)."""
     keys = cell.keys
-    with Bus(opts, keys, "plcsafe_reset", f"{operator}-{now_ns()}") as bus:
+    with Bus(opts, keys, "plcsafe_reset", f"pid{os.getpid()}") as bus:  # operator names need not be key-safe
         replies = bus.subscribe(keys.arbiter_reset_reply)
         sent_ns = now_ns()
         bus.put(keys.arbiter_reset, ResetRequest(stamp_ns=sent_ns, seq=0, robot=robot, operator=operator), STATE)
