@@ -354,6 +354,19 @@ def voxel_centres(keys: np.ndarray, voxel_m: float) -> np.ndarray:
     return (ijk + 0.5) * voxel_m
 
 
+def voxel_downsample(points: np.ndarray, voxel_m: float, values: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean point (M, 3) and mean value (M,) per occupied voxel, and each input point's voxel
+    index (N,) into them."""
+    if len(points) == 0:
+        return np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.intp)
+    _, inv, cnt = np.unique(voxel_keys(points, voxel_m), return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    m = len(cnt)
+    mean = np.stack([np.bincount(inv, weights=points[:, i], minlength=m) for i in range(3)], axis=1) / cnt[:, None]
+    vals = np.zeros(m) if values is None else np.bincount(inv, weights=values, minlength=m) / cnt
+    return mean, vals, inv
+
+
 class VoxelAccumulator:
     """A rolling voxel map: intensity-weighted mean position per voxel, with exponential
     forgetting so returns of things that left fade out. Random-curtain returns go here

@@ -83,6 +83,8 @@ class Reconstructor:
         random_voxel_m: float = 0.03,
         random_half_life_s: float = 60.0,
         joint_window_s: float = 60.0,
+        static_frame: str = "calibrated",
+        method: str = "auto",
     ):
         self.cell = cell
         self.refine = refine
@@ -91,6 +93,10 @@ class Reconstructor:
         self.robot_clearance_m = robot_clearance_m
         self.register = register
         self.joint_window_s = joint_window_s
+        if static_frame not in ("calibrated", "refined"):
+            raise ValueError(f"static_frame must be calibrated or refined, got {static_frame!r}")
+        self.static_frame = static_frame
+        self.method = method
         self.sensors = [s.id for s in cell.sensors]
         self.assemblers = {s: SweepAssembler(s, timeout_s=sweep_timeout_s) for s in self.sensors}
         self.calibrated = {s.id: s.world_from_sensor for s in cell.sensors}
@@ -182,7 +188,7 @@ class Reconstructor:
         reg = None
         pose = initial
         if self.register and self.static_model is not None:
-            reg = register_to_model(sensor, fp, initial, self.static_model)
+            reg = register_to_model(sensor, fp, initial, self.static_model, method=self.method)
             if reg.accepted:
                 pose = reg.world_from_sensor
                 fp = fp @ reg.correction[:3, :3].T + reg.correction[:3, 3]
@@ -190,8 +196,17 @@ class Reconstructor:
         icp_s = time.perf_counter() - t1
         result = SweepResult(sensor, sweep_id, fp, fi, reg, pose, len(pts), merge_s, icp_s)
         self.latest[sensor] = result
-        clear = robot_clear(self.cell, fp, self.joint_samples(frames[0].capture_ns, frames[-1].capture_ns), self.robot_clearance_m)
-        self.static_map.add_sweep(sensor, sweep_id, fp[clear])
+        # The drivers compute their hit points through the calibrated pose of the cell file, so
+        # the static map is built in that frame (whatever error the calibration has, the map
+        # shares it and still lines up with the drivers' points); static_frame="refined" uses
+        # the registered pose instead, for drivers that adopt the refined poses.
+        if self.static_frame == "calibrated" and pose is not self.calibrated[sensor]:
+            back = self.calibrated[sensor] @ np.linalg.inv(pose)
+            static_pts = fp @ back[:3, :3].T + back[:3, 3]
+        else:
+            static_pts = fp
+        clear = robot_clear(self.cell, static_pts, self.joint_samples(frames[0].capture_ns, frames[-1].capture_ns), self.robot_clearance_m)
+        self.static_map.add_sweep(sensor, sweep_id, static_pts[clear])
         if reg is not None:
             log.info(
                 "%s: sweep %d: %d points, merge %.3f s, registration %.3f s, fitness %.3f, rmse %.4f m, refinement %.4f m / %.3f deg%s",

@@ -27,6 +27,7 @@ import numpy as np
 import open3d as o3d
 
 from common.config import Cell
+from services.reconstructor.core import voxel_downsample
 
 log = logging.getLogger("plcsafe.reconstructor")
 
@@ -195,21 +196,30 @@ def filter_cloud(
     intensities: np.ndarray | None = None,
     *,
     voxel_m: float = 0.01,
-    nb_neighbors: int = 20,
-    std_ratio: float = 2.0,
+    outlier_voxel_m: float = 0.03,
+    nb_neighbors: int = 10,
+    std_ratio: float = 3.0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Voxel down-sampling then statistical outlier removal: (M, 3) points, (M,) intensities."""
+    """Voxel down-sampling, then statistical outlier removal: (M, 3) points, (M,) intensities.
+
+    The outlier test (Open3D's: mean distance to ``nb_neighbors`` neighbours more than
+    ``std_ratio`` standard deviations above the cloud's mean) runs on a coarser copy at
+    ``outlier_voxel_m`` and removes the fine points of the coarse voxels it rejects: the same
+    isolated specks go, at a fraction of the cost of testing every fine point."""
     if len(points) == 0:
         return np.zeros((0, 3)), np.zeros(0)
     inten = np.zeros(len(points)) if intensities is None else np.asarray(intensities, dtype=np.float64)
-    pc = _pcd(points)
-    # Carry intensity through the down-sampling in the colour channel (averaged per voxel).
-    pc.colors = o3d.utility.Vector3dVector(np.repeat(inten[:, None], 3, axis=1))
-    if voxel_m > 0:
-        pc = pc.voxel_down_sample(voxel_m)
-    if nb_neighbors > 0 and len(pc.points) > nb_neighbors:
-        pc, _ = pc.remove_statistical_outlier(nb_neighbors=nb_neighbors, std_ratio=std_ratio)
-    return np.asarray(pc.points), np.asarray(pc.colors)[:, 0].copy()
+    fine, fine_i, _ = voxel_downsample(np.asarray(points, dtype=np.float64), voxel_m, inten) if voxel_m > 0 else (points, inten, None)
+    if nb_neighbors <= 0 or len(fine) <= nb_neighbors:
+        return fine, fine_i
+    coarse, _, to_coarse = voxel_downsample(fine, max(outlier_voxel_m, voxel_m))
+    if len(coarse) <= nb_neighbors:
+        return fine, fine_i
+    _, kept = _pcd(coarse).remove_statistical_outlier(nb_neighbors=nb_neighbors, std_ratio=std_ratio)
+    ok = np.zeros(len(coarse), dtype=bool)
+    ok[np.asarray(kept, dtype=np.intp)] = True
+    keep = ok[to_coarse]
+    return fine[keep], fine_i[keep]
 
 
 # --------------------------------------------------------------------------- registration
@@ -219,13 +229,22 @@ class StaticModel:
     """The static scene as points with exact normals, plus the boxes' top rectangles for the
     in-plane (x, y, yaw) edge alignment, built once per cell."""
 
-    def __init__(self, cell: Cell, *, spacing_m: float = 0.01, floor_spacing_m: float = 0.03):
+    def __init__(self, cell: Cell, *, spacing_m: float = 0.015, floor_spacing_m: float = 0.03):
         self.points, self.normals = static_model(cell, spacing_m=spacing_m, floor_spacing_m=floor_spacing_m)
         # Top rectangles: (top z, centre xy, half extents, yaw) per box.
         self.tops = [
             (b.center_xyz_m[2] + b.size_m[2] / 2, np.array(b.center_xyz_m[:2]), np.array(b.size_m[:2]) / 2, math.radians(b.yaw_deg))
             for b in cell.static.boxes
         ]
+
+    @property
+    def tree(self):
+        """A k-d tree over the model's points (built on first use)."""
+        if getattr(self, "_tree", None) is None:
+            from scipy.spatial import cKDTree
+
+            self._tree = cKDTree(self.points)
+        return self._tree
 
     def crop(self, lo: np.ndarray, hi: np.ndarray) -> o3d.geometry.PointCloud:
         """The model inside an axis-aligned box, as an Open3D cloud with normals."""
@@ -267,7 +286,7 @@ def align_edges_2d(
     reach_m: float = 0.15,
     bin_m: float = 0.02,
     corner_m: float = 0.04,
-    gates_m: tuple[float, ...] = (0.10, 0.06, 0.04, 0.03, 0.02, 0.02, 0.02, 0.02),
+    gates_m: tuple[float, ...] = (0.10, 0.06, 0.04, 0.03) + (0.02,) * 8,
     min_points: int = 20,
 ) -> tuple[np.ndarray, int, str]:
     """In-plane correction (4, 4: x, y, yaw) that puts the outline of the points seen on each
@@ -327,51 +346,136 @@ def align_edges_2d(
     return out, used, ""
 
 
+def _rigid(omega: np.ndarray, t: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """(4, 4) rotation by the rotation vector omega about centre, then translation t."""
+    ang = float(np.linalg.norm(omega))
+    rot = np.eye(3)
+    if ang > 0:
+        k = omega / ang
+        kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        rot = np.eye(3) + math.sin(ang) * kx + (1 - math.cos(ang)) * kx @ kx
+    out = np.eye(4)
+    out[:3, :3] = rot
+    out[:3, 3] = centre - rot @ centre + t
+    return out
+
+
+def align_surfaces(
+    points_world: np.ndarray,
+    model: StaticModel,
+    *,
+    start: np.ndarray | None = None,
+    gates_m: tuple[float, ...] = (0.30, 0.20, 0.12, 0.08, 0.05, 0.03, 0.03, 0.03),
+    iterations: int = 3,
+) -> np.ndarray:
+    """Point-to-plane ICP restricted to height, roll and pitch (4, 4 correction).
+
+    The static scene seen from above is mostly horizontal planes, along which any x, y or yaw
+    slides for free: a 6-DoF point-to-plane ICP lets unmodelled points (moving arms) drag those
+    directions far (measured: 22° off from a perfect start on a sweep with the arms moving).
+    So this stage solves only the three well-observed directions, by Gauss-Newton on the
+    nearest model point's plane with Tukey weights, shrinking the correspondence gate; x, y
+    and yaw come from :func:`align_edges_2d`."""
+    current = np.eye(4) if start is None else start.copy()
+    centre = points_world.mean(axis=0)
+    for gate in gates_m:
+        for _ in range(iterations):
+            p = points_world @ current[:3, :3].T + current[:3, 3]
+            d, i = model.tree.query(p, distance_upper_bound=gate, workers=-1)
+            ok = np.isfinite(d)
+            if ok.sum() < 50:
+                return current
+            pp, q, n = p[ok], model.points[i[ok]], model.normals[i[ok]]
+            r = np.einsum("ij,ij->i", pp - q, n)
+            w = np.clip(1.0 - (r / gate) ** 2, 0.0, None) ** 2  # Tukey
+            lever = pp - centre
+            cross = np.cross(lever, n)  # d r / d omega
+            jac = np.stack([cross[:, 0], cross[:, 1], n[:, 2]], axis=1)
+            sw = np.sqrt(w)
+            step, *_ = np.linalg.lstsq(jac * sw[:, None], -r * sw, rcond=None)
+            centre_now = current[:3, :3] @ centre + current[:3, 3]
+            current = _rigid(np.array([step[0], step[1], 0.0]), np.array([0.0, 0.0, step[2]]), centre_now) @ current
+            if np.abs(step).max() < 1e-6:
+                break
+    return current
+
+
+def auto_method(world_from_sensor: np.ndarray, *, straight_down_deg: float = 20.0) -> str:
+    """``constrained`` for a sensor looking (nearly) straight down, whose view of the static
+    scene is horizontal planes only (x, y, yaw then come from the table edges); ``open3d``
+    otherwise, where the vertical faces it sees pin every direction."""
+    axis_z = float(world_from_sensor[2, 2])  # world z of the optical axis: -1 = straight down
+    off_vertical_deg = math.degrees(math.acos(max(-1.0, min(1.0, -axis_z))))
+    return "constrained" if off_vertical_deg <= straight_down_deg else "open3d"
+
+
 def register_to_model(
     sensor: str,
     points_world: np.ndarray,
     world_from_sensor_initial: np.ndarray,
     model: StaticModel,
     *,
+    method: str = "auto",
     schedule: tuple[tuple[float, float, int], ...] = DEFAULT_SCHEDULE,
     min_fitness: float = 0.3,
     max_translation_m: float = 0.5,
     max_rotation_deg: float = 15.0,
-    robust: bool = True,
-    edges: bool = True,
+    edges: bool | None = None,
+    max_points: int = 15000,
+    hybrid_gate_m: float = 0.15,
 ) -> Registration:
-    """ICP (point-to-plane, coarse to fine) of a sensor's world cloud, computed with its
-    initial pose, against the static model. The correction is rejected (identity kept,
-    ``accepted`` False) when too few points match or it is implausibly large."""
+    """Register a sensor's world cloud (computed with its initial pose) to the static model.
+
+    ``constrained`` (default): :func:`align_surfaces` (height, roll, pitch) then
+    :func:`align_edges_2d` (x, y, yaw on the table edges), then the surfaces once more.
+    ``open3d``: Open3D's 6-DoF point-to-plane ``registration_icp`` coarse to fine over
+    ``schedule`` with a Tukey kernel, then the edge alignment (kept for comparison: it drifts
+    along the floor when unmodelled things move in the cloud).
+    The correction is rejected (``accepted`` False, initial pose kept) when too few points
+    match or it is implausibly large."""
     identity = np.eye(4)
+    if edges is None:
+        edges = method == "constrained" or (method == "auto" and auto_method(world_from_sensor_initial) == "constrained")
     if len(points_world) < 100:
         return Registration(sensor, identity, world_from_sensor_initial.copy(), 0.0, 0.0, len(points_world), False, "too few points", world_from_sensor_initial.copy())
-    src_full = _pcd(points_world)
-    lo = points_world.min(axis=0) - 0.6
-    hi = points_world.max(axis=0) + 0.6
-    tgt = model.crop(lo, hi)
-    current = np.eye(4)
-    result = None
-    n_src = 0
-    for voxel_m, dist_m, iters in schedule:
-        src = src_full.voxel_down_sample(voxel_m)
-        n_src = len(src.points)
-        if robust:
-            est = o3d.pipelines.registration.TransformationEstimationPointToPlane(
-                o3d.pipelines.registration.TukeyLoss(k=dist_m / 2)
-            )
-        else:
-            est = o3d.pipelines.registration.TransformationEstimationPointToPlane()
-        result = o3d.pipelines.registration.registration_icp(
-            src, tgt, dist_m, current, est,
-            o3d.pipelines.registration.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iters),
-        )
-        current = np.asarray(result.transformation).copy()
+    rng = np.random.default_rng(0)
+    sub, _, _ = voxel_downsample(points_world, schedule[-1][0])
+    if len(sub) > max_points:
+        sub = sub[rng.choice(len(sub), max_points, replace=False)]
     note = ""
-    if edges:
-        planar, _n_edge, note = align_edges_2d(points_world @ current[:3, :3].T + current[:3, 3], model)
-        current = planar @ current
-    fitness, rmse = _point_to_plane_fit(np.asarray(src.points) @ current[:3, :3].T + current[:3, 3], tgt, schedule[-1][1])
+    if method == "auto":
+        method = auto_method(world_from_sensor_initial)
+    if method == "constrained":
+        current = align_surfaces(sub, model)
+        if edges:
+            planar, _n_edge, note = align_edges_2d(points_world @ current[:3, :3].T + current[:3, 3], model)
+            current = align_surfaces(sub, model, start=planar @ current, gates_m=(0.03, 0.03))
+    elif method in ("open3d", "hybrid"):
+        lo = points_world.min(axis=0) - 0.6
+        hi = points_world.max(axis=0) + 0.6
+        tgt = model.crop(lo, hi)
+        current = np.eye(4)
+        levels = schedule
+        if method == "hybrid":
+            current = align_surfaces(sub, model)
+            levels = tuple(lv for lv in schedule if lv[1] <= hybrid_gate_m)
+        for voxel_m, dist_m, iters in levels:
+            level, _, _ = voxel_downsample(points_world, voxel_m)
+            if len(level) > max_points:
+                level = level[rng.choice(len(level), max_points, replace=False)]
+            est = o3d.pipelines.registration.TransformationEstimationPointToPlane(o3d.pipelines.registration.TukeyLoss(k=dist_m / 2))
+            result = o3d.pipelines.registration.registration_icp(
+                _pcd(level), tgt, dist_m, current, est,
+                o3d.pipelines.registration.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iters),
+            )
+            current = np.asarray(result.transformation).copy()
+        if edges:
+            planar, _n_edge, note = align_edges_2d(points_world @ current[:3, :3].T + current[:3, 3], model)
+            current = planar @ current
+    else:
+        raise ValueError(f"method must be constrained, open3d or hybrid, got {method!r}")
+    fitness, rmse = _point_to_plane_fit(sub @ current[:3, :3].T + current[:3, 3], model, schedule[-1][1])
+    n_src = len(sub)
     moved = current[:3, :3] @ world_from_sensor_initial[:3, 3] + current[:3, 3]
     t = float(np.linalg.norm(moved - world_from_sensor_initial[:3, 3]))
     rot = rotation_angle_deg(current[:3, :3])
@@ -388,18 +492,18 @@ def register_to_model(
     return Registration(sensor, current, current @ world_from_sensor_initial, fitness, rmse, n_src, True, "", world_from_sensor_initial.copy())
 
 
-def _point_to_plane_fit(points: np.ndarray, target: o3d.geometry.PointCloud, max_dist_m: float) -> tuple[float, float]:
-    """(fitness, point-to-plane inlier RMSE) of points against a target with normals."""
-    from scipy.spatial import cKDTree
-
-    tp, tn = np.asarray(target.points), np.asarray(target.normals)
-    if len(points) == 0 or len(tp) == 0:
+def _point_to_plane_fit(points: np.ndarray, model: StaticModel, max_dist_m: float, max_points: int = 20000) -> tuple[float, float]:
+    """(fitness, point-to-plane inlier RMSE) of points against the model (a seeded subsample
+    of at most max_points)."""
+    if len(points) == 0:
         return 0.0, 0.0
-    d, i = cKDTree(tp).query(points, distance_upper_bound=max_dist_m)
+    if len(points) > max_points:
+        points = points[np.random.default_rng(0).choice(len(points), max_points, replace=False)]
+    d, i = model.tree.query(points, distance_upper_bound=max_dist_m)
     ok = np.isfinite(d)
     if not ok.any():
         return 0.0, 0.0
-    r = np.einsum("ij,ij->i", points[ok] - tp[i[ok]], tn[i[ok]])
+    r = np.einsum("ij,ij->i", points[ok] - model.points[i[ok]], model.normals[i[ok]])
     return float(ok.mean()), float(np.sqrt(np.mean(r * r)))
 
 

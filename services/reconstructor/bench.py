@@ -1,0 +1,237 @@
+"""``plcsafe bench recon``: sweep the simulated testbed, merge, register, measure.
+
+Both sensors sweep the simulated testbed (the driver's ``SimDevice``; robots standing at a
+fixed pose, nobody in the cell) with planar curtains; each sensor's calibrated pose is
+perturbed by 5 cm in a random direction and 3° about a random axis (seeded) before its
+cloud is back-projected and registered. Prints::
+
+    {"frames_per_sweep", "merge_s", "icp_s", "trans_err_m", "rot_err_deg", "cloud_median_err_m", ...}
+
+``merge_s``: median wall time of merge + back-projection of one full sweep (worst sensor);
+``icp_s``: median of filtering + registration (worst sensor); errors are the worst sensor's
+recovered pose against the simulator's true pose, and the median distance between each
+reconstructed pixel point (through the refined pose) and the same pixel's true surface point
+(within ``--max-range-m``). ``merge_dense_s`` times the merge on a synthetic sweep with about
+``--dense-fraction`` of the pixels lit per frame (the dense worst case). The machine is shared:
+read medians, and expect noise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+from common.config import Cell, load_cell
+from common.messages import Frame, WorldState
+from common.sensor import SensorModel
+from services.reconstructor.core import merge_arrays, merge_sweep, points_to_world
+from services.reconstructor.pipeline import Reconstructor
+from services.reconstructor.register import perturb_pose, pose_error
+
+
+def planar_ranges(model: SensorModel, depth_m: float) -> np.ndarray:
+    """(W,) ranges of a planar curtain at a constant depth (as the driver's scheduler makes)."""
+    return depth_m / model.column_dirs_xz[:, 1]
+
+
+def sparse_frame(model: SensorModel, intensity: np.ndarray, ranges_m: np.ndarray, *, noise_floor: float, capture_ns: int, sweep_id: int, sweep_index: int, sweep_size: int, kind: str = "sweep") -> Frame:
+    """A wire Frame of the pixels above the noise floor, as the driver publishes them."""
+    rows, cols = np.nonzero(intensity > noise_floor)
+    return Frame(
+        stamp_ns=capture_ns, seq=max(sweep_index, 0), sensor=model.sensor_id, frame_seq=max(sweep_index, 0),
+        capture_ns=capture_ns, kind=kind, rows=model.height, cols=model.width,
+        ranges_m=np.asarray(ranges_m, dtype=np.float32),
+        pixel_rows=rows.astype(np.uint16), pixel_cols=cols.astype(np.uint16),
+        pixel_intensities=intensity[rows, cols].astype(np.float32),
+        sweep_id=sweep_id, sweep_index=sweep_index, sweep_size=sweep_size,
+    )
+
+
+def sweep_depths(cell: Cell, sensor_id: str, frames: int | None = None, offset_m: float = 0.0) -> np.ndarray:
+    """Depths of a sensor's planar sweep: its configured range, or ``frames`` steps ending at
+    its sweep_max_m; shifted by ``offset_m``."""
+    cfg = cell.sensor(sensor_id)
+    if frames is None:
+        d = np.arange(cfg.sweep_min_m, cfg.sweep_max_m + 0.5 * cfg.sweep_step_m, cfg.sweep_step_m)
+    else:
+        d = cfg.sweep_max_m - cfg.sweep_step_m * np.arange(frames)[::-1]
+    return d + offset_m
+
+
+def sim_sweep(device, noise_floor: float, depths: np.ndarray, *, sweep_id: int = 1, start_ns: int = 1_000_000) -> list[Frame]:
+    """Image a planar sweep with a SimDevice (its world as set) into sparse wire Frames."""
+    m = device.model
+    period_ns = int(1e9 / m.fps)
+    out = []
+    for k, z in enumerate(depths):
+        df = device.image(planar_ranges(m, float(z)), start_ns + k * period_ns)
+        out.append(sparse_frame(m, df.intensity, df.imaged_ranges_m, noise_floor=noise_floor, capture_ns=df.capture_ns, sweep_id=sweep_id, sweep_index=k, sweep_size=len(depths)))
+    return out
+
+
+def world_state(cell: Cell, q: dict[str, np.ndarray] | None = None, shapes: list | None = None, stamp_ns: int = 1) -> WorldState:
+    """A WorldState with every robot at q (default: a fixed working pose) and the given shapes."""
+    default = np.array([0.3, 0.4, -0.2, 0.0, 0.6, 0.0])
+    robots = [r.id for r in cell.robots]
+    pos = [np.asarray((q or {}).get(r, default), dtype=np.float64) for r in robots]
+    return WorldState(stamp_ns=stamp_ns, seq=0, sim_time_ns=stamp_ns, robots=robots, positions=pos, shapes=shapes or [])
+
+
+def true_points_world(device, rows: np.ndarray, cols: np.ndarray, world_from_sensor: np.ndarray) -> np.ndarray:
+    """(K, 3) the true surface point of pixels (from the device's depth map) in world."""
+    depth, _ = device.depth_m()
+    m = device.model
+    z = depth[rows, cols].astype(np.float64)
+    x = (cols - m.cx) / m.fx * z
+    y = m.row_slopes[rows] * z
+    return points_to_world(np.stack([x, y, z], axis=1), world_from_sensor)
+
+
+def dense_sweep_arrays(cfg, rows: int, cols: int, depth_map: np.ndarray, depths: np.ndarray, fraction: float, seed: int = 0):
+    """A sensor model whose laser diverges enough that about ``fraction`` of the pixels
+    return per frame over this depth map, and the concatenated sparse returns of a planar
+    sweep imaged with it (the simulator's slab profile): timing of the dense worst case."""
+    from services.reconstructor.pipeline import model_at_resolution
+
+    rng = np.random.default_rng(seed)
+    d = np.where(np.isfinite(depth_map), depth_map, 0.0).ravel()
+    base = model_at_resolution(cfg, rows, cols)
+    step = float(np.median(np.diff(depths)))
+    # lit share per frame ~ thickness(z) / (F * step): scale the divergence to reach it
+    z_med = float(np.median(d[d > 0]))
+    factor = max(1.0, fraction * len(depths) * step / float(base.thickness_m(z_med)))
+    model = model_at_resolution(cfg.model_copy(update=dict(divergence_deg=cfg.divergence_deg * factor)), rows, cols)
+    pix, inten, kidx = [], [], []
+    for k, z in enumerate(depths):
+        half = float(model.thickness_m(z)) / 2.0
+        i = np.clip(1.0 - np.abs(d - z) / half, 0.0, None) * 0.5 + rng.normal(0, 0.006, d.shape)
+        p = np.flatnonzero(i > 0.05)
+        pix.append(p.astype(np.int32))
+        inten.append(i[p].astype(np.float32))
+        kidx.append(np.full(len(p), k, dtype=np.int32))
+    ranges = depths[:, None] / model.column_dirs_xz[None, :, 1]
+    return model, (np.concatenate(pix), np.concatenate(inten), np.concatenate(kidx), ranges)
+
+
+def run(args: argparse.Namespace) -> dict:
+    from services.plc_driver.devices.sim import SimDevice  # a tool may use the driver's simulated device
+
+    cell = load_cell(args.cell)
+    rng = np.random.default_rng(args.seed)
+    world = world_state(cell)
+    rec = Reconstructor(cell, learn_sweeps=1, min_sweeps=1)
+    per_sensor = {}
+    worst = {"merge_s": 0.0, "icp_s": 0.0, "trans_err_m": 0.0, "rot_err_deg": 0.0}
+    all_err = []
+    dense = None
+    frames_per_sweep = 0
+    for s in cell.sensors:
+        device = SimDevice(SensorModel.from_config(s), cell, seed=args.seed, decimate=args.decimate)
+        device.set_world(world)
+        depths = sweep_depths(cell, s.id, args.frames, args.offset_m)
+        frames_per_sweep = len(depths)
+        frames = sim_sweep(device, s.noise_floor, depths)
+        m = device.model
+        truth = s.world_from_sensor
+        perturbed = perturb_pose(truth, rng, translation_m=args.perturb_m, rotation_deg=args.perturb_deg)
+        merge_t = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            merged = merge_sweep(m, frames)
+            points_to_world(merged.points_sensor, perturbed)
+            merge_t.append(time.perf_counter() - t0)
+        icp_t = []
+        result = None
+        for _ in range(args.repeats):
+            rec.poses[s.id] = perturbed
+            result = rec.process_sweep(s.id, 1, frames)
+            icp_t.append(result.icp_s)
+        reg = result.registration
+        te, re = pose_error(result.world_from_sensor, truth)
+        before = pose_error(perturbed, truth)
+        rec_world = points_to_world(merged.points_sensor, result.world_from_sensor)
+        true_world = true_points_world(device, merged.rows, merged.cols, truth)
+        rng_ok = np.linalg.norm(merged.points_sensor, axis=1) <= args.max_range_m
+        err = np.linalg.norm(rec_world - true_world, axis=1)[rng_ok & np.all(np.isfinite(true_world), axis=1)]
+        all_err.append(err)
+        lit = float(np.mean([len(f.pixel_rows) for f in frames]) / (m.width * m.height))
+        per_sensor[s.id] = {
+            "resolution": [m.height, m.width],
+            "lit_fraction": round(lit, 4),
+            "points_merged": int(len(merged.rows)),
+            "merge_s": round(float(np.median(merge_t)), 4),
+            "icp_s": round(float(np.median(icp_t)), 4),
+            "perturbation": {"trans_m": round(before[0], 4), "rot_deg": round(before[1], 3)},
+            "trans_err_m": round(te, 5),
+            "rot_err_deg": round(re, 4),
+            "cloud_median_err_m": round(float(np.median(err)), 5) if len(err) else None,
+            "registration": reg.summary() if reg is not None else None,
+        }
+        worst["merge_s"] = max(worst["merge_s"], float(np.median(merge_t)))
+        worst["icp_s"] = max(worst["icp_s"], float(np.median(icp_t)))
+        worst["trans_err_m"] = max(worst["trans_err_m"], te)
+        worst["rot_err_deg"] = max(worst["rot_err_deg"], re)
+        if dense is None and args.dense_fraction > 0:
+            depth_map, _ = device.depth_m()
+            dense_model, arrays = dense_sweep_arrays(s, m.height, m.width, depth_map, depths, args.dense_fraction, args.seed)
+            dt = []
+            for _ in range(args.repeats):
+                t0 = time.perf_counter()
+                md = merge_arrays(dense_model, *arrays)
+                points_to_world(md.points_sensor, perturbed)
+                dt.append(time.perf_counter() - t0)
+            dense = {"merge_dense_s": round(float(np.median(dt)), 4), "lit_fraction_dense": round(len(arrays[0]) / len(depths) / (m.width * m.height), 4)}
+    errs = np.concatenate(all_err) if all_err else np.zeros(0)
+    out = {
+        "frames_per_sweep": frames_per_sweep,
+        "merge_s": round(worst["merge_s"], 4),
+        "icp_s": round(worst["icp_s"], 4),
+        "trans_err_m": round(worst["trans_err_m"], 5),
+        "rot_err_deg": round(worst["rot_err_deg"], 4),
+        "cloud_median_err_m": round(float(np.median(errs)), 5) if len(errs) else None,
+    }
+    out.update(dense or {})
+    out["sensors"] = per_sensor
+    out["settings"] = {"decimate": args.decimate, "seed": args.seed, "repeats": args.repeats, "offset_m": args.offset_m, "refine": rec.refine}
+    if args.out:
+        from services.reconstructor.pipeline import write_ply
+
+        write_ply(args.out, *rec.map_points())
+    return out
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="plcsafe bench recon", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cell", default="testbed")
+    ap.add_argument("--json", action="store_true", help="print JSON only")
+    ap.add_argument("--frames", type=int, default=200, help="planar curtains per sweep, 1 step apart, ending at sweep_max_m (0 = the configured range)")
+    ap.add_argument("--offset-m", type=float, default=0.0043, help="shift of the sweep's depths, so the floor and tables do not sit exactly on a curtain")
+    ap.add_argument("--decimate", type=int, default=1, help="image at 1/N resolution (1 = 640 x 512)")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=5, help="timing repeats (medians reported)")
+    ap.add_argument("--perturb-m", type=float, default=0.05)
+    ap.add_argument("--perturb-deg", type=float, default=3.0)
+    ap.add_argument("--max-range-m", type=float, default=4.0)
+    ap.add_argument("--dense-fraction", type=float, default=0.08, help="lit fraction of the synthetic dense-case merge timing (0 = skip)")
+    ap.add_argument("--out", default=None, help="write the merged map as PLY")
+    args = ap.parse_args(argv)
+    if args.frames == 0:
+        args.frames = None
+    out = run(args)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for k in ("frames_per_sweep", "merge_s", "icp_s", "trans_err_m", "rot_err_deg", "cloud_median_err_m", "merge_dense_s", "lit_fraction_dense"):
+            if k in out:
+                print(f"{k:>20}: {out[k]}")
+        for sid, s in out["sensors"].items():
+            print(f"{sid}: {json.dumps(s)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
