@@ -495,3 +495,16 @@ def test_a_silent_sensor_stops_its_robots_exactly_when_its_deadline_passes(gap_n
     arb.tick(t)
     assert arb.permitted("gp4-a1") == (gap_ns <= deadline_ns)
     assert arb.permitted("gp4-b1")
+
+
+def test_a_corrupted_health_message_is_cleared_by_the_next_healthy_frame():
+    clock = running(Clock())
+    clock.arbiter.on_decode_error(clock.cell.keys.health("plc-blue"), clock.now)
+    assert only_stopped(clock, A)
+    clock.report_stopped(A)
+    clock.frames(clock.cell.safety.resume_clear_frames + 1)
+    assert all(clock.permitted().values())
+    clock.arbiter.on_decode_error(clock.cell.keys.health("plc-blue"), clock.now)
+    clock.report_stopped(A)
+    clock.frames(20, healthy=False)  # (every sensor: plc-red's robots stop for that too)
+    assert "decode_error" in {c.kind for c in clock.arbiter.causes_of("gp4-a1")}  # an unhealthy frame vouches for nothing

@@ -348,6 +348,9 @@ class Arbiter:
             self._clear(robot, f"decode_error:{sensor.keys['detections']}")
             if det.healthy:
                 self._clear(robot, f"unhealthy:{sensor.id}")
+                # Health is published on change only, so a corrupted one may never be followed
+                # by another: a healthy Detection (the driver's own verdict) vouches instead.
+                self._clear(robot, f"decode_error:{sensor.keys['health']}")
             else:
                 self._set(robot, "health_fault", sensor.id, "detection reports the sensor unhealthy", now_ns, key=f"unhealthy:{sensor.id}")
         if det.kind == "safety":
