@@ -1,0 +1,194 @@
+"""The paper's experiments, reproduced in simulation with the whole system running as processes.
+
+``plcsafe bench latency``: repeated intrusions of a hand into a robot's curtain — with fixed
+planar curtains, with dynamic safety curtains and the configured debounce, and with dynamic
+curtains in strict mode — timed from the instant of intrusion (simulator ground truth) to the
+first hit frame (detected), the permit withdrawal (STOP issued) and the robot at rest (stopped).
+
+``plcsafe bench accuracy``: 20 trials each of a person walking in and a cap, a paper ball and
+a LEGO 4x2 brick thrown across the curtains; an object counts as detected when any safety frame
+has hits on it (attributed with ground truth).
+
+Each run starts only the services it needs (router, simulator, arbiter, the planner and driver
+of the sensor concerned) under the stack supervisor, so that the frame rate is what one sensor
+achieves on this machine. Figures come from the run; the paper's are printed beside them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.bus import loopback
+from common.config import load_cell
+from deploy.demo import REPO, SCENARIOS, Run, demo_stack_text, free_port
+from deploy.observe import Observer, scenario_actor_kinds
+from deploy.report import PAPER_DETECTION, PAPER_LATENCY_MS, curtain_rates, detections_per_actor, latency_table, match_trials
+
+TESTBED = REPO / "deploy" / "cells" / "testbed.toml"
+
+
+def reach_scenario(n: int, seed: int, *, robot: str = "gp4-a1", target_xy: tuple[float, float] = (2.6, 2.95),
+                   period_s: float = 3.5) -> str:
+    """A scenario of n hand reaches towards a robot from random directions on the table's open
+    side, one every period_s (long enough to stop, retract, clear and resume)."""
+    rng = np.random.default_rng(seed)
+    lines = [f'name = "reach-trials-{robot}-seed{seed}"', f"seed = {seed}", f"duration_s = {n * period_s + 2.0:.1f}", ""]
+    for i in range(n):
+        az = math.radians(-90 + rng.uniform(-35, 35))  # from the -y side of the table
+        dist = rng.uniform(1.0, 1.25)
+        x, y = target_xy[0] + dist * math.cos(az), target_xy[1] + dist * math.sin(az)
+        z = rng.uniform(1.05, 1.35)
+        lines += ["[[actors]]", f'id = "hand-{i:02d}"', 'kind = "reach"', f"start_s = {1.0 + i * period_s:.2f}",
+                  f'robot = "{robot}"', f"from_m = [{x:.3f}, {y:.3f}, {z:.3f}]", f"speed_mps = {rng.uniform(0.6, 1.0):.3f}",
+                  "stop_short_m = 0.15", "hold_s = 0.6", ""]
+    return "\n".join(lines)
+
+
+def _strict_cell(run_dir: Path) -> Path:
+    text = TESTBED.read_text()
+    text, n = re.subn(r"(?m)^strict = false", "strict = true", text)
+    assert n == 1, "testbed.toml must carry 'strict = false' in [safety]"
+    path = run_dir / "testbed-strict.toml"
+    path.write_text(text)
+    return path
+
+
+def _observe(run: Run, cell, port: int, duration_s: float, modes: dict[str, str], kinds: dict[str, str], quiet: bool) -> Observer:
+    t0 = time.monotonic()
+    while not run.all_ready():
+        if run.failed() or time.monotonic() - t0 > 180:
+            raise RuntimeError(f"services failed to start: {run.status()} (logs in {run.run_dir / 'run' / 'logs'})")
+        time.sleep(0.2)
+    with Observer(cell, loopback(port), sensor_modes=modes, actor_kinds=kinds) as obs:
+        t_end = time.monotonic() + duration_s
+        while time.monotonic() < t_end:
+            obs.pump(0.1)
+    if not quiet:
+        print(f"  observed {duration_s:.0f} s", file=sys.stderr)
+    return obs
+
+
+def run_scenario(*, cell_path: Path, sensor: str, scenario_text: str, run_dir: Path, mode: str,
+                 planner_args: list[str], decimate: int, quiet: bool) -> Observer:
+    """One supervised run with the services of one sensor; returns the observer's recording."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    scenario = run_dir / "scenario.toml"
+    scenario.write_text(scenario_text)
+    duration_s = float(re.search(r"(?m)^duration_s = ([0-9.]+)", scenario_text).group(1))
+    cell = load_cell(cell_path)
+    port = free_port()
+    text = demo_stack_text(
+        cell=str(cell_path), router=f"tcp/127.0.0.1:{port}", scenario=str(scenario), sim_args=["--duration-s", f"{duration_s + 60:.0f}"],
+        planner_args={sensor: planner_args}, driver_args={sensor: (["--decimate", str(decimate)] if decimate > 1 else [])},
+        arbiter_args=["--incident-log", str(run_dir / "incidents.jsonl")], sensors=[sensor], with_reconstructor=False)
+    run = Run(text, run_dir, port)
+    run.start()
+    try:
+        return _observe(run, cell, port, duration_s + 1.0, {sensor: mode}, scenario_actor_kinds(str(scenario)), quiet)
+    finally:
+        run.stop()
+
+
+def latency_main(argv: list[str]) -> int:
+    """``plcsafe bench latency``: intrusion -> detected -> STOP issued -> stopped, three ways."""
+    ap = argparse.ArgumentParser(prog="plcsafe bench latency", description=latency_main.__doc__)
+    ap.add_argument("--trials", type=int, default=12, help="intrusions per mode (default: 12)")
+    ap.add_argument("--modes", default="planar,dynamic,dynamic_strict")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--decimate", type=int, default=1)
+    ap.add_argument("--out", default="runs/bench-latency")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    out_root = (Path(args.out) / time.strftime("%Y%m%d-%H%M%S")).resolve()
+    result: dict[str, Any] = {}
+    for mode in args.modes.split(","):
+        run_dir = out_root / mode
+        run_dir.mkdir(parents=True, exist_ok=True)
+        cell_path = _strict_cell(run_dir) if mode == "dynamic_strict" else TESTBED
+        if not args.json:
+            print(f"{mode}: {args.trials} reaches into gp4-a1 ...", file=sys.stderr)
+        obs = run_scenario(cell_path=cell_path, sensor="plc-blue", scenario_text=reach_scenario(args.trials, args.seed),
+                           run_dir=run_dir, mode=mode, planner_args=["--planar"] if mode == "planar" else [],
+                           decimate=args.decimate, quiet=args.json)
+        trials, unmatched = match_trials(obs.rec)
+        hz = curtain_rates(obs.rec).get("plc-blue", {}).get("safety_frames_hz")
+        table = latency_table(trials, mode, hz)
+        table["intrusions"] = len(obs.rec.intrusions)
+        table["unmatched"] = len(unmatched)
+        table["stops_by_cause"] = {}
+        for inc in obs.rec.incidents.values():
+            table["stops_by_cause"][inc.cause] = table["stops_by_cause"].get(inc.cause, 0) + 1
+        result[mode] = table
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(json.dumps(result, indent=2))
+        for mode, r in result.items():
+            paper = PAPER_LATENCY_MS.get("planar" if mode == "planar" else "dynamic")
+            print(f"{mode:15s} n={r['trials']:2d} {r['curtain_hz'] or 0:5.1f} Hz  median ms: " +
+                  "  ".join(f"{k} {_f(v)} (paper {paper[k]})" for k, v in r["median_ms"].items()))
+    return 0
+
+
+def _f(v: Any) -> str:
+    return "-" if v is None else f"{v:.0f}"
+
+
+ACCURACY_SCENARIOS = {
+    "human": ("walk-in.toml", "plc-blue"),
+    "cap": ("throw-cap.toml", "plc-red"),
+    "paper_ball": ("throw-paper-ball.toml", "plc-red"),
+    "lego_4x2": ("throw-lego.toml", "plc-red"),
+}
+
+
+def _first_actors(text: str, n: int) -> str:
+    """The scenario with only its first n actors (and its duration cut to match)."""
+    head, *actors = text.split("[[actors]]")
+    actors = actors[:n]
+    starts = [float(m.group(1)) for a in actors if (m := re.search(r"(?m)^start_s = ([0-9.]+)", a))]
+    duration = (max(starts) if starts else 0.0) + 4.0
+    head = re.sub(r"(?m)^duration_s = [0-9.]+", f"duration_s = {duration:.1f}", head)
+    return head + "".join("[[actors]]" + a for a in actors)
+
+
+def accuracy_main(argv: list[str]) -> int:
+    """``plcsafe bench accuracy``: detections over thrown objects and a person walking in."""
+    ap = argparse.ArgumentParser(prog="plcsafe bench accuracy", description=accuracy_main.__doc__)
+    ap.add_argument("--trials", type=int, default=20)
+    ap.add_argument("--objects", default=",".join(ACCURACY_SCENARIOS))
+    ap.add_argument("--decimate", type=int, default=1)
+    ap.add_argument("--out", default="runs/bench-accuracy")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    out_root = (Path(args.out) / time.strftime("%Y%m%d-%H%M%S")).resolve()
+    result: dict[str, Any] = {}
+    for kind in args.objects.split(","):
+        fname, sensor = ACCURACY_SCENARIOS[kind]
+        text = _first_actors((SCENARIOS / fname).read_text(), args.trials)
+        if not args.json:
+            print(f"{kind}: {args.trials} trials ({fname}, {sensor}) ...", file=sys.stderr)
+        obs = run_scenario(cell_path=TESTBED, sensor=sensor, scenario_text=text, run_dir=out_root / kind, mode="dynamic",
+                           planner_args=[], decimate=args.decimate, quiet=args.json)
+        per = detections_per_actor(obs.rec)
+        actors = [a for a, d in per.items() if d["kind"] == kind]
+        rate = curtain_rates(obs.rec).get(sensor, {}).get("safety_frames_hz")
+        result[kind] = {"detected": sum(per[a]["detected"] for a in actors), "trials": len(actors),
+                        "safety_frames_hz": rate, "missed": [a for a in actors if not per[a]["detected"]]}
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(json.dumps(result, indent=2))
+        for kind, r in result.items():
+            p = PAPER_DETECTION[kind]
+            print(f"{kind:11s} {r['detected']:2d}/{r['trials']:2d}   (paper {p[0]}/{p[1]})")
+    return 0
