@@ -13,7 +13,8 @@ inside a hull. Within each chain of lit columns (NaN = laser off breaks the chai
    under the curve and the curve takes the minimum. A minimum of sequences with Δ² <= a and
    |Δ| <= v keeps both, so this removes every valley without breaking step 1.
 3. Peaks (Δ²θ < -a, e.g. where two robots' curtains meet): the greatest minorant with
-   Δ²θ >= -a, i.e. the lower convex envelope of θ + a·c²/2, minus a·c²/2 (Qhull). It keeps
+   Δ²θ >= -a, i.e. the lower convex envelope of θ + a·c²/2, minus a·c²/2 (a vectorised
+   pass that drops points above their neighbours' chord until none is; Qhull as a fallback). It keeps
    |Δθ| <= v and never raises Δ²θ at the columns it keeps, so it adds no valley.
 
 The limits are applied with a small slack so that rounding the result to float32 (towards
@@ -74,23 +75,49 @@ def _valleys(theta: np.ndarray, v: float, a: float) -> np.ndarray:
     return np.minimum(theta, parabolas.min(axis=0))
 
 
+def _lower_hull(y: np.ndarray) -> np.ndarray | None:
+    """Indices of the lower convex hull of the points (c, y_c), c = 0..n-1 (None if it takes
+    too many passes). Each pass drops, all at once, every point lying above the chord of its
+    current neighbours: such a point is no hull vertex of the current set, so dropping it
+    leaves the hull unchanged; when none is left, the remaining points are the hull."""
+    idx = np.arange(len(y))
+    for _ in range(_MAX_PASSES):
+        if len(idx) <= 2:
+            return idx
+        xl, xm, xr = idx[:-2], idx[1:-1], idx[2:]
+        yl = y[xl]
+        chord = yl + (y[xr] - yl) * ((xm - xl) / (xr - xl))
+        above = y[xm] > chord + 1e-12 * (1.0 + np.abs(chord))
+        if not above.any():
+            return idx
+        keep = np.ones(len(idx), dtype=bool)
+        keep[1:-1] = ~above
+        idx = idx[keep]
+    return None
+
+
+_MAX_PASSES = 64
+
+
 def _peaks(theta: np.ndarray, a: float) -> np.ndarray:
     n = len(theta)
     if n < 3 or not np.any(np.diff(theta, 2) < -a):
         return theta
     c = np.arange(n, dtype=np.float64)
     lift = 0.5 * a * (c - 0.5 * (n - 1)) ** 2  # centred, for conditioning
-    pts = np.column_stack([c, theta + lift])
-    try:
-        hull = ConvexHull(pts)
-    except Exception:  # collinear lifted points: already convex
-        return theta
-    vertices = hull.vertices  # counter-clockwise: from the leftmost, the lower chain first
-    start = int(np.argmin(pts[vertices, 0]))
-    ordered = np.roll(vertices, -start)
-    stop = int(np.argmax(pts[ordered, 0]))
-    lower = ordered[: stop + 1]
-    envelope = np.interp(c, pts[lower, 0], pts[lower, 1]) - lift
+    y = theta + lift
+    lower = _lower_hull(y)
+    if lower is None:  # pathological input: let Qhull do it
+        pts = np.column_stack([c, y])
+        try:
+            hull = ConvexHull(pts)
+        except Exception:  # collinear lifted points: already convex
+            return theta
+        vertices = hull.vertices  # counter-clockwise: from the leftmost, the lower chain first
+        start = int(np.argmin(pts[vertices, 0]))
+        ordered = np.roll(vertices, -start)
+        lower = ordered[: int(np.argmax(pts[ordered, 0])) + 1]
+    envelope = np.interp(c, c[lower], y[lower]) - lift
     return np.minimum(theta, envelope)
 
 
