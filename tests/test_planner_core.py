@@ -464,3 +464,25 @@ def test_speed_bound_equals_the_robot_model_bound(seed):
     dt = 1e-6
     moved = GP4.collision_points_in_world(np.clip(q + qdot * dt, GP4.lower_rad, GP4.upper_rad), base)
     assert np.max(np.linalg.norm(moved - points, axis=1)) / dt <= bound.bound_mps(q, qdot, points[extreme], base) * (1 + 1e-3) + 1e-6
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(3, 300))
+def test_galvo_lower_hull_is_the_qhull_lower_hull(seed, n):
+    from scipy.spatial import ConvexHull
+
+    from services.curtain_planner.galvo import _lower_hull
+
+    rng = np.random.default_rng(seed)
+    y = np.cumsum(rng.normal(0, 1, n)) + rng.normal(0, 0.1, n) * rng.integers(0, 2)
+    idx = _lower_hull(y)
+    assert idx is not None and idx[0] == 0 and idx[-1] == n - 1
+    c = np.arange(n, dtype=np.float64)
+    env = np.interp(c, c[idx], y[idx])
+    assert np.all(env <= y + 1e-9)  # a minorant
+    assert np.all(np.diff(env, 2) >= -1e-9)  # convex
+    pts = np.column_stack([c, y])
+    vertices = ConvexHull(pts).vertices  # ccw: from the leftmost point the lower chain first
+    ordered = np.roll(vertices, -int(np.argmin(pts[vertices, 0])))
+    lower = ordered[: int(np.argmax(pts[ordered, 0])) + 1]
+    np.testing.assert_allclose(env, np.interp(c, c[lower], y[lower]), atol=1e-9)
