@@ -418,3 +418,20 @@ def test_same_scenario_and_seed_same_outputs(cell, full_model):
     assert a[0] == b[0] and a[1] == b[1]
     assert all(np.array_equal(x, y) for x, y in zip(a[2], b[2]))
     assert not all(np.array_equal(x, y) for x, y in zip(a[2], c[2]))
+
+
+def test_a_huge_intrusion_is_subsampled_to_fit_a_detection(cell, full_model):
+    from services.plc_driver.core import MAX_HITS
+    from services.plc_driver.geometry import Solid
+
+    dev = SimDevice(full_model, cell, seed=5)
+    core = DriverCore(cell, SENSOR, dev, seed=3)
+    pose = np.eye(4)
+    pose[:3, 3] = (0.0, 0.0, 1.505)
+    dev.set_solids([Solid("box", pose, (4.0, 4.0, 0.01), 0.9, "wall")])  # a white board filling the view
+    run(core, 3, 1)
+    core.on_curtain(curtain(planar_ranges(full_model, 1.5)))
+    det = core.step(10**8).detection
+    assert MAX_HITS // 2 <= det.points_world.shape[0] <= MAX_HITS
+    assert len(encode(det)) < 2 * 1024 * 1024
+    assert np.allclose(full_model.to_sensor(np.asarray(det.points_world, dtype=np.float64))[:, 2], 1.5, atol=1e-3)

@@ -31,6 +31,8 @@ from services.plc_driver.scheduler import Scheduler, Slot
 
 log = logging.getLogger("plcsafe.plc_driver")
 
+MAX_HITS = 20_000  # points per Detection (18 bytes each: well inside the 2 MB safety-message limit)
+
 
 def check_reference_reachable(cell: Cell, sensor_id: str) -> None:
     """Raise ConfigError when the laser cannot reach the reference sheet in its columns (the
@@ -128,6 +130,7 @@ class DriverCore:
         self._curtain_owners: np.ndarray | None = None
         self.curtains_rejected = 0
         self.last_hits = None
+        self._last_cap_log_ns = -(1 << 62)
         self.static_map: StaticMapIndex | None = None
         self.frame_seq = 0
         self._det_seq = 0
@@ -209,16 +212,22 @@ class DriverCore:
             ignore_columns=self.reference_columns, static_map=self.static_map,
         )
         self.last_hits = hits
+        keep = slice(None)
+        if hits.rows.size > MAX_HITS:  # stay far below the Detection size limit: every k-th hit
+            keep = slice(None, None, -(-hits.rows.size // MAX_HITS))
+            if df.capture_ns - self._last_cap_log_ns >= 5_000_000_000:
+                self._last_cap_log_ns = df.capture_ns
+                log.warning("frame %d: %d hits, publishing every %d-th", self.frame_seq, hits.rows.size, keep.step)
         if c is None:
             robots: list[str] = []
             owners = np.zeros(0, dtype=np.int16)
             uncovered = list(self.full_config.guards)
             seq, age = -1, df.capture_ns
-            hits_owners = np.full(hits.rows.size, -1, dtype=np.int16)
+            hits_owners = np.full(hits.rows[keep].size, -1, dtype=np.int16)
         else:
             robots = list(c.robots)
             owners = self._curtain_owners
-            hits_owners = owners[hits.cols].astype(np.int16)
+            hits_owners = owners[hits.cols[keep]].astype(np.int16)
             uncovered = list(c.flagged_robots)
             planned = np.isfinite(self._curtain_ranges)
             a, b = self.reference_columns
@@ -232,7 +241,7 @@ class DriverCore:
         return Detection(
             stamp_ns=df.capture_ns, seq=self._det_seq, sensor=self.sensor_id, frame_seq=self.frame_seq,
             curtain_seq=seq, capture_ns=df.capture_ns, kind="safety",
-            points_world=hits.points_world.astype(np.float32), intensities=np.clip(hits.intensities, 0, 1),
+            points_world=hits.points_world[keep].astype(np.float32), intensities=np.clip(hits.intensities[keep], 0, 1),
             owners=hits_owners, robots=robots, curtain_age_ns=int(age),
             healthy=self.health.healthy and df.laser_on, galvo_clamped=df.clamped, uncovered_robots=uncovered,
         )

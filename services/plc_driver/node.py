@@ -7,7 +7,9 @@ decimated full image about once a second on ``sensor/<id>/frame`` (BULK), and He
 ``sensor/<id>/health`` (STATE QoS) at 1 Hz and whenever it changes. Liveliness: service
 ``plc_driver``, id = the sensor id.
 
-A curtain that fails to decode (or has the wrong type or sensor) is "no valid curtain": the
+Each frame is imaged when its exposure has ended (start = now - one frame period), so its
+capture stamp (mid-exposure) lies in the past, as a camera's would; messages are stamped at
+publication. A curtain that fails to decode (or has the wrong type or sensor) is "no valid curtain": the
 previous one is kept and its age keeps growing, so the arbiter stops when it goes stale. When a
 frame takes longer than the frame period the loop does not try to catch up: the effective rate
 drops, and a log line every 10 s reports it.
@@ -107,13 +109,14 @@ def run_driver(
                 log.warning("injecting fault %s (factor %.2f) into %s", f.kind, f.factor, sensor_id)
                 device.inject_fault(f.kind, factor=f.factor)  # type: ignore[attr-defined]
             t0 = time.perf_counter()
-            out = core.step(t)
+            # the frame whose exposure has just ended (a camera delivers a frame after its exposure)
+            out = core.step(t - period_ns)
             window_render_s += time.perf_counter() - t0
-            if out.detection is not None:
-                det_pub.put(out.detection)
-            if out.frame is not None:
-                frame_pub.put(out.frame)
             t = now_ns()
+            if out.detection is not None:
+                det_pub.put(out.detection.model_copy(update={"stamp_ns": t}))
+            if out.frame is not None:
+                frame_pub.put(out.frame.model_copy(update={"stamp_ns": t}))
             if out.health is not None or t - last_health_ns >= HEALTH_PERIOD_S * 1e9:
                 health_pub.put(out.health if out.health is not None else core.health_message(t))
                 last_health_ns = t
