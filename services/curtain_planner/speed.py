@@ -43,6 +43,7 @@ class SpeedBound:
         if point_index is not None:
             moved = moved[:, point_index]
         self._moved_t = np.ascontiguousarray(moved.T)  # (P, n)
+        self._moved_f = self._moved_t.astype(np.float64)
         self._widen = model.sampling_error_m * moved.any(axis=1)
         self._idx_v = np.array([pm.joints[jid].idx_v for jid in joint_ids], dtype=np.intp)
 
@@ -65,17 +66,35 @@ class SpeedBound:
 
     def bound_many_mps(self, qs: np.ndarray, qdots: np.ndarray, points_world: np.ndarray, world_from_bases: np.ndarray) -> np.ndarray:
         """:meth:`bound_mps` for R robots of this model at once: qs, qdots (R, n), points (R, P, 3),
-        poses (R, 4, 4) -> (R,) m/s. One Jacobian pass per robot, the rest batched."""
+        poses (R, 4, 4) -> (R,) m/s.
+
+        One Jacobian pass per robot; the Jacobian is moved to world (v' = R v - w' x t,
+        w' = R w) rather than the points to base, and ``|v' + w' x p|^2`` is a quadratic in p:
+        the monomials of every point (x², y², z², xy, xz, yz, x, y, z, 1) times a (10, n)
+        coefficient matrix gives it for every point and joint in one product."""
         if not self._simple:
             return np.array([self.model.point_velocity_bound_mps(q, qd) for q, qd in zip(qs, qdots)])
         pm, data = self.model.pin_model, self._data
-        jac = np.stack([pin.computeJointJacobians(pm, data, q)[:, self._idx_v] for q in qs])  # (R, 6, n)
-        v, w = np.swapaxes(jac[:, :3], 1, 2), np.swapaxes(jac[:, 3:], 1, 2)  # (R, n, 3)
-        points = np.matmul(points_world - world_from_bases[:, None, :3, 3], world_from_bases[:, :3, :3])  # (R, P, 3)
-        wp = np.matmul(points, np.swapaxes(w, 1, 2))  # (R, P, n)
-        vxw = v[..., [1, 2, 0]] * w[..., [2, 0, 1]] - v[..., [2, 0, 1]] * w[..., [1, 2, 0]]
+        jac = np.stack([pin.computeJointJacobians(pm, data, q)[:, self._idx_v] for q in qs])  # (R, 6, n) base
+        rot, trans = world_from_bases[:, :3, :3], world_from_bases[:, :3, 3]
+        w = np.swapaxes(np.matmul(rot, jac[:, 3:]), 1, 2)  # (R, n, 3) world
+        v = np.swapaxes(np.matmul(rot, jac[:, :3]), 1, 2)
+        t = np.broadcast_to(trans[:, None, :], w.shape)
+        v = v - (w[..., _I1] * t[..., _I2] - w[..., _I2] * t[..., _I1])  # v - w x t
+        vxw = v[..., _I1] * w[..., _I2] - v[..., _I2] * w[..., _I1]
         ww = (w * w).sum(axis=2)  # (R, n)
-        speed2 = (v * v).sum(axis=2)[:, None, :] + ww[:, None, :] * (points * points).sum(axis=2)[:, :, None] - wp * wp + 2.0 * np.matmul(points, np.swapaxes(vxw, 1, 2))
-        reach = np.sqrt(np.maximum(np.where(self._moved_t, speed2, 0.0).max(axis=1, initial=0.0), 0.0))  # (R, n)
+        coeff = np.concatenate(
+            [ww[..., None] - w * w, -2.0 * w[..., _QA[3:]] * w[..., _QB[3:]], 2.0 * vxw, (v * v).sum(axis=2)[..., None]], axis=2
+        )  # (R, n, 10)
+        p = points_world
+        mono = np.concatenate([p[..., _QA] * p[..., _QB], p, np.ones(p.shape[:2] + (1,))], axis=2)  # (R, P, 10)
+        speed2 = np.matmul(mono, np.swapaxes(coeff, 1, 2))  # (R, P, n)
+        reach = np.sqrt(np.maximum((speed2 * self._moved_f).max(axis=1), 0.0))  # (R, n)
         reach = reach + np.sqrt(ww) * self._widen
         return (np.abs(qdots) * reach).sum(axis=1)
+
+
+_I1 = np.array([1, 2, 0])
+_I2 = np.array([2, 0, 1])
+_QA = np.array([0, 1, 2, 0, 0, 1])  # monomials p_a p_b: x², y², z², xy, xz, yz
+_QB = np.array([0, 1, 2, 1, 2, 2])
