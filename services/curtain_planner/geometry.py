@@ -104,7 +104,6 @@ def cast_grown_hulls(dirs_xz: np.ndarray, hulls: list[np.ndarray], margins_m: li
     nv = (normal * vertices).sum(axis=1)
     h = nv + margin  # edge k runs from vertex k to nxt[k]
     face = h < 0.0
-    robot_of = np.repeat(np.arange(len(hulls)), sizes)
     inside = [False] * len(hulls)
     for i in range(len(hulls)):
         if not face[offsets[i]:offsets[i + 1]].any():
@@ -116,26 +115,33 @@ def cast_grown_hulls(dirs_xz: np.ndarray, hulls: list[np.ndarray], margins_m: li
     lowest = np.where(contains, -np.sqrt((vertices * vertices).sum(axis=1)), np.minimum((n_in * vertices).sum(axis=1), nv)) + margin
     arc = (lowest < 0.0) & (margin > 0.0)
     out = np.full((len(hulls), len(dirs_xz)), np.inf)
-    dx, dz = dirs_xz[:, 0], dirs_xz[:, 1]
-    if face.any():
+    dirs_t = dirs_xz.T
+    # pieces are in robot order: robot i's facing edges / arcs are one contiguous block each
+    face_end = np.cumsum([np.count_nonzero(face[offsets[i]:offsets[i + 1]]) for i in range(len(hulls))])
+    arc_end = np.cumsum([np.count_nonzero(arc[offsets[i]:offsets[i + 1]]) for i in range(len(hulls))])
+    if face_end[-1]:
         n, u, L, hf, m = normal[face], tangent[face], length[face], h[face], margin[face]
         start = vertices[face] + m[:, None] * n
-        nd = n[:, 0:1] * dx + n[:, 1:2] * dz  # (E, W); entering rays have nd < 0, t = h / nd > 0
+        nd = n @ dirs_t  # (E, W); entering rays have nd < 0, t = h / nd > 0
         with np.errstate(divide="ignore", invalid="ignore"):
             t = hf[:, None] / nd
-        s = t * (u[:, 0:1] * dx + u[:, 1:2] * dz) - (u * start).sum(axis=1)[:, None]
+        s = t * (u @ dirs_t) - (u * start).sum(axis=1)[:, None]
         t = np.where((nd < 0.0) & (s >= 0.0) & (s <= L[:, None]), t, np.inf)
-        owner = robot_of[face]
-        for i in np.unique(owner):
-            np.minimum(out[i], t[owner == i].min(axis=0), out=out[i])
-    if arc.any():
+        lo = 0
+        for i, hi in enumerate(face_end.tolist()):
+            if hi > lo:
+                np.minimum(out[i], t[lo:hi].min(axis=0), out=out[i])
+            lo = hi
+    if arc_end[-1]:
         v, m = vertices[arc], margin[arc]
-        b = v[:, 0:1] * dx + v[:, 1:2] * dz  # (V, W)
+        b = v @ dirs_t  # (V, W)
         disc = b * b - ((v * v).sum(axis=1) - m * m)[:, None]
         tc = np.where((disc >= 0.0) & (b > 0.0), b - np.sqrt(np.maximum(disc, 0.0)), np.inf)
-        owner = robot_of[arc]
-        for i in np.unique(owner):
-            np.minimum(out[i], tc[owner == i].min(axis=0), out=out[i])
+        lo = 0
+        for i, hi in enumerate(arc_end.tolist()):
+            if hi > lo:
+                np.minimum(out[i], tc[lo:hi].min(axis=0), out=out[i])
+            lo = hi
     for i in range(len(hulls)):
         if inside[i]:
             out[i] = np.inf
