@@ -27,7 +27,7 @@ from typing import Literal, Mapping, Sequence
 import numpy as np
 
 from common.config import Cell
-from common.robot import JointError, RobotModel, collision_points_many
+from common.robot import JointError, RobotModel
 from common.sensor import SensorModel
 from services.curtain_planner.geometry import cast_grown_hulls, hull_xz
 from services.curtain_planner.speed import SpeedBound
@@ -199,6 +199,14 @@ class CurtainPlanner:
                 speed_of_model[id(r.model)] = SpeedBound(r.model, extreme_of_model[id(r.model)])
         self._speed = [speed_of_model[id(r.model)] for r in self.robots]
         self._extreme = [extreme_of_model[id(r.model)] for r in self.robots]
+        # robots sharing a model are transformed, bounded and projected as one batch
+        members: dict[int, list[int]] = {}
+        for i, r in enumerate(self.robots):
+            members.setdefault(id(r.model), []).append(i)
+        self._groups = [
+            (self.robots[m[0]].model, m, np.stack([self.robots[i].world_from_base for i in m]), speed_of_model[key], extreme_of_model[key])
+            for key, m in members.items()
+        ]
         w = sensor.width
         if options.fallback == "off":
             fallback = np.full(w, np.nan)
@@ -268,30 +276,36 @@ class CurtainPlanner:
         q_target = np.clip(q + qdot * dt_s, model.lower_rad, model.upper_rad)
         return q_target, qdot
 
-    def _speed_bounds(self, valid: list[int], qs: list[np.ndarray], qdots: list[np.ndarray], world_points: list[np.ndarray], flagged: dict[str, str]) -> np.ndarray:
-        """v_r (m/s) per valid robot, batched over robots that share a model; a robot whose bound
+    def _geometry(self, valid: list[int], qs: list[np.ndarray], qdots: list[np.ndarray], flagged: dict[str, str]) -> tuple[list, list, np.ndarray]:
+        """Collision points in world (P, 3), in the sensor x-z plane (P, 2) and v_r (m/s) per
+        valid robot, batched over the robots that share a model. A robot whose speed bound
         cannot be computed is flagged (no speed bound, no margin we can trust)."""
+        pos_of = {i: k for k, i in enumerate(valid)}
+        world_points: list = [None] * len(valid)
+        points_xz: list = [None] * len(valid)
         speeds = np.zeros(len(valid))
-        groups: dict[int, list[int]] = {}
-        for k, i in enumerate(valid):
-            groups.setdefault(id(self.robots[i].model), []).append(k)
-        for ks in groups.values():
-            first = valid[ks[0]]
-            extreme = self._extreme[first]
-            try:
-                speeds[ks] = self._speed[first].bound_many_mps(
-                    np.stack([qs[k] for k in ks]),
-                    np.stack([qdots[k] for k in ks]),
-                    np.stack([world_points[k][extreme] for k in ks]),
-                    np.stack([self.robots[valid[k]].world_from_base for k in ks]),
-                )
-            except Exception as exc:
-                for k in ks:
-                    flagged[self.robot_ids[valid[k]]] = f"robot speed bound failed: {type(exc).__name__}: {exc}"
-        bad = ~np.isfinite(speeds)
-        for k in np.flatnonzero(bad):
+        for model, members, poses, speed, extreme in self._groups:
+            sel = [j for j, i in enumerate(members) if i in pos_of]
+            if not sel:
+                continue
+            ks = [pos_of[members[j]] for j in sel]
+            if len(sel) != len(members):
+                poses = poses[sel]
+            q_batch = np.stack([qs[k] for k in ks])
+            points = model.collision_points_in_world(q_batch, poses)  # (B, P, 3)
+            xz = points @ self._rot_xz_t + self._trans_xz  # (B, P, 2)
+            if self.options.fixed_margin_m is None:
+                try:
+                    speeds[ks] = speed.bound_many_mps(q_batch, np.stack([qdots[k] for k in ks]), points[:, extreme], poses)
+                except Exception as exc:
+                    for k in ks:
+                        flagged[self.robot_ids[valid[k]]] = f"robot speed bound failed: {type(exc).__name__}: {exc}"
+            for b, k in enumerate(ks):
+                world_points[k] = points[b]
+                points_xz[k] = xz[b]
+        for k in np.flatnonzero(~np.isfinite(speeds)):
             flagged[self.robot_ids[valid[k]]] = "robot speed bound is not finite (a joint without a velocity limit?)"
-        return speeds
+        return world_points, points_xz, speeds
 
     # ------------------------------------------------------------------ plan
 
@@ -327,18 +341,13 @@ class CurtainPlanner:
         ranges = np.full(self.sensor.width, np.inf)
         owners = np.full(self.sensor.width, -1, dtype=np.int16)
         if valid:
-            world_points = collision_points_many(
-                [self.robots[i].model for i in valid], qs, [self.robots[i].world_from_base for i in valid]
-            )
-            speeds = np.zeros(len(valid))
-            if opts.fixed_margin_m is None:
-                speeds = self._speed_bounds(valid, qs, qdots, world_points, flagged)
+            _, valid_xz, speeds = self._geometry(valid, qs, qdots, flagged)
             cast_ids: list[int] = []
             cast_hulls: list[np.ndarray] = []
             cast_margins: list[float] = []
             for k, i in enumerate(valid):
                 robot = self.robots[i]
-                xz = world_points[k] @ self._rot_xz_t + self._trans_xz
+                xz = valid_xz[k]
                 points_out[i] = xz
                 if robot.robot_id in flagged:
                     continue
