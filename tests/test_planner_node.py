@@ -73,10 +73,12 @@ def test_joints_in_curtains_out_with_stamps_and_owners(router, planner_thread):
         curtains = Curtains(bus)
         pubs = {r: bus.publisher(CELL.keys.joints(r), {}) for r in ROBOTS}
         stamps: dict[str, int] = {}
+        published: dict[str, set[int]] = {r: set() for r in ROBOTS}
 
         def publish_both(seq: int) -> None:
             for r in ROBOTS:
                 stamps[r] = now_ns()
+                published[r].add(stamps[r])
                 pubs[r].put(joint_msg(r, stamps[r], seq))
 
         # Before any joints: curtains come, both robots flagged, nothing owned.
@@ -85,29 +87,33 @@ def test_joints_in_curtains_out_with_stamps_and_owners(router, planner_thread):
         assert set(first.flagged_robots) == set(ROBOTS) and np.all(first.owners == -1)
         assert first.joint_stamps_ns == [0, 0]
 
-        publish_both(0)
-        t_pub = max(stamps.values())
-
-        def good():
-            return [c for c in curtains.after(t_pub) if not c.flagged_robots]
-
-        assert wait_until(lambda: good(), 5.0)
-        c = good()[0]
+        # Joints at 50 Hz (a busy machine may delay one planning tick past the joint timeout)
+        t_pub = now_ns()
+        good: list[SafetyCurtain] = []
+        deadline = time.monotonic() + 10.0
+        seq = 0
+        while not good and time.monotonic() < deadline:
+            publish_both(seq)
+            seq += 1
+            time.sleep(0.02)
+            good = [c for c in curtains.after(t_pub) if not c.flagged_robots]
+        assert good
+        c = good[0]
         assert c.sensor == SENSOR and c.robots == list(ROBOTS)
-        assert c.joint_stamps_ns == [stamps[r] for r in ROBOTS]
+        # the stamps are those of joint messages we sent, the newest each when it was planned
+        assert all(c.joint_stamps_ns[k] in published[r] for k, r in enumerate(ROBOTS))
         assert c.target_capture_ns > c.joint_stamps_ns[0]
         assert c.feasible and c.margin_m > 0.5 and c.plan_ns > 0
         assert set(np.unique(c.owners)) >= {0, 1}
         assert c.ranges_m.dtype == np.float32 and c.ranges_m.shape == (512,)
         # the owners match the core's own plan for these joints
-        same = {r: JointSample(tuple(CELL.robot_models[r].joint_names), Q, np.zeros(6), stamps[r]) for r in ROBOTS}
-        expect = CurtainPlanner.from_cell(CELL, SENSOR).plan(same, t_pub, target_capture_ns=c.target_capture_ns)
+        same = {r: JointSample(tuple(CELL.robot_models[r].joint_names), Q, np.zeros(6), c.joint_stamps_ns[k]) for k, r in enumerate(ROBOTS)}
+        expect = CurtainPlanner.from_cell(CELL, SENSOR).plan(same, max(c.joint_stamps_ns), target_capture_ns=c.target_capture_ns)
         assert not expect.flagged
         np.testing.assert_array_equal(c.owners, expect.owners, err_msg=f"margins {c.margin_m} {expect.margin_m}")
 
         # Stop a2's stream: once its joints age past the timeout, a2 is flagged, a1 goes on.
         deadline = time.monotonic() + 5.0
-        seq = 1
         stale_seen = None
         while time.monotonic() < deadline and stale_seen is None:
             stamps["gp4-a1"] = now_ns()
