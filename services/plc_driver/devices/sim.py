@@ -53,10 +53,10 @@ Z_REF_M = 2.0  # a white surface at this depth returns ~1 on the curtain's centr
 AMBIENT = 0.01  # ambient light left after the sensor's ambient subtraction
 NOISE_SIGMA = 0.006  # read noise, in intensity units
 REFERENCE_LEVEL = 0.7
-SHADOW_EPS_M = 0.03
-MOTION_BLOCKS = 8  # column blocks of the rolling shutter, each rendered at its own exposure time
+SHADOW_EPS_M = 0.03  # a point is shadowed when the laser sees something this much nearer
+MOTION_BLOCKS = 8  # at most this many column blocks per frame, each rendered at its own exposure time
+MOTION_STEP_M = 0.01  # a solid gets enough blocks (1, 2, 4 or 8) to move less than this within one
 MAX_EXTRAPOLATION_S = 0.05
-SLOW_MOTION_M = 0.005  # solids moving less than this during a frame are rendered once, at mid-exposure  # a point is shadowed when the laser sees something this much nearer
 
 
 def decimated_config(cfg: SensorConfig, factor: int) -> SensorConfig:
@@ -284,36 +284,32 @@ class SimDevice:
         span = t1 - t0
         alpha_max = 1.0 + MAX_EXTRAPOLATION_S * 1e9 / span
         turned = np.abs(p1[:, :3, :3] - p0[:, :3, :3]).max(axis=(1, 2)) > 0.3  # > ~17 deg: do not blend
-        edges = np.linspace(0, w, self.motion_blocks + 1).round().astype(int)
         ct_ns = self.model.column_time_s * 1e9
-        mids = start_ns + 0.5 * (edges[:-1] + edges[1:] - 1) * ct_ns
-        alpha = np.clip((mids - t0) / span, 0.0, alpha_max)  # (B,)
-        alpha_mid = float(np.clip((start_ns + 0.5 * (w - 1) * ct_ns - t0) / span, 0.0, alpha_max))
+        alpha = np.clip((start_ns + np.array([0.0, w - 1]) * ct_ns - t0) / span, 0.0, alpha_max)  # first, last column
         p0 = p0.copy()
         p0[turned, :3, :3] = p1[turned, :3, :3]
         delta = p1 - p0
         # how far each solid moves during the frame (translation plus rotation times its size)
         sweep = (alpha[-1] - alpha[0]) * (np.linalg.norm(delta[:, :3, 3], axis=1) + np.abs(delta[:, :3, :3]).max(axis=(1, 2)) * self._half.max(axis=1))
-        slow = sweep < SLOW_MOTION_M
+        # blocks per solid: the smallest power of two that keeps its motion per block under MOTION_STEP_M
+        need = np.clip(np.ceil(np.log2(np.maximum(sweep / MOTION_STEP_M, 1.0))), 0, math.log2(self.motion_blocks))
         out = []
-        idx_slow = np.flatnonzero(slow)
-        if idx_slow.size:
-            poses = p0[idx_slow] + alpha_mid * delta[idx_slow]
-            half = self._half[idx_slow]
-            base = [self._solids[i] for i in idx_slow]
-            out.append((0, w, _Scene(base, poses, pixel_rects(self.camera, poses, half), pixel_rects(self.laser_view, poses, half))))
-        idx_fast = np.flatnonzero(~slow)
-        if idx_fast.size:
-            n = idx_fast.size
-            poses = p0[idx_fast][None] + alpha[:, None, None, None] * delta[idx_fast][None]  # (B, n, 4, 4)
+        for level in np.unique(need).astype(int):
+            idx = np.flatnonzero(need == level)
+            k = 1 << int(level)
+            edges = np.linspace(0, w, k + 1).round().astype(int)
+            mids = start_ns + 0.5 * (edges[:-1] + edges[1:] - 1) * ct_ns
+            a_k = np.clip((mids - t0) / span, 0.0, alpha_max)
+            poses = p0[idx][None] + a_k[:, None, None, None] * delta[idx][None]  # (k, n, 4, 4)
+            n = idx.size
             flat = poses.reshape(-1, 4, 4)
-            half = np.tile(self._half[idx_fast], (self.motion_blocks, 1))
+            half = np.tile(self._half[idx], (k, 1))
             cam = pixel_rects(self.camera, flat, half)
             las = pixel_rects(self.laser_view, flat, half)
-            base = [self._solids[i] for i in idx_fast]
-            for k in range(self.motion_blocks):
-                sl = slice(k * n, (k + 1) * n)
-                out.append((int(edges[k]), int(edges[k + 1]), _Scene(base, poses[k], tuple(a[sl] for a in cam), tuple(a[sl] for a in las))))
+            base = [self._solids[i] for i in idx]
+            for j in range(k):
+                sl = slice(j * n, (j + 1) * n)
+                out.append((int(edges[j]), int(edges[j + 1]), _Scene(base, poses[j], tuple(a[sl] for a in cam), tuple(a[sl] for a in las))))
         return out
 
     # ------------------------------------------------------------------ imaging
@@ -436,12 +432,12 @@ class SimDevice:
                 jl = np.rint(lv.fx * (z * self._u[cols] - lv.origin_sensor[0]) / z + lv.cx).astype(np.intp)
                 il = np.rint(lv.fy * self._s[rows] + lv.cy).astype(np.intp)
                 inside = (jl >= 0) & (jl < lv.cols) & (il >= 0) & (il < lv.rows)
-                lit = on_sheet.copy()
                 test = inside & ~on_sheet
-                for b0, b1, scene in scenes:
-                    sel = test & (cols >= b0) & (cols < b1)
-                    if sel.any():
-                        lit[sel] = ~self._shadowed(scene, il[sel], jl[sel], z[sel])
+                lit = on_sheet | test
+                for b0, b1, scene in scenes:  # a point is lit when no scene covering its column shadows it
+                    sel = np.flatnonzero(test & (cols >= b0) & (cols < b1))
+                    if sel.size:
+                        lit[sel] &= ~self._shadowed(scene, il[sel], jl[sel], z[sel])
                 signal = weight * refl.ravel()[idx] * np.float32(self.laser_power) * (np.float32(Z_REF_M) / z) ** 2
                 img.ravel()[idx[lit]] += signal[lit]
         np.clip(img, 0.0, 1.0, out=img)
