@@ -102,14 +102,13 @@ def test_curtain_in_detections_out_at_the_frame_rate(router, cell_path):
             assert 0.5 / 60 < float(np.median(gaps)) < 3.0 / 60
             assert [d.frame_seq for d in dets] == sorted(d.frame_seq for d in dets)
             # a malformed curtain is no curtain: the last good one keeps ageing
-            last_seq = dets[-1].curtain_seq
             t_bad = now_ns()
             for _ in range(5):
                 bus.session.put(keys.curtain(SENSOR), b"\x93garbage")
                 time.sleep(0.02)
             later = collect(bus, det_sub, lambda g: any(d.capture_ns > t_bad + 150_000_000 for d in g))
             aged = [d for d in later if d.capture_ns > t_bad + 150_000_000]
-            assert aged and all(d.curtain_seq == last_seq for d in aged)
+            assert aged and all(d.curtain_seq == seq for d in aged)  # the last good one published
             assert aged[-1].curtain_age_ns > cell.safety.curtain_max_age_s * 1e9
             health = collect(bus, health_sub, lambda g: len(g) >= 1, timeout_s=3.0)
             assert health and isinstance(health[-1], Health) and health[-1].fault is None and health[-1].laser_on
@@ -163,3 +162,12 @@ def test_driver_refuses_an_unreachable_reference_sheet(tmp_path):
                           cwd=ROOT, capture_output=True, text=True, timeout=30)
     assert proc.returncode == 2
     assert "reference.columns" in proc.stderr and "[0, 24]" in proc.stderr
+
+
+def test_fault_plans_parse():
+    from services.plc_driver.node import FaultPlan
+
+    assert FaultPlan.parse("galvo_stuck@5.0") == FaultPlan("galvo_stuck", 5.0, 0.5)
+    assert FaultPlan.parse("laser_power_drop:0.3@2") == FaultPlan("laser_power_drop", 2.0, 0.3)
+    with pytest.raises(ValueError):
+        FaultPlan.parse("galvo_stuck@soon")

@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 
 from common.bus import BULK, SAFETY, STATE, Bus, Shutdown, ZenohOptions, now_ns
@@ -74,7 +75,8 @@ def run_driver(
         det_pub = bus.publisher(keys.detections(sensor_id), SAFETY)
         frame_pub = bus.publisher(keys.frame(sensor_id), BULK)
         health_pub = bus.publisher(keys.health(sensor_id), STATE)
-        curtain_sub = bus.subscribe(keys.curtain(sensor_id), depth=1)
+        curtain_sub = bus.subscribe(keys.curtain(sensor_id), depth=4)
+        arrived: deque[tuple[int, SafetyCurtain]] = deque(maxlen=8)  # (receive time, curtain) not yet loaded
         world_sub = bus.subscribe(keys.sim_world, depth=1)
         map_sub = bus.subscribe(keys.static_map, depth=1)
         can_world = hasattr(device, "set_world")
@@ -95,7 +97,7 @@ def run_driver(
                     if item.error is not None or not isinstance(item.message, SafetyCurtain):
                         core.curtains_rejected += 1
                         continue  # no valid curtain: the previous one ages and goes stale
-                    core.on_curtain(item.message)
+                    arrived.append((item.recv_ns, item.message))
                 elif item.sub is world_sub and can_world and isinstance(item.message, WorldState):
                     device.set_world(item.message)
                 elif item.sub is map_sub and isinstance(item.message, StaticMap):
@@ -109,8 +111,12 @@ def run_driver(
                 log.warning("injecting fault %s (factor %.2f) into %s", f.kind, f.factor, sensor_id)
                 device.inject_fault(f.kind, factor=f.factor)  # type: ignore[attr-defined]
             t0 = time.perf_counter()
-            # the frame whose exposure has just ended (a camera delivers a frame after its exposure)
-            out = core.step(t - period_ns)
+            # the frame whose exposure has just ended (a camera delivers a frame after its
+            # exposure); it images the curtain that had arrived when that exposure began
+            start = t - period_ns
+            while arrived and arrived[0][0] <= start:
+                core.on_curtain(arrived.popleft()[1])
+            out = core.step(start)
             window_render_s += time.perf_counter() - t0
             t = now_ns()
             if out.detection is not None:
