@@ -191,20 +191,24 @@ class CurtainPlanner:
         sfw = sensor.sensor_from_world
         self._rot_xz_t = np.ascontiguousarray(sfw[[0, 2], :3].T)  # world point @ this + trans = (x, z)
         self._trans_xz = sfw[[0, 2], 3].copy()
-        speed_of_model: dict[int, SpeedBound] = {}
-        extreme_of_model: dict[int, np.ndarray] = {}
-        for r in self.robots:
-            if id(r.model) not in speed_of_model:
-                extreme_of_model[id(r.model)] = extreme_point_index(r.model)
-                speed_of_model[id(r.model)] = SpeedBound(r.model, extreme_of_model[id(r.model)])
-        self._speed = [speed_of_model[id(r.model)] for r in self.robots]
-        self._extreme = [extreme_of_model[id(r.model)] for r in self.robots]
-        # robots sharing a model are transformed, bounded and projected as one batch
-        members: dict[int, list[int]] = {}
+        # Robots whose models share their geometry (one URDF: the same Pinocchio model and
+        # primitives, e.g. RobotModel.renamed copies) are transformed, bounded and projected
+        # as one batch, with the first one's model.
+        def geometry_key(model: RobotModel) -> tuple[int, int]:
+            return id(model.pin_model), id(model.primitives)
+
+        speed_of: dict[tuple[int, int], SpeedBound] = {}
+        extreme_of: dict[tuple[int, int], np.ndarray] = {}
+        members: dict[tuple[int, int], list[int]] = {}
         for i, r in enumerate(self.robots):
-            members.setdefault(id(r.model), []).append(i)
+            key = geometry_key(r.model)
+            if key not in speed_of:
+                extreme_of[key] = extreme_point_index(r.model)
+                speed_of[key] = SpeedBound(r.model, extreme_of[key])
+            members.setdefault(key, []).append(i)
+        self._extreme = [extreme_of[geometry_key(r.model)] for r in self.robots]
         self._groups = [
-            (self.robots[m[0]].model, m, np.stack([self.robots[i].world_from_base for i in m]), speed_of_model[key], extreme_of_model[key])
+            (self.robots[m[0]].model, m, np.stack([self.robots[i].world_from_base for i in m]), speed_of[key], extreme_of[key])
             for key, m in members.items()
         ]
         w = sensor.width

@@ -68,33 +68,45 @@ class SpeedBound:
         """:meth:`bound_mps` for R robots of this model at once: qs, qdots (R, n), points (R, P, 3),
         poses (R, 4, 4) -> (R,) m/s.
 
-        One Jacobian pass per robot; the Jacobian is moved to world (v' = R v - w' x t,
-        w' = R w) rather than the points to base, and ``|v' + w' x p|^2`` is a quadratic in p:
-        the monomials of every point (x², y², z², xy, xz, yz, x, y, z, 1) times a (10, n)
-        coefficient matrix gives it for every point and joint in one product."""
+        With J_j = (v_j, w_j) joint j's Jacobian column (base frame) and p a sample in base,
+        ``v + w x p = A(p) J_j`` with ``A(p) = [I, -[p]x]``, so the squared speed is
+        ``J_j^T A(p)^T A(p) J_j``, a quadratic in p: the ten monomials of p (x², y², z², xy,
+        xz, yz, x, y, z, 1) times ``C[k, j] = J_j^T G_k J_j``, where the constant 6x6 G_k
+        expand ``A^T A``. That is two small products per batch, for every sample and joint."""
         if not self._simple:
             return np.array([self.model.point_velocity_bound_mps(q, qd) for q, qd in zip(qs, qdots)])
         pm, data = self.model.pin_model, self._data
         jac = np.stack([pin.computeJointJacobians(pm, data, q)[:, self._idx_v] for q in qs])  # (R, 6, n) base
-        rot, trans = world_from_bases[:, :3, :3], world_from_bases[:, :3, 3]
-        w = np.swapaxes(np.matmul(rot, jac[:, 3:]), 1, 2)  # (R, n, 3) world
-        v = np.swapaxes(np.matmul(rot, jac[:, :3]), 1, 2)
-        t = np.broadcast_to(trans[:, None, :], w.shape)
-        v = v - (w[..., _I1] * t[..., _I2] - w[..., _I2] * t[..., _I1])  # v - w x t
-        vxw = v[..., _I1] * w[..., _I2] - v[..., _I2] * w[..., _I1]
-        ww = (w * w).sum(axis=2)  # (R, n)
-        coeff = np.concatenate(
-            [ww[..., None] - w * w, -2.0 * w[..., _QA[3:]] * w[..., _QB[3:]], 2.0 * vxw, (v * v).sum(axis=2)[..., None]], axis=2
-        )  # (R, n, 10)
-        p = points_world
+        n = jac.shape[2]
+        jj = (jac[:, :, None, :] * jac[:, None, :, :]).reshape(len(qs), 36, n)
+        coeff = _G_FLAT @ jj  # (R, 10, n)
+        p = np.matmul(points_world - world_from_bases[:, None, :3, 3], world_from_bases[:, :3, :3])  # (R, P, 3) base
         mono = np.concatenate([p[..., _QA] * p[..., _QB], p, np.ones(p.shape[:2] + (1,))], axis=2)  # (R, P, 10)
-        speed2 = np.matmul(mono, np.swapaxes(coeff, 1, 2))  # (R, P, n)
+        speed2 = np.matmul(mono, coeff)  # (R, P, n)
         reach = np.sqrt(np.maximum((speed2 * self._moved_f).max(axis=1), 0.0))  # (R, n)
-        reach = reach + np.sqrt(ww) * self._widen
+        reach = reach + np.sqrt((jac[:, 3:] ** 2).sum(axis=1)) * self._widen
         return (np.abs(qdots) * reach).sum(axis=1)
 
 
-_I1 = np.array([1, 2, 0])
-_I2 = np.array([2, 0, 1])
-_QA = np.array([0, 1, 2, 0, 0, 1])  # monomials p_a p_b: x², y², z², xy, xz, yz
+_QA = np.array([0, 1, 2, 0, 0, 1])  # monomials p_a p_b: x², y², z², xy, xz, yz; then x, y, z, 1
 _QB = np.array([0, 1, 2, 1, 2, 2])
+
+
+def _monomials(p: np.ndarray) -> np.ndarray:
+    return np.concatenate([p[..., _QA] * p[..., _QB], p, np.ones(p.shape[:-1] + (1,))], axis=-1)
+
+
+def _gram_basis() -> np.ndarray:
+    """(10, 36): G_k flattened, with A(p)^T A(p) = sum_k monomial_k(p) G_k (fitted exactly)."""
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(40, 3))
+    skew = np.zeros((40, 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -p[:, 2], p[:, 1], -p[:, 0]
+    skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = p[:, 2], -p[:, 1], p[:, 0]
+    a = np.concatenate([np.broadcast_to(np.eye(3), (40, 3, 3)), -skew], axis=2)  # (40, 3, 6)
+    gram = np.matmul(np.swapaxes(a, 1, 2), a).reshape(40, 36)
+    basis, *_ = np.linalg.lstsq(_monomials(p), gram, rcond=None)
+    return np.round(basis, 12)  # the entries are small integers
+
+
+_G_FLAT = _gram_basis()
