@@ -101,9 +101,13 @@ def dense_sweep_arrays(cfg, rows: int, cols: int, depth_map: np.ndarray, depths:
     d = np.where(np.isfinite(depth_map), depth_map, 0.0).ravel()
     base = model_at_resolution(cfg, rows, cols)
     step = float(np.median(np.diff(depths)))
-    # lit share per frame ~ thickness(z) / (F * step): scale the divergence to reach it
-    z_med = float(np.median(d[d > 0]))
-    factor = max(1.0, fraction * len(depths) * step / float(base.thickness_m(z_med)))
+    # lit share per frame ~ (share of pixels inside the swept depths) * thickness(z) / (F * step):
+    # scale the divergence to reach the fraction asked for
+    inside = (d >= depths.min()) & (d <= depths.max())
+    if not inside.any():
+        raise ValueError("no surface inside the swept depths")
+    z_med = float(np.median(d[inside]))
+    factor = max(1.0, fraction * len(depths) * step / (float(base.thickness_m(z_med)) * inside.mean()))
     model = model_at_resolution(cfg.model_copy(update=dict(divergence_deg=cfg.divergence_deg * factor)), rows, cols)
     pix, inten, kidx = [], [], []
     for k, z in enumerate(depths):

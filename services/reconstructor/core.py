@@ -329,8 +329,15 @@ def frame_points_sensor(model: SensorModel, frame: Frame) -> tuple[np.ndarray, n
 
 
 def transform(points: np.ndarray, a_from_b: np.ndarray) -> np.ndarray:
-    """(N, 3) points in frame b -> frame a."""
-    return points @ a_from_b[:3, :3].T + a_from_b[:3, 3]
+    """(N, 3) points in frame b -> frame a. Written out rather than as a BLAS matmul: an
+    (N, 3) x (3, 3) product gains nothing from BLAS threads and suffers when the cores are busy."""
+    p = np.asarray(points, dtype=np.float64)
+    r, t = a_from_b[:3, :3], a_from_b[:3, 3]
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    out = np.empty((len(p), 3))
+    for i in range(3):
+        out[:, i] = r[i, 0] * x + r[i, 1] * y + r[i, 2] * z + t[i]
+    return out
 
 
 def points_to_world(points_sensor: np.ndarray, world_from_sensor: np.ndarray) -> np.ndarray:

@@ -29,6 +29,7 @@ from services.reconstructor.core import (
     frame_points_sensor,
     merge_sweep,
     points_to_world,
+    transform,
 )
 from services.reconstructor.register import Registration, StaticModel, filter_cloud, register_to_model
 from services.reconstructor.staticmap import StaticMapBuilder, robot_clear
@@ -191,7 +192,7 @@ class Reconstructor:
             reg = register_to_model(sensor, fp, initial, self.static_model, method=self.method)
             if reg.accepted:
                 pose = reg.world_from_sensor
-                fp = fp @ reg.correction[:3, :3].T + reg.correction[:3, 3]
+                fp = transform(fp, reg.correction)
                 self.poses[sensor] = pose
         icp_s = time.perf_counter() - t1
         result = SweepResult(sensor, sweep_id, fp, fi, reg, pose, len(pts), merge_s, icp_s)
@@ -202,7 +203,7 @@ class Reconstructor:
         # the registered pose instead, for drivers that adopt the refined poses.
         if self.static_frame == "calibrated" and pose is not self.calibrated[sensor]:
             back = self.calibrated[sensor] @ np.linalg.inv(pose)
-            static_pts = fp @ back[:3, :3].T + back[:3, 3]
+            static_pts = transform(fp, back)
         else:
             static_pts = fp
         clear = robot_clear(self.cell, static_pts, self.joint_samples(frames[0].capture_ns, frames[-1].capture_ns), self.robot_clearance_m)

@@ -27,7 +27,7 @@ import numpy as np
 import open3d as o3d
 
 from common.config import Cell
-from services.reconstructor.core import voxel_downsample
+from services.reconstructor.core import transform, voxel_downsample
 
 log = logging.getLogger("plcsafe.reconstructor")
 
@@ -380,7 +380,7 @@ def align_surfaces(
     centre = points_world.mean(axis=0)
     for gate in gates_m:
         for _ in range(iterations):
-            p = points_world @ current[:3, :3].T + current[:3, 3]
+            p = transform(points_world, current)
             d, i = model.tree.query(p, distance_upper_bound=gate, workers=-1)
             ok = np.isfinite(d)
             if ok.sum() < 50:
@@ -448,7 +448,7 @@ def register_to_model(
     if method == "constrained":
         current = align_surfaces(sub, model)
         if edges:
-            planar, _n_edge, note = align_edges_2d(points_world @ current[:3, :3].T + current[:3, 3], model)
+            planar, _n_edge, note = align_edges_2d(transform(points_world, current), model)
             current = align_surfaces(sub, model, start=planar @ current, gates_m=(0.03, 0.03))
     elif method in ("open3d", "hybrid"):
         lo = points_world.min(axis=0) - 0.6
@@ -470,11 +470,11 @@ def register_to_model(
             )
             current = np.asarray(result.transformation).copy()
         if edges:
-            planar, _n_edge, note = align_edges_2d(points_world @ current[:3, :3].T + current[:3, 3], model)
+            planar, _n_edge, note = align_edges_2d(transform(points_world, current), model)
             current = planar @ current
     else:
         raise ValueError(f"method must be constrained, open3d or hybrid, got {method!r}")
-    fitness, rmse = _point_to_plane_fit(sub @ current[:3, :3].T + current[:3, 3], model, schedule[-1][1])
+    fitness, rmse = _point_to_plane_fit(transform(sub, current), model, schedule[-1][1])
     n_src = len(sub)
     moved = current[:3, :3] @ world_from_sensor_initial[:3, 3] + current[:3, 3]
     t = float(np.linalg.norm(moved - world_from_sensor_initial[:3, 3]))

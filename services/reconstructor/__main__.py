@@ -1,0 +1,64 @@
+"""``plcsafe reconstructor`` / ``python -m services.reconstructor``: sweeps to a registered map."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from common.bus import Shutdown, ZenohOptions, add_zenoh_args
+from common.config import load_cell
+from common.errors import ConfigError
+
+
+def main(argv: list[str]) -> int:
+    """Parse the command line and run the reconstructor until SIGINT/SIGTERM."""
+    ap = argparse.ArgumentParser(prog="plcsafe reconstructor", description="Merge the PLCs' sweeps into registered clouds, the cell's map and the static map the drivers discount.")
+    ap.add_argument("--cell", default="testbed", help="cell TOML file or the name of one in deploy/cells (default: testbed)")
+    ap.add_argument("--id", default="main", help="instance id (liveliness alive/reconstructor/<id>, default main)")
+    ap.add_argument("--out", default=None, metavar="FILE.ply", help="write the merged map as PLY after every sweep")
+    ap.add_argument("--refine", default="centroid", choices=("centroid", "tent", "none"), help="sub-step depth of a merged pixel (default centroid)")
+    ap.add_argument("--registration", default="auto", choices=("auto", "open3d", "constrained", "off"), help="how each sensor's cloud is registered to the static model (default auto)")
+    ap.add_argument("--static-voxel-m", type=float, default=0.03, help="voxel of the static map (default 0.03 m)")
+    ap.add_argument("--learn-sweeps", type=int, default=2, help="sweeps per sensor the static map is learned from before it freezes (default 2)")
+    ap.add_argument("--min-sweeps", type=int, default=2, help="of those, how many must see a voxel (default 2)")
+    ap.add_argument("--robot-clearance-m", type=float, default=0.10, help="never static within this of a robot (default 0.10 m)")
+    ap.add_argument("--static-frame", default="calibrated", choices=("calibrated", "refined"), help="pose the static map is built with: the drivers' calibrated one (default) or the refined one")
+    ap.add_argument("--sweep-timeout-s", type=float, default=5.0, help="discard a partial sweep with no frame for this long (default 5 s)")
+    ap.add_argument("--republish-s", type=float, default=2.0, help="re-publish the static map this often (default 2 s)")
+    ap.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_zenoh_args(ap)
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    for name in ("static_voxel_m", "sweep_timeout_s", "republish_s"):
+        if getattr(args, name) <= 0:
+            print(f"error: --{name.replace('_', '-')} {getattr(args, name)}: must be > 0", file=sys.stderr)
+            return 2
+    if not 1 <= args.min_sweeps <= args.learn_sweeps:
+        print(f"error: --min-sweeps {args.min_sweeps} must be between 1 and --learn-sweeps ({args.learn_sweeps})", file=sys.stderr)
+        return 2
+    try:
+        cell = load_cell(args.cell)
+        cell.robot_models  # noqa: B018 - load and check the URDFs before going live
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        opts = ZenohOptions.from_args(args)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    from services.reconstructor.node import NodeOptions, run
+
+    shutdown = Shutdown()
+    return run(
+        cell, opts, args.id, shutdown, NodeOptions(out_ply=args.out, republish_s=args.republish_s),
+        refine=args.refine, static_voxel_m=args.static_voxel_m, learn_sweeps=args.learn_sweeps,
+        min_sweeps=args.min_sweeps, robot_clearance_m=args.robot_clearance_m, static_frame=args.static_frame,
+        sweep_timeout_s=args.sweep_timeout_s, register=args.registration != "off",
+        method="auto" if args.registration == "off" else args.registration,
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
