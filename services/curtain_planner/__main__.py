@@ -22,6 +22,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--capture-lead-ms", type=float, default=None, help="plan for the pose this long after now (default: planning + transport + half a frame)")
     ap.add_argument("--fixed-margin-m", type=float, default=None, help="grow hulls by this fixed margin instead of the computed one (the paper: 0.30)")
     ap.add_argument("--flag-unlit", action="store_true", help="flag (stop) a robot when some of its curtain lies outside the laser's fan")
+    ap.add_argument("--realtime-priority", type=int, default=0, metavar="N", help="run under SCHED_FIFO at priority N (1..99) so other processes cannot preempt a plan; 0 = normal scheduling (default)")
     ap.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     add_zenoh_args(ap)
     return ap
@@ -49,6 +50,14 @@ def main(argv: list[str]) -> int:
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if args.realtime_priority:
+        from services.curtain_planner.core import set_realtime
+
+        problem = set_realtime(args.realtime_priority)
+        if problem:
+            log.warning("%s; running with normal scheduling", problem)
+        else:
+            log.info("running under SCHED_FIFO priority %d", args.realtime_priority)
     shutdown = Shutdown()
     try:
         return run(cell, sensor_id, ZenohOptions.from_args(args), shutdown, planner, NodeOptions(rate_hz=args.rate_hz, node_id=args.id))

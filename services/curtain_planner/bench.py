@@ -34,6 +34,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--naive-n", type=int, default=40, help="states the naive reference plans for")
     ap.add_argument("--fallback", choices=("off", "fixed", "floor"), default="floor")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--realtime-priority", type=int, default=0, metavar="N", help="time under SCHED_FIFO priority N, as a deployed planner would run (0 = normal scheduling)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
 
@@ -42,6 +43,15 @@ def main(argv: list[str]) -> int:
     from services.curtain_planner.geometry import cast_grown_hulls
     from services.curtain_planner.naive import naive_plan, plan_ranges
 
+    realtime = 0
+    if args.realtime_priority:
+        from services.curtain_planner.core import set_realtime
+
+        problem = set_realtime(args.realtime_priority)
+        if problem:
+            print(f"warning: {problem}", file=sys.stderr)
+        else:
+            realtime = args.realtime_priority
     cell = load_cell(args.cell)
     planner = CurtainPlanner.from_cell(cell, args.sensor, fallback=args.fallback)
     rng = np.random.default_rng(args.seed)
@@ -131,6 +141,7 @@ def main(argv: list[str]) -> int:
         "flagged_fraction": round(flagged / args.n, 4),
         "fallback": args.fallback,
         "loadavg_1min": round(os.getloadavg()[0], 2),
+        "sched_fifo_priority": realtime,
     }
     if args.json:
         print(json.dumps(result))

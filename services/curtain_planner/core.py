@@ -29,10 +29,10 @@ import numpy as np
 from common.config import Cell
 from common.robot import JointError, RobotModel
 from common.sensor import SensorModel
-from services.curtain_planner.geometry import cast_grown_hulls, hull_xz
-from services.curtain_planner.speed import SpeedBound
 from services.curtain_planner.galvo import make_feasible
+from services.curtain_planner.geometry import cast_grown_hulls, hull_xz
 from services.curtain_planner.margin import MarginBreakdown, ResponseTimes, protective_margin, response_times
+from services.curtain_planner.speed import SpeedBound
 
 __all__ = [
     "Fallback",
@@ -44,6 +44,7 @@ __all__ = [
     "static_fallback_ranges",
     "to_float32_conservative",
     "extreme_point_index",
+    "set_realtime",
 ]
 
 Fallback = Literal["off", "fixed", "floor"]
@@ -116,7 +117,7 @@ class CurtainPlan:
     plan_ns: int
     raw_ranges_m: np.ndarray  # (W,) before the galvo stage
     hulls_xz: list[np.ndarray | None] = field(default_factory=list)  # per robot, ccw vertices
-    points_xz: list[np.ndarray | None] = field(default_factory=list)  # per robot, hull input
+    points_xz: list[np.ndarray | None] = field(default_factory=list)  # per robot, every collision point in x-z
     unlit_columns: int = 0
 
     @property
@@ -413,6 +414,20 @@ class CurtainPlanner:
             points_xz=points_out,
             unlit_columns=unlit,
         )
+
+
+def set_realtime(priority: int) -> str | None:
+    """Run this process under SCHED_FIFO at ``priority`` (1..99) so that other processes do not
+    preempt a plan mid-frame; returns None on success or why it could not (the caller logs)."""
+    import os
+
+    if not hasattr(os, "sched_setscheduler"):
+        return "SCHED_FIFO is not available on this platform"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, ValueError) as exc:
+        return f"cannot set SCHED_FIFO priority {priority}: {exc} (needs CAP_SYS_NICE or an rtprio limit)"
+    return None
 
 
 def to_float32_conservative(ranges_m: np.ndarray) -> np.ndarray:
