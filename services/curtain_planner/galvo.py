@@ -80,14 +80,20 @@ def _lower_hull(y: np.ndarray) -> np.ndarray | None:
     too many passes). Each pass drops, all at once, every point lying above the chord of its
     current neighbours: such a point is no hull vertex of the current set, so dropping it
     leaves the hull unchanged; when none is left, the remaining points are the hull."""
-    idx = np.arange(len(y))
+    n = len(y)
+    if n <= 2:
+        return np.arange(n)
+    tol = 1e-12 * (1.0 + float(np.max(np.abs(y))))
+    # first pass on the evenly spaced points: the chord at c is the mean of its neighbours
+    keep = np.ones(n, dtype=bool)
+    keep[1:-1] = 2.0 * y[1:-1] <= y[:-2] + y[2:] + 2.0 * tol
+    idx = np.flatnonzero(keep)
     for _ in range(_MAX_PASSES):
         if len(idx) <= 2:
             return idx
         xl, xm, xr = idx[:-2], idx[1:-1], idx[2:]
         yl = y[xl]
-        chord = yl + (y[xr] - yl) * ((xm - xl) / (xr - xl))
-        above = y[xm] > chord + 1e-12 * (1.0 + np.abs(chord))
+        above = y[xm] > yl + (y[xr] - yl) * ((xm - xl) / (xr - xl)) + tol
         if not above.any():
             return idx
         keep = np.ones(len(idx), dtype=bool)
@@ -97,14 +103,27 @@ def _lower_hull(y: np.ndarray) -> np.ndarray | None:
 
 
 _MAX_PASSES = 64
+_LIFT: dict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = {}
 
 
-def _peaks(theta: np.ndarray, a: float) -> np.ndarray:
+def _lift(n: int, a: float) -> tuple[np.ndarray, np.ndarray]:
+    """(c, a·(c - centre)²/2) for a chain of n columns, built once per length."""
+    got = _LIFT.get((n, a))
+    if got is None:
+        c = np.arange(n, dtype=np.float64)
+        got = _LIFT[(n, a)] = (c, 0.5 * a * (c - 0.5 * (n - 1)) ** 2)  # centred, for conditioning
+    return got
+
+
+def _peaks(theta: np.ndarray, a: float, curv: np.ndarray | None = None) -> np.ndarray:
     n = len(theta)
-    if n < 3 or not np.any(np.diff(theta, 2) < -a):
+    if n < 3:
         return theta
-    c = np.arange(n, dtype=np.float64)
-    lift = 0.5 * a * (c - 0.5 * (n - 1)) ** 2  # centred, for conditioning
+    if curv is None:
+        curv = np.diff(theta, 2)
+    if not (curv < -a).any():
+        return theta
+    c, lift = _lift(n, a)
     y = theta + lift
     lower = _lower_hull(y)
     if lower is None:  # pathological input: let Qhull do it
@@ -125,9 +144,14 @@ def feasible_angles(theta: np.ndarray, max_step_rad: float, max_step_change_rad:
     """Lower a chain of beam angles (no NaN) until |Δθ| <= max_step and |Δ²θ| <= max_step_change."""
     v = max_step_rad * (1.0 - _SLACK)
     a = max_step_change_rad * (1.0 - _SLACK)
-    out = _lipschitz(theta, v)
-    out = _valleys(out, v, a)
-    return _peaks(out, a)
+    step = np.diff(theta)
+    curv = np.diff(step)
+    out, changed = theta, False
+    if (np.abs(step) > v).any():  # the envelope is the identity on a chain within the limit
+        out, changed = _lipschitz(theta, v), True
+    if changed or (curv > a).any():
+        out, changed = _valleys(out, v, a), True
+    return _peaks(out, a, None if changed else curv)
 
 
 def _violations(theta: np.ndarray, v: float, a: float) -> bool:
