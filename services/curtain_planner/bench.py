@@ -35,6 +35,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--fallback", choices=("off", "fixed", "floor"), default="floor")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--realtime-priority", type=int, default=0, metavar="N", help="time under SCHED_FIFO priority N, as a deployed planner would run (0 = normal scheduling)")
+    ap.add_argument("--pace-ms", type=float, default=None, help="sleep this long after each plan (default: 1 ms under --realtime-priority, so the kernel's real-time throttling never engages, else 0)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
 
@@ -78,7 +79,10 @@ def main(argv: list[str]) -> int:
     dirs = planner.sensor.column_dirs_xz
     dirs_list = dirs.tolist()
     fallback_list = planner.fallback_ranges_m.tolist()
+    pace_s = (args.pace_ms if args.pace_ms is not None else (1.0 if realtime else 0.0)) / 1000.0
     for k, joints in enumerate(states):
+        if pace_s:
+            time.sleep(pace_s)
         c0 = time.thread_time_ns()
         t0 = time.perf_counter_ns()
         plan = planner.plan(joints, now_ns)
@@ -142,6 +146,7 @@ def main(argv: list[str]) -> int:
         "fallback": args.fallback,
         "loadavg_1min": round(os.getloadavg()[0], 2),
         "sched_fifo_priority": realtime,
+        "pace_ms": pace_s * 1000.0,
     }
     if args.json:
         print(json.dumps(result))

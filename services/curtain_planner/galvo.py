@@ -11,7 +11,9 @@ inside a hull. Within each chain of lit columns (NaN = laser off breaks the chai
 2. Valleys (Δ²θ > a, e.g. where a ramp meets a hull's silhouette): at each such column, a
    parabola of curvature a tangent between the two slopes and capped at slope ±v is laid
    under the curve and the curve takes the minimum. A minimum of sequences with Δ² <= a and
-   |Δ| <= v keeps both, so this removes every valley without breaking step 1.
+   |Δ| <= v keeps both, so this removes every valley without breaking step 1. A chain with
+   more than a couple of dozen valleys instead gets one forward pass capping each step at
+   the previous step + a (linear time, a little less tight).
 3. Peaks (Δ²θ < -a, e.g. where two robots' curtains meet): the greatest minorant with
    Δ²θ >= -a, i.e. the lower convex envelope of θ + a·c²/2, minus a·c²/2 (a vectorised
    pass that drops points above their neighbours' chord until none is; Qhull as a fallback). It keeps
@@ -58,6 +60,8 @@ def _valleys(theta: np.ndarray, v: float, a: float) -> np.ndarray:
     bad = np.flatnonzero(curv > a) + 1  # column indices of the valleys
     if len(bad) == 0:
         return theta
+    if len(bad) > _MAX_PARABOLAS:  # a ragged chain: the (K, W) parabolas would cost more
+        return _rise_limit(theta, v, a)
     n = len(theta)
     s0 = 0.5 * (step[bad - 1] + step[bad])  # (K,) slope of each tangent parabola
     k = np.arange(n, dtype=np.float64)[None, :] - bad[:, None]  # (K, W) offset from the valley
@@ -67,12 +71,28 @@ def _valleys(theta: np.ndarray, v: float, a: float) -> np.ndarray:
     right = np.where(k >= 0, steps, 0.0)
     left = np.where(k < 0, steps, 0.0)
     # P(c) - θ_c0 = sum of steps from c0 to c (right) or minus the steps from c to c0 (left).
-    cum_right = np.cumsum(right, axis=1)
-    cum_right = np.concatenate([np.zeros((len(bad), 1)), cum_right[:, :-1]], axis=1)
+    # (right steps are zero before c0, so the exclusive cumulative sum is zero at c0)
+    cum_right = np.cumsum(right, axis=1) - right
     cum_left = np.cumsum(left[:, ::-1], axis=1)[:, ::-1]
-    offset = np.where(k >= 0, cum_right - np.take_along_axis(cum_right, bad[:, None], axis=1), -cum_left)
+    offset = np.where(k >= 0, cum_right, -cum_left)
     parabolas = theta[bad][:, None] + offset
     return np.minimum(theta, parabolas.min(axis=0))
+
+
+_MAX_PARABOLAS = 24
+
+
+def _rise_limit(theta: np.ndarray, v: float, a: float) -> np.ndarray:
+    """One forward pass capping every step at min(v, previous step + a): afterwards Δ²θ <= a
+    and Δθ <= v everywhere, and (the input being v-Lipschitz) Δθ >= -v still. Less tight than
+    the tangent parabolas (it lowers only the rising side of a valley) but linear in the chain
+    length; used when a chain has too many valleys for those."""
+    t = theta.tolist()
+    for c in range(2, len(t)):
+        cap = t[c - 1] + min(v, t[c - 1] - t[c - 2] + a)
+        if t[c] > cap:
+            t[c] = cap
+    return np.array(t)
 
 
 def _lower_hull(y: np.ndarray) -> np.ndarray | None:
