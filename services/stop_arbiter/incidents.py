@@ -8,8 +8,9 @@ Semantics (documented in docs/stop_arbiter.md):
 - When the robot reports ``stopped``, a ``"event": "stopped"`` line repeats the record with
   the same ``incident_id`` and ``robot_stopped_ns`` filled in. It supersedes the first line.
 
-Every line is written with one ``write`` call, flushed and ``fsync``-ed before the Incident is
-published on the bus, so a SIGKILL at any moment after a publication leaves the record on
+Every line is written with one ``write`` call and ``fsync``-ed before the Incident is
+published on the bus (by :class:`IncidentWriter`, on its own thread so that a slow disk never
+stalls the safety loop), so a SIGKILL at any moment after a publication leaves the record on
 disk. A crash during a write can leave a torn last line; :func:`read_incidents` skips it.
 This module never imports zenoh.
 """
@@ -19,14 +20,16 @@ from __future__ import annotations
 import json
 import logging
 import os
+import queue
+import threading
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from common.messages import Incident, to_jsonable
 
 log = logging.getLogger("plcsafe.stop_arbiter.incidents")
 
-__all__ = ["IncidentLog", "incident_record", "read_incidents", "read_lines"]
+__all__ = ["IncidentLog", "IncidentWriter", "incident_record", "read_incidents", "read_lines"]
 
 
 def incident_record(incident: Incident, event: str) -> dict[str, Any]:
@@ -42,6 +45,20 @@ class IncidentLog:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
         self.written = 0
+        self._terminate_torn_line()
+
+    def _terminate_torn_line(self) -> None:
+        """After a crash in the middle of a write, end the torn line so the next record starts
+        on a line of its own (read_lines then skips just the torn one)."""
+        size = os.fstat(self._fd).st_size
+        if size == 0:
+            return
+        with open(self.path, "rb") as f:
+            f.seek(size - 1)
+            if f.read(1) != b"\n":
+                os.write(self._fd, b"\n")
+                os.fsync(self._fd)
+                log.warning("%s: the last line was torn (a crash mid-write?); it is skipped when read", self.path)
 
     def append(self, incident: Incident, event: str) -> None:
         """Write one line and make it durable (one write, then fsync)."""
@@ -63,6 +80,46 @@ class IncidentLog:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+class IncidentWriter:
+    """Writes incident lines on its own thread, then hands each incident to ``on_written``.
+
+    fsync can take tens of milliseconds on an SD card; done on the safety loop it would stall
+    the permit heartbeat (and every other robot's stops) for that long. The writer keeps the
+    promise of the log instead: ``on_written`` (the bus publication) runs only once the line
+    is on disk. Lines are written in submission order. ``close()`` drains the queue.
+    """
+
+    def __init__(self, log: IncidentLog, on_written: Callable[[Incident], None]):
+        self.log, self._on_written = log, on_written
+        self._queue: queue.Queue = queue.Queue()
+        self._thread = threading.Thread(target=self._run, name="incident-writer", daemon=True)
+        self._thread.start()
+
+    def submit(self, incident: Incident, event: str) -> None:
+        """Queue one line (never blocks the caller)."""
+        self._queue.put((incident, event))
+
+    def _run(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            incident, event = item
+            try:
+                self.log.append(incident, event)
+            except OSError as exc:  # the stop already happened; never lose the bus record
+                log.error("incident log %s: write failed: %s", self.log.path, exc)
+            try:
+                self._on_written(incident)
+            except Exception:  # a closing session must not kill the writer before the queue drains
+                log.exception("incident %s: publication failed", incident.incident_id)
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Write everything queued, then stop the thread."""
+        self._queue.put(None)
+        self._thread.join(timeout_s)
 
 
 def read_lines(path: str | Path) -> list[dict[str, Any]]:

@@ -3,8 +3,8 @@
 One loop drives :class:`services.stop_arbiter.core.Arbiter` from ``bus.poll`` with a timeout
 of at most one heartbeat period. Every item is handed to the core as it is decoded, and any
 permit that changed is published before anything else happens (no file I/O, no logging on
-that path). Then incidents are written to the log (fsync) and only then published; the
-heartbeat publishes every robot's permit at ``permit_rate_hz`` with ``valid_until_ns = now +
+that path). Incidents go to a writer thread that appends them to the log (fsync) and only
+then publishes them, so a slow disk never stalls the loop or the heartbeat. The heartbeat publishes every robot's permit at ``permit_rate_hz`` with ``valid_until_ns = now +
 permit_validity_s`` on the SAFETY QoS, and the state goes out on change and at ~2 Hz.
 
 A message of the wrong type, or naming another sensor or robot than its key, counts as a
@@ -25,7 +25,7 @@ from common.bus import SAFETY, STATE, Bus, Received, Shutdown, ZenohOptions, now
 from common.config import Cell
 from common.messages import Detection, Health, JointState, Message, ResetRequest, RobotStatus, SafetyCurtain
 from services.stop_arbiter.core import WATCHED_SERVICES, Actions, Arbiter
-from services.stop_arbiter.incidents import IncidentLog
+from services.stop_arbiter.incidents import IncidentLog, IncidentWriter
 
 log = logging.getLogger("plcsafe.stop_arbiter")
 
@@ -67,6 +67,7 @@ def run_arbiter(
         state_pub = bus.publisher(keys.arbiter_state, STATE)
         incident_pub = bus.publisher(keys.arbiter_incident, STATE)
         reply_pub = bus.publisher(keys.arbiter_reset_reply, STATE)
+        writer = IncidentWriter(ilog, incident_pub.put)
 
         routes: dict[Any, _Route] = {}
         for s in cell.sensors:
@@ -129,11 +130,7 @@ def run_arbiter(
                     log.warning("%s stopped: %s", incident.robot, incident.detail)
                 else:
                     event = "stopped"
-                try:
-                    ilog.append(incident, event)
-                except OSError as exc:  # the stop already happened; never lose the bus record
-                    log.error("incident log %s: write failed: %s", ilog.path, exc)
-                incident_pub.put(incident)
+                writer.submit(incident, event)  # on disk first, then on the bus (writer thread)
             for reply in acts.replies:
                 reply_pub.put(reply)
                 log.info("reset %s by %s: %s (%s)", reply.robot, reply.operator, "accepted" if reply.accepted else "refused", reply.reason)
@@ -149,32 +146,36 @@ def run_arbiter(
         log.info("stop arbiter %s up: %d robots, %d sensors, incidents -> %s", node_id, len(cell.robots), len(cell.sensors), path)
         if ready is not None:
             ready.set()
-        while not shutdown.is_set():
-            for item in bus.poll(max(0.0, next_beat - time.monotonic())):
-                acts = dispatch(item)
+        try:
+            while not shutdown.is_set():
+                for item in bus.poll(max(0.0, next_beat - time.monotonic())):
+                    acts = dispatch(item)
+                    if acts:
+                        handle(acts, item.recv_ns)
+                acts = arbiter.tick(now_ns())
                 if acts:
-                    handle(acts, item.recv_ns)
-            acts = arbiter.tick(now_ns())
-            if acts:
-                handle(acts)
-            t = time.monotonic()
-            if t >= next_beat:
-                stamp = now_ns()
-                for permit in arbiter.permits(stamp):
-                    permit_pubs[permit.robot].put(permit)
-                next_beat += period_s
-                if next_beat < t:  # fell behind (the machine stalled): beat from now on
-                    next_beat = t + period_s
-            if t >= next_state:
-                state_pub.put(arbiter.state_message(now_ns()))
-                next_state = t + STATE_PERIOD_S
-        # Leaving: withdraw every permit explicitly (the robots would stop on timeout anyway).
-        stamp = now_ns()
-        for robot_id, pub in permit_pubs.items():
-            permit = arbiter.permit(robot_id, stamp)
-            if permit.allowed:
-                permit = permit.model_copy(update={"allowed": False, "reason": "arbiter shutting down"})
-            pub.put(permit)
+                    handle(acts)
+                t = time.monotonic()
+                if t >= next_beat:
+                    stamp = now_ns()
+                    for permit in arbiter.permits(stamp):
+                        permit_pubs[permit.robot].put(permit)
+                    next_beat += period_s
+                    if next_beat < t:  # fell behind (the machine stalled): beat from now on
+                        next_beat = t + period_s
+                if t >= next_state:
+                    state_pub.put(arbiter.state_message(now_ns()))
+                    next_state = t + STATE_PERIOD_S
+        finally:
+            # Leaving (or failing): withdraw every permit explicitly, then drain the incident
+            # writer. The robots would stop on their permit timeout anyway.
+            stamp = now_ns()
+            for robot_id, pub in permit_pubs.items():
+                permit = arbiter.permit(robot_id, stamp)
+                if permit.allowed:
+                    permit = permit.model_copy(update={"allowed": False, "reason": "arbiter shutting down"})
+                pub.put(permit)
+            writer.close()
         if internal_ms:
             lat = sorted(internal_ms)
             log.info("stops: %d; input received -> stop permit sent: p50 %.2f ms, p99 %.2f ms, max %.2f ms",
