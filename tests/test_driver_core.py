@@ -88,6 +88,27 @@ def test_resampling_keeps_laser_off_and_owners():
     assert o[63] == 0 and o[64] == 1
 
 
+@pytest.mark.parametrize("decimate", [2, 4])
+def test_a_followable_curtain_stays_followable_when_decimated(cell, full_model, decimate):
+    from services.plc_driver.core import resample_curtain
+    from services.plc_driver.scheduler import random_ranges
+
+    dev = SimDevice(full_model, cell, seed=0, decimate=decimate)
+    rng = np.random.default_rng(1)
+    edge = full_model.ranges_from_laser_angles(np.full(FULL_W, full_model.laser_half_fov_rad))  # a sheet at the FOV's edge
+    for full in [random_ranges(full_model, rng, 2.5, 4.5) for _ in range(5)] + [edge]:
+        assert full_model.galvo_feasible(full)
+        r = resample_curtain(full_model, dev.model, full)
+        f = dev.image(r, 0)
+        assert not f.clamped
+        def reachable(model, ranges):
+            return np.isfinite(ranges) & (np.abs(model.laser_angles_rad(ranges)) <= model.laser_half_fov_rad + 1e-9)
+
+        ok = reachable(dev.model, r)
+        assert abs(ok.sum() - reachable(full_model, full).sum() / decimate) <= 1  # nothing lost at the FOV's edge
+        np.testing.assert_array_equal(np.isfinite(f.imaged_ranges_m), ok)
+
+
 # --------------------------------------------------------------------------- scheduler
 
 

@@ -69,6 +69,17 @@ def resample_columns(values: np.ndarray, cols: int) -> np.ndarray:
     return (1 - f) * values[lo].astype(np.float64) + f * values[hi].astype(np.float64)
 
 
+def resample_curtain(full_model: SensorModel, device_model: SensorModel, ranges_m: np.ndarray) -> np.ndarray:
+    """A full-resolution curtain (W,) imaged by a decimated device: the beam angle is
+    interpolated (not the range), so a curtain the galvo can follow at full resolution stays
+    followable and within the laser FOV; then the range where that sheet crosses each device
+    column's ray. NaN (laser off) where either neighbour is."""
+    if device_model.width == full_model.width:
+        return np.asarray(ranges_m, dtype=np.float64)
+    angles = resample_columns(full_model.laser_angles_rad(np.asarray(ranges_m, dtype=np.float64)), device_model.width)
+    return device_model.ranges_from_laser_angles(angles)
+
+
 def resample_owners(owners: np.ndarray, cols: int) -> np.ndarray:
     """Owner per device column: the owner of the nearest full column (ties: the left one unless -1)."""
     w = owners.shape[0]
@@ -112,6 +123,7 @@ class DriverCore:
         self.cell = cell
         self.sensor_id = sensor_id
         self.full_config = cell.sensor(sensor_id)
+        self.full_model = SensorModel.from_config(self.full_config)
         self.device = device
         self.model = device.model
         self.config = getattr(device, "config", self.full_config)
@@ -160,7 +172,7 @@ class DriverCore:
             log.warning("rejected curtain seq %d (%d so far): %s", msg.seq, self.curtains_rejected, reason)
             return False
         self.curtain = msg
-        self._curtain_ranges = resample_columns(msg.ranges_m, self.model.width)
+        self._curtain_ranges = resample_curtain(self.full_model, self.model, msg.ranges_m)
         self._curtain_owners = resample_owners(msg.owners, self.model.width)
         return True
 

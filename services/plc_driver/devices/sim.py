@@ -318,13 +318,13 @@ class SimDevice:
         """(commanded, actual) beam angles (W,) for a curtain; NaN = laser off."""
         m = self.model
         cmd = m.laser_angles_rad(ranges_m)
-        cmd = np.where(np.isfinite(cmd) & (np.abs(cmd) <= m.laser_half_fov_rad) & (np.asarray(ranges_m) > 0), cmd, np.nan)
+        cmd = np.where(np.isfinite(cmd) & (np.abs(cmd) <= m.laser_half_fov_rad + 1e-9) & (np.asarray(ranges_m) > 0), cmd, np.nan)
         if self._stuck_angle is not None:
             return cmd, np.where(np.isfinite(cmd), self._stuck_angle, np.nan)
         if m.galvo_feasible(np.where(np.isfinite(cmd), ranges_m, np.nan)):
             return cmd, cmd
         actual = track_galvo(cmd, m.max_step_rad, m.max_step_change_rad)
-        return cmd, np.where(np.abs(actual) <= m.laser_half_fov_rad, actual, np.nan)  # blanked outside the FOV
+        return cmd, np.where(np.abs(actual) <= m.laser_half_fov_rad + 1e-9, actual, np.nan)  # blanked outside the FOV
 
     def depth_m(self) -> tuple[np.ndarray, np.ndarray]:
         """Camera depth (H, W) f4 (inf = nothing) and reflectance (H, W) f4 of the current world
