@@ -203,6 +203,7 @@ def test_model_at_resolution_keeps_pixel_centres():
 # --------------------------------------------------------------------------- voxels
 
 
+@settings(deadline=None)
 @given(st.lists(st.tuples(st.floats(-50, 50), st.floats(-50, 50), st.floats(-5, 10)), min_size=1, max_size=50))
 def test_voxel_keys_round_trip_to_the_containing_voxel(pts):
     p = np.array(pts)

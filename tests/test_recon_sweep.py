@@ -192,3 +192,33 @@ def test_static_map_fed_back_silences_the_empty_cell_but_not_a_person():
     lit = np.array(person_hits) > 0
     runs = np.diff(np.flatnonzero(np.diff(np.concatenate([[0], lit.astype(int), [0]]))))[::2]
     assert runs.size and runs.max() > CELL.debounce_frames("gp4-a1")
+
+
+def _straight_down_cell():
+    """The testbed with its PLCs straight above the workstations looking down (its first mount):
+    a view of horizontal planes only, where x, y and yaw must come from the table edges."""
+    from common.config import Cell
+
+    sensors = [
+        s.model_copy(update=dict(xyz_m=(x, 2.95, 3.35), rpy_deg=(180.0, 0.0, 0.0), sweep_min_m=2.0, sweep_max_m=3.5))
+        for s, x in zip(CELL.doc.sensors, (2.9, 6.2))
+    ]
+    return Cell(CELL.path, CELL.doc.model_copy(update=dict(sensors=sensors)))
+
+
+def test_a_straight_down_mount_is_registered_on_the_table_edges():
+    from services.reconstructor.register import auto_method
+
+    cell = _straight_down_cell()
+    rng = np.random.default_rng(21)
+    rec = Reconstructor(cell)
+    for s in cell.sensors:
+        assert auto_method(s.world_from_sensor) == "constrained"
+        dev = SimDevice(SensorModel.from_config(s), cell, seed=3, decimate=DECIMATE)
+        dev.set_world(world_state(cell))
+        frames = sim_sweep(dev, s.noise_floor, sweep_depths(cell, s.id, None, 0.0043))
+        rec.poses[s.id] = perturb_pose(s.world_from_sensor, rng, translation_m=0.05, rotation_deg=3.0)
+        result = rec.process_sweep(s.id, 1, frames)
+        assert result.registration.accepted
+        te, re = pose_error(result.world_from_sensor, s.world_from_sensor)
+        assert te <= 0.01 and re <= 0.5, (s.id, te, re)

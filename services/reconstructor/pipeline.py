@@ -31,7 +31,7 @@ from services.reconstructor.core import (
     points_to_world,
     transform,
 )
-from services.reconstructor.register import Registration, StaticModel, filter_cloud, register_to_model
+from services.reconstructor.register import Registration, StaticModel, filter_cloud, register_to_model, remove_outliers
 from services.reconstructor.staticmap import StaticMapBuilder, robot_clear
 
 log = logging.getLogger("plcsafe.reconstructor")
@@ -185,11 +185,12 @@ class Reconstructor:
         pts = points_to_world(merged.points_sensor, initial)
         merge_s = time.perf_counter() - t0
         t1 = time.perf_counter()
-        fp, fi = filter_cloud(pts, merged.intensity, voxel_m=self.cloud_voxel_m)
+        voxelised, vi = filter_cloud(pts, merged.intensity, voxel_m=self.cloud_voxel_m, nb_neighbors=0)
+        fp, fi = remove_outliers(voxelised, vi)
         reg = None
         pose = initial
         if self.register and self.static_model is not None:
-            reg = register_to_model(sensor, fp, initial, self.static_model, method=self.method)
+            reg = register_to_model(sensor, voxelised, initial, self.static_model, method=self.method)
             if reg.accepted:
                 pose = reg.world_from_sensor
                 fp = transform(fp, reg.correction)

@@ -191,35 +191,49 @@ def _pcd(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.
 # --------------------------------------------------------------------------- filtering
 
 
+def remove_outliers(
+    points: np.ndarray,
+    intensities: np.ndarray,
+    *,
+    outlier_voxel_m: float = 0.03,
+    nb_neighbors: int = 10,
+    std_ratio: float = 3.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Statistical outlier removal (Open3D's: mean distance to ``nb_neighbors`` neighbours
+    more than ``std_ratio`` standard deviations above the cloud's mean), run on a coarser copy
+    at ``outlier_voxel_m``; the points of the coarse voxels it rejects go. Isolated specks go,
+    at a fraction of the cost of testing every point. It also nibbles the rims of surfaces
+    (a rim voxel has neighbours on one side only), which is why registration, which needs
+    the table edges where they are, runs on the cloud before this step."""
+    if nb_neighbors <= 0 or len(points) <= nb_neighbors:
+        return points, intensities
+    coarse, _, to_coarse = voxel_downsample(points, outlier_voxel_m)
+    if len(coarse) <= nb_neighbors:
+        return points, intensities
+    _, kept = _pcd(coarse).remove_statistical_outlier(nb_neighbors=nb_neighbors, std_ratio=std_ratio)
+    ok = np.zeros(len(coarse), dtype=bool)
+    ok[np.asarray(kept, dtype=np.intp)] = True
+    keep = ok[to_coarse]
+    return points[keep], intensities[keep]
+
+
 def filter_cloud(
     points: np.ndarray,
     intensities: np.ndarray | None = None,
     *,
     voxel_m: float = 0.01,
-    outlier_voxel_m: float = 0.03,
     nb_neighbors: int = 10,
-    std_ratio: float = 3.0,
+    **outlier_kwargs: float,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Voxel down-sampling, then statistical outlier removal: (M, 3) points, (M,) intensities.
-
-    The outlier test (Open3D's: mean distance to ``nb_neighbors`` neighbours more than
-    ``std_ratio`` standard deviations above the cloud's mean) runs on a coarser copy at
-    ``outlier_voxel_m`` and removes the fine points of the coarse voxels it rejects: the same
-    isolated specks go, at a fraction of the cost of testing every fine point."""
+    """Voxel down-sampling (mean point and intensity per voxel), then :func:`remove_outliers`
+    (skipped with ``nb_neighbors=0``): (M, 3) points, (M,) intensities."""
     if len(points) == 0:
         return np.zeros((0, 3)), np.zeros(0)
     inten = np.zeros(len(points)) if intensities is None else np.asarray(intensities, dtype=np.float64)
-    fine, fine_i, _ = voxel_downsample(np.asarray(points, dtype=np.float64), voxel_m, inten) if voxel_m > 0 else (points, inten, None)
-    if nb_neighbors <= 0 or len(fine) <= nb_neighbors:
-        return fine, fine_i
-    coarse, _, to_coarse = voxel_downsample(fine, max(outlier_voxel_m, voxel_m))
-    if len(coarse) <= nb_neighbors:
-        return fine, fine_i
-    _, kept = _pcd(coarse).remove_statistical_outlier(nb_neighbors=nb_neighbors, std_ratio=std_ratio)
-    ok = np.zeros(len(coarse), dtype=bool)
-    ok[np.asarray(kept, dtype=np.intp)] = True
-    keep = ok[to_coarse]
-    return fine[keep], fine_i[keep]
+    pts = np.asarray(points, dtype=np.float64)
+    if voxel_m > 0:
+        pts, inten, _ = voxel_downsample(pts, voxel_m, inten)
+    return remove_outliers(pts, inten, nb_neighbors=nb_neighbors, **outlier_kwargs)
 
 
 # --------------------------------------------------------------------------- registration
@@ -283,10 +297,10 @@ def align_edges_2d(
     model: StaticModel,
     *,
     z_tol_m: float = 0.02,
-    reach_m: float = 0.15,
+    reach_m: float = 0.35,
     bin_m: float = 0.02,
     corner_m: float = 0.04,
-    gates_m: tuple[float, ...] = (0.10, 0.06, 0.04, 0.03) + (0.02,) * 8,
+    gates_m: tuple[float, ...] = (0.30, 0.20, 0.12, 0.08, 0.05, 0.03) + (0.02,) * 8,
     min_points: int = 20,
 ) -> tuple[np.ndarray, int, str]:
     """In-plane correction (4, 4: x, y, yaw) that puts the outline of the points seen on each
