@@ -204,7 +204,7 @@ def test_hits_follow_the_robot_through_its_joints():
     point = np.array([2.6, 3.9, 1.3])  # 0.55 m from the turned arm, 0.88 m from it at home
     det = detection("plc-blue", 99, clock.now, [point], owners=[-1])
     assert "gp4-a1" not in arb.threatened("plc-blue", det, clock.now)
-    arb.on_joints(joints("gp4-a1", clock.now, q), clock.now)
+    arb.on_joints(joints("gp4-a1", clock.now + 1, q), clock.now + 1)
     assert "gp4-a1" in arb.threatened("plc-blue", det, clock.now)
 
 
@@ -260,6 +260,7 @@ def test_sweep_only_frames_stop_by_the_safety_frame_deadline():
 )
 def test_each_sensor_watchdog_stops_exactly_that_sensors_robots_at_once(event, cause):
     clock = running(Clock())
+    clock.now += 1_000_000  # the event comes after the last frame (a replay would be ignored)
     acts = event(clock)
     assert only_stopped(clock, A)
     assert sorted(p.robot for p in acts.permits) == sorted(A) and not any(p.allowed for p in acts.permits)
@@ -272,11 +273,12 @@ def test_each_sensor_watchdog_stops_exactly_that_sensors_robots_at_once(event, c
         (lambda c: c.arbiter.on_decode_error(c.cell.keys.joints("gp4-a1"), c.now), "decode_error"),
         (lambda c: c.arbiter.on_joints(joints("gp4-a1", c.now, np.array([0, 0, 0, 0, 4.0, 0])), c.now), "joints"),  # out of limits
         (lambda c: c.arbiter.on_joints(joints("gp4-a1", c.now, np.zeros(6), names=["a", "b", "c", "d", "e", "f"]), c.now), "joints"),
-        (lambda c: c.arbiter.on_joints(joints("gp4-a1", c.now - int(0.5e9)), c.now), "joints"),  # stale at receipt
+        (lambda c: c.arbiter.on_joints(joints("gp4-a1", c.now + 1), c.now + int(0.5e9)), "joints"),  # stale at receipt
     ],
 )
 def test_bad_joints_stop_only_that_robot(event, cause):
     clock = running(Clock())
+    clock.now += 1_000_000
     clock.record(event(clock))
     assert only_stopped(clock, ["gp4-a1"])
     assert [i.cause for i in clock.incidents()] == [cause]
@@ -508,3 +510,24 @@ def test_a_corrupted_health_message_is_cleared_by_the_next_healthy_frame():
     clock.report_stopped(A)
     clock.frames(20, healthy=False)  # (every sensor: plc-red's robots stop for that too)
     assert "decode_error" in {c.kind for c in clock.arbiter.causes_of("gp4-a1")}  # an unhealthy frame vouches for nothing
+
+
+def test_replayed_or_reordered_input_vouches_for_nothing():
+    clock = running(Clock())
+    arb = clock.arbiter
+    old_det = detection("plc-blue", 1, clock.now - clock.period_ns)  # captured before the last frame
+    old_joints = joints("gp4-b1", clock.now - clock.period_ns)
+    last = clock.now
+    deadline_ns = arb.sensors["plc-blue"].deadline_ns
+    t = last
+    while t < last + deadline_ns + clock.period_ns:
+        t += clock.period_ns // 2
+        arb.on_detection(old_det, t)  # a replay every half frame keeps nothing alive
+        arb.on_joints(old_joints, t)
+        for r in ("gp4-a1", "gp4-a2", "gp4-b2"):
+            arb.on_joints(joints(r, t), t)
+        arb.on_detection(detection("plc-red", 10_000 + t % 1000, t), t)
+        arb.tick(t)
+    assert not arb.permitted("gp4-a1") and not arb.permitted("gp4-a2")
+    assert {c.kind for c in arb.causes_of("gp4-a1")} == {"stale_detections"}
+    assert arb.out_of_order > 0

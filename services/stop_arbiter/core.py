@@ -162,6 +162,7 @@ class _Sensor:
     safety_deadline_ns: int
     keys: dict[str, str]  # detections/health/curtain -> key
     last_detection_ns: Optional[int] = None
+    last_capture_ns: int = -1
     last_safety_ns: Optional[int] = None
     margin_m: Optional[float] = None
     alive: dict[str, bool] = field(default_factory=lambda: {s: False for s in WATCHED_SERVICES})
@@ -185,6 +186,7 @@ class _Robot:
     runs: dict[str, _Run] = field(default_factory=dict)
     q: Optional[np.ndarray] = None
     joints_ns: Optional[int] = None
+    joints_stamp_ns: int = -1
     incident: Optional[Incident] = None
     seq: int = 0
     y_extent: dict[str, tuple] = field(default_factory=dict)  # sensor -> (joints_ns, y_min, y_max)
@@ -216,6 +218,8 @@ class Arbiter:
         self._incident_seq = 0
         self._last_unmapped_log = -math.inf
         self.unmapped_hits = 0  # hits that threatened no guarded robot (far from every robot)
+        self.out_of_order = 0  # detections / joints not newer than their predecessor, ignored
+        self._last_order_log = -math.inf
 
         s = self.safety
         self.sensors: dict[str, _Sensor] = {}
@@ -341,6 +345,16 @@ class Arbiter:
         if sensor is None:
             log.warning("detection from unknown sensor %r ignored", det.sensor)
             return Actions()
+        if det.capture_ns <= sensor.last_capture_ns:
+            # A replayed, duplicated or reordered frame vouches for nothing: it neither
+            # refreshes the deadline nor counts, so a sensor sending only those goes stale.
+            self.out_of_order += 1
+            t = time.monotonic()
+            if t - self._last_order_log >= 5.0:
+                self._last_order_log = t
+                log.warning("%s: detection captured at %d, not after the previous one (%d); ignored (%d so far)", det.sensor, det.capture_ns, sensor.last_capture_ns, self.out_of_order)
+            return Actions()
+        sensor.last_capture_ns = det.capture_ns
         sensor.last_detection_ns = now_ns
         robots = [self.robots[r] for r in sensor.guards]
         for robot in robots:
@@ -415,6 +429,10 @@ class Arbiter:
         if robot is None:
             log.warning("joints of unknown robot %r ignored", joints.robot)
             return Actions()
+        if joints.stamp_ns <= robot.joints_stamp_ns:
+            self.out_of_order += 1  # reordered or replayed: not fresh input
+            return Actions()
+        robot.joints_stamp_ns = joints.stamp_ns
         self._clear(robot, f"decode_error:{robot.joints_key}")
         try:
             q = robot.model.check_joints(joints.names, joints.position)
