@@ -222,3 +222,29 @@ def test_a_straight_down_mount_is_registered_on_the_table_edges():
         assert result.registration.accepted
         te, re = pose_error(result.world_from_sensor, s.world_from_sensor)
         assert te <= 0.01 and re <= 0.5, (s.id, te, re)
+
+
+def test_random_curtain_returns_accumulate_into_the_map_between_sweeps():
+    from services.plc_driver.scheduler import random_ranges
+    from services.reconstructor.bench import sparse_frame
+
+    cfg = CELL.sensor("plc-blue")
+    dev = _device("plc-blue", world_state(CELL))
+    rec = Reconstructor(CELL, register=False)
+    rng = np.random.default_rng(4)
+    sizes = []
+    for k in range(40):
+        df = dev.image(random_ranges(dev.model, rng, cfg.sweep_min_m, cfg.sweep_max_m), 1_000_000 + k * 16_666_667)
+        frame = sparse_frame(dev.model, df.intensity, df.imaged_ranges_m, noise_floor=cfg.noise_floor, capture_ns=df.capture_ns, sweep_id=-1, sweep_index=-1, sweep_size=0, kind="random")
+        assert rec.add_frame(frame, frame.capture_ns) is None
+        sizes.append(len(rec.random))
+    assert sizes[-1] > sizes[0] > 0  # the map grows frame by frame, no sweep needed
+    pts, _ = rec.map_points()
+    assert len(pts) > 0
+    # each return lies on its curtain, within the slab of the surface that returned it
+    depth = (pts - dev.model.world_from_sensor[:3, 3]) @ dev.model.world_from_sensor[:3, 2]
+    floor_like = pts[:, 2] < 0.2
+    for b in CELL.static.boxes:  # away from the tables' sides
+        floor_like &= ~np.all(np.abs(pts[:, :2] - b.center_xyz_m[:2]) < np.array(b.size_m[:2]) / 2 + 0.3, axis=1)
+    assert floor_like.any()
+    assert np.all(np.abs(pts[floor_like, 2]) <= dev.model.thickness_m(depth[floor_like]) / 2 + rec.random.voxel_m)
