@@ -81,6 +81,7 @@ def run_driver(
         map_sub = bus.subscribe(keys.static_map, depth=1)
         can_world = hasattr(device, "set_world")
         pending_faults = sorted(faults, key=lambda f: f.after_s)
+        world: WorldState | None = None
         period_ns = int(device.frame_period_s * 1e9)
         next_ns = now_ns()
         last_health_ns = 0
@@ -99,7 +100,7 @@ def run_driver(
                         continue  # no valid curtain: the previous one ages and goes stale
                     arrived.append((item.recv_ns, item.message))
                 elif item.sub is world_sub and can_world and isinstance(item.message, WorldState):
-                    device.set_world(item.message)
+                    world = item.message  # the newest only; taken once per frame
                 elif item.sub is map_sub and isinstance(item.message, StaticMap):
                     core.on_static_map(item.message)
                     log.info("static map: %d voxels of %.3f m", item.message.occupied_world.shape[0], item.message.voxel_m)
@@ -116,6 +117,9 @@ def run_driver(
             start = t - period_ns
             while arrived and arrived[0][0] <= start:
                 core.on_curtain(arrived.popleft()[1])
+            if world is not None:
+                device.set_world(world)  # type: ignore[attr-defined]
+                world = None
             out = core.step(start)
             window_render_s += time.perf_counter() - t0
             t = now_ns()
