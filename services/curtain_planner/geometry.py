@@ -14,14 +14,22 @@ Pure numpy; the planner's hot path. Never imports zenoh.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import ConvexHull
+from scipy.spatial import ConvexHull, QhullError
 
 __all__ = ["hull_xz", "grown_entry_ranges", "cast_grown_hulls", "distance_to_polygon"]
 
 
 def hull_xz(points_xz: np.ndarray) -> np.ndarray:
-    """Convex hull (V, 2) float64 of points (N, 2), vertices counter-clockwise (Qhull via scipy)."""
-    hull = ConvexHull(points_xz)
+    """Convex hull (V, 2) float64 of points (N, 2), vertices counter-clockwise (Qhull via scipy).
+
+    Qhull runs without facet merging ("Q0"): on the planner's point sets (many nearly
+    cocircular samples) its default merging made a few hulls in a hundred take 1-8 ms instead
+    of ~60 µs, for the same vertices. If Qhull reports a precision problem without merging,
+    the default options run instead."""
+    try:
+        hull = ConvexHull(points_xz, qhull_options="Q0")
+    except QhullError:
+        hull = ConvexHull(points_xz)
     return points_xz[hull.vertices]
 
 
@@ -99,11 +107,12 @@ def cast_grown_hulls(dirs_xz: np.ndarray, hulls: list[np.ndarray], margins_m: li
     margin = np.repeat(np.asarray(margins_m, dtype=np.float64), sizes)
     edge = vertices[nxt] - vertices
     length = np.sqrt((edge * edge).sum(axis=1))
-    tangent = edge / length[:, None]
+    tangent = edge / np.maximum(length, 1e-300)[:, None]
     normal = np.column_stack([tangent[:, 1], -tangent[:, 0]])
     nv = (normal * vertices).sum(axis=1)
     h = nv + margin  # edge k runs from vertex k to nxt[k]
-    face = h < 0.0
+    # an edge shorter than 1 nm has no direction to trust; the arcs at its ends cover it
+    face = (h < 0.0) & (length > 1e-9)
     inside = [False] * len(hulls)
     for i in range(len(hulls)):
         if not face[offsets[i]:offsets[i + 1]].any():
