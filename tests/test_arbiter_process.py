@@ -7,6 +7,7 @@ killed in a ``finally``; readiness is a liveliness token, waited for with a dead
 
 from __future__ import annotations
 
+import json
 import signal
 import subprocess
 import sys
@@ -163,3 +164,14 @@ def test_sigterm_withdraws_every_permit_and_exits_cleanly(router, tmp_path):
             assert all(feeder.permits[r].reason == "arbiter shutting down" for r in ALL)
         finally:
             _stop(arbiter)
+
+
+def test_the_benchmark_runs_and_reports_its_json_names():
+    out = subprocess.run(
+        [sys.executable, "-m", "plcsafe", "bench", "arbiter", "--trials", "5", "--json"],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["trials"] == 5
+    assert 0 < result["p50_ms"] <= result["p99_ms"] <= result["max_ms"]
