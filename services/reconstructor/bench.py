@@ -127,7 +127,7 @@ def run(args: argparse.Namespace) -> dict:
     cell = load_cell(args.cell)
     rng = np.random.default_rng(args.seed)
     world = world_state(cell)
-    rec = Reconstructor(cell, learn_sweeps=1, min_sweeps=1)
+    rec = Reconstructor(cell, learn_sweeps=1, min_sweeps=1, refine=args.refine)
     per_sensor = {}
     worst = {"merge_s": 0.0, "icp_s": 0.0, "trans_err_m": 0.0, "rot_err_deg": 0.0}
     all_err = []
@@ -145,7 +145,7 @@ def run(args: argparse.Namespace) -> dict:
         merge_t = []
         for _ in range(args.repeats):
             t0 = time.perf_counter()
-            merged = merge_sweep(m, frames)
+            merged = merge_sweep(m, frames, refine=args.refine)
             points_to_world(merged.points_sensor, perturbed)
             merge_t.append(time.perf_counter() - t0)
         icp_t = []
@@ -168,7 +168,9 @@ def run(args: argparse.Namespace) -> dict:
             "lit_fraction": round(lit, 4),
             "points_merged": int(len(merged.rows)),
             "merge_s": round(float(np.median(merge_t)), 4),
+            "merge_min_s": round(float(np.min(merge_t)), 4),
             "icp_s": round(float(np.median(icp_t)), 4),
+            "icp_min_s": round(float(np.min(icp_t)), 4),
             "perturbation": {"trans_m": round(before[0], 4), "rot_deg": round(before[1], 3)},
             "trans_err_m": round(te, 5),
             "rot_err_deg": round(re, 4),
@@ -188,7 +190,7 @@ def run(args: argparse.Namespace) -> dict:
                 md = merge_arrays(dense_model, *arrays)
                 points_to_world(md.points_sensor, perturbed)
                 dt.append(time.perf_counter() - t0)
-            dense = {"merge_dense_s": round(float(np.median(dt)), 4), "lit_fraction_dense": round(len(arrays[0]) / len(depths) / (m.width * m.height), 4)}
+            dense = {"merge_dense_s": round(float(np.median(dt)), 4), "merge_dense_min_s": round(float(np.min(dt)), 4), "lit_fraction_dense": round(len(arrays[0]) / len(depths) / (m.width * m.height), 4)}
     errs = np.concatenate(all_err) if all_err else np.zeros(0)
     out = {
         "frames_per_sweep": frames_per_sweep,
@@ -221,6 +223,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--perturb-deg", type=float, default=3.0)
     ap.add_argument("--max-range-m", type=float, default=4.0)
     ap.add_argument("--dense-fraction", type=float, default=0.08, help="lit fraction of the synthetic dense-case merge timing (0 = skip)")
+    ap.add_argument("--refine", default="centroid", choices=("centroid", "tent", "none"), help="sub-step depth refinement of the merge")
     ap.add_argument("--out", default=None, help="write the merged map as PLY")
     args = ap.parse_args(argv)
     if args.frames == 0:
