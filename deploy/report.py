@@ -291,8 +291,9 @@ def plot_incident_timeline(rec: Recording, trial: Trial, path: Path) -> None:
         for ax in (ax1, ax2):
             ax.axvline(x, color=color, linestyle="--", linewidth=1)
         ax1.annotate(f"{label}\n{x:.0f} ms", (x, ax1.get_ylim()[1] * 0.9), fontsize=8, color=color, ha="left")
-    ax1.legend(loc="lower left", fontsize=8)
-    ax2.legend(loc="upper right", fontsize=8)
+    for ax in (ax1, ax2):
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -1,0 +1,107 @@
+"""End to end, every service as its own process through a local router (issue 8):
+
+- a person walking into a robot's curtain stops that robot and not the robots of the other
+  workstation, and it resumes after the person leaves;
+- killing the driver of one sensor stops the robots it guards within the watchdog deadline,
+  the supervisor restarts it, and they resume (auto-reset policy).
+
+The drivers image at reduced resolution (decimated) to leave CPU for the rest on a 2-core
+machine; the physics is the same.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from common.bus import loopback
+from common.config import load_cell
+from conftest import free_port
+from deploy.demo import SCENARIOS, Run, demo_stack_text
+from deploy.observe import Observer, scenario_actor_kinds
+
+CELL = load_cell("testbed")
+SENSORS = [s.id for s in CELL.sensors]
+A = {"gp4-a1", "gp4-a2"}
+B = {"gp4-b1", "gp4-b2"}
+
+
+def _start(tmp_path: Path, scenario: Path, decimate: int = 4) -> tuple[Run, int]:
+    port = free_port()
+    text = demo_stack_text(
+        cell=str(CELL.path), router=f"tcp/127.0.0.1:{port}", scenario=str(scenario), sim_args=["--duration-s", "120"],
+        planner_args={}, driver_args={s: ["--decimate", str(decimate)] for s in SENSORS},
+        arbiter_args=["--incident-log", str(tmp_path / "incidents.jsonl")], sensors=SENSORS, with_reconstructor=False)
+    run = Run(text, tmp_path, port)
+    run.start()
+    deadline = time.monotonic() + 150
+    while not run.all_ready():
+        assert not run.failed() and time.monotonic() < deadline, run.status()
+        time.sleep(0.2)
+    return run, port
+
+
+def _pump_until(obs: Observer, pred, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        obs.pump(0.05)
+        if pred():
+            return True
+    return pred()
+
+
+def _running(obs: Observer, robots: set[str]) -> bool:
+    return all(obs.state.get(r, ("",))[0] == "RUNNING" for r in robots)
+
+
+@pytest.mark.subprocess
+def test_person_walking_in_stops_that_robot_only_and_it_resumes(tmp_path):
+    scenario = SCENARIOS / "walk.toml"
+    run, port = _start(tmp_path, scenario)
+    try:
+        with Observer(CELL, loopback(port), actor_kinds=scenario_actor_kinds(str(scenario))) as obs:
+            assert _pump_until(obs, lambda: bool(obs.rec.intrusions), 30), "the walker never reached gp4-a1's zone"
+            entered = {e.robot for e in obs.rec.intrusions}
+            assert entered <= A
+            assert _pump_until(obs, lambda: any(i.cause == "intrusion" and i.robot in entered for i in obs.rec.incidents.values()), 5)
+            # ... and then, once the walker has left, the robots of workstation A run again
+            assert _pump_until(obs, lambda: _running(obs, A), 25)
+            intrusion_stops = [i for i in obs.rec.incidents.values() if i.cause == "intrusion"]
+            assert intrusion_stops and all(i.robot in A for i in intrusion_stops)
+            assert not any(i.robot in B for i in intrusion_stops)
+            first = min(intrusion_stops, key=lambda i: i.permit_withdrawn_ns)
+            assert first.hit_points_world.shape[0] > 0
+    finally:
+        run.stop()
+
+
+@pytest.mark.subprocess
+def test_killing_a_driver_stops_its_robots_and_the_restart_resumes_them(tmp_path):
+    run, port = _start(tmp_path, SCENARIOS / "empty.toml")
+    try:
+        with Observer(CELL, loopback(port)) as obs:
+            assert _pump_until(obs, lambda: _running(obs, A | B), 40), obs.state
+            driver = next(c for c in run.supervisor.children if c.name == "driver-plc-blue")
+            killed_ns = time.time_ns()
+            os.kill(driver.proc.pid, signal.SIGKILL)
+            deadline_s = CELL.safety.detection_deadline_frames / CELL.sensor("plc-blue").fps
+            heartbeat_s = 1.0 / CELL.safety.permit_rate_hz
+
+            def stopped_a() -> bool:
+                return {i.robot for i in obs.rec.incidents.values() if i.permit_withdrawn_ns >= killed_ns} >= A
+
+            assert _pump_until(obs, stopped_a, 5)
+            stops = [i for i in obs.rec.incidents.values() if i.robot in A and i.permit_withdrawn_ns >= killed_ns]
+            assert {i.robot for i in stops} == A
+            # within the detection deadline (or the liveliness loss) plus one heartbeat, and some scheduling slack
+            assert min(i.permit_withdrawn_ns for i in stops) - killed_ns <= (deadline_s + heartbeat_s + 0.1) * 1e9
+            assert not any(i.robot in B and i.permit_withdrawn_ns >= killed_ns for i in obs.rec.incidents.values())
+            # the supervisor restarts the driver; the robots resume (auto reset)
+            assert _pump_until(obs, lambda: driver.restarts >= 1 and driver.ready, 60), run.status()
+            assert _pump_until(obs, lambda: _running(obs, A), 30), obs.state
+    finally:
+        run.stop()
