@@ -30,7 +30,7 @@ from common.config import Cell
 from common.robot import JointError, RobotModel
 from common.sensor import SensorModel
 from services.curtain_planner.galvo import make_feasible
-from services.curtain_planner.geometry import cast_grown_hulls, hull_xz
+from services.curtain_planner.geometry import cast_grown_hulls, columns_meeting, hull_xz
 from services.curtain_planner.margin import MarginBreakdown, ResponseTimes, protective_margin, response_times
 from services.curtain_planner.speed import SpeedBound
 
@@ -376,14 +376,18 @@ class CurtainPlanner:
                 cast_hulls.append(vertices)
                 cast_margins.append(margin.total_m)
             if cast_ids:
-                entry, inside = cast_grown_hulls(self._dirs, cast_hulls, cast_margins)
+                window = columns_meeting(self._angles, cast_hulls, cast_margins)
+                if window.stop <= window.start:  # no column meets them; still decide "inside"
+                    window = slice(0, 1)
+                entry, inside = cast_grown_hulls(self._dirs[window], cast_hulls, cast_margins)
                 for i, is_inside, m in zip(cast_ids, inside, cast_margins):
                     if is_inside:
                         flagged[self.robot_ids[i]] = f"sensor inside the robot's grown hull (margin {m:.3f} m): unguardable"
                         hulls[i] = None
                 best = entry.argmin(axis=0)
-                ranges = entry[best, np.arange(len(best))]
-                owners = np.where(np.isfinite(ranges), np.asarray(cast_ids, dtype=np.int16)[best], np.int16(-1)).astype(np.int16)
+                nearest = entry[best, np.arange(len(best))]
+                ranges[window] = nearest
+                owners[window] = np.where(np.isfinite(nearest), np.asarray(cast_ids, dtype=np.int16)[best], np.int16(-1))
 
         hit = np.isfinite(ranges)
         raw = np.where(hit, np.minimum(ranges, self.sensor.max_range_m), self.fallback_ranges_m)

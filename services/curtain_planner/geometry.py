@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
-__all__ = ["hull_xz", "grown_entry_ranges", "cast_grown_hulls", "distance_to_polygon"]
+__all__ = ["hull_xz", "grown_entry_ranges", "cast_grown_hulls", "columns_meeting", "distance_to_polygon"]
 
 
 def hull_xz(points_xz: np.ndarray) -> np.ndarray:
@@ -86,6 +86,24 @@ def grown_entry_ranges(dirs_xz: np.ndarray, vertices: np.ndarray, margin_m: floa
         tc[(disc < 0.0) | (b <= 0.0)] = np.inf
         np.minimum(best, tc.min(axis=1), out=best)
     return best
+
+
+def columns_meeting(column_angles_rad: np.ndarray, hulls: list[np.ndarray], margins_m: list[float]) -> slice:
+    """The slice of columns whose rays can meet any of the grown hulls.
+
+    ``column_angles_rad`` (W,) increasing: atan2(x, z) of each ray. A ray tangent to a grown
+    hull touches it on a vertex arc, so the hulls' angular span is that of the discs of radius
+    m around their vertices. Every column when a disc reaches z <= 0 (angles could wrap)."""
+    vertices = np.concatenate(hulls)
+    margin = np.repeat(np.asarray(margins_m, dtype=np.float64), [len(h) for h in hulls])
+    if np.any(vertices[:, 1] <= margin):
+        return slice(0, len(column_angles_rad))
+    dist = np.sqrt((vertices * vertices).sum(axis=1))
+    angle = np.arctan2(vertices[:, 0], vertices[:, 1])
+    half = np.arcsin(np.minimum(1.0, margin / dist))
+    lo = np.searchsorted(column_angles_rad, np.min(angle - half), side="left")
+    hi = np.searchsorted(column_angles_rad, np.max(angle + half), side="right")
+    return slice(int(lo), int(hi))
 
 
 def cast_grown_hulls(dirs_xz: np.ndarray, hulls: list[np.ndarray], margins_m: list[float]) -> tuple[np.ndarray, list[bool]]:
