@@ -1,8 +1,8 @@
 """``plcsafe bench planner``: safety-curtain planning latency, against the naive reference.
 
 Plans the curtain of one sensor of the testbed (2 robots, 512 columns) for many random joint
-states (positions uniform within the limits, velocities up to a quarter of the limits, stamps
-up to 25 ms old) and times the whole pipeline: input checks, prediction, forward kinematics,
+states (positions uniform within the limits, velocities up to ``--speed-fraction`` of the limits,
+default a quarter, stamps up to 25 ms old) and times the whole pipeline: input checks, prediction, forward kinematics,
 projection, hulls, margins, ray casts, fallback and the galvo stage. The naive reference
 (naive.py: per-ray, per-edge Python, like the paper's planner) runs on the first ``--naive-n``
 states right after the core on each (so both see the same machine load), and its ranges and
@@ -33,6 +33,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--n", type=int, default=3000, help="random joint states to plan for")
     ap.add_argument("--naive-n", type=int, default=40, help="states the naive reference plans for")
     ap.add_argument("--fallback", choices=("off", "fixed", "floor"), default="floor")
+    ap.add_argument("--speed-fraction", type=float, default=0.25, help="joint velocities uniform within ± this fraction of their limits (0 = robots at rest)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--realtime-priority", type=int, default=0, metavar="N", help="time under SCHED_FIFO priority N, as a deployed planner would run (0 = normal scheduling)")
     ap.add_argument("--pace-ms", type=float, default=None, help="sleep this long after each plan (default: 1 ms under --realtime-priority, so the kernel's real-time throttling never engages, else 0)")
@@ -63,7 +64,7 @@ def main(argv: list[str]) -> int:
         for robot in planner.robots:
             m = robot.model
             q = rng.uniform(m.lower_rad, m.upper_rad)
-            qdot = rng.uniform(-0.25, 0.25, len(q)) * np.where(np.isfinite(m.velocity_limit_rad_s), m.velocity_limit_rad_s, 1.0)
+            qdot = rng.uniform(-args.speed_fraction, args.speed_fraction, len(q)) * np.where(np.isfinite(m.velocity_limit_rad_s), m.velocity_limit_rad_s, 1.0)
             out[robot.robot_id] = JointSample(m.joint_names, q, qdot, now_ns - int(rng.uniform(0, 0.025) * 1e9))
         return out
 
@@ -144,6 +145,7 @@ def main(argv: list[str]) -> int:
         "feasible_fraction": round(feasible / args.n, 4),
         "flagged_fraction": round(flagged / args.n, 4),
         "fallback": args.fallback,
+        "speed_fraction": args.speed_fraction,
         "loadavg_1min": round(os.getloadavg()[0], 2),
         "sched_fifo_priority": realtime,
         "pace_ms": pace_s * 1000.0,

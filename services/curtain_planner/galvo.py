@@ -104,9 +104,14 @@ def _lower_hull(y: np.ndarray) -> np.ndarray | None:
     if n <= 2:
         return np.arange(n)
     tol = 1e-12 * (1.0 + float(np.max(np.abs(y))))
-    # first pass on the evenly spaced points: the chord at c is the mean of its neighbours
+    # first pass on the evenly spaced points: a point above the chord between the points s
+    # columns either side (the mean of the two) is no hull vertex; strides 1, 2, 4, ... clear
+    # wide concave stretches at once instead of one layer per pass
     keep = np.ones(n, dtype=bool)
-    keep[1:-1] = 2.0 * y[1:-1] <= y[:-2] + y[2:] + 2.0 * tol
+    stride = 1
+    while 2 * stride < n and stride <= 32:
+        keep[stride:-stride] &= 2.0 * y[stride:-stride] <= y[: -2 * stride] + y[2 * stride :] + 2.0 * tol
+        stride *= 2
     idx = np.flatnonzero(keep)
     for _ in range(_MAX_PASSES):
         if len(idx) <= 2:
