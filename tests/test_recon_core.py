@@ -243,3 +243,11 @@ def test_static_map_learns_then_never_adds_and_drops_what_is_gone():
 def test_static_map_rejects_inconsistent_settings():
     with pytest.raises(ValueError):
         StaticMapBuilder(0.03, learn_sweeps=1, min_sweeps=2)
+
+
+def test_returns_outside_the_declared_image_are_dropped_not_fatal():
+    m = SMALL
+    f = _frame(1, 0, 1)
+    bad = f.model_copy(update=dict(pixel_rows=np.array([1, 500], dtype=np.uint16), pixel_cols=np.array([2, 3], dtype=np.uint16), pixel_intensities=np.array([0.5, 0.9], dtype=np.float32)))
+    merged = merge_sweep(m, [bad])
+    assert list(zip(merged.rows, merged.cols)) == [(1, 2)]

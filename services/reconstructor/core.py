@@ -160,6 +160,10 @@ def stack_frames(frames: Sequence[Frame]) -> tuple[np.ndarray, np.ndarray, np.nd
     pix += cols
     inten = np.concatenate([f.pixel_intensities for f in frames])
     kidx = np.repeat(np.arange(len(frames), dtype=np.int32), counts)
+    bad = (rows >= frames[0].rows) | (cols >= w)
+    if bad.any():  # a pixel outside the image the frame declares: drop it, not the sweep
+        log.warning("%s: %d returns outside the %dx%d image dropped", frames[0].sensor, int(bad.sum()), frames[0].rows, w)
+        pix, inten, kidx = pix[~bad], inten[~bad], kidx[~bad]
     ranges = np.stack([np.asarray(f.ranges_m, dtype=np.float64) for f in frames])
     return pix, inten, kidx, ranges
 

@@ -1,19 +1,24 @@
-"""Registration of each sensor's cloud with ICP (Open3D, point-to-plane), and cloud filtering.
+"""Registration of each sensor's cloud to the known static scene, and cloud filtering.
 
-Why against the static model and not sensor to sensor: the two testbed PLCs look down over
-different workstations and their laser fans do not overlap on the floor (blue reaches
-x <= 4.3 m, red x >= 5.2 m), so a sensor-to-sensor ICP has nothing to lock onto; and even
-with overlap it would give only the relative pose, while each sensor's own calibration error
-is what the drivers need corrected. So each sensor's cloud is registered to a point model of
-the known static scene: the floor, the cell's boxes (tables) with their side faces, and the
-robots' bases (the primitives that do not move with any joint). The floor fixes height, roll
-and pitch; the table tops' edges (matched against the side faces) and the robot bases fix x,
-y and yaw. The result is an absolute correction per sensor, ``world_from_sensor_refined =
-correction @ world_from_sensor_initial``.
+Why against the static model and not sensor to sensor: the testbed's PLCs watch different
+workstations and their swept volumes barely overlap, so a sensor-to-sensor ICP has little to
+lock onto; and even with overlap it would give only the relative pose, while each sensor's
+own calibration error is what the drivers need corrected. So each sensor's cloud is
+registered to a point model of the static scene: the floor, the cell's boxes (tables) with
+their side faces, and the robots' bases (the primitives no joint moves). The result is an
+absolute correction per sensor, ``world_from_sensor_refined = correction @ world_from_sensor``.
 
-ICP runs coarse to fine (large correspondence distance and voxels first: a 3° tilt moves
-floor points 17 cm at 3.35 m) with a Tukey robust kernel, so the moving arms and people,
-which the static model does not explain, are down-weighted rather than dragging the pose.
+Two methods, picked per sensor by ``auto_method`` from its mount:
+
+- ``open3d`` (oblique mounts): Open3D's point-to-plane ``registration_icp``, coarse to fine
+  (a 3° tilt moves points ~17 cm at 3.35 m) with a Tukey kernel, so the arms and people the
+  model does not explain are down-weighted. The vertical faces such a view contains pin x, y
+  and yaw; the floor and table tops pin height, roll and pitch.
+- ``constrained`` (straight down): a view of horizontal planes only, along which x, y and yaw
+  slide for free, and a 6-DoF ICP let the moving arms drag the pose far off. So height, roll
+  and pitch come from a restricted point-to-plane Gauss-Newton (``align_surfaces``), and x, y,
+  yaw from the table tops' outlines against the tables' edges (``align_edges_2d``).
+
 Pure computation, never imports zenoh.
 """
 
