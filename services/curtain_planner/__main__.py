@@ -23,6 +23,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--fixed-margin-m", type=float, default=None, help="grow hulls by this fixed margin instead of the computed one (the paper: 0.30)")
     ap.add_argument("--flag-unlit", action="store_true", help="flag (stop) a robot when some of its curtain lies outside the laser's fan")
     ap.add_argument("--realtime-priority", type=int, default=0, metavar="N", help="run under SCHED_FIFO at priority N (1..99) so other processes cannot preempt a plan; 0 = normal scheduling (default)")
+    ap.add_argument("--planar", action="store_true", help="image a fixed planar curtain instead (the paper's baseline), placed at the front of the first envelope unless --planar-depth-m")
+    ap.add_argument("--planar-depth-m", type=float, default=None, help="depth of the fixed planar curtain along the optical axis, m")
     ap.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     add_zenoh_args(ap)
     return ap
@@ -60,7 +62,13 @@ def main(argv: list[str]) -> int:
             log.info("running under SCHED_FIFO priority %d", args.realtime_priority)
     shutdown = Shutdown()
     try:
-        return run(cell, sensor_id, ZenohOptions.from_args(args), shutdown, planner, NodeOptions(rate_hz=args.rate_hz, node_id=args.id))
+        planar = None
+        if args.planar or args.planar_depth_m is not None:
+            from services.curtain_planner.planar import FixedPlanar
+
+            planar = FixedPlanar(planner.sensor, args.planar_depth_m)
+        return run(cell, sensor_id, ZenohOptions.from_args(args), shutdown, planner,
+                   NodeOptions(rate_hz=args.rate_hz, node_id=args.id, planar=planar))
     except ValueError as exc:  # a bad --cfg and the like
         log.error("%s", exc)
         return 2

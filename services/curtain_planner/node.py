@@ -22,6 +22,7 @@ from common.bus import SAFETY, Bus, Shutdown, ZenohOptions, now_ns
 from common.config import Cell
 from common.messages import JointState, SafetyCurtain
 from services.curtain_planner.core import CurtainPlan, CurtainPlanner, JointSample, to_float32_conservative
+from services.curtain_planner.planar import FixedPlanar
 
 log = logging.getLogger("plcsafe.curtain_planner")
 
@@ -34,6 +35,7 @@ class NodeOptions:
 
     rate_hz: float | None = None  # None = the sensor's fps
     node_id: str | None = None  # None = the sensor id
+    planar: FixedPlanar | None = None  # fixed planar curtains instead of dynamic ones
 
 
 def curtain_message(sensor_id: str, plan: CurtainPlan, seq: int, stamp_ns: int) -> SafetyCurtain:
@@ -102,6 +104,8 @@ def run(cell: Cell, sensor_id: str, zenoh: ZenohOptions, shutdown: Shutdown, pla
             if time.monotonic() < next_tick:
                 continue
             plan = planner.plan(latest, now_ns())
+            if options.planar is not None:
+                plan = options.planar.apply(plan)
             pub.put(curtain_message(sensor_id, plan, seq, now_ns()))
             flag_log.update(plan.robots, plan.flagged)
             seq += 1
