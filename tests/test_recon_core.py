@@ -70,13 +70,22 @@ def test_restart_reusing_the_sweep_id_is_caught_by_the_index_going_back_to_zero(
 
 
 def test_a_gap_discards_the_sweep_and_its_late_frames():
-    asm = SweepAssembler("plc-blue")
+    asm = SweepAssembler("plc-blue", max_missing=0)
     asm.add(_frame(1, 0, 4), 0)
     asm.add(_frame(1, 1, 4), 1)
     assert asm.add(_frame(1, 3, 4), 2) is None  # frame 2 was lost
     assert asm.discarded and asm.in_progress == 0
     assert asm.add(_frame(1, 2, 4), 3) is None  # a late frame of a dead sweep never revives it
     assert asm.completed == 0
+
+
+def test_a_few_frames_lost_on_the_way_are_tolerated_more_are_not():
+    asm = SweepAssembler("plc-blue", max_missing=2)
+    out = [asm.add(_frame(1, i, 8), i) for i in (0, 1, 3, 4, 5, 7)]  # 2 and 6 lost on the bus
+    assert out[-1] is not None and out[-1].missing == 2
+    assert [f.sweep_index for f in out[-1].frames] == [0, 1, 3, 4, 5, 7]
+    out = [asm.add(_frame(2, i, 8), 10 + i) for i in (0, 2, 4, 7)]  # 4 lost: broken
+    assert all(o is None for o in out) and asm.discarded.get("gap") == 1
 
 
 def test_a_stalled_sweep_times_out():
@@ -93,17 +102,19 @@ def test_viewer_images_and_other_kinds_are_ignored():
     assert asm.in_progress == 0 and sum(asm.ignored.values()) == 2
 
 
-@settings(max_examples=60, deadline=None)
-@given(st.lists(st.tuples(st.integers(0, 2), st.integers(0, 4)), min_size=1, max_size=60))
-def test_only_whole_in_order_sweeps_ever_come_out(events):
-    """Whatever order frames of several sweeps arrive in, a returned sweep holds exactly the
-    indices 0..n-1 of one sweep id, in order; everything else is discarded or ignored."""
-    asm = SweepAssembler("plc-blue")
-    size = 4
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 2), st.integers(0, 5)), min_size=1, max_size=80), st.integers(0, 2))
+def test_only_whole_in_order_sweeps_ever_come_out(events, max_missing):
+    """Whatever order frames of several sweeps arrive in, a returned sweep holds increasing
+    indices of one sweep id ending at the last, at most max_missing of them absent."""
+    asm = SweepAssembler("plc-blue", max_missing=max_missing)
+    size = 6
     for t, (sid, idx) in enumerate(events):
-        sweep = asm.add(_frame(sid, min(idx, size - 1), size), t)
+        sweep = asm.add(_frame(sid, idx, size), t)
         if sweep is not None:
-            assert [f.sweep_index for f in sweep.frames] == list(range(size))
+            idxs = [f.sweep_index for f in sweep.frames]
+            assert idxs == sorted(set(idxs)) and idxs[-1] == size - 1
+            assert size - len(idxs) == sweep.missing <= max_missing
             assert {f.sweep_id for f in sweep.frames} == {sweep.sweep_id}
 
 

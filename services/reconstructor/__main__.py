@@ -25,6 +25,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--robot-clearance-m", type=float, default=0.10, help="never static within this of a robot (default 0.10 m)")
     ap.add_argument("--static-frame", default="calibrated", choices=("calibrated", "refined"), help="pose the static map is built with: the drivers' calibrated one (default) or the refined one")
     ap.add_argument("--sweep-timeout-s", type=float, default=5.0, help="discard a partial sweep with no frame for this long (default 5 s)")
+    ap.add_argument("--max-missing", type=int, default=2, help="frames of a sweep that may be lost on the way (BULK drops) before it is discarded (default 2; 0 = all required)")
     ap.add_argument("--republish-s", type=float, default=2.0, help="re-publish the static map this often (default 2 s)")
     ap.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     add_zenoh_args(ap)
@@ -34,6 +35,9 @@ def main(argv: list[str]) -> int:
         if getattr(args, name) <= 0:
             print(f"error: --{name.replace('_', '-')} {getattr(args, name)}: must be > 0", file=sys.stderr)
             return 2
+    if args.max_missing < 0:
+        print(f"error: --max-missing {args.max_missing}: must be >= 0", file=sys.stderr)
+        return 2
     if not 1 <= args.min_sweeps <= args.learn_sweeps:
         print(f"error: --min-sweeps {args.min_sweeps} must be between 1 and --learn-sweeps ({args.learn_sweeps})", file=sys.stderr)
         return 2
@@ -55,7 +59,7 @@ def main(argv: list[str]) -> int:
         cell, opts, args.id, shutdown, NodeOptions(out_ply=args.out, republish_s=args.republish_s),
         refine=args.refine, static_voxel_m=args.static_voxel_m, learn_sweeps=args.learn_sweeps,
         min_sweeps=args.min_sweeps, robot_clearance_m=args.robot_clearance_m, static_frame=args.static_frame,
-        sweep_timeout_s=args.sweep_timeout_s, register=args.registration != "off",
+        sweep_timeout_s=args.sweep_timeout_s, max_missing=args.max_missing, register=args.registration != "off",
         method="auto" if args.registration == "off" else args.registration,
     )
 

@@ -3,9 +3,10 @@
 Pure numpy, never imports zenoh. Three pieces:
 
 - :class:`SweepAssembler` collects one sensor's sweep frames and hands out a sweep only when
-  every ``sweep_index`` 0..sweep_size-1 of one ``sweep_id`` arrived in order. A new sweep id
-  (or index 0 again: a restarted driver) before completion, a gap, a change of image size or a
-  timeout discards the partial sweep, counted by reason: a partial sweep is never merged.
+  the ``sweep_index`` 0..sweep_size-1 of one ``sweep_id`` arrived in order, at most
+  ``max_missing`` of them lost on the way. A new sweep id or the index going back (a restarted
+  driver) before completion, a larger gap, a change of image size or a timeout discards the
+  partial sweep, counted by reason: a sweep cut short is never merged as if complete.
 - :func:`merge_sweep` reduces a whole sweep at once: per pixel the maximum intensity over the
   sweep, the frame and range that produced it, and (``refine``) a sub-step range from the
   intensity profile around the peak; then back-projects with the sensor geometry.
@@ -40,11 +41,13 @@ Refine = Literal["centroid", "tent", "none"]
 
 @dataclass(frozen=True)
 class Sweep:
-    """A complete sweep of one sensor: frames in sweep_index order."""
+    """A complete sweep of one sensor: frames in sweep_index order (``missing`` of its
+    sweep_size frames were lost on the way and are absent)."""
 
     sensor: str
     sweep_id: int
     frames: tuple[Frame, ...]
+    missing: int = 0
 
     @property
     def first_capture_ns(self) -> int:
@@ -60,15 +63,22 @@ class SweepAssembler:
     """Collects one sensor's sweep frames into complete sweeps (see module docstring).
 
     ``timeout_s``: a sweep with no new frame for this long (receive clock) is discarded.
+    ``max_missing``: frames of one sweep that may be lost on the way (frames travel BULK,
+    which drops under congestion) before the sweep counts as broken; a lost planar step only
+    thins the data at its depth. 0 = every frame required. A restart (new sweep id, or the
+    index going back) always discards the partial sweep, whatever this allows.
     """
 
     sensor: str
     timeout_s: float = 5.0
+    max_missing: int = 2
     completed: int = 0
     discarded: dict[str, int] = field(default_factory=dict)
     ignored: dict[str, int] = field(default_factory=dict)
+    merged_with_missing: int = 0
     _frames: list[Frame] = field(default_factory=list)
     _sweep_id: int | None = None
+    _missing: int = 0
     _dead_id: int | None = None  # a sweep already discarded: its late frames are dropped
     _last_ns: int = 0
 
@@ -79,7 +89,7 @@ class SweepAssembler:
 
     def _discard(self, reason: str) -> None:
         if self._frames:
-            self.discarded[reason] = self.discarded.get(reason, 0) + 1
+            self.discarded[reason.split(":")[0]] = self.discarded.get(reason.split(":")[0], 0) + 1
             log.warning(
                 "%s: discarded partial sweep %s (%d/%d frames): %s",
                 self.sensor, self._sweep_id, len(self._frames), self._frames[0].sweep_size, reason,
@@ -87,6 +97,7 @@ class SweepAssembler:
             self._dead_id = self._sweep_id
         self._frames = []
         self._sweep_id = None
+        self._missing = 0
 
     def _ignore(self, reason: str) -> None:
         self.ignored[reason] = self.ignored.get(reason, 0) + 1
@@ -108,27 +119,33 @@ class SweepAssembler:
         if frame.sweep_id < 0 or frame.sweep_size <= 0 or not 0 <= frame.sweep_index < frame.sweep_size:
             self._ignore("bad sweep fields")
             return None
-        if self._frames and (frame.sweep_id != self._sweep_id or frame.sweep_index == 0):
-            self._discard("new sweep before completion (driver restart?)")
+        if self._frames:
+            last = self._frames[-1].sweep_index
+            if frame.sweep_id != self._sweep_id or frame.sweep_index <= last:
+                self._discard("new sweep before completion (driver restart?)")
         if not self._frames:
-            if frame.sweep_index != 0:
+            if frame.sweep_index > self.max_missing:
                 if frame.sweep_id != self._dead_id:
                     self._ignore("joined mid-sweep")
                 return None
-            self._sweep_id, self._dead_id = frame.sweep_id, None
+            self._sweep_id, self._dead_id, self._missing = frame.sweep_id, None, frame.sweep_index
         else:
             first = self._frames[0]
-            if frame.sweep_index != len(self._frames):
-                self._discard(f"gap: index {frame.sweep_index} after {len(self._frames) - 1}")
-                return None
             if (frame.sweep_size, frame.rows, frame.cols) != (first.sweep_size, first.rows, first.cols):
                 self._discard("sweep size or image size changed")
                 return None
+            self._missing += frame.sweep_index - self._frames[-1].sweep_index - 1
+            if self._missing > self.max_missing:
+                self._discard(f"gap: index {frame.sweep_index} after {self._frames[-1].sweep_index}, {self._missing} frames lost")
+                return None
         self._frames.append(frame)
         self._last_ns = now_ns
-        if len(self._frames) == frame.sweep_size:
-            sweep = Sweep(self.sensor, frame.sweep_id, tuple(self._frames))
-            self._frames, self._sweep_id = [], None
+        if frame.sweep_index == frame.sweep_size - 1:
+            sweep = Sweep(self.sensor, frame.sweep_id, tuple(self._frames), self._missing)
+            if self._missing:
+                self.merged_with_missing += 1
+                log.info("%s: sweep %d complete with %d of %d frames lost on the way", self.sensor, frame.sweep_id, self._missing, frame.sweep_size)
+            self._frames, self._sweep_id, self._missing = [], None, 0
             self.completed += 1
             return sweep
         return None

@@ -81,6 +81,7 @@ class Reconstructor:
         min_sweeps: int = 2,
         register: bool = True,
         sweep_timeout_s: float = 5.0,
+        max_missing: int = 2,
         random_voxel_m: float = 0.03,
         random_half_life_s: float = 60.0,
         joint_window_s: float = 60.0,
@@ -99,7 +100,7 @@ class Reconstructor:
         self.static_frame = static_frame
         self.method = method
         self.sensors = [s.id for s in cell.sensors]
-        self.assemblers = {s: SweepAssembler(s, timeout_s=sweep_timeout_s) for s in self.sensors}
+        self.assemblers = {s: SweepAssembler(s, timeout_s=sweep_timeout_s, max_missing=max_missing) for s in self.sensors}
         self.calibrated = {s.id: s.world_from_sensor for s in cell.sensors}
         self.poses = dict(self.calibrated)
         self.static_model = StaticModel(cell) if register else None
@@ -239,7 +240,7 @@ class Reconstructor:
     def counters(self) -> dict:
         """Sweep and frame counters per sensor (completed, discarded by reason, ignored)."""
         return {
-            s: {"completed": a.completed, "discarded": dict(a.discarded), "ignored": dict(a.ignored)}
+            s: {"completed": a.completed, "merged_with_missing": a.merged_with_missing, "discarded": dict(a.discarded), "ignored": dict(a.ignored)}
             for s, a in self.assemblers.items()
         } | {"errors": self.errors}
 
