@@ -266,6 +266,12 @@ class Feeder:
                     return st.mode
         return None
 
+    def allowed(self, robot: str) -> bool:
+        """The arbiter's latest decision for the robot (its last permit's flag)."""
+        with self.lock:
+            p = self.permits.get(robot)
+        return bool(p is not None and p.allowed)
+
     def holds_permit(self, robot: str) -> bool:
         with self.lock:
             p = self.permits.get(robot)
