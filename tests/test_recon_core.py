@@ -95,11 +95,16 @@ def test_a_stalled_sweep_times_out():
     assert asm.discarded.get("timeout") == 1 and asm.in_progress == 0
 
 
-def test_viewer_images_and_other_kinds_are_ignored():
-    asm = SweepAssembler("plc-blue")
-    assert asm.add(_frame(1, 0, 2, image=True), 0) is None
-    assert asm.add(_frame(-1, -1, 0, kind="safety"), 0) is None
-    assert asm.in_progress == 0 and sum(asm.ignored.values()) == 2
+def test_other_kinds_are_ignored_but_a_sweep_frame_carrying_a_viewer_image_counts():
+    asm = SweepAssembler("plc-blue", max_missing=0)
+    assert asm.add(_frame(-1, -1, 0, kind="safety", image=True), 0) is None
+    assert asm.add(_frame(-1, -1, 0, kind="reference"), 0) is None
+    assert sum(asm.ignored.values()) == 2
+    # the driver attaches its once-a-second decimated image to whatever frame is due, sweep
+    # frames included; their sparse returns are whole, so the sweep completes
+    assert asm.add(_frame(1, 0, 2), 1) is None
+    sweep = asm.add(_frame(1, 1, 2, image=True), 2)
+    assert sweep is not None and sweep.missing == 0 and len(sweep.frames) == 2
 
 
 @settings(max_examples=80, deadline=None)

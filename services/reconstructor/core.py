@@ -110,9 +110,11 @@ class SweepAssembler:
     def add(self, frame: Frame, now_ns: int) -> Sweep | None:
         """Add one frame (any kind); return the sweep it completes, if any."""
         self.poll(now_ns)
-        if frame.kind != "sweep" or frame.image is not None:
+        if frame.kind != "sweep":
             self._ignore("not a sweep frame")
             return None
+        # A sweep frame may also carry the driver's once-a-second decimated viewer image: its
+        # sparse returns are complete all the same, so it counts (the image is not used).
         if frame.sensor != self.sensor:
             self._ignore("other sensor")
             return None

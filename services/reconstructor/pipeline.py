@@ -157,7 +157,7 @@ class Reconstructor:
         try:
             if frame.sensor not in self.assemblers:
                 return None
-            if frame.kind == "random" and frame.image is None:
+            if frame.kind == "random":
                 self._add_random(frame)
                 return None
             sweep = self.assemblers[frame.sensor].add(frame, now_ns)
