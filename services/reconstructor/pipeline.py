@@ -208,7 +208,8 @@ class Reconstructor:
             static_pts = transform(fp, back)
         else:
             static_pts = fp
-        clear = robot_clear(self.cell, static_pts, self.joint_samples(frames[0].capture_ns, frames[-1].capture_ns), self.robot_clearance_m)
+        # robots are cut out where they really are: in the registered cloud
+        clear = robot_clear(self.cell, fp, self.joint_samples(frames[0].capture_ns, frames[-1].capture_ns), self.robot_clearance_m)
         self.static_map.add_sweep(sensor, sweep_id, static_pts[clear])
         if reg is not None:
             log.info(
