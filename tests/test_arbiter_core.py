@@ -25,6 +25,7 @@ from test_arbiter_support import (
     distance,
     health,
     joints,
+    projected_hull_distance,
     reset,
     status,
 )
@@ -52,6 +53,7 @@ def test_reference_points_are_where_the_tests_need_them():
     reach = default_margin_m(cell, "gp4-a1", 1 / 60) + cell.safety.position_uncertainty_m
     assert distance("gp4-a1", NEAR_A1_ONLY)[0] < reach
     assert distance("gp4-a2", NEAR_A1_ONLY)[0] > reach + 0.2
+    assert projected_hull_distance("plc-blue", "gp4-a2", NEAR_A1_ONLY)[0] > reach + 0.2
     assert max(distance(r, NEAR_BOTH_A)[0] for r in A) < reach
     assert min(distance(r, FAR_ALONG_Y)[0] for r in ALL) > 2 * reach
 
@@ -531,3 +533,28 @@ def test_replayed_or_reordered_input_vouches_for_nothing():
     assert not arb.permitted("gp4-a1") and not arb.permitted("gp4-a2")
     assert {c.kind for c in arb.causes_of("gp4-a1")} == {"stale_detections"}
     assert arb.out_of_order > 0
+
+
+def test_a_hit_on_the_curtain_beside_the_robot_threatens_it_though_far_from_it_in_3d():
+    """The planner grows the hull of the robot's x-z projection: a hit on that curtain within
+    the robot's y extent threatens it, even where the hull fills a concavity of the arm and
+    the hit is further from the geometry in 3D than the protective distance."""
+    from test_arbiter_support import SensorModelOf
+
+    clock = running(Clock())
+    arb = clock.arbiter
+    cell = clock.cell
+    margin = 0.05  # a tight curtain (fixed mode), no mapping slack: the arm's concavity matters
+    arb.mapping_tolerance_m = 0.0
+    arb.on_curtain(curtain("plc-blue", clock.now, margin_m=margin), clock.now)
+    model = SensorModelOf("plc-blue")
+    half_thickness_bound = 0.5 * float(model.thickness_m(4.5))
+    reach_3d = margin + half_thickness_bound + cell.safety.position_uncertainty_m
+    body_y = model.to_sensor(cell.robot_models["gp4-a1"].collision_points_in_world(np.zeros(6), cell.robot("gp4-a1").world_from_base))[:, 1]
+    grid = np.stack(np.meshgrid(np.arange(2.0, 3.6, 0.04), np.arange(2.5, 3.4, 0.04), np.arange(0.7, 1.8, 0.04), indexing="ij"), -1).reshape(-1, 3)
+    y = model.to_sensor(grid)[:, 1]
+    beside = (projected_hull_distance("plc-blue", "gp4-a1", grid) == 0) & (distance("gp4-a1", grid) > reach_3d) & (y > body_y.min()) & (y < body_y.max())
+    assert beside.any()
+    points = grid[beside][:: max(1, beside.sum() // 20)]
+    det = detection("plc-blue", 99, clock.now, points, owners=[-1] * len(points))
+    assert arb.threatened("plc-blue", det, clock.now)["gp4-a1"].all()

@@ -13,7 +13,7 @@ import numpy as np
 
 from common.config import Cell, load_cell
 from common.messages import Detection, Health, JointState, ResetRequest, RobotStatus, SafetyCurtain
-from services.stop_arbiter.core import WATCHED_SERVICES, Actions, Arbiter
+from services.stop_arbiter.core import WATCHED_SERVICES, Actions, Arbiter, default_margin_m
 
 T0 = 1_800_000_000_000_000_000
 HOME = np.zeros(6)
@@ -49,8 +49,46 @@ def distance(robot: str, points, q=HOME) -> np.ndarray:
     return cell.robot_models[robot].distance_to_surface(np.atleast_2d(points), q, cell.robot(robot).world_from_base)
 
 
+def projected_hull_distance(sensor: str, robot: str, points, q=HOME) -> np.ndarray:
+    """Distance (K,) in the sensor's x-z plane from points to the convex hull of the robot's
+    projected collision points (0 inside): where the planner grows its curtain from."""
+    from scipy.spatial import ConvexHull, Delaunay
+
+    cell = base_cell()
+    model = SensorModelOf(sensor)
+    body = model.to_sensor(cell.robot_models[robot].collision_points_in_world(q, cell.robot(robot).world_from_base))[:, [0, 2]]
+    hull = ConvexHull(body)
+    ring = body[hull.vertices]
+    p = model.to_sensor(np.atleast_2d(points))[:, [0, 2]]
+    inside = Delaunay(ring).find_simplex(p) >= 0
+    a, b = ring, np.roll(ring, -1, axis=0)
+    ab = b - a
+    t = np.clip(((p[:, None, :] - a) * ab).sum(-1) / (ab * ab).sum(-1), 0, 1)
+    d = np.linalg.norm(p[:, None, :] - (a + t[..., None] * ab), axis=-1).min(axis=1)
+    return np.where(inside, 0.0, d)
+
+
+def SensorModelOf(sensor: str):
+    from common.sensor import SensorModel
+
+    return SensorModel.from_config(base_cell().sensor(sensor))
+
+
+def _near_a1_only() -> np.ndarray:
+    """A point close to gp4-a1 (3D) and clearly outside gp4-a2's protective zone the way
+    plc-blue's curtain draws it (projected hull + reach, with 0.15 m to spare)."""
+    cell = base_cell()
+    reach = default_margin_m(cell, "gp4-a2", 1 / 60) + 0.05 + cell.safety.position_uncertainty_m + 0.10 + 0.15
+    grid = np.stack(np.meshgrid(np.arange(1.4, 3.81, 0.1), np.arange(2.35, 3.56, 0.1), np.arange(0.8, 2.21, 0.1), indexing="ij"), -1).reshape(-1, 3)
+    d_a1 = distance("gp4-a1", grid)
+    ok = (d_a1 > 0.1) & (projected_hull_distance("plc-blue", "gp4-a2", grid) > reach) & (distance("gp4-a2", grid) > reach)
+    if not ok.any():
+        raise AssertionError("no point near gp4-a1 lies outside gp4-a2's zone on plc-blue")
+    return grid[ok][np.argmin(d_a1[ok])]
+
+
 # Points of the testbed used throughout (checked geometrically in test_arbiter_core).
-NEAR_A1_ONLY = np.array([2.2, 2.95, 1.0])  # behind gp4-a1, away from gp4-a2
+NEAR_A1_ONLY = _near_a1_only()  # close to gp4-a1, outside gp4-a2's zone as plc-blue sees it
 NEAR_BOTH_A = np.array([3.0, 2.95, 1.45])  # between the two tool flanges of workstation A
 
 

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from typing import Iterable, Optional
 
 import numpy as np
+from scipy.spatial import ConvexHull
 
 from common.config import Cell
 from common.messages import (
@@ -73,11 +74,9 @@ WATCHED_SERVICES = ("plc_driver", "curtain_planner")
 # Hit points kept in one incident record (the count is always in ``detail``).
 MAX_INCIDENT_POINTS = 256
 
-# Slack added to the protective distance when mapping hits to robots: the curtain is a convex
-# hull of the robot's projection grown by the margin, so a hit on it can lie a little further
-# from the true geometry than the margin (hull concavities, the robot's motion since the
-# curtain was planned). Hits on the robot's own curtain within its extent are caught by the
-# column-owner band test as well (see ``Arbiter.threatened``).
+# Slack added to the protective distance when mapping hits to robots: the robot moved between
+# the pose the curtain was planned for and the joints the arbiter holds, and the planner's
+# hull is of sampled points (see ``Arbiter.threatened``).
 DEFAULT_MAPPING_TOLERANCE_M = 0.10
 
 
@@ -189,7 +188,7 @@ class _Robot:
     joints_stamp_ns: int = -1
     incident: Optional[Incident] = None
     seq: int = 0
-    y_extent: dict[str, tuple] = field(default_factory=dict)  # sensor -> (joints_ns, y_min, y_max)
+    footprint: dict[str, tuple] = field(default_factory=dict)  # sensor -> (joints_ns, (y_min, y_max, hull planes))
 
     @property
     def allowed(self) -> bool:
@@ -562,13 +561,22 @@ class Arbiter:
         """Per robot guarded by the sensor, the (K,) mask of the detection's hits that threaten it
         (robots no hit threatens are absent).
 
-        A hit threatens a robot with fresh joints when its 3D distance to the robot's geometry
-        is within the protective distance (curtain margin + half the curtain thickness at the
-        hit's depth + position uncertainty + mapping tolerance), or when it lies on that
-        robot's own curtain columns within the robot's extent along the sensor's y axis grown
-        by the same distance (the curtain wraps the robot's convex hull, which can lie further
-        from the geometry than the margin). Without fresh joints, the column owner decides and
-        a hit of a column without owner threatens the robot (fail closed).
+        With fresh joints, a hit threatens a robot when it lies within the protective distance
+        ``reach`` = curtain margin + half the curtain thickness at the hit's depth + position
+        uncertainty + mapping tolerance, measured either
+
+        - in 3D, to the robot's geometry (``RobotModel.distance_to_surface``), or
+        - the way the curtain is built: to the prism swept along the sensor's y axis, over the
+          robot's y extent, by the convex hull of its x-z projection (the planner grows exactly
+          that hull by the margin). The prism contains the robot, so this distance is never
+          more than the 3D one; a hit on the curtain beside the robot is at ``margin`` from the
+          hull but can be further from the geometry (the hull fills the arm's concavities). A
+          hit far along the ruled curtain's y axis is far from the prism: no threat.
+        - A hit on the robot's own curtain columns within its y extent grown by ``reach``
+          threatens it as well.
+
+        Without fresh joints, the column owner decides and a hit of a column without owner
+        threatens the robot (fail closed).
         """
         sensor = self.sensors[sensor_id]
         k = det.points_world.shape[0]
@@ -576,6 +584,8 @@ class Arbiter:
             return {}
         points = det.points_world.astype(np.float64)
         in_sensor = sensor.model.to_sensor(points)
+        xz = in_sensor[:, [0, 2]]
+        y = in_sensor[:, 1]
         half_thickness = 0.5 * sensor.model.thickness_m(np.abs(in_sensor[:, 2]))
         owner_names = np.array([*det.robots, ""], dtype=object)[det.owners]  # owner -1 -> ""
         out: dict[str, np.ndarray] = {}
@@ -589,12 +599,15 @@ class Arbiter:
             else:
                 margin = sensor.margin_m if sensor.margin_m is not None else robot.default_margin_m[sensor.id]
                 reach = margin + half_thickness + self.safety.position_uncertainty_m + self.mapping_tolerance_m
-                distance = robot.model.distance_to_surface(points, q, robot.world_from_base)
-                mask = distance <= reach
-                if own.any():
-                    y_min, y_max = self._y_extent(robot, sensor)
-                    y = in_sensor[:, 1]
-                    mask |= own & (y >= y_min - reach) & (y <= y_max + reach)
+                y_min, y_max, hull_planes = self._footprint(robot, sensor)
+                in_band = (y >= y_min - reach) & (y <= y_max + reach)
+                # Distance to the prism (x-z hull) x [y_min, y_max], which contains the robot:
+                # a lower bound on the 3D distance. The largest signed distance to the hull's
+                # edge lines is itself <= the distance to the hull (exact off the corners).
+                across = np.maximum((xz @ hull_planes[:, :2].T + hull_planes[:, 2]).max(axis=1), 0.0)
+                along = np.maximum(np.maximum(y_min - y, y - y_max), 0.0)
+                mask = (np.hypot(across, along) <= reach) | (own & in_band)
+                mask |= robot.model.distance_to_surface(points, q, robot.world_from_base) <= reach
             if mask.any():
                 out[robot_id] = mask
                 any_mask |= mask
@@ -607,15 +620,18 @@ class Arbiter:
                 log.info("%s frame %d: %d hit(s) far from every guarded robot, not a threat (%d so far)", det.sensor, det.frame_seq, unmapped, self.unmapped_hits)
         return out
 
-    def _y_extent(self, robot: _Robot, sensor: _Sensor) -> tuple[float, float]:
-        """The robot's extent along the sensor's y axis at its latest joints (cached per joint message)."""
-        cached = robot.y_extent.get(sensor.id)
+    def _footprint(self, robot: _Robot, sensor: _Sensor) -> tuple[float, float, np.ndarray]:
+        """The robot in the sensor frame at its latest joints (cached per joint message): its
+        y extent and the edge lines (F, 3) of the convex hull of its x-z projection, each
+        ``(n_x, n_z, b)`` with ``n . p + b <= 0`` inside and ``|n| = 1``."""
+        cached = robot.footprint.get(sensor.id)
         if cached is not None and cached[0] == robot.joints_ns:
-            return cached[1], cached[2]
-        body_y = sensor.model.to_sensor(robot.model.collision_points_in_world(robot.q, robot.world_from_base))[:, 1]
-        y_min, y_max = float(body_y.min()), float(body_y.max())
-        robot.y_extent[sensor.id] = (robot.joints_ns, y_min, y_max)
-        return y_min, y_max
+            return cached[1]
+        body = sensor.model.to_sensor(robot.model.collision_points_in_world(robot.q, robot.world_from_base))
+        hull = ConvexHull(body[:, [0, 2]])
+        value = (float(body[:, 1].min()), float(body[:, 1].max()), hull.equations)
+        robot.footprint[sensor.id] = (robot.joints_ns, value)
+        return value
 
     def _count(self, robot: _Robot, sensor_id: str, det: Detection, mask: Optional[np.ndarray], now_ns: int) -> None:
         """Advance the debounce and clear-frame runs of one robot with one safety frame."""
