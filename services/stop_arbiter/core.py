@@ -34,7 +34,6 @@ from dataclasses import dataclass, field
 from typing import Iterable, Optional
 
 import numpy as np
-from scipy.spatial import ConvexHull
 
 from common.config import Cell
 from common.messages import (
@@ -67,6 +66,11 @@ __all__ = [
 ]
 
 RUNNING, STOPPING, STOPPED = "RUNNING", "STOPPING", "STOPPED"
+
+# Directions of the support lines that circumscribe a robot's projected hull (see
+# ``Arbiter._footprint``): 64 lines exceed the hull by at most ~2.5 % of an edge's length.
+_HULL_ANGLES = np.linspace(0.0, 2.0 * np.pi, 64, endpoint=False)
+_HULL_DIRECTIONS = np.stack([np.cos(_HULL_ANGLES), np.sin(_HULL_ANGLES)], axis=1)  # (64, 2) unit
 
 # The per-sensor services whose liveliness tokens a guarded robot depends on.
 WATCHED_SERVICES = ("plc_driver", "curtain_planner")
@@ -602,8 +606,8 @@ class Arbiter:
                 y_min, y_max, hull_planes = self._footprint(robot, sensor)
                 in_band = (y >= y_min - reach) & (y <= y_max + reach)
                 # Distance to the prism (x-z hull) x [y_min, y_max], which contains the robot:
-                # a lower bound on the 3D distance. The largest signed distance to the hull's
-                # edge lines is itself <= the distance to the hull (exact off the corners).
+                # a lower bound on the 3D distance. The largest signed distance to the support
+                # lines is itself <= the distance to the polygon they bound.
                 across = np.maximum((xz @ hull_planes[:, :2].T + hull_planes[:, 2]).max(axis=1), 0.0)
                 along = np.maximum(np.maximum(y_min - y, y - y_max), 0.0)
                 mask = (np.hypot(across, along) <= reach) | (own & in_band)
@@ -622,14 +626,17 @@ class Arbiter:
 
     def _footprint(self, robot: _Robot, sensor: _Sensor) -> tuple[float, float, np.ndarray]:
         """The robot in the sensor frame at its latest joints (cached per joint message): its
-        y extent and the edge lines (F, 3) of the convex hull of its x-z projection, each
-        ``(n_x, n_z, b)`` with ``n . p + b <= 0`` inside and ``|n| = 1``."""
+        y extent and the edge lines (D, 3) ``(n_x, n_z, -h)`` of the polygon circumscribing the
+        convex hull of its x-z projection (``n . p - h <= 0`` inside, ``|n| = 1``): the support
+        lines in D fixed directions. It contains the hull (a superset: conservative) and costs
+        one small matrix product instead of a Qhull call on the stop path."""
         cached = robot.footprint.get(sensor.id)
         if cached is not None and cached[0] == robot.joints_ns:
             return cached[1]
         body = sensor.model.to_sensor(robot.model.collision_points_in_world(robot.q, robot.world_from_base))
-        hull = ConvexHull(body[:, [0, 2]])
-        value = (float(body[:, 1].min()), float(body[:, 1].max()), hull.equations)
+        support = (body[:, [0, 2]] @ _HULL_DIRECTIONS.T).max(axis=0)  # (D,)
+        planes = np.column_stack([_HULL_DIRECTIONS, -support])
+        value = (float(body[:, 1].min()), float(body[:, 1].max()), planes)
         robot.footprint[sensor.id] = (robot.joints_ns, value)
         return value
 
