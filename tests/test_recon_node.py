@@ -78,7 +78,7 @@ def test_node_publishes_registered_cloud_map_and_static_map_and_skips_the_partia
     shutdown = Shutdown(install=False)
     worker = threading.Thread(
         target=run,
-        args=(CELL, router.client(), "t1", shutdown, NodeOptions(republish_s=0.5)),
+        args=(CELL, router.client(), "t1", shutdown, NodeOptions(republish_s=0.5, map_republish_s=1.0)),
         kwargs=dict(learn_sweeps=1, min_sweeps=1),
         daemon=True,
     )
@@ -99,16 +99,17 @@ def test_node_publishes_registered_cloud_map_and_static_map_and_skips_the_partia
             assert cloud.world_from_sensor is not None and cloud.fitness > 0.5 and len(cloud.points_world) > 1000
             in_crate = np.all(np.abs(cloud.points_world[:, :2] - [1.5, 2.4]) < 0.25, axis=1) & (cloud.points_world[:, 2] > 0.3)
             assert not in_crate.any()  # nothing of the discarded sweep was merged
-            assert wait_until(lambda: (col.pump(), bool(col.got["map"]))[1], 10.0)
+            # (BULK may drop a map under load: it is re-published for late joiners anyway)
+            assert wait_until(lambda: (col.pump(), bool(col.got["map"]))[1], 15.0)
             assert col.got["map"][0].source == "map"
             static = col.got["static"][-1]
             assert isinstance(static, StaticMap) and len(static.occupied_world) > 500
             # re-published for late joiners
             n = len(col.got["static"])
             assert wait_until(lambda: (col.pump(), len(col.got["static"]) > n)[1], 15.0)
-            time.sleep(0.5)
-            col.pump()
-            assert len(col.got["cloud"]) == 1
+            # clouds are re-published too, and none ever comes from the discarded sweep
+            assert wait_until(lambda: (col.pump(), len(col.got["cloud"]) > 1)[1], 15.0)
+            assert {c.sweep_id for c in col.got["cloud"]} == {2000}
     finally:
         shutdown.set()
         worker.join(10.0)

@@ -27,11 +27,12 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--sweep-timeout-s", type=float, default=5.0, help="discard a partial sweep with no frame for this long (default 5 s)")
     ap.add_argument("--max-missing", type=int, default=2, help="frames of a sweep that may be lost on the way (BULK drops) before it is discarded (default 2; 0 = all required)")
     ap.add_argument("--republish-s", type=float, default=2.0, help="re-publish the static map this often (default 2 s)")
+    ap.add_argument("--map-republish-s", type=float, default=10.0, help="re-publish the merged map this often (default 10 s)")
     ap.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     add_zenoh_args(ap)
     args = ap.parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
-    for name in ("static_voxel_m", "sweep_timeout_s", "republish_s"):
+    for name in ("static_voxel_m", "sweep_timeout_s", "republish_s", "map_republish_s"):
         if getattr(args, name) <= 0:
             print(f"error: --{name.replace('_', '-')} {getattr(args, name)}: must be > 0", file=sys.stderr)
             return 2
@@ -56,7 +57,7 @@ def main(argv: list[str]) -> int:
 
     shutdown = Shutdown()
     return run(
-        cell, opts, args.id, shutdown, NodeOptions(out_ply=args.out, republish_s=args.republish_s),
+        cell, opts, args.id, shutdown, NodeOptions(out_ply=args.out, republish_s=args.republish_s, map_republish_s=args.map_republish_s),
         refine=args.refine, static_voxel_m=args.static_voxel_m, learn_sweeps=args.learn_sweeps,
         min_sweeps=args.min_sweeps, robot_clearance_m=args.robot_clearance_m, static_frame=args.static_frame,
         sweep_timeout_s=args.sweep_timeout_s, max_missing=args.max_missing, register=args.registration != "off",

@@ -5,7 +5,8 @@ bus or the inbox leaves a gap, and the sweep it belonged to is discarded, never 
 every robot's joints (to cut the robots out of the static map). On each completed sweep it
 publishes that sensor's registered ``Cloud`` on ``sensor/<id>/cloud``, the merged map on
 ``map`` (BULK) and the ``StaticMap`` on ``map/static`` (STATE), and writes the map as PLY when
-asked. The static map is re-published every ``republish_s`` so late-joining drivers get it.
+asked. The static map is re-published every ``republish_s`` so late-joining drivers get it,
+the latest clouds and the map every ``map_republish_s``.
 
 Not on the safety path: a bad message or a failing sweep is logged, counted and dropped, and
 the node carries on. Liveliness: ``alive/reconstructor/<id>``.
@@ -35,7 +36,8 @@ class NodeOptions:
     """How the node publishes (the pipeline's own settings come as Reconstructor kwargs)."""
 
     out_ply: str | None = None
-    republish_s: float = 2.0
+    republish_s: float = 2.0  # the static map: drivers that join late need it
+    map_republish_s: float = 10.0  # the clouds and merged map, for late-joining viewers (BULK may drop them)
     period_s: float = 0.2
 
 
@@ -53,6 +55,7 @@ class ReconstructorNode:
         self.seq = 0
         self.ignored = 0
         self._last_static = 0.0
+        self._last_map = time.monotonic()
         self._last_warn = 0.0
 
     def _next_seq(self) -> int:
@@ -79,6 +82,8 @@ class ReconstructorNode:
         self.rec.poll(now_ns())
         if time.monotonic() - self._last_static >= self.options.republish_s:
             self.publish_static()
+        if self.rec.latest and time.monotonic() - self._last_map >= self.options.map_republish_s:
+            self.republish()
 
     def _joints(self, msg: JointState) -> None:
         model = self.cell.robot_models.get(msg.robot)
@@ -97,25 +102,39 @@ class ReconstructorNode:
 
     def publish(self, result: SweepResult) -> None:
         """Publish a processed sweep: its cloud, the merged map, the static map, the PLY."""
-        reg = result.registration
-        stamp = now_ns()
-        self.cloud_pubs[result.sensor].put(Cloud(
-            stamp_ns=stamp, seq=self._next_seq(), source=result.sensor,
-            points_world=result.points_world.astype(np.float32), intensities=result.intensities.astype(np.float32),
-            world_from_sensor=result.world_from_sensor, fitness=reg.fitness if reg else 0.0,
-            rmse_m=reg.rmse_m if reg else 0.0, sweep_id=result.sweep_id,
-        ))
-        pts, inten = self.rec.map_points()
-        self.map_pub.put(Cloud(
-            stamp_ns=stamp, seq=self._next_seq(), source="map",
-            points_world=pts.astype(np.float32), intensities=inten.astype(np.float32), sweep_id=result.sweep_id,
-        ))
+        self._put_cloud(result)
+        pts, inten = self.publish_map(result.sweep_id)
         self.publish_static()
         if self.options.out_ply:
             try:
                 write_ply(self.options.out_ply, pts, inten)
             except OSError as exc:
                 log.warning("could not write %s: %s", self.options.out_ply, exc)
+
+    def _put_cloud(self, result: SweepResult) -> None:
+        reg = result.registration
+        self.cloud_pubs[result.sensor].put(Cloud(
+            stamp_ns=now_ns(), seq=self._next_seq(), source=result.sensor,
+            points_world=result.points_world.astype(np.float32), intensities=result.intensities.astype(np.float32),
+            world_from_sensor=result.world_from_sensor, fitness=reg.fitness if reg else 0.0,
+            rmse_m=reg.rmse_m if reg else 0.0, sweep_id=result.sweep_id,
+        ))
+
+    def republish(self) -> None:
+        """Every sensor's latest cloud and the merged map again (late joiners; BULK may drop)."""
+        for result in self.rec.latest.values():
+            self._put_cloud(result)
+        self.publish_map(max(r.sweep_id for r in self.rec.latest.values()))
+
+    def publish_map(self, sweep_id: int = -1) -> tuple[np.ndarray, np.ndarray]:
+        """Publish the merged map; returns its points and intensities."""
+        self._last_map = time.monotonic()
+        pts, inten = self.rec.map_points()
+        self.map_pub.put(Cloud(
+            stamp_ns=now_ns(), seq=self._next_seq(), source="map",
+            points_world=pts.astype(np.float32), intensities=inten.astype(np.float32), sweep_id=sweep_id,
+        ))
+        return pts, inten
 
     def publish_static(self) -> None:
         self._last_static = time.monotonic()
