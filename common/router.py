@@ -14,6 +14,7 @@ import sys
 import zenoh
 
 from common.bus import Shutdown, ZenohOptions, add_zenoh_args, zenoh_config
+from common.realtime import add_realtime_arg, apply_realtime
 
 
 def main(argv: list[str]) -> int:
@@ -21,6 +22,7 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="plcsafe router", description="Run a Zenoh router (a Python session in router mode).")
     add_zenoh_args(ap)
     ap.add_argument("--log-level", default="INFO")
+    add_realtime_arg(ap)
     args = ap.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s router: %(message)s")
     opts = ZenohOptions.from_args(args)
@@ -29,6 +31,7 @@ def main(argv: list[str]) -> int:
     listen = opts.listen or ("tcp/127.0.0.1:7447",)
     opts = ZenohOptions(mode="router", connect=opts.connect, listen=listen, config_file=opts.config_file,
                         no_multicast_scouting=opts.no_multicast_scouting, cfg=opts.cfg)
+    apply_realtime(args.realtime_priority, "router")
     shutdown = Shutdown()
     try:
         conf = zenoh_config(opts)

@@ -29,7 +29,7 @@ import numpy as np
 
 from common.bus import loopback
 from common.config import load_cell
-from deploy.demo import REPO, SCENARIOS, Run, demo_stack_text, free_port
+from deploy.demo import ONE_MACHINE_SAFETY, REPO, SCENARIOS, Run, demo_stack_text, derive_cell, free_port
 from deploy.observe import Observer, scenario_actor_kinds
 from deploy.report import PAPER_DETECTION, PAPER_LATENCY_MS, curtain_rates, detections_per_actor, latency_table, match_trials
 
@@ -51,15 +51,6 @@ def reach_scenario(n: int, seed: int, *, robot: str = "gp4-a1", target_xy: tuple
                   f'robot = "{robot}"', f"from_m = [{x:.3f}, {y:.3f}, {z:.3f}]", f"speed_mps = {rng.uniform(0.6, 1.0):.3f}",
                   "stop_short_m = 0.15", "hold_s = 0.6", ""]
     return "\n".join(lines)
-
-
-def _strict_cell(run_dir: Path) -> Path:
-    text = TESTBED.read_text()
-    text, n = re.subn(r"(?m)^strict = false", "strict = true", text)
-    assert n == 1, "testbed.toml must carry 'strict = false' in [safety]"
-    path = run_dir / "testbed-strict.toml"
-    path.write_text(text)
-    return path
 
 
 def _observe(run: Run, cell, port: int, duration_s: float, modes: dict[str, str], kinds: dict[str, str], quiet: bool) -> Observer:
@@ -104,7 +95,7 @@ def latency_main(argv: list[str]) -> int:
     ap.add_argument("--trials", type=int, default=12, help="intrusions per mode (default: 12)")
     ap.add_argument("--modes", default="planar,dynamic,dynamic_strict")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--decimate", type=int, default=1)
+    ap.add_argument("--decimate", type=int, default=2, help="simulated image decimation (default 2, as the demo)")
     ap.add_argument("--out", default="runs/bench-latency")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
@@ -113,7 +104,7 @@ def latency_main(argv: list[str]) -> int:
     for mode in args.modes.split(","):
         run_dir = out_root / mode
         run_dir.mkdir(parents=True, exist_ok=True)
-        cell_path = _strict_cell(run_dir) if mode == "dynamic_strict" else TESTBED
+        cell_path = derive_cell(TESTBED, run_dir, **ONE_MACHINE_SAFETY, strict=(mode == "dynamic_strict"))
         if not args.json:
             print(f"{mode}: {args.trials} reaches into gp4-a1 ...", file=sys.stderr)
         obs = run_scenario(cell_path=cell_path, sensor="plc-blue", scenario_text=reach_scenario(args.trials, args.seed),
@@ -166,7 +157,7 @@ def accuracy_main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="plcsafe bench accuracy", description=accuracy_main.__doc__)
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--objects", default=",".join(ACCURACY_SCENARIOS))
-    ap.add_argument("--decimate", type=int, default=1)
+    ap.add_argument("--decimate", type=int, default=2, help="simulated image decimation (default 2, as the demo)")
     ap.add_argument("--out", default="runs/bench-accuracy")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
@@ -177,7 +168,7 @@ def accuracy_main(argv: list[str]) -> int:
         text = _first_actors((SCENARIOS / fname).read_text(), args.trials)
         if not args.json:
             print(f"{kind}: {args.trials} trials ({fname}, {sensor}) ...", file=sys.stderr)
-        obs = run_scenario(cell_path=TESTBED, sensor=sensor, scenario_text=text, run_dir=out_root / kind, mode="dynamic",
+        obs = run_scenario(cell_path=derive_cell(TESTBED, out_root / kind, **ONE_MACHINE_SAFETY), sensor=sensor, scenario_text=text, run_dir=out_root / kind, mode="dynamic",
                            planner_args=[], decimate=args.decimate, quiet=args.json)
         per = detections_per_actor(obs.rec)
         actors = [a for a, d in per.items() if d["kind"] == kind]

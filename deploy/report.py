@@ -63,6 +63,7 @@ class Recording:
     curtains: dict[str, list[CurtainRecord]] = field(default_factory=dict)
     states: list[tuple[int, dict[str, str]]] = field(default_factory=list)  # (recv_ns, robot -> state)
     statuses: dict[str, list[tuple[int, str, float]]] = field(default_factory=dict)  # robot -> (stamp, mode, speed)
+    notes: list[str] = field(default_factory=list)  # how the run was set up, printed in the report
 
     def sensor_of(self, robot: str) -> str | None:
         for s, robots in self.guards.items():
@@ -213,6 +214,7 @@ def build_report(rec: Recording) -> dict[str, Any]:
     hz = {m: _stat([r["safety_frames_hz"] for r in rates.values() if r["mode"] == m], 50) for m in ("planar", "dynamic")}
     return {
         "duration_s": (rec.ended_ns - rec.started_ns) / 1e9,
+        "notes": list(rec.notes),
         "latency": {m: latency_table(trials, m, hz[m]) for m in ("planar", "dynamic")},
         "paper_latency_ms": PAPER_LATENCY_MS,
         "trials": [t.__dict__ for t in trials],
@@ -230,7 +232,7 @@ def _fmt(v: Any) -> str:
 def render_markdown(report: dict[str, Any]) -> str:
     """The report as markdown, the paper's figures beside ours."""
     lat = report["latency"]
-    lines = [f"# plcsafe run report ({report['duration_s']:.0f} s)", "",
+    lines = [f"# plcsafe run report ({report['duration_s']:.0f} s)", ""] + [f"- {n}" for n in report.get("notes", [])] + ["",
              "## Latency (median ms from the intrusion; simulator ground truth)", "",
              "| event | planar (ours) | planar (paper) | dynamic (ours) | dynamic (paper) |", "|---|---|---|---|---|",
              "| object intruded | 0 | 0 | 0 | 0 |"]

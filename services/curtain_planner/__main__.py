@@ -9,6 +9,7 @@ import sys
 from common.bus import Shutdown, ZenohOptions, add_zenoh_args
 from common.config import load_cell
 from common.errors import ConfigError
+from common.realtime import add_realtime_arg, apply_realtime
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -22,7 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--capture-lead-ms", type=float, default=None, help="plan for the pose this long after now (default: planning + transport + half a frame)")
     ap.add_argument("--fixed-margin-m", type=float, default=None, help="grow hulls by this fixed margin instead of the computed one (the paper: 0.30)")
     ap.add_argument("--flag-unlit", action="store_true", help="flag (stop) a robot when some of its curtain lies outside the laser's fan")
-    ap.add_argument("--realtime-priority", type=int, default=0, metavar="N", help="run under SCHED_FIFO at priority N (1..99) so other processes cannot preempt a plan; 0 = normal scheduling (default)")
+    add_realtime_arg(ap)
     ap.add_argument("--planar", action="store_true", help="image a fixed planar curtain instead (the paper's baseline), placed at the front of the first envelope unless --planar-depth-m")
     ap.add_argument("--planar-depth-m", type=float, default=None, help="depth of the fixed planar curtain along the optical axis, m")
     ap.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
@@ -52,14 +53,7 @@ def main(argv: list[str]) -> int:
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    if args.realtime_priority:
-        from services.curtain_planner.core import set_realtime
-
-        problem = set_realtime(args.realtime_priority)
-        if problem:
-            log.warning("%s; running with normal scheduling", problem)
-        else:
-            log.info("running under SCHED_FIFO priority %d", args.realtime_priority)
+    apply_realtime(args.realtime_priority, f"curtain planner of {sensor_id}")
     shutdown = Shutdown()
     try:
         planar = None

@@ -47,7 +47,7 @@ def main(argv: list[str]) -> int:
 
     realtime = 0
     if args.realtime_priority:
-        from services.curtain_planner.core import set_realtime
+        from common.realtime import set_realtime
 
         problem = set_realtime(args.realtime_priority)
         if problem:

@@ -44,7 +44,6 @@ __all__ = [
     "static_fallback_ranges",
     "to_float32_conservative",
     "extreme_point_index",
-    "set_realtime",
 ]
 
 Fallback = Literal["off", "fixed", "floor"]
@@ -418,20 +417,6 @@ class CurtainPlanner:
             points_xz=points_out,
             unlit_columns=unlit,
         )
-
-
-def set_realtime(priority: int) -> str | None:
-    """Run this process under SCHED_FIFO at ``priority`` (1..99) so that other processes do not
-    preempt a plan mid-frame; returns None on success or why it could not (the caller logs)."""
-    import os
-
-    if not hasattr(os, "sched_setscheduler"):
-        return "SCHED_FIFO is not available on this platform"
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (OSError, ValueError) as exc:
-        return f"cannot set SCHED_FIFO priority {priority}: {exc} (needs CAP_SYS_NICE or an rtprio limit)"
-    return None
 
 
 def to_float32_conservative(ranges_m: np.ndarray) -> np.ndarray:

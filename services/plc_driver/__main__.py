@@ -9,6 +9,7 @@ import sys
 from common.bus import Shutdown, ZenohOptions, add_zenoh_args
 from common.config import load_cell
 from common.errors import ConfigError
+from common.realtime import add_realtime_arg, apply_realtime
 
 
 def main(argv: list[str]) -> int:
@@ -22,6 +23,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed of the simulated noise and random curtains")
     ap.add_argument("--inject-fault", action="append", default=[], metavar="KIND@S", help="simulated fault after S seconds: galvo_stuck@5.0, laser_power_drop:0.5@3 (repeatable)")
     ap.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_realtime_arg(ap)
     add_zenoh_args(ap)
     args = ap.parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
@@ -69,6 +71,7 @@ def main(argv: list[str]) -> int:
     except ValueError as exc:
         print(f"error: --decimate {args.decimate}: {exc}", file=sys.stderr)
         return 2
+    apply_realtime(args.realtime_priority, f"driver {args.sensor}")
     return run_driver(cell, args.sensor, device, opts, seed=args.seed, faults=faults, shutdown=Shutdown())
 
 

@@ -4,23 +4,13 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import sys
 
 from common.bus import Shutdown, ZenohOptions, add_zenoh_args
 from common.config import load_cell
 from common.errors import ConfigError
+from common.realtime import add_realtime_arg, apply_realtime
 from common.keys import check_id
-
-
-def set_realtime(priority: int) -> bool:
-    """Put this process under SCHED_FIFO (before any session thread exists, so they inherit it)."""
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (PermissionError, OSError, AttributeError) as exc:
-        logging.getLogger("plcsafe.stop_arbiter").warning("SCHED_FIFO priority %d refused (%s): running with normal scheduling", priority, exc)
-        return False
-    return True
 
 
 def main(argv: list[str]) -> int:
@@ -30,7 +20,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--id", default="main", help="instance id (liveliness token alive/stop_arbiter/<id>, incident ids)")
     ap.add_argument("--incident-log", default=None, metavar="FILE", help="JSON-lines incident log (default: the cell's safety.incident_log)")
     ap.add_argument("--mapping-tolerance-m", type=float, default=None, metavar="M", help="slack added to the protective distance when mapping hits to robots (default 0.10)")
-    ap.add_argument("--realtime-priority", type=int, default=0, metavar="N", help="run under SCHED_FIFO at priority N (1-99; needs CAP_SYS_NICE); 0 = normal scheduling (default)")
+    add_realtime_arg(ap)
     ap.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
     add_zenoh_args(ap)
     args = ap.parse_args(argv)
@@ -44,11 +34,7 @@ def main(argv: list[str]) -> int:
     if args.mapping_tolerance_m is not None and not args.mapping_tolerance_m >= 0:
         print(f"error: --mapping-tolerance-m {args.mapping_tolerance_m}: must be >= 0", file=sys.stderr)
         return 2
-    if not 0 <= args.realtime_priority <= 99:
-        print(f"error: --realtime-priority {args.realtime_priority}: must be 0..99", file=sys.stderr)
-        return 2
-    if args.realtime_priority:
-        set_realtime(args.realtime_priority)
+    apply_realtime(args.realtime_priority, "stop arbiter")
     from services.stop_arbiter.node import run_arbiter  # zenoh only once the arguments are good
 
     try:

@@ -126,9 +126,9 @@ def run_bench(cell_path: str, trials: int, frame_period_s: float, hits_per_frame
 
     sys.setswitchinterval(5e-4)  # as in the arbiter: callback threads must not wait 5 ms for the GIL
     if realtime_priority:  # this process too (the router and the measuring subscriber live here)
-        from services.stop_arbiter.__main__ import set_realtime
+        from common.realtime import apply_realtime
 
-        set_realtime(realtime_priority)
+        apply_realtime(realtime_priority, "arbiter bench")
 
     cell = load_cell(cell_path)
     port = _free_port()

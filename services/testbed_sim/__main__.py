@@ -9,6 +9,7 @@ import sys
 from common.bus import Shutdown, ZenohOptions, add_zenoh_args
 from common.config import load_cell
 from common.errors import ConfigError
+from common.realtime import add_realtime_arg, apply_realtime
 
 
 def main(argv: list[str]) -> int:
@@ -29,6 +30,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--repeat", action="store_true", help="replay the scenario's actors every duration_s (for a demo left running)")
     ap.add_argument("--speed-scale", type=float, default=1.0, help="robots' speed relative to their program (default: 1.0)")
     ap.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_realtime_arg(ap)
     add_zenoh_args(ap)
     args = ap.parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -50,6 +52,7 @@ def main(argv: list[str]) -> int:
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    apply_realtime(args.realtime_priority, "testbed_sim (robot controllers)")
     try:
         return run(cell, scenario, zopts, options, node_id=args.id, shutdown=shutdown)
     except ValueError as exc:  # e.g. a speed scale beyond the joints' velocity limits
