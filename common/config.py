@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-import tomllib
 from functools import cached_property
 from pathlib import Path
 from typing import Any, Literal, Optional
@@ -22,6 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from common.errors import ConfigError
 from common.keys import Keys, check_id, default_prefix
+from common.tomlfile import config_error, field_path, read_toml
 
 CELLS_DIR = Path(__file__).resolve().parent.parent / "deploy" / "cells"
 BUILTIN_URDFS = {"gp4": Path(__file__).resolve().parent / "urdf" / "gp4.urdf"}
@@ -326,50 +326,20 @@ class Cell:
         return r.resume if r.resume is not None else self.safety.resume
 
 
-def _loc(loc: tuple[Any, ...], data: Any) -> tuple[str, Any]:
-    """Dotted field path with list items named by their id where they have one, and the value."""
-    parts: list[str] = []
-    node = data
-    for p in loc:
-        if isinstance(p, int) and isinstance(node, list) and p >= len(node):
-            break  # a missing element: the list itself is at fault
-        if isinstance(p, int) and isinstance(node, list):
-            item = node[p]
-            ident = item.get("id") if isinstance(item, dict) else None
-            parts[-1] = f"{parts[-1]}[{ident}]" if ident else f"{parts[-1]}[{p}]"
-            node = item
-        else:
-            parts.append(str(p))
-            node = node.get(p) if isinstance(node, dict) else None
-    return ".".join(parts) or "<file>", node
-
-
 def load_cell(path: str | Path) -> Cell:
     """Read and validate a cell TOML file. Raises ConfigError naming file, field, value, expectation."""
     path = Path(path)
     if not path.exists() and not path.suffix:
         path = CELLS_DIR / f"{path.name}.toml"
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError(path, "<file>", str(path), f"a readable TOML file ({exc.strerror})") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(path, "<file>", "<toml>", f"valid TOML: {exc}") from None
+    data = read_toml(path, "cell TOML file")
     try:
         doc = CellFile.model_validate(data)
     except ValidationError as exc:
-        err = exc.errors(include_url=False)[0]
-        original = (err.get("ctx") or {}).get("error")
+        original = (exc.errors(include_url=False)[0].get("ctx") or {}).get("error")
         if isinstance(original, _RefError):
-            field, value = _loc(tuple(int(x) if x.isdigit() else x for x in original.field.split(".")), data)
+            field, _ = field_path(tuple(int(x) if x.isdigit() else x for x in original.field.split(".")), data)
             raise ConfigError(path, field, original.value, original.expected) from None
-        loc = tuple(err.get("loc", ()))
-        field, value = _loc(loc, data)
-        if err.get("type") == "missing" and value is None:
-            value = "<missing>"
-        raise ConfigError(path, field, value if value is not None else err.get("input"), err.get("msg", "invalid")) from None
+        raise config_error(path, exc, data) from None
     return Cell(path, doc)
 
 

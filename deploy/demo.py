@@ -18,12 +18,12 @@ import socket
 import sys
 import threading
 import time
-import tomllib
 from pathlib import Path
 
 from common.bus import loopback
 from common.config import load_cell
 from common.errors import ConfigError
+from common.tomlfile import read_toml
 
 REPO = Path(__file__).resolve().parent.parent
 SCENARIOS = REPO / "deploy" / "scenarios"
@@ -116,7 +116,7 @@ def derive_cell(src: Path, out_dir: Path, **safety: object) -> Path:
 
 
 def scenario_duration_s(path: Path) -> float:
-    return float(tomllib.loads(path.read_text()).get("duration_s", 30.0))
+    return float(read_toml(path, "scenario TOML file").get("duration_s", 30.0))
 
 
 def resolve_scenario(name: str) -> Path:

@@ -174,10 +174,11 @@ class Observer:
 
 def scenario_actor_kinds(path: str) -> dict[str, str]:
     """Actor id -> object class (human, hand, cap, paper_ball, lego_4x2) from a scenario file."""
-    import tomllib
     from pathlib import Path
 
-    data = tomllib.loads(Path(path).read_text())
+    from common.tomlfile import read_toml
+
+    data = read_toml(Path(path), "scenario TOML file")
     out = {}
     for a in data.get("actors", []):
         kind = a.get("kind")

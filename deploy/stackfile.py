@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import re
 import sys
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, Optional
@@ -36,6 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from common.errors import ConfigError
 from common.keys import check_id
+from common.tomlfile import config_error, read_toml
 
 STACKS_DIR = Path(__file__).resolve().parent / "stacks"
 
@@ -236,15 +236,8 @@ def load_stack(path_or_name: str | Path) -> Stack:
     path = Path(path_or_name)
     if not path.exists() and not path.suffix and "/" not in str(path_or_name):
         path = STACKS_DIR / f"{path.name}.toml"
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        known = sorted(p.stem for p in STACKS_DIR.glob("*.toml"))
-        raise ConfigError(path, "<file>", str(path_or_name), f"a readable stack file or one of {known} ({exc.strerror})") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(path, "<file>", "<toml>", f"valid TOML: {exc}") from None
+    known = sorted(p.stem for p in STACKS_DIR.glob("*.toml"))
+    data = read_toml(path, f"stack file (or one of {known})")
     if isinstance(data.get("services"), dict):
         # [services.<name>] tables: the table name is the service name
         table = data["services"]
@@ -255,26 +248,8 @@ def load_stack(path_or_name: str | Path) -> Stack:
     try:
         doc = StackFile.model_validate(data)
     except ValidationError as exc:
-        err = exc.errors(include_url=False)[0]
-        loc = tuple(err.get("loc", ()))
-        value = "<missing>" if err.get("type") == "missing" else err.get("input")
-        raise ConfigError(path, _field_name(loc, data), value, err.get("msg", "invalid")) from None
+        raise config_error(path, exc, data) from None
     return _check(path, doc)
-
-
-def _field_name(loc: tuple[Any, ...], data: Any) -> str:
-    """services.3.host -> services[driver-blue].host (the name is what the user searches for)."""
-    parts: list[str] = []
-    node = data
-    for i, part in enumerate(loc):
-        if isinstance(part, int) and isinstance(node, list) and part < len(node):
-            node = node[part]
-            name = node.get("name") if isinstance(node, dict) else None
-            parts[-1] += f"[{name}]" if isinstance(name, str) else f"[{part}]"
-            continue
-        parts.append(str(part))
-        node = node.get(part) if isinstance(node, dict) else None
-    return ".".join(parts)
 
 
 def _check(path: Path, doc: StackFile) -> Stack:

@@ -24,7 +24,6 @@ This module never imports zenoh.
 from __future__ import annotations
 
 import math
-import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal, Optional, Union
 
@@ -34,6 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from common.config import Cell
 from common.errors import ConfigError
 from common.keys import check_id
+from common.tomlfile import config_error, read_toml
 
 __all__ = [
     "SCENARIOS_DIR",
@@ -163,42 +163,15 @@ class Scenario(_Strict):
         return self
 
 
-def _loc(loc: tuple[Any, ...], data: Any) -> tuple[str, Any]:
-    """Dotted field path (list items named by their id where they have one) and the value."""
-    parts: list[str] = []
-    node = data
-    for p in loc:
-        if isinstance(p, int) and isinstance(node, list):
-            item = node[p] if p < len(node) else None
-            ident = item.get("id") if isinstance(item, dict) else None
-            parts[-1] = f"{parts[-1]}[{ident}]" if ident else f"{parts[-1]}[{p}]"
-            node = item
-        elif isinstance(node, dict) and p in node:
-            parts.append(str(p))
-            node = node[p]
-        elif p in ("person", "reach", "throw"):  # pydantic's tag for the discriminated union
-            continue
-        else:
-            parts.append(str(p))
-            node = None
-    return ".".join(parts) or "<file>", node
-
-
 def parse_scenario(data: dict[str, Any], source: str | Path = "<scenario>") -> Scenario:
     """Validate a scenario document (a dict as read from TOML). Raises ConfigError."""
     try:
         return Scenario.model_validate(data)
     except ValidationError as exc:
-        err = exc.errors(include_url=False)[0]
-        loc = tuple(err.get("loc", ()))
-        if err.get("type") in ("union_tag_invalid", "union_tag_not_found"):
-            loc = (*loc, "kind")  # the discriminator itself is at fault
-        field, value = _loc(loc, data)
-        if err.get("type") in ("missing", "union_tag_not_found"):
-            value = "<missing>"
-        elif value is None:
-            value = err.get("input")
-        raise ConfigError(source, field, value, err.get("msg", "invalid")) from None
+        # pydantic names the union's tag ("person", ...) in the location; a bad or missing tag
+        # is the 'kind' field's fault
+        raise config_error(source, exc, data, skip=("person", "reach", "throw"), missing_types=("missing", "union_tag_not_found"),
+                           extend_loc={"union_tag_invalid": "kind", "union_tag_not_found": "kind"}) from None
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -206,15 +179,7 @@ def load_scenario(path: str | Path) -> Scenario:
     path = Path(path)
     if not path.exists() and not path.suffix:
         path = SCENARIOS_DIR / f"{path.name}.toml"
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError(path, "<file>", str(path), f"a readable scenario TOML file ({exc.strerror})") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(path, "<file>", "<toml>", f"valid TOML: {exc}") from None
-    scenario = parse_scenario(data, path)
+    scenario = parse_scenario(read_toml(path, "scenario TOML file"), path)
     if not scenario.name:
         scenario = scenario.model_copy(update={"name": path.stem})
     return scenario
