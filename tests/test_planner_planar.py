@@ -41,6 +41,14 @@ def test_plane_is_fixed_at_the_front_of_the_first_envelope_and_never_touches_the
     t2 = now_ns()
     p2 = planar.apply(planner.plan(_joints(t2, 0.3), t2))
     assert np.array_equal(p2.ranges_m, p1.ranges_m, equal_nan=True) and np.array_equal(p2.owners, p1.owners)
+    # its reported margin covers how far in front of the robots the plane lies
+    assert p1.margin_m >= first.margin_m
+    for rid in first.robots:
+        pts = planner.sensor.to_sensor(CELL.robot_models[rid].collision_points_in_world(np.zeros(6), CELL.robot(rid).world_from_base))
+        on_plane = planner.sensor.control_points_xz(p1.ranges_m)[lit & (first.owners == first.robots.index(rid))]
+        if on_plane.size:  # (one arm may hide the other's columns)
+            gap = np.min(np.linalg.norm(on_plane[:, None, :] - pts[None, :, [0, 2]], axis=2), axis=1)
+            assert gap.max() <= p1.margin_m + 1e-6
 
 
 def test_flags_still_stop_and_an_unplaced_plane_is_laser_off():

@@ -118,10 +118,14 @@ class CurtainPlan:
     hulls_xz: list[np.ndarray | None] = field(default_factory=list)  # per robot, ccw vertices
     points_xz: list[np.ndarray | None] = field(default_factory=list)  # per robot, every collision point in x-z
     unlit_columns: int = 0
+    reported_margin_m: float | None = None  # set when the imaged curtain lies farther out than the hulls' margin (planar)
 
     @property
     def margin_m(self) -> float:
-        """The largest margin any hull was grown by (0 when no robot was planned)."""
+        """The largest margin any hull was grown by (0 when no robot was planned), or how far out
+        the imaged curtain really lies when that is more (fixed planar curtains)."""
+        if self.reported_margin_m is not None:
+            return self.reported_margin_m
         return max((m.total_m for m in self.margins if m is not None), default=0.0)
 
     @property

@@ -45,5 +45,12 @@ class FixedPlanar:
             flagged = dict(plan.flagged) or {r: "planar curtain not placed yet" for r in plan.robots}
             return dataclasses.replace(plan, ranges_m=off, flagged=flagged)
         assert self.ranges_m is not None and self.owners is not None
+        # The plane lies in front of this frame's envelope by (envelope range - plane range) along
+        # each of the robots' columns: a hit on it is at most that much farther from a robot than
+        # the margin. Reporting that as the curtain's margin lets the arbiter map such hits to the
+        # robot, as the paper's planar curtains stop on any return.
+        both = (plan.owners >= 0) & np.isfinite(plan.raw_ranges_m) & np.isfinite(self.ranges_m)
+        ahead = float(np.max(plan.raw_ranges_m[both] - self.ranges_m[both], initial=0.0))
         return dataclasses.replace(plan, ranges_m=self.ranges_m.copy(), owners=self.owners.copy(),
-                                   feasible=self.sensor.galvo_feasible(self.ranges_m))
+                                   feasible=self.sensor.galvo_feasible(self.ranges_m),
+                                   reported_margin_m=plan.margin_m + max(0.0, ahead))
