@@ -37,14 +37,15 @@ TESTBED = REPO / "deploy" / "cells" / "testbed.toml"
 
 
 def reach_scenario(n: int, seed: int, *, robot: str = "gp4-a1", target_xy: tuple[float, float] = (2.6, 2.95),
-                   period_s: float = 3.5) -> str:
-    """A scenario of n hand reaches towards a robot from random directions on the table's open
-    side, one every period_s (long enough to stop, retract, clear and resume)."""
+                   period_s: float = 3.5, from_azimuth_deg: float = -90.0, dist_m: tuple[float, float] = (1.0, 1.25)) -> str:
+    """A scenario of n hand reaches towards a robot from random directions around
+    from_azimuth_deg (world, from +x; -90 = the table's open long side), starting dist_m away,
+    one every period_s (long enough to stop, retract, clear and resume)."""
     rng = np.random.default_rng(seed)
     lines = [f'name = "reach-trials-{robot}-seed{seed}"', f"seed = {seed}", f"duration_s = {n * period_s + 2.0:.1f}", ""]
     for i in range(n):
-        az = math.radians(-90 + rng.uniform(-35, 35))  # from the -y side of the table
-        dist = rng.uniform(1.0, 1.25)
+        az = math.radians(from_azimuth_deg + rng.uniform(-35, 35))
+        dist = rng.uniform(*dist_m)
         x, y = target_xy[0] + dist * math.cos(az), target_xy[1] + dist * math.sin(az)
         z = rng.uniform(1.05, 1.35)
         lines += ["[[actors]]", f'id = "hand-{i:02d}"', 'kind = "reach"', f"start_s = {1.0 + i * period_s:.2f}",
@@ -107,7 +108,12 @@ def latency_main(argv: list[str]) -> int:
         cell_path = derive_cell(TESTBED, run_dir, **ONE_MACHINE_SAFETY, strict=(mode == "dynamic_strict"))
         if not args.json:
             print(f"{mode}: {args.trials} reaches into gp4-a1 ...", file=sys.stderr)
-        obs = run_scenario(cell_path=cell_path, sensor="plc-blue", scenario_text=reach_scenario(args.trials, args.seed),
+        # A fixed plane in front of the robots (as the sensor sees them) only catches what comes
+        # through it: for planar curtains the hand reaches from the sensor's side, from in
+        # front of the plane; dynamic curtains wrap the robots, so it comes from the open side.
+        scenario = (reach_scenario(args.trials, args.seed, from_azimuth_deg=180.0, dist_m=(1.7, 1.9), period_s=4.5)
+                    if mode == "planar" else reach_scenario(args.trials, args.seed))
+        obs = run_scenario(cell_path=cell_path, sensor="plc-blue", scenario_text=scenario,
                            run_dir=run_dir, mode=mode, planner_args=["--planar"] if mode == "planar" else [],
                            decimate=args.decimate, quiet=args.json)
         trials, unmatched = match_trials(obs.rec)
