@@ -289,10 +289,13 @@ def plot_incident_timeline(rec: Recording, trial: Trial, path: Path) -> None:
     marks = [("intruded", 0.0, "k"), ("detected", trial.detected_ms, "tab:orange"), ("STOP issued", trial.stop_issued_ms, "tab:red")]
     if trial.stopped_ms is not None:
         marks.append(("stopped", trial.stopped_ms, "tab:green"))
-    for label, x, color in marks:
+    top = ax1.get_ylim()[1]
+    for i, (label, x, color) in enumerate(marks):
         for ax in (ax1, ax2):
             ax.axvline(x, color=color, linestyle="--", linewidth=1)
-        ax1.annotate(f"{label}\n{x:.0f} ms", (x, ax1.get_ylim()[1] * 0.9), fontsize=8, color=color, ha="left")
+        # staggered heights: the marks are often a few ms apart
+        ax1.annotate(f"{label} {x:.0f} ms", (x, top * (0.92 - 0.14 * i)), fontsize=8, color=color, ha="left",
+                     bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.8, "pad": 1})
     for ax in (ax1, ax2):
         if ax.get_legend_handles_labels()[0]:
             ax.legend(loc="upper right", fontsize=8)
