@@ -114,6 +114,15 @@ class ZenohOptions:
         return argv
 
 
+def free_loopback_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago (for local routers in tests and demos)."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def loopback(port: int, *, mode: str = "client") -> ZenohOptions:
     """Options for a session on a local router at 127.0.0.1:port, scouting off (tests, demo)."""
     if mode == "router":

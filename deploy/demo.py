@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import sys
 import threading
 import time
 from pathlib import Path
 
+from common.bus import free_loopback_port
 from common.bus import loopback
 from common.config import load_cell
 from common.errors import ConfigError
@@ -27,13 +27,6 @@ from common.tomlfile import read_toml
 
 REPO = Path(__file__).resolve().parent.parent
 SCENARIOS = REPO / "deploy" / "scenarios"
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _q(v: str) -> str:
@@ -195,7 +188,7 @@ def main(argv: list[str]) -> int:
     driver_args = {s: (["--decimate", str(args.decimate)] if args.decimate > 1 else []) for s in sensors}
     stamp = time.strftime("%Y%m%d-%H%M%S")
     out_dir = (Path(args.out) / stamp).resolve()
-    port = free_port()
+    port = free_loopback_port()
     router = f"tcp/127.0.0.1:{port}"
     cell_path = cell.path if args.cell_budgets else derive_cell(cell.path, out_dir, **ONE_MACHINE_SAFETY)
     text = demo_stack_text(cell=str(cell_path), router=router, scenario=str(scenario),

@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from common.bus import loopback
+from common.bus import free_loopback_port, loopback
 from common.config import load_cell
-from deploy.demo import ONE_MACHINE_SAFETY, REPO, SCENARIOS, Run, demo_stack_text, derive_cell, free_port
+from deploy.demo import ONE_MACHINE_SAFETY, REPO, SCENARIOS, Run, demo_stack_text, derive_cell
 from deploy.observe import Observer, scenario_actor_kinds
 from deploy.report import PAPER_DETECTION, PAPER_LATENCY_MS, curtain_rates, detections_per_actor, latency_table, match_trials
 
@@ -77,7 +77,7 @@ def run_scenario(*, cell_path: Path, sensor: str, scenario_text: str, run_dir: P
     scenario.write_text(scenario_text)
     duration_s = float(re.search(r"(?m)^duration_s = ([0-9.]+)", scenario_text).group(1))
     cell = load_cell(cell_path)
-    port = free_port()
+    port = free_loopback_port()
     text = demo_stack_text(
         cell=str(cell_path), router=f"tcp/127.0.0.1:{port}", scenario=str(scenario), sim_args=["--duration-s", f"{duration_s + 60:.0f}"],
         planner_args={sensor: planner_args}, driver_args={sensor: (["--decimate", str(decimate)] if decimate > 1 else [])},

@@ -6,20 +6,17 @@ ever sent to another address.
 
 from __future__ import annotations
 
-import socket
 import time
 
 import pytest
 import zenoh
 
-from common.bus import ZenohOptions, loopback, zenoh_config
+from common.bus import ZenohOptions, free_loopback_port, loopback, zenoh_config
 
 
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free_loopback_port()
 
 
 class Router:
