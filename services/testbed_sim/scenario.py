@@ -226,6 +226,7 @@ def throw_scenario(
     aim_height_m: tuple[float, float] = (0.25, 0.6),
     flight_s: tuple[float, float] = (0.35, 0.6),
     other_clear_m: float = 1.5,
+    azimuth_deg: tuple[float, float] = (0.0, 360.0),
 ) -> Scenario:
     """``count`` throws of one object kind across a robot's curtain, for an accuracy benchmark.
 
@@ -233,7 +234,10 @@ def throw_scenario(
     ``release_height_m`` above the floor, and is aimed to pass through a random point within
     ``aim_radius_m`` of the robot's base axis at ``aim_height_m`` above the base, after a
     random ``flight_s``: every throw crosses the robot's protective zone and its curtain.
-    Origins lie inside the cell and at least ``other_clear_m`` from every other robot's base.
+    Origins lie inside the cell and at least ``other_clear_m`` from every other robot's base, in
+    the world azimuths ``azimuth_deg`` (degrees from +x, as seen from the robot's base): a
+    sensor's ruled curtain covers the faces of the protective zone the sensor sees, so a
+    benchmark of that sensor throws from its side.
     One throw every ``interval_s``. The same seed gives the same throws.
     """
     if count < 1:
@@ -246,7 +250,7 @@ def throw_scenario(
     size = np.array(cell.doc.cell.size_m)
     for i in range(count):
         for _attempt in range(1000):  # from the aisle: inside the cell, away from the other robots
-            ang = rng.uniform(0, 2 * math.pi)
+            ang = math.radians(rng.uniform(*azimuth_deg))
             dist = rng.uniform(*distance_m)
             xy = base[:2] + dist * np.array([math.cos(ang), math.sin(ang)])
             if (xy > 0.2).all() and (xy < size - 0.2).all() and all(np.linalg.norm(xy - o) >= other_clear_m for o in others):
@@ -367,9 +371,10 @@ def scenario_to_toml(scenario: Scenario, header: str = "") -> str:
 
 # The generated benchmark scenarios kept in deploy/scenarios: (file, generator, kwargs).
 GENERATED = (
-    ("throw-cap.toml", "throw", {"kind": "cap", "seed": 1, "robot": "gp4-b1"}),
-    ("throw-paper-ball.toml", "throw", {"kind": "paper_ball", "seed": 2, "robot": "gp4-b1"}),
-    ("throw-lego.toml", "throw", {"kind": "lego_4x2", "seed": 3, "robot": "gp4-b1"}),
+    # thrown at gp4-b2 from plc-red's side of the cell (plc-red hangs at the +x end wall)
+    ("throw-cap.toml", "throw", {"kind": "cap", "seed": 1, "robot": "gp4-b2", "azimuth_deg": (-30.0, 50.0), "distance_m": (1.5, 2.2)}),
+    ("throw-paper-ball.toml", "throw", {"kind": "paper_ball", "seed": 2, "robot": "gp4-b2", "azimuth_deg": (-30.0, 50.0), "distance_m": (1.5, 2.2)}),
+    ("throw-lego.toml", "throw", {"kind": "lego_4x2", "seed": 3, "robot": "gp4-b2", "azimuth_deg": (-30.0, 50.0), "distance_m": (1.5, 2.2)}),
     ("walk-in.toml", "walk", {"seed": 4, "robot": "gp4-a1"}),
 )
 
@@ -382,8 +387,10 @@ def write_generated(directory: str | Path = SCENARIOS_DIR, cell_name: str = "tes
     out = []
     for name, kind, kwargs in GENERATED:
         if kind == "throw":
-            sc = throw_scenario(kwargs["kind"], kwargs["seed"], cell=cell, robot=kwargs["robot"])
-            call = f"throw_scenario({kwargs['kind']!r}, {kwargs['seed']}, cell={cell_name!r}, robot={kwargs['robot']!r})"
+            extra = {k: v for k, v in kwargs.items() if k not in ("kind", "seed", "robot")}
+            sc = throw_scenario(kwargs["kind"], kwargs["seed"], cell=cell, robot=kwargs["robot"], **extra)
+            call = (f"throw_scenario({kwargs['kind']!r}, {kwargs['seed']}, cell={cell_name!r}, robot={kwargs['robot']!r}"
+                    + "".join(f", {k}={v!r}" for k, v in extra.items()) + ")")
         else:
             sc = walk_in_scenario(kwargs["seed"], cell=cell, robot=kwargs["robot"])
             call = f"walk_in_scenario({kwargs['seed']}, cell={cell_name!r}, robot={kwargs['robot']!r})"
