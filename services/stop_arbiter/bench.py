@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -32,19 +31,13 @@ from pathlib import Path
 
 import numpy as np
 
-from common.bus import SAFETY, STATE, loopback, now_ns, wait_for_liveliness, zenoh_config
+from common.bus import SAFETY, STATE, free_loopback_port, loopback, now_ns, wait_for_liveliness, zenoh_config
 from common.config import load_cell
 from common.errors import ConfigError
 from common.messages import Detection, JointState, RobotStatus, decode, encode
 from services.stop_arbiter.core import WATCHED_SERVICES
 
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class _Player:
@@ -131,7 +124,7 @@ def run_bench(cell_path: str, trials: int, frame_period_s: float, hits_per_frame
         apply_realtime(realtime_priority, "arbiter bench")
 
     cell = load_cell(cell_path)
-    port = _free_port()
+    port = free_loopback_port()
     router = zenoh.open(zenoh_config(loopback(port, mode="router")))
     client = loopback(port)
     proc = None

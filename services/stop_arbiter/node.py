@@ -13,6 +13,7 @@ decode error on that key: on a safety key that stops the robots concerned.
 
 from __future__ import annotations
 
+import gc
 import logging
 import sys
 import threading
@@ -83,6 +84,10 @@ def run_arbiter(
         for service in WATCHED_SERVICES:
             bus.watch_liveliness(keys.alive_of(service))
 
+        # Everything built so far lives as long as the process: move it out of the collector's
+        # reach so a full collection never walks it in the middle of a stop.
+        gc.collect()
+        gc.freeze()
         handlers = {
             "detections": arbiter.on_detection,
             "health": arbiter.on_health,
