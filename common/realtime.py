@@ -53,3 +53,13 @@ def apply_realtime(priority: int, who: str) -> bool:
         return False
     log.info("%s: running under SCHED_FIFO priority %d", who, priority)
     return True
+
+
+def settle_heap() -> None:
+    """Call once a service's long-lived state is built: collect, then freeze what is left out of
+    the garbage collector's reach, so a full collection in the middle of a frame or a stop never
+    walks the models, buffers and sessions that live as long as the process."""
+    import gc
+
+    gc.collect()
+    gc.freeze()

@@ -6,7 +6,8 @@
   the supervisor restarts it, and they resume (auto-reset policy).
 
 The drivers image at reduced resolution (decimated) to leave CPU for the rest on a 2-core
-machine; the physics is the same.
+machine, and the cell runs with the demo's watchdog budgets for one machine (the whole cell's
+processes share two cores); the physics and the logic are the same.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import pytest
 from common.bus import loopback
 from common.config import load_cell
 from conftest import free_port
-from deploy.demo import SCENARIOS, Run, demo_stack_text
+from deploy.demo import ONE_MACHINE_SAFETY, SCENARIOS, Run, demo_stack_text, derive_cell
 from deploy.observe import Observer, scenario_actor_kinds
 
 CELL = load_cell("testbed")
@@ -33,7 +34,7 @@ B = {"gp4-b1", "gp4-b2"}
 def _start(tmp_path: Path, scenario: Path, decimate: int = 4) -> tuple[Run, int]:
     port = free_port()
     text = demo_stack_text(
-        cell=str(CELL.path), router=f"tcp/127.0.0.1:{port}", scenario=str(scenario), sim_args=["--duration-s", "120"],
+        cell=str(derive_cell(CELL.path, tmp_path, **ONE_MACHINE_SAFETY)), router=f"tcp/127.0.0.1:{port}", scenario=str(scenario), sim_args=["--duration-s", "120"],
         planner_args={}, driver_args={s: ["--decimate", str(decimate)] for s in SENSORS},
         arbiter_args=["--incident-log", str(tmp_path / "incidents.jsonl")], sensors=SENSORS, with_reconstructor=False)
     run = Run(text, tmp_path, port)
@@ -64,6 +65,7 @@ def test_person_walking_in_stops_that_robot_only_and_it_resumes(tmp_path):
     run, port = _start(tmp_path, scenario)
     try:
         with Observer(CELL, loopback(port), actor_kinds=scenario_actor_kinds(str(scenario))) as obs:
+            assert _pump_until(obs, lambda: _running(obs, A), 30), obs.state  # guarded and moving first
             assert _pump_until(obs, lambda: bool(obs.rec.intrusions), 30), "the walker never reached gp4-a1's zone"
             entered = {e.robot for e in obs.rec.intrusions}
             assert entered <= A
@@ -88,7 +90,7 @@ def test_killing_a_driver_stops_its_robots_and_the_restart_resumes_them(tmp_path
             driver = next(c for c in run.supervisor.children if c.name == "driver-plc-blue")
             killed_ns = time.time_ns()
             os.kill(driver.proc.pid, signal.SIGKILL)
-            deadline_s = CELL.safety.detection_deadline_frames / CELL.sensor("plc-blue").fps
+            deadline_s = ONE_MACHINE_SAFETY["detection_deadline_frames"] / CELL.sensor("plc-blue").fps
             heartbeat_s = 1.0 / CELL.safety.permit_rate_hz
 
             def stopped_a() -> bool:

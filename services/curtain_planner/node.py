@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.realtime import settle_heap
 from common.bus import SAFETY, Bus, Shutdown, ZenohOptions, now_ns
 from common.config import Cell
 from common.messages import JointState, SafetyCurtain
@@ -84,6 +85,7 @@ def run(cell: Cell, sensor_id: str, zenoh: ZenohOptions, shutdown: Shutdown, pla
     with Bus(zenoh, keys, SERVICE, options.node_id or sensor_id, shutdown=shutdown) as bus:
         subs = {bus.subscribe(keys.joints(r), name=r, depth=1).name: r for r in planner.robot_ids}
         pub = bus.publisher(keys.curtain(sensor_id), SAFETY)
+        settle_heap()
         log.info("planning curtains of %s for %s at %.1f Hz on %s", sensor_id, ", ".join(planner.robot_ids), 1.0 / period_s, keys.curtain(sensor_id))
         seq = 0
         next_tick = time.monotonic()

@@ -23,6 +23,7 @@ import time
 from collections import deque
 from dataclasses import dataclass
 
+from common.realtime import settle_heap
 from common.bus import BULK, SAFETY, STATE, Bus, Shutdown, ZenohOptions, now_ns
 from common.config import Cell
 from common.messages import SafetyCurtain, StaticMap, WorldState
@@ -88,6 +89,7 @@ def run_driver(
         frames = 0
         overruns = 0
         window_start, window_frames, window_render_s = time.monotonic(), 0, 0.0
+        settle_heap()
         if ready is not None:
             ready.set()
         log.info("driver %s up: %dx%d at %.0f fps, schedule %s", sensor_id, device.cols, device.rows, 1e9 / period_ns, core.config.schedule)

@@ -13,7 +13,6 @@ decode error on that key: on a safety key that stops the robots concerned.
 
 from __future__ import annotations
 
-import gc
 import logging
 import sys
 import threading
@@ -22,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
 
+from common.realtime import settle_heap
 from common.bus import SAFETY, STATE, Bus, Received, Shutdown, ZenohOptions, now_ns
 from common.config import Cell
 from common.messages import Detection, Health, JointState, Message, ResetRequest, RobotStatus, SafetyCurtain
@@ -84,10 +84,7 @@ def run_arbiter(
         for service in WATCHED_SERVICES:
             bus.watch_liveliness(keys.alive_of(service))
 
-        # Everything built so far lives as long as the process: move it out of the collector's
-        # reach so a full collection never walks it in the middle of a stop.
-        gc.collect()
-        gc.freeze()
+        settle_heap()
         handlers = {
             "detections": arbiter.on_detection,
             "health": arbiter.on_health,

@@ -19,6 +19,7 @@ import math
 import time
 from dataclasses import dataclass
 
+from common.realtime import settle_heap
 from common.bus import SAFETY, STATE, Bus, Shutdown, ZenohOptions, now_ns
 from common.config import Cell
 from common.messages import Permit
@@ -103,6 +104,7 @@ def run(cell: Cell, scenario: Scenario, zopts: ZenohOptions, options: SimOptions
             cell, scenario, options.seed, start_ns=start_ns, speed_scale=options.speed_scale,
             permit_timeout_s=options.permit_timeout_s, repeat=options.repeat,
         )
+        settle_heap()
         log.info(
             "simulating cell %r, scenario %r (seed %d, %d actors), %d robots; joints %.0f Hz, world %.0f Hz; permit timeout %.3f s",
             cell.name, scenario.name, core.seed, len(scenario.actors), len(core.robots),
