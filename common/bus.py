@@ -398,12 +398,6 @@ class Bus:
                 yield Received(sub, key, recv_ns, error=err)
 
 
-def run_until_shutdown(bus: Bus, step: Any, period_s: float) -> None:
-    """Call ``step(items)`` with each batch from the inbox until shutdown (at least every period_s)."""
-    while not bus.shutdown.is_set():
-        step(list(bus.poll(period_s)))
-
-
 def wait_for_liveliness(session: Any, key: str, timeout_s: float) -> bool:
     """Block until a liveliness token matching key exists (readiness), or timeout."""
     deadline = time.monotonic() + timeout_s
