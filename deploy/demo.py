@@ -151,6 +151,16 @@ class Run:
     def failed(self) -> list[str]:
         return [c.name for c in self.supervisor.children if c.status == "failed"]
 
+    def wait_ready(self, timeout_s: float = 180.0) -> float:
+        """Block until every service is ready; returns the seconds it took. RuntimeError naming
+        the services' states and the log folder when one failed or the deadline passed."""
+        t0 = time.monotonic()
+        while not self.all_ready():
+            if self.failed() or time.monotonic() - t0 > timeout_s:
+                raise RuntimeError(f"services failed to start: {self.status()} (logs in {self.run_dir / 'run' / 'logs'})")
+            time.sleep(0.2)
+        return time.monotonic() - t0
+
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=60)
@@ -203,13 +213,11 @@ def main(argv: list[str]) -> int:
     console.print(f"plcsafe demo: cell {cell.name}, scenario {scenario.name}, {duration_s:.0f} s, router {router}, run {out_dir}")
     run.start()
     try:
-        t0 = time.monotonic()
-        while not run.all_ready():
-            if run.failed() or time.monotonic() - t0 > 180:
-                console.print(f"[red]services failed to start[/]: {run.status()} (logs in {out_dir / 'run' / 'logs'})")
-                return 1
-            time.sleep(0.2)
-        console.print(f"all services ready after {time.monotonic() - t0:.1f} s")
+        try:
+            console.print(f"all services ready after {run.wait_ready():.1f} s")
+        except RuntimeError as exc:
+            console.print(f"[red]{exc}[/]")
+            return 1
         with Observer(cell, loopback(port), sensor_modes=modes, actor_kinds=scenario_actor_kinds(str(scenario))) as obs:
             t_end = time.monotonic() + duration_s
             if live_view:

@@ -31,7 +31,7 @@ from common.bus import free_loopback_port, loopback
 from common.config import load_cell
 from deploy.demo import ONE_MACHINE_SAFETY, REPO, SCENARIOS, Run, demo_stack_text, derive_cell
 from deploy.observe import Observer, scenario_actor_kinds
-from deploy.report import PAPER_DETECTION, PAPER_LATENCY_MS, curtain_rates, detections_per_actor, latency_table, match_trials
+from deploy.report import PAPER_DETECTION, PAPER_LATENCY_MS, curtain_rates, detections_per_actor, latency_table, match_trials, stops_summary
 
 TESTBED = REPO / "deploy" / "cells" / "testbed.toml"
 
@@ -55,11 +55,7 @@ def reach_scenario(n: int, seed: int, *, robot: str = "gp4-a1", target_xy: tuple
 
 
 def _observe(run: Run, cell, port: int, duration_s: float, modes: dict[str, str], kinds: dict[str, str], quiet: bool) -> Observer:
-    t0 = time.monotonic()
-    while not run.all_ready():
-        if run.failed() or time.monotonic() - t0 > 180:
-            raise RuntimeError(f"services failed to start: {run.status()} (logs in {run.run_dir / 'run' / 'logs'})")
-        time.sleep(0.2)
+    run.wait_ready()
     with Observer(cell, loopback(port), sensor_modes=modes, actor_kinds=kinds) as obs:
         t_end = time.monotonic() + duration_s
         while time.monotonic() < t_end:
@@ -121,9 +117,7 @@ def latency_main(argv: list[str]) -> int:
         table = latency_table(trials, mode, hz)
         table["intrusions"] = len(obs.rec.intrusions)
         table["unmatched"] = len(unmatched)
-        table["stops_by_cause"] = {}
-        for inc in obs.rec.incidents.values():
-            table["stops_by_cause"][inc.cause] = table["stops_by_cause"].get(inc.cause, 0) + 1
+        table["stops_by_cause"] = stops_summary(obs.rec, trials)["by_cause"]
         result[mode] = table
     if args.json:
         print(json.dumps(result))

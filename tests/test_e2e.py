@@ -39,10 +39,11 @@ def _start(tmp_path: Path, scenario: Path, decimate: int = 4) -> tuple[Run, int]
         arbiter_args=["--incident-log", str(tmp_path / "incidents.jsonl")], sensors=SENSORS, with_reconstructor=False)
     run = Run(text, tmp_path, port)
     run.start()
-    deadline = time.monotonic() + 150
-    while not run.all_ready():
-        assert not run.failed() and time.monotonic() < deadline, run.status()
-        time.sleep(0.2)
+    try:
+        run.wait_ready(150)
+    except RuntimeError:
+        run.stop()  # leave no services behind a failed start
+        raise
     return run, port
 
 
