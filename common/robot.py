@@ -47,6 +47,9 @@ _DEFAULT_MAX_SAMPLING_ERROR_M = 0.003
 _DEFAULT_POINTS_PER_M2 = 50.0
 
 
+# How far past a limit a joint position may read (encoder noise at a hard stop), rad or m.
+JOINT_LIMIT_TOLERANCE_RAD = 1e-3
+
 class JointError(PlcsafeError, ValueError):
     """A joint vector that cannot be used: unknown or missing joint, NaN/inf, or out of limits.
 
@@ -481,7 +484,7 @@ class RobotModel:
 
     # -- input checks --------------------------------------------------------------------------
 
-    def check_joints(self, names: Sequence[str], position_rad: object, *, tolerance_rad: float = 1e-3) -> np.ndarray:
+    def check_joints(self, names: Sequence[str], position_rad: object, *, tolerance_rad: float = JOINT_LIMIT_TOLERANCE_RAD) -> np.ndarray:
         """Validate a named joint state and return q (n,) float64 in :attr:`joint_names` order.
 
         Raises :class:`JointError` for a name that is unknown, repeated or missing, a length

@@ -28,7 +28,7 @@ SYSTEMD_ANALYZE = shutil.which("systemd-analyze")
 KNOWN = {
     "Unit": {"Description", "Documentation", "After", "Wants", "StartLimitIntervalSec", "StartLimitBurst"},
     "Service": {
-        "Type", "ExecStart", "User", "Group", "WorkingDirectory", "StateDirectory", "LogsDirectory", "Environment",
+        "Type", "ExecStart", "User", "Group", "WorkingDirectory", "StateDirectory", "LogsDirectory", "CacheDirectory", "Environment",
         "Restart", "RestartSec", "RestartPreventExitStatus", "TimeoutStartSec", "TimeoutStopSec", "KillSignal", "NoNewPrivileges",
         "CapabilityBoundingSet", "AmbientCapabilities", "ProtectSystem", "ProtectHome", "PrivateTmp", "PrivateDevices",
         "DevicePolicy", "DeviceAllow", "SupplementaryGroups", "ProtectKernelTunables", "ProtectKernelModules",
@@ -129,6 +129,9 @@ def test_units_parse_with_the_required_keys(rendered):
             assert last(eff, "Service", "KillSignal") == "SIGTERM"
             assert last(eff, "Service", "User") == last(eff, "Service", "Group") == "plcsafe"
             assert last(eff, "Service", "StateDirectory") == "plcsafe"
+            if "curtain-planner" in unit:  # its compiled kernels need a writable cache on a read-only install
+                assert last(eff, "Service", "CacheDirectory") == "plcsafe"
+                assert "NUMBA_CACHE_DIR=/var/cache/plcsafe/" in " ".join(eff[("Service", "Environment")])
             for key, value in [("NoNewPrivileges", "yes"), ("ProtectSystem", "strict"), ("ProtectHome", "yes"),
                                ("PrivateTmp", "yes"), ("ProtectKernelTunables", "yes"), ("ProtectKernelModules", "yes"),
                                ("ProtectControlGroups", "yes"), ("LockPersonality", "yes"), ("RestrictSUIDSGID", "yes"),

@@ -439,31 +439,45 @@ def test_sensor_inside_a_grown_hull_flags_the_robot(tmp_path):
 
 @settings(max_examples=30, deadline=None)
 @given(st.integers(0, 2**31 - 1))
-def test_speed_bound_equals_the_robot_model_bound(seed):
-    """The planner's fast v_r (on the extreme samples only) is RobotModel's bound, exactly."""
+def test_compiled_chain_is_pinocchio_and_its_speed_bound_is_the_robot_model_bound(seed):
+    """The planner's compiled kinematics give Pinocchio's samples in any sensor frame, and its
+    v_r (on the extreme samples only) is RobotModel's bound, exactly."""
     from services.curtain_planner.core import extreme_point_index
-    from services.curtain_planner.speed import SpeedBound
+    from services.curtain_planner.kernels import Chain
 
     rng = np.random.default_rng(seed)
     extreme = extreme_point_index(GP4)
     assert 0 < len(extreme) < GP4.n_points
-    bound = SpeedBound(GP4, extreme)
+    chain = Chain.from_model(GP4, extreme)
     base = pose_matrix(rng.uniform(-2, 2, 3), rng.uniform(-math.pi, math.pi, 3))
+    sensor_from_world = np.linalg.inv(pose_matrix(rng.uniform(-3, 3, 3), rng.uniform(-math.pi, math.pi, 3)))
+    rot_xz_t = np.ascontiguousarray(sensor_from_world[[0, 2], :3].T)
+    trans_xz = sensor_from_world[[0, 2], 3].copy()
     q = rng.uniform(GP4.lower_rad, GP4.upper_rad)
     qdot = rng.normal(0.0, 2.0, 6)
+    xz, extreme_xz = np.empty((GP4.n_points, 2)), np.empty((len(extreme), 2))
+    speed = chain.geometry(q, qdot, base, rot_xz_t, trans_xz, xz, extreme_xz)
     points = GP4.collision_points_in_world(q, base)
-    assert bound.bound_mps(q, qdot, points[extreme], base) == pytest.approx(GP4.point_velocity_bound_mps(q, qdot), rel=1e-9)
-    base2 = pose_matrix(rng.uniform(-2, 2, 3), rng.uniform(-math.pi, math.pi, 3))
-    q2, qdot2 = rng.uniform(GP4.lower_rad, GP4.upper_rad), rng.normal(0.0, 2.0, 6)
-    many = bound.bound_many_mps(
-        np.stack([q, q2]), np.stack([qdot, qdot2]),
-        np.stack([points[extreme], GP4.collision_points_in_world(q2, base2)[extreme]]), np.stack([base, base2]),
-    )
-    np.testing.assert_allclose(many, [GP4.point_velocity_bound_mps(q, qdot), GP4.point_velocity_bound_mps(q2, qdot2)], rtol=1e-9)
+    np.testing.assert_allclose(xz, points @ rot_xz_t + trans_xz, atol=1e-12)
+    np.testing.assert_array_equal(extreme_xz, xz[extreme])
+    assert speed == pytest.approx(GP4.point_velocity_bound_mps(q, qdot), rel=1e-9)
     # and it is a bound: no sample moves faster over a short step
     dt = 1e-6
     moved = GP4.collision_points_in_world(np.clip(q + qdot * dt, GP4.lower_rad, GP4.upper_rad), base)
-    assert np.max(np.linalg.norm(moved - points, axis=1)) / dt <= bound.bound_mps(q, qdot, points[extreme], base) * (1 + 1e-3) + 1e-6
+    assert np.max(np.linalg.norm(moved - points, axis=1)) / dt <= speed * (1 + 1e-3) + 1e-6
+
+
+def test_compiled_chain_refuses_a_model_it_disagrees_with():
+    """The chain checks itself against Pinocchio when built: a wrong joint placement is refused."""
+    from services.curtain_planner.core import extreme_point_index
+    from services.curtain_planner.kernels import Chain
+
+    good = Chain.from_model(GP4, extreme_point_index(GP4))
+    placement = good.placement.copy()
+    placement[3, 2, 3] += 1e-6  # joint 3 a micrometre off
+    bad = Chain(good.parent, placement, good.axis, good.kind, good.q_index, good.points_local, good.point_joint, good.extreme, good.moved, good.widen, good.actuated)
+    with pytest.raises(RuntimeError, match="disagrees with Pinocchio"):
+        bad._check(GP4)
 
 
 @settings(max_examples=40, deadline=None)
@@ -471,12 +485,12 @@ def test_speed_bound_equals_the_robot_model_bound(seed):
 def test_galvo_lower_hull_is_the_qhull_lower_hull(seed, n):
     from scipy.spatial import ConvexHull
 
-    from services.curtain_planner.galvo import _lower_hull
+    from services.curtain_planner.kernels import lower_hull
 
     rng = np.random.default_rng(seed)
     y = np.cumsum(rng.normal(0, 1, n)) + rng.normal(0, 0.1, n) * rng.integers(0, 2)
-    idx = _lower_hull(y)
-    assert idx is not None and idx[0] == 0 and idx[-1] == n - 1
+    idx = lower_hull(y)
+    assert idx[0] == 0 and idx[-1] == n - 1
     c = np.arange(n, dtype=np.float64)
     env = np.interp(c, c[idx], y[idx])
     assert np.all(env <= y + 1e-9)  # a minorant
@@ -486,3 +500,65 @@ def test_galvo_lower_hull_is_the_qhull_lower_hull(seed, n):
     ordered = np.roll(vertices, -int(np.argmin(pts[vertices, 0])))
     lower = ordered[: int(np.argmax(pts[ordered, 0])) + 1]
     np.testing.assert_allclose(env, np.interp(c, c[lower], y[lower]), atol=1e-9)
+
+
+# ----------------------------------------------------------------------------- compiled kernels vs the numpy reference
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.sampled_from(["cloud", "collinear", "coincident", "near"]))
+def test_compiled_hull_and_cast_agree_with_the_numpy_reference(seed, kind):
+    """kernels.hull_ccw is Qhull's hull, and kernels.cast_hulls gives geometry.py's entry ranges
+    (and its "sensor inside" verdict) to 1e-9 m, on ordinary, degenerate and close hulls."""
+    from services.curtain_planner.kernels import cast_hulls, hull_ccw
+
+    rng = np.random.default_rng(seed)
+    sensor = sensor_model(width=256)
+    dirs = np.ascontiguousarray(sensor.column_dirs_xz)
+    angles = np.arctan2(dirs[:, 0], dirs[:, 1])
+    centre = np.array([rng.uniform(-1.5, 1.5), rng.uniform(0.3, 4.0) if kind == "near" else rng.uniform(2.0, 5.0)])
+    if kind == "cloud":
+        points = centre + rng.normal(0, 0.3, (int(rng.integers(3, 200)), 2))
+    elif kind == "coincident":
+        points = np.repeat(centre[None], 5, axis=0)
+    elif kind == "collinear":
+        points = centre + np.outer(rng.uniform(-0.5, 0.5, 20), rng.normal(size=2))
+    else:
+        points = centre + rng.uniform(-0.4, 0.4, (30, 2))
+    margin = float(rng.uniform(0.0, 1.5))
+    out = np.empty((len(points) + 1, 2))
+    count = hull_ccw(points, out)
+    hull = out[:count]
+    # every point within the hull (to rounding), and each vertex one of the points
+    assert all(distance_to_polygon(p, hull) < 1e-9 for p in points) if count >= 3 else True
+    assert all(np.min(np.abs(points - v).sum(axis=1)) == 0.0 for v in hull)
+    if kind in ("cloud", "near"):
+        np.testing.assert_allclose(np.sort(hull, axis=0), np.sort(hull_xz(points), axis=0), atol=1e-12)
+    entry = np.empty((1, len(dirs)))
+    inside = cast_hulls(dirs, angles, hull[None].copy(), np.array([count]), np.array([margin]), entry)
+    if count >= 3:
+        expect = grown_entry_ranges(dirs, hull, margin)
+        assert inside[0] == (expect is None)
+        if expect is not None:
+            assert np.array_equal(np.isfinite(entry[0]), np.isfinite(expect))
+            both = np.isfinite(expect)
+            np.testing.assert_allclose(entry[0][both], expect[both], atol=1e-9)
+    nearest = float(np.min(np.hypot(hull[:, 0], hull[:, 1]))) if count < 3 else None
+    if count == 1:  # a point: its grown hull is the disc
+        assert inside[0] == (nearest <= margin)
+    if count == 2:  # a segment: the origin is inside its stadium within the margin
+        a, b = hull
+        s_foot = np.clip(-a @ (b - a) / ((b - a) @ (b - a)), 0.0, 1.0)
+        assert inside[0] == (float(np.hypot(*(a + s_foot * (b - a)))) <= margin)
+    if not inside[0]:  # against the pure-Python reference too (a point is a disc for it)
+        py_hull = [(float(x), float(z)) for x, z in hull]
+        if count == 1:
+            (vx, vz), = py_hull
+            b_dot = dirs @ hull[0]
+            disc = b_dot**2 - (vx * vx + vz * vz - margin * margin)
+            expect_py = np.where((disc >= 0) & (b_dot > 0), b_dot - np.sqrt(np.maximum(disc, 0.0)), np.inf)
+        else:
+            expect_py = [naive.entry_range(float(dx), float(dz), py_hull, margin) for dx, dz in dirs]
+        np.testing.assert_allclose(entry[0], expect_py, atol=1e-9)
+    else:
+        assert np.all(np.isinf(entry[0]))

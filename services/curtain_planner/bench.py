@@ -4,7 +4,7 @@ Plans the curtain of one sensor of the testbed (2 robots, 512 columns) for many 
 states (positions uniform within the limits, velocities up to ``--speed-fraction`` of the limits,
 default a quarter, stamps up to 25 ms old) and times the whole pipeline: input checks, prediction, forward kinematics,
 projection, hulls, margins, ray casts, fallback and the galvo stage. The naive reference
-(naive.py: per-ray, per-edge Python, like the paper's planner) runs on the first ``--naive-n``
+(naive.py: per-ray, per-edge Python, like the paper's planner; the core runs compiled kernels, kernels.py) runs on the first ``--naive-n``
 states right after the core on each (so both see the same machine load), and its ranges and
 owners are checked against the core's; the ray-cast step alone is also timed both ways.
 ``cpu_*`` figures are thread CPU time, which leaves out time the process was preempted on a
@@ -42,7 +42,7 @@ def main(argv: list[str]) -> int:
 
     from common.config import load_cell
     from services.curtain_planner.core import CurtainPlanner, JointSample
-    from services.curtain_planner.geometry import cast_grown_hulls
+    from services.curtain_planner.kernels import cast_hulls
     from services.curtain_planner.naive import naive_plan, plan_ranges
 
     realtime = 0
@@ -78,6 +78,7 @@ def main(argv: list[str]) -> int:
     max_diff = 0.0
     owners_agree = True
     dirs = planner.sensor.column_dirs_xz
+    angles = np.arctan2(dirs[:, 0], dirs[:, 1])
     dirs_list = dirs.tolist()
     fallback_list = planner.fallback_ranges_m.tolist()
     pace_s = (args.pace_ms if args.pace_ms is not None else (1.0 if realtime else 0.0)) / 1000.0
@@ -110,8 +111,14 @@ def main(argv: list[str]) -> int:
         # the ray-cast step alone, both ways, on the same hulls and margins
         hulls = [h for h in plan.hulls_xz]
         margin_list = [m.total_m for m in plan.margins]
+        packed = np.zeros((len(hulls), max(len(h) for h in hulls), 2))
+        for i, h in enumerate(hulls):
+            packed[i, : len(h)] = h
+        counts = np.array([len(h) for h in hulls], dtype=np.int64)
+        margin_arr = np.array(margin_list)
+        entry = np.empty((len(hulls), len(dirs)))
         t0 = time.perf_counter_ns()
-        cast_grown_hulls(dirs, hulls, margin_list)
+        cast_hulls(dirs, angles, packed, counts, margin_arr, entry)
         cast_ns.append(time.perf_counter_ns() - t0)
         py_hulls = [[(float(x), float(z)) for x, z in h.tolist()] for h in hulls]  # plain floats, as naive_plan has
         t0 = time.perf_counter_ns()

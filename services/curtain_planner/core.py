@@ -20,6 +20,7 @@ imports zenoh.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Literal, Mapping, Sequence
@@ -27,12 +28,10 @@ from typing import Literal, Mapping, Sequence
 import numpy as np
 
 from common.config import Cell
-from common.robot import JointError, RobotModel
+from common.robot import JOINT_LIMIT_TOLERANCE_RAD, JointError, RobotModel
 from common.sensor import SensorModel
-from services.curtain_planner.galvo import make_feasible
-from services.curtain_planner.geometry import cast_grown_hulls, columns_meeting, hull_xz
+from services.curtain_planner.kernels import PREDICT_OK, Chain, beam_angles, plan_curtain, predict_joints
 from services.curtain_planner.margin import MarginBreakdown, ResponseTimes, protective_margin, response_times
-from services.curtain_planner.speed import SpeedBound
 
 __all__ = [
     "Fallback",
@@ -195,26 +194,13 @@ class CurtainPlanner:
         sfw = sensor.sensor_from_world
         self._rot_xz_t = np.ascontiguousarray(sfw[[0, 2], :3].T)  # world point @ this + trans = (x, z)
         self._trans_xz = sfw[[0, 2], 3].copy()
-        # Robots whose models share their geometry (one URDF: the same Pinocchio model and
-        # primitives, e.g. RobotModel.renamed copies) are transformed, bounded and projected
-        # as one batch, with the first one's model.
-        def geometry_key(model: RobotModel) -> tuple[int, int]:
-            return id(model.pin_model), id(model.primitives)
-
-        speed_of: dict[tuple[int, int], SpeedBound] = {}
-        extreme_of: dict[tuple[int, int], np.ndarray] = {}
-        members: dict[tuple[int, int], list[int]] = {}
-        for i, r in enumerate(self.robots):
-            key = geometry_key(r.model)
-            if key not in speed_of:
-                extreme_of[key] = extreme_point_index(r.model)
-                speed_of[key] = SpeedBound(r.model, extreme_of[key])
-            members.setdefault(key, []).append(i)
-        self._extreme = [extreme_of[geometry_key(r.model)] for r in self.robots]
-        self._groups = [
-            (self.robots[m[0]].model, m, np.stack([self.robots[i].world_from_base for i in m]), speed_of[key], extreme_of[key])
-            for key, m in members.items()
-        ]
+        # One compiled chain per robot model (renamed copies of one URDF share it).
+        chains: dict[int, Chain] = {}
+        for r in self.robots:
+            if id(r.model.pin_model) not in chains:
+                chains[id(r.model.pin_model)] = Chain.from_model(r.model, extreme_point_index(r.model))
+        self._chains = [chains[id(r.model.pin_model)] for r in self.robots]
+        self._max_extreme = max((len(c.extreme) for c in self._chains), default=0)
         w = sensor.width
         if options.fallback == "off":
             fallback = np.full(w, np.nan)
@@ -228,6 +214,12 @@ class CurtainPlanner:
                 raise ValueError(f"floor_ranges_m must have shape ({w},), got {fallback.shape}")
         fallback.setflags(write=False)
         self.fallback_ranges_m = fallback  # (W,) range of a column that meets no hull
+        self._fallback_theta = np.empty(w)  # and its beam angle, for the galvo stage
+        beam_angles(fallback, self._dirs, sensor.baseline_m, self._fallback_theta)
+        self._fallback_theta.setflags(write=False)
+        # per-frame scratch the kernels fill (never handed out)
+        self._points = np.zeros((len(self.robots), self._max_extreme, 2))
+        self._hull_buf = np.empty((len(self.robots), self._max_extreme + 1, 2))
         self._velocity_index: dict[tuple[str, tuple[str, ...]], np.ndarray] = {}
 
     @classmethod
@@ -272,6 +264,15 @@ class CurtainPlanner:
         if age_ns < -timeout_ns:
             return f"joints stamped {-age_ns / 1e6:.1f} ms in the future"
         model = robot.model
+        dt_s = (target_ns - sample.stamp_ns) * 1e-9
+        if sample.names == model.joint_names:  # the usual case: checked and predicted compiled
+            position = np.asarray(sample.position_rad, dtype=np.float64)
+            velocity = np.asarray(sample.velocity_rad_s, dtype=np.float64)
+            if position.shape == velocity.shape == model.lower_rad.shape:
+                q_target = np.empty(len(position))
+                if predict_joints(position, velocity, model.lower_rad, model.upper_rad, JOINT_LIMIT_TOLERANCE_RAD, dt_s, q_target) == PREDICT_OK:
+                    return q_target, velocity
+        # otherwise (names in another order, or a bad value): the model says exactly what is wrong
         try:
             q = model.check_joints(sample.names, sample.position_rad)
         except JointError as exc:
@@ -280,40 +281,8 @@ class CurtainPlanner:
         if velocity.shape != (len(sample.names),) or not np.all(np.isfinite(velocity)):
             return "joint velocities missing or not finite"
         qdot = self._velocity_in_model_order(robot, tuple(sample.names), velocity)
-        dt_s = (target_ns - sample.stamp_ns) * 1e-9
         q_target = np.clip(q + qdot * dt_s, model.lower_rad, model.upper_rad)
         return q_target, qdot
-
-    def _geometry(self, valid: list[int], qs: list[np.ndarray], qdots: list[np.ndarray], flagged: dict[str, str]) -> tuple[list, list, np.ndarray]:
-        """Collision points in world (P, 3), in the sensor x-z plane (P, 2) and v_r (m/s) per
-        valid robot, batched over the robots that share a model. A robot whose speed bound
-        cannot be computed is flagged (no speed bound, no margin we can trust)."""
-        pos_of = {i: k for k, i in enumerate(valid)}
-        world_points: list = [None] * len(valid)
-        points_xz: list = [None] * len(valid)
-        speeds = np.zeros(len(valid))
-        for model, members, poses, speed, extreme in self._groups:
-            sel = [j for j, i in enumerate(members) if i in pos_of]
-            if not sel:
-                continue
-            ks = [pos_of[members[j]] for j in sel]
-            if len(sel) != len(members):
-                poses = poses[sel]
-            q_batch = np.stack([qs[k] for k in ks])
-            points = model.collision_points_in_world(q_batch, poses)  # (B, P, 3)
-            xz = points @ self._rot_xz_t + self._trans_xz  # (B, P, 2)
-            if self.options.fixed_margin_m is None:
-                try:
-                    speeds[ks] = speed.bound_many_mps(q_batch, np.stack([qdots[k] for k in ks]), points[:, extreme], poses)
-                except Exception as exc:
-                    for k in ks:
-                        flagged[self.robot_ids[valid[k]]] = f"robot speed bound failed: {type(exc).__name__}: {exc}"
-            for b, k in enumerate(ks):
-                world_points[k] = points[b]
-                points_xz[k] = xz[b]
-        for k in np.flatnonzero(~np.isfinite(speeds)):
-            flagged[self.robot_ids[valid[k]]] = "robot speed bound is not finite (a joint without a velocity limit?)"
-        return world_points, points_xz, speeds
 
     # ------------------------------------------------------------------ plan
 
@@ -346,65 +315,47 @@ class CurtainPlanner:
             qs.append(predicted[0])
             qdots.append(predicted[1])
 
-        ranges = np.full(self.sensor.width, np.inf)
-        owners = np.full(self.sensor.width, -1, dtype=np.int16)
-        if valid:
-            _, valid_xz, speeds = self._geometry(valid, qs, qdots, flagged)
-            cast_ids: list[int] = []
-            cast_hulls: list[np.ndarray] = []
-            cast_margins: list[float] = []
-            for k, i in enumerate(valid):
-                robot = self.robots[i]
-                xz = valid_xz[k]
-                points_out[i] = xz
-                if robot.robot_id in flagged:
-                    continue
-                margin = protective_margin(
-                    robot.times,
-                    human_speed_mps=opts.human_speed_mps,
-                    robot_speed_mps=float(speeds[k]),
-                    intrusion_allowance_m=opts.intrusion_allowance_m,
-                    position_uncertainty_m=opts.position_uncertainty_m,
-                    sampling_error_m=robot.model.sampling_error_m,
-                    fixed_margin_m=opts.fixed_margin_m,
-                )
-                margins[i] = margin
-                try:
-                    vertices = hull_xz(xz[self._extreme[i]])  # the same hull, from far fewer points
-                except Exception as exc:  # Qhull on degenerate input: no hull we can trust
-                    flagged[robot.robot_id] = f"convex hull failed: {type(exc).__name__}"
-                    continue
-                hulls[i] = vertices
-                cast_ids.append(i)
-                cast_hulls.append(vertices)
-                cast_margins.append(margin.total_m)
-            if cast_ids:
-                window = columns_meeting(self._angles, cast_hulls, cast_margins)
-                if window.stop <= window.start:  # no column meets them; still decide "inside"
-                    window = slice(0, 1)
-                entry, inside = cast_grown_hulls(self._dirs[window], cast_hulls, cast_margins)
-                for i, is_inside, m in zip(cast_ids, inside, cast_margins):
-                    if is_inside:
-                        flagged[self.robot_ids[i]] = f"sensor inside the robot's grown hull (margin {m:.3f} m): unguardable"
-                        hulls[i] = None
-                best = entry.argmin(axis=0)
-                nearest = entry[best, np.arange(len(best))]
-                ranges[window] = nearest
-                owners[window] = np.where(np.isfinite(nearest), np.asarray(cast_ids, dtype=np.int16)[best], np.int16(-1))
-
-        hit = np.isfinite(ranges)
-        raw = np.where(hit, np.minimum(ranges, self.sensor.max_range_m), self.fallback_ranges_m)
-        final = raw
-        feasible = True
-        unlit = 0
-        if opts.galvo:
-            final, feasible, lit = make_feasible(self.sensor, raw)
-            lost = hit & ~lit
-            unlit = int(np.count_nonzero(lost))
-            if unlit and opts.flag_unlit:
-                for i in np.unique(owners[lost]):
-                    rid = self.robot_ids[int(i)]
-                    flagged.setdefault(rid, f"{int(np.count_nonzero(owners[lost] == i))} of its columns outside the laser's field of view")
+        counts = np.zeros(n_robots, dtype=np.int64)
+        margin_m = np.zeros(n_robots)
+        for i, q, qdot in zip(valid, qs, qdots):
+            robot, chain = self.robots[i], self._chains[i]
+            xz = np.empty((len(chain.points_local), 2))
+            speed = chain.geometry(q, qdot, robot.world_from_base, self._rot_xz_t, self._trans_xz, xz, self._points[i])
+            points_out[i] = xz
+            if not math.isfinite(speed):
+                flagged[robot.robot_id] = "robot speed bound is not finite"
+                continue
+            margin = protective_margin(
+                robot.times,
+                human_speed_mps=opts.human_speed_mps,
+                robot_speed_mps=0.0 if opts.fixed_margin_m is not None else speed,
+                intrusion_allowance_m=opts.intrusion_allowance_m,
+                position_uncertainty_m=opts.position_uncertainty_m,
+                sampling_error_m=robot.model.sampling_error_m,
+                fixed_margin_m=opts.fixed_margin_m,
+            )
+            margins[i] = margin
+            counts[i] = len(chain.extreme)  # the same hull as all samples', from far fewer
+            margin_m[i] = margin.total_m
+        sensor = self.sensor
+        raw = np.empty(sensor.width)
+        final = np.empty(sensor.width)
+        owners = np.empty(sensor.width, dtype=np.int16)
+        hull_counts, inside, unlit_of, feasible = plan_curtain(
+            self._points, counts, margin_m, self._dirs, self._angles, self.fallback_ranges_m, self._fallback_theta,
+            sensor.max_range_m, opts.galvo, sensor.baseline_m, sensor.laser_half_fov_rad, sensor.max_step_rad,
+            sensor.max_step_change_rad, self._hull_buf, raw, final, owners,
+        )
+        for i in valid:
+            if not counts[i]:
+                continue
+            if inside[i]:
+                flagged[self.robot_ids[i]] = f"sensor inside the robot's grown hull (margin {margin_m[i]:.3f} m): unguardable"
+            else:
+                hulls[i] = self._hull_buf[i, : hull_counts[i]].copy()
+            if unlit_of[i] and opts.flag_unlit:
+                flagged.setdefault(self.robot_ids[i], f"{int(unlit_of[i])} of its columns outside the laser's field of view")
+        unlit = int(unlit_of.sum())
         plan_ns = time.perf_counter_ns() - t0
         return CurtainPlan(
             ranges_m=final,
