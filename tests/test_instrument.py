@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from deploy.instrument import cli, core
-from deploy.instrument.layout import LAYOUT_DIR, LayoutError, load_layout, parse_layout, to_problem
+from deploy.instrument.layout import LAYOUT_DIR, LayoutError, layout_path, load_layout, parse_layout, to_problem
 
 TINY = LAYOUT_DIR / "tiny.toml"
 
@@ -204,11 +204,11 @@ def test_anneal_on_the_tiny_layout_matches_exhaustive_for_three_plcs():
     assert core.search_anneal(problem, tables, 3, seed=5, evaluations=5000).score == pytest.approx(truth.score, abs=1e-12)
 
 
-def test_coverage_objective_counts_corners_truly_seen():
+def test_visible_objective_counts_corners_truly_seen():
     # From (0, 0) looking at 45 deg, a box in front shows its near corner and both silhouette
     # corners; the far corner is behind the box's own body.
     box = [[2.0, 1.5], [3.0, 1.5], [3.0, 2.5], [2.0, 2.5]]
-    problem = core.make_problem([box], (4.0, 4.0), math.radians(60.0), 8.0, (3, 3, 8), objective="coverage")
+    problem = core.make_problem([box], (4.0, 4.0), math.radians(60.0), 8.0, (3, 3, 8), objective="visible")
     corner = core.pose_index(problem, 0, 0, 1)
     tables = core.precompute(problem)
     assert tables.visible_mask[corner].tolist() == [0b1011]
@@ -237,8 +237,8 @@ def naive_visible_corners(problem: core.Problem, poses) -> int:
     return len(seen)
 
 
-def test_exhaustive_coverage_objective_equals_a_naive_count():
-    problem = to_problem(load_layout(TINY), grid_steps=(4, 4, 6), objective="coverage")
+def test_exhaustive_visible_objective_equals_a_naive_count():
+    problem = to_problem(load_layout(TINY), grid_steps=(4, 4, 6), objective="visible")
     tables = core.precompute(problem)
     result = core.search_exhaustive(problem, tables, 2)
     combos = list(itertools.combinations_with_replacement(range(problem.n_poses), 2))
@@ -246,6 +246,76 @@ def test_exhaustive_coverage_objective_equals_a_naive_count():
     assert math.floor(result.score) == best_count == core.coverage(problem, tables, result.pose_indices).corners_visible
     anneal = core.search_anneal(problem, tables, 2, seed=0, evaluations=4000)
     assert anneal.score == pytest.approx(result.score, abs=1e-12)
+
+
+def test_observed_objective_counts_the_corners_algorithm_1_marks_observed():
+    # A 1 x 1 m box; from (0, 2) looking along +x its two closest corners are the left edge,
+    # from (4, 2) looking along -x the right edge: 2 corners each, all 4 together, and the
+    # two PLCs' angles plus the bonus as the tie-break.
+    box = [[2.0, 1.5], [3.0, 1.5], [3.0, 2.5], [2.0, 2.5]]
+    problem = core.make_problem([box], (4.0, 4.0), math.radians(60.0), 8.0, (3, 3, 8), objective="observed")
+    west, east = core.pose_index(problem, 0, 1, 0), core.pose_index(problem, 2, 1, 4)
+    tables = core.precompute(problem)
+    west_angle = 2.0 * math.atan2(0.5, 2.0)  # the 1 m edge seen square-on from 2 m
+    east_angle = 2.0 * math.atan2(0.5, 1.0)  # and from 1 m
+    bound = 2 * math.pi + 10.0 + 1.0  # 2 PLCs x 1 robot x pi + 1 bonus, plus one
+    alone, both = core.score_batch(problem, tables, np.array([[west, west], [west, east]]))
+    assert alone == pytest.approx(2 + west_angle / bound, abs=1e-12)
+    assert both == pytest.approx(4 + (west_angle + east_angle + 10.0) / bound, abs=1e-12)
+    assert core.score_paper(problem, [west, east]) == pytest.approx(west_angle + east_angle + 10.0, abs=1e-12)
+    assert core.coverage(problem, tables, [west, east]).corners_observed == 4
+
+
+def naive_observed_corners(problem: core.Problem, poses) -> int:
+    """Corners Algorithm 1 marks observed, from the scalar helpers: two closest per robot in view."""
+    _, ny, nt = problem.grid_shape
+    seen = set()
+    for pose in poses:
+        ix, iy, it = pose // (ny * nt), (pose // nt) % ny, pose % nt
+        px, py = float(problem.x_m[ix]), float(problem.y_m[iy])
+        c, s = float(problem.cos_theta[it]), float(problem.sin_theta[it])
+        if any(core._point_in_robot(px, py, q) for q in problem.robots_xy_m):
+            continue
+        for r in range(problem.n_robots):
+            in_view, mask, _ = core._robot_view(problem, px, py, c, s, r)
+            seen |= {(r, k) for k in range(4) if in_view and mask >> k & 1}
+    return len(seen)
+
+
+def test_observed_objective_exhaustive_anneal_and_max_corners_agree_with_a_naive_count():
+    problem = to_problem(load_layout(TINY), grid_steps=(4, 4, 6), objective="observed")
+    tables = core.precompute(problem)
+    combos = list(itertools.combinations_with_replacement(range(problem.n_poses), 2))
+    best_count = max(naive_observed_corners(problem, combo) for combo in combos)
+    result = core.search_exhaustive(problem, tables, 2)
+    assert math.floor(result.score) == best_count == core.coverage(problem, tables, result.pose_indices).corners_observed
+    assert core.max_corners(tables.observed_mask(), 2)[0] == best_count
+    anneal = core.search_anneal(problem, tables, 2, seed=0, evaluations=4000)
+    assert anneal.score == pytest.approx(result.score, abs=1e-12)
+
+
+@pytest.mark.parametrize("n_plcs", [1, 2, 3])
+def test_max_corners_is_the_exact_optimum_of_every_measure(n_plcs):
+    problem = to_problem(load_layout(TINY), grid_steps=(3, 3, 6))
+    tables = core.precompute(problem)
+    pc = np.array([bin(m).count("1") for m in range(16)])
+    for masks in (tables.observed_mask(), tables.visible_mask, tables.visible_mask_no_occlusion, tables.fan_mask):
+        naive = max(
+            int(pc[np.bitwise_or.reduce(masks[list(combo)], axis=0)].sum())
+            for combo in itertools.combinations_with_replacement(range(problem.n_poses), n_plcs)
+        )
+        count, poses = core.max_corners(masks, n_plcs)
+        assert count == naive and len(poses) == n_plcs
+        assert int(pc[np.bitwise_or.reduce(masks[poses], axis=0)].sum()) == count
+
+
+def test_measures_are_nested_on_a_paper_layout():
+    # in fan >= robots transparent to each other >= line of sight, for every pose.
+    problem = to_problem(load_layout(layout_path("staggered6")), grid_steps=(10, 10, 20))
+    tables = core.precompute(problem)
+    assert np.all(tables.visible_mask & ~tables.visible_mask_no_occlusion == 0)
+    assert np.all(tables.visible_mask_no_occlusion & ~tables.fan_mask == 0)
+    assert np.all(tables.observed_mask() & ~tables.fan_mask == 0)
 
 
 def test_bad_requests_raise_clear_errors():
@@ -327,7 +397,8 @@ def test_cli_prints_sensor_toml_matching_its_json(tmp_path, capsys):
     problem = to_problem(load_layout(TINY))
     truth = core.search_exhaustive(problem, core.precompute(problem), 2)
     assert out["score"] == truth.score
-    assert out["coverage_pct"] == 100.0 * out["corners_visible"] / out["corners_total"]
+    assert out["coverage_pct"] == 100.0 * out["corners_observed"] / out["corners_total"]
+    assert out["coverage_line_of_sight_pct"] == 100.0 * out["corners_visible"] / out["corners_total"]
     poses = core.world_poses(problem, truth.pose_indices)
     assert [s["world_xy_m"] for s in out["sensors"]] == [[round(x, 4), round(y, 4)] for x, y, _ in poses.tolist()]
     assert [s["yaw_deg"] for s in out["sensors"]] == [round(math.degrees(t), 4) for t in poses[:, 2].tolist()]

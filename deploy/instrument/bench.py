@@ -6,11 +6,26 @@ Measures, never hard-codes: every figure below comes from running the searches n
 * ``fast_1e6_s``: the same score vectorised, 10^6 samples (pose tables included).
 * ``exhaustive_10x10x20_m2_s``: every pair of poses on the 10 x 10 x 20 grid (tables included).
 * ``anneal_s``, ``anneal_score``, ``exhaustive_score``: annealing vs ground truth on that grid.
-* ``coverage``: percent of robot corners visible (fan, range, line of sight) on the paper's
-  four layouts with 2, 2, 3 and 4 PLCs, found by ``anneal`` on the 50 x 50 x 20 grid with
-  the coverage objective. ``coverage_of_paper_score`` is the same measure for the
-  configuration that maximises Algorithm 1's score; ``coverage_observed`` counts the corners
-  that score marked observed and ``coverage_no_occlusion`` treats robots as transparent.
+* ``coverage``: percent of robot corners covered *as the paper reports it* (the corners
+  Algorithm 1's model marks observed: the two closest corners of every robot in a PLC's fan
+  and range) on the paper's four layouts with 2, 2, 3 and 4 PLCs, found by ``anneal`` on the
+  50 x 50 x 20 grid with the ``observed`` objective (that count, paper score as tie-break).
+
+Supporting figures:
+
+* ``coverage_line_of_sight``: corners a sensor would really see (fan, range, not hidden by
+  the robot's own body or another robot), maximised by ``anneal`` with the ``visible``
+  objective.
+* ``coverage_grid_max``: the exact optimum on the 50 x 50 x 20 grid (``core.max_corners``)
+  under each measure: ``observed``, ``line_of_sight``, ``no_occlusion`` (other robots
+  transparent, the own body still hides) and ``in_fan`` (fan and range only). A paper figure
+  above ``coverage_grid_max.observed`` cannot be reached on that layout with that fan.
+* ``coverage_paper``: the paper's figures, ``coverage_paper_corners`` the same as corner
+  counts (67 % = 16/24, 86 % = 24/28), ``coverage_meets_paper``: ``coverage`` reaches them.
+* For the configuration that maximises Algorithm 1's score instead: its line-of-sight
+  coverage ``coverage_of_paper_score``, the corners it observes ``coverage_observed`` and
+  ``coverage_no_occlusion``.
+* ``coverage_anneal_s``: time of the ``observed`` run per layout, pose tables included.
 """
 
 from __future__ import annotations
@@ -32,7 +47,7 @@ PAPER_COVERAGE = {
 }
 SEED = 0
 # Annealing budgets: 1/20 of exhaustive's 2,001,000 on the small grid; on the 50 x 50 x 20
-# layouts the paper's own budget of 10^6 samples.
+# layouts the paper's own budget of 10^6 samples, per objective.
 ANNEAL_SMALL_EVALUATIONS = 100_000
 ANNEAL_COVERAGE_EVALUATIONS = 1_000_000
 
@@ -66,28 +81,45 @@ def measure() -> dict[str, Any]:
     exhaustive, exhaustive_s = _timed(exhaustive_run)
     anneal, anneal_s = _timed(anneal_run)
 
-    # Coverage, honestly measured (line of sight), of the best configuration under each
-    # objective: "coverage" maximises it directly, "paper" maximises Algorithm 1's score.
+    # Coverage of the best configuration under each objective, from one set of pose tables
+    # per layout (the tables do not depend on the objective).
     coverage: dict[str, float] = {}
+    line_of_sight: dict[str, float] = {}
+    grid_max: dict[str, dict[str, float]] = {m: {} for m in ("observed", "line_of_sight", "no_occlusion", "in_fan")}
     coverage_paper_score: dict[str, float] = {}
     coverage_observed: dict[str, float] = {}
     coverage_no_occlusion: dict[str, float] = {}
     coverage_s: dict[str, float] = {}
-    for key, (name, n_plcs, _) in PAPER_COVERAGE.items():
+    target_corners: dict[str, str] = {}
+    meets: dict[str, bool] = {}
+    for key, (name, n_plcs, paper_pct) in PAPER_COVERAGE.items():
         layout = load_layout(layout_path(name))
-        for objective in ("coverage", "paper"):
+        start = time.perf_counter()
+        tables = core.precompute(to_problem(layout))
+        for objective in ("observed", "visible", "paper"):
             problem = to_problem(layout, objective=objective)
-            start = time.perf_counter()
-            tables = core.precompute(problem)
             result = core.search_anneal(problem, tables, n_plcs, SEED, evaluations=ANNEAL_COVERAGE_EVALUATIONS)
             cov = core.coverage(problem, tables, result.pose_indices)
-            if objective == "coverage":
+            if objective == "observed":
                 coverage_s[key] = time.perf_counter() - start
-                coverage[key] = cov.visible_pct
+                coverage[key] = cov.observed_pct
+                need = round(paper_pct / 100.0 * cov.corners_total)
+                target_corners[key] = f"{need}/{cov.corners_total}"
+                meets[key] = cov.corners_observed >= need
+            elif objective == "visible":
+                line_of_sight[key] = cov.visible_pct
             else:
                 coverage_paper_score[key] = cov.visible_pct
                 coverage_observed[key] = cov.observed_pct
                 coverage_no_occlusion[key] = cov.visible_no_occlusion_pct
+        measures = {
+            "observed": tables.observed_mask(),
+            "line_of_sight": tables.visible_mask,
+            "no_occlusion": tables.visible_mask_no_occlusion,
+            "in_fan": tables.fan_mask,
+        }
+        for measure, masks in measures.items():
+            grid_max[measure][key] = 100.0 * core.max_corners(masks, n_plcs)[0] / (4 * len(layout.robots))
 
     return {
         "paper_1e4_s": paper_s,
@@ -105,11 +137,15 @@ def measure() -> dict[str, Any]:
         "fast_1e6_score": fast.score,
         "anneal_evaluations": anneal.evaluations,
         "exhaustive_evaluations": exhaustive.evaluations,
+        "coverage_line_of_sight": line_of_sight,
+        "coverage_grid_max": grid_max,
+        "coverage_paper": {key: pct for key, (_, _, pct) in PAPER_COVERAGE.items()},
+        "coverage_paper_corners": target_corners,
+        "coverage_meets_paper": meets,
         "coverage_of_paper_score": coverage_paper_score,
         "coverage_observed": coverage_observed,
         "coverage_no_occlusion": coverage_no_occlusion,
         "coverage_anneal_s": coverage_s,
-        "coverage_paper": {key: pct for key, (_, _, pct) in PAPER_COVERAGE.items()},
     }
 
 
@@ -136,12 +172,15 @@ def main(argv: list[str]) -> int:
         f"anneal     10x10x20, 2 PLCs:            {f['anneal_s']:8.2f} s"
         f"  (score {f['anneal_score']:.4f}, {f['anneal_evaluations']} evaluations)"
     )
-    print("coverage, % of robot corners visible [paper's figure]:")
-    print("              coverage objective | paper objective: visible, score-counted, if transparent")
+    print("coverage, % of robot corners: observed as the paper reports it: anneal, exact grid optimum [paper];")
+    print("  in line of sight: anneal, exact; exact optimum with robots transparent to each other; fan and range only")
+    grid_max = f["coverage_grid_max"]
     for key in PAPER_COVERAGE:
         print(
-            f"  {key:<10} {figures['coverage'][key]:6.1f} [{figures['coverage_paper'][key]:5.1f}]"
-            f"      | {figures['coverage_of_paper_score'][key]:6.1f} {figures['coverage_observed'][key]:6.1f}"
-            f" {figures['coverage_no_occlusion'][key]:6.1f}"
+            f"  {key:<10} {f['coverage'][key]:5.1f} {grid_max['observed'][key]:5.1f}"
+            f" [{f['coverage_paper'][key]:5.1f} = {f['coverage_paper_corners'][key]:>5}"
+            f" {'met' if f['coverage_meets_paper'][key] else 'NOT met'}]"
+            f"  | {f['coverage_line_of_sight'][key]:5.1f} {grid_max['line_of_sight'][key]:5.1f}"
+            f"  | {grid_max['no_occlusion'][key]:5.1f} | {grid_max['in_fan'][key]:5.1f}"
         )
     return 0

@@ -118,16 +118,22 @@ def sensors_of(
 
 
 def summary_of(problem: core.Problem, result: core.SearchResult, cov: core.Coverage) -> dict[str, Any]:
-    """Score breakdown and coverage figures of a result, as plain JSON-ready values."""
+    """Score breakdown and coverage figures of a result, as plain JSON-ready values.
+
+    ``coverage_pct`` is the paper's measure (corners Algorithm 1 marks observed);
+    ``coverage_line_of_sight_pct`` the corners a sensor would really see.
+    """
     return {
         "score": result.score,
         "angle_sum_rad": cov.angle_sum_rad,
         "robots_fully_observed": cov.robots_fully_observed,
         "robots_fully_visible": cov.robots_fully_visible,
-        "coverage_pct": cov.visible_pct,
-        "coverage_no_occlusion_pct": cov.visible_no_occlusion_pct,
-        "observed_pct": cov.observed_pct,
+        "coverage_pct": cov.observed_pct,
+        "corners_observed": cov.corners_observed,
+        "coverage_line_of_sight_pct": cov.visible_pct,
         "corners_visible": cov.corners_visible,
+        "coverage_no_occlusion_pct": cov.visible_no_occlusion_pct,
+        "coverage_in_fan_pct": cov.in_fan_pct,
         "corners_total": cov.corners_total,
         "evaluations": result.evaluations,
     }
@@ -141,14 +147,17 @@ def toml_snippet(
     if problem.objective == "paper":
         score_line = f"# score {result.score:.4f} = {paper}"
     else:
-        score_line = f"# score {result.score:.4f} = {cov.corners_visible} corners visible + tie-break by the paper score ({paper})"
+        count = cov.corners_observed if problem.objective == "observed" else cov.corners_visible
+        what = "corners observed" if problem.objective == "observed" else "corners in line of sight"
+        score_line = f"# score {result.score:.4f} = {count} {what} + tie-break by the paper score ({paper})"
     lines = [
         f"# {header}",
         score_line,
-        f"# coverage {cov.visible_pct:.1f} % of robot corners visible ({cov.corners_visible}/{cov.corners_total},"
+        f"# coverage {cov.observed_pct:.1f} % of robot corners observed, as the paper reports it"
+        f" ({cov.corners_observed}/{cov.corners_total}: the two closest corners of each robot in a PLC's fan)",
+        f"# line of sight {cov.visible_pct:.1f} % ({cov.corners_visible}/{cov.corners_total},"
         f" {cov.robots_fully_visible} robots on all four);"
-        f" {cov.visible_no_occlusion_pct:.1f} % if robots did not hide each other;"
-        f" the score counted {cov.observed_pct:.1f} %",
+        f" {cov.visible_no_occlusion_pct:.1f} % if robots did not hide each other",
         "# world frame: origin at the cell's lower-left corner; yaw_deg counter-clockwise from +x.",
         "# Add each sensor's intrinsics and device settings from its calibration (see deploy/cells/).",
     ]
@@ -192,8 +201,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--objective",
         choices=core.OBJECTIVES,
-        help="maximise the paper's score, or the corners truly visible with the paper's score breaking ties"
-        " (default: the layout's [score] objective)",
+        help="maximise the paper's score, the corners it observes (the paper's coverage) or the corners in"
+        " line of sight, the last two with the paper's score breaking ties (default: the layout's [score] objective)",
     )
     p.add_argument("--plot", type=Path, metavar="OUT.png", help="write a top-down plot of the result")
     p.add_argument("--json", action="store_true", help="print JSON instead of TOML")
@@ -247,7 +256,10 @@ def main(argv: list[str]) -> int:
         from deploy.instrument import plot
 
         name = layout.cell.name or args.layout.stem
-        title = f"{name}: {args.method}, {args.plcs} PLCs, score {result.score:.2f}, coverage {cov.visible_pct:.0f} %"
+        title = (
+            f"{name}: {args.method}, {args.plcs} PLCs, score {result.score:.2f},"
+            f" coverage {cov.observed_pct:.0f} % (line of sight {cov.visible_pct:.0f} %)"
+        )
         ids = [r.id for r in layout.robots]
         plot.write_plot(args.plot, problem, result.pose_indices, cov, title=title, robot_ids=ids)
     if args.json:

@@ -18,9 +18,20 @@ Score of a configuration of M poses (the paper's Algorithm 1, one reading made e
 * After all PLCs, ``full_robot_bonus`` (10 in the paper) is added once per robot whose four
   corners are all observed.
 
-Coverage, reported separately and honestly, is the share of robot corners that at least one
-PLC can actually see: inside a fan, within range, not hidden by the robot's own body and not
-hidden behind another robot (whether or not the score ignores occlusion).
+Coverage is reported under three measures (see ``Coverage``):
+
+* *observed*, the paper's: the share of robot corners Algorithm 1's model marks observed
+  (the two closest corners of every robot in some PLC's view). This is what the paper
+  reports as coverage, and what ``plcsafe instrument`` and the bench call coverage.
+* *line of sight*: corners some PLC can really see: inside a fan, within range, not hidden
+  by the robot's own body and not behind another robot (whether or not the score ignores
+  occlusion).
+* *in fan*: inside a fan and within range, every body taken as transparent (an upper bound
+  of the other two, not a physical quantity).
+
+Three objectives can be maximised: ``paper`` (Algorithm 1's score), ``observed`` (the
+observed corner count) and ``visible`` (the line-of-sight corner count); the last two break
+ties by the paper score. ``max_corners`` finds the exact grid optimum of any corner count.
 
 This module is pure: numpy and ``math`` only, no file, terminal or plot I/O. Progress is
 reported through an optional callback. The scalar ``score_paper`` path and the vectorised
@@ -41,7 +52,7 @@ import numpy as np
 # generator buffers 32-bit halves within one call, so the stream depends on the chunking.
 SAMPLE_BATCH = 65536
 FULL_MASK = 0b1111
-OBJECTIVES = ("paper", "coverage")
+OBJECTIVES = ("paper", "observed", "visible")
 _POPCOUNT = np.array([bin(m).count("1") for m in range(16)], dtype=np.int64)
 
 Progress = Callable[[int, int], None]
@@ -69,8 +80,9 @@ class Problem:
         cos_theta, sin_theta: (nt,) tables of the headings, shared by every evaluation path.
         full_robot_bonus: added once per robot whose four corners are all observed.
         occlusion: if True, a corner hidden behind a robot polygon is not in view.
-        objective: "paper" (Algorithm 1's score) or "coverage" (corners truly visible,
-            ties broken by the paper score; see ``score_batch``).
+        objective: "paper" (Algorithm 1's score), "observed" (corners Algorithm 1 marks
+            observed) or "visible" (corners in line of sight); the last two break ties by
+            the paper score (see ``score_batch``).
     """
 
     robots_xy_m: np.ndarray
@@ -319,6 +331,7 @@ class PoseTables:
         angle_rad: (P, R) float64, angle subtended by those corners; 0 where not in view.
         visible_mask: (P, R) uint8, corners truly visible (fan, range, no body in the way).
         visible_mask_no_occlusion: (P, R) uint8, the same ignoring other robots' bodies.
+        fan_mask: (P, R) uint8, corners inside the fan and within range, every body ignored.
     """
 
     in_view: np.ndarray
@@ -326,6 +339,11 @@ class PoseTables:
     angle_rad: np.ndarray
     visible_mask: np.ndarray
     visible_mask_no_occlusion: np.ndarray
+    fan_mask: np.ndarray
+
+    def observed_mask(self) -> np.ndarray:
+        """(P, R) uint8: the corners Algorithm 1 marks observed from each pose alone."""
+        return np.where(self.in_view, self.pair_mask, 0).astype(np.uint8)
 
 
 def _hidden_table(px: np.ndarray, py: np.ndarray, robots: np.ndarray) -> np.ndarray:
@@ -363,6 +381,7 @@ def precompute(problem: Problem, *, chunk_poses: int = 8192) -> PoseTables:
     angle = np.zeros((n_poses, n_robots), dtype=np.float64)
     visible = np.zeros((n_poses, n_robots), dtype=np.uint8)
     visible_free = np.zeros((n_poses, n_robots), dtype=np.uint8)
+    fan = np.zeros((n_poses, n_robots), dtype=np.uint8)
     bits = (1 << np.arange(4)).astype(np.uint8)
     range2 = problem.range_m * problem.range_m
     tan_half = problem.tan_half_fov
@@ -395,6 +414,7 @@ def precompute(problem: Problem, *, chunk_poses: int = 8192) -> PoseTables:
         sl = slice(start, start + px.size)
         visible[sl] = np.sum(np.where(in_fan & ~hidden, bits, 0), axis=2, dtype=np.uint8)
         visible_free[sl] = np.sum(np.where(in_fan & ~self_hidden, bits, 0), axis=2, dtype=np.uint8)
+        fan[sl] = np.sum(np.where(in_fan, bits, 0), axis=2, dtype=np.uint8)
         # Two closest corners, ties broken by corner index (stable), as in score_paper.
         order = np.argsort(d2, axis=2, kind="stable")
         ka = np.minimum(order[:, :, 0], order[:, :, 1])
@@ -416,9 +436,9 @@ def precompute(problem: Problem, *, chunk_poses: int = 8192) -> PoseTables:
         in_view[sl] = ok
         pair_mask[sl] = ((1 << ka) | (1 << kb)).astype(np.uint8)
         angle[sl] = np.where(ok, ang, 0.0)
-    for arr in (in_view, pair_mask, angle, visible, visible_free):
+    for arr in (in_view, pair_mask, angle, visible, visible_free, fan):
         arr.setflags(write=False)
-    return PoseTables(in_view, pair_mask, angle, visible, visible_free)
+    return PoseTables(in_view, pair_mask, angle, visible, visible_free, fan)
 
 
 @dataclass(frozen=True)
@@ -451,9 +471,11 @@ def score_batch(problem: Problem, tables: PoseTables, samples: np.ndarray) -> np
     """(K,) float64 scores of K configurations given as (K, M) int flat pose indices.
 
     With the "paper" objective: the same arithmetic, in the same order, as ``score_paper``.
-    With "coverage": the number of robot corners truly visible (fan, range, line of sight)
-    plus the paper score divided by an upper bound of it plus one, so the paper's score only
-    breaks ties between configurations that see equally many corners.
+    With "observed": the number of robot corners Algorithm 1 marks observed (the union of
+    the two closest corners of every robot in some PLC's view: the paper's coverage), plus
+    the paper score divided by an upper bound of it plus one, so the paper's score only
+    breaks ties between configurations that observe equally many corners.
+    With "visible": the same with the corners truly visible (fan, range, line of sight).
     Rows are sorted first (the scoring order).
     """
     samples = np.sort(_check_samples(problem, samples), axis=1)
@@ -480,9 +502,12 @@ def _score_sorted(problem: Problem, flat: _FlatTables, samples: np.ndarray) -> n
         return total
     seen = np.zeros(n_cfg, dtype=np.int64)
     for r in range(n_robots):
-        union = np.zeros(n_cfg, dtype=np.uint8)
-        for j in range(n_plcs):
-            union |= flat.visible[samples[:, j] * n_robots + r]
+        if problem.objective == "observed":
+            union = observed[r]
+        else:
+            union = np.zeros(n_cfg, dtype=np.uint8)
+            for j in range(n_plcs):
+                union |= flat.visible[samples[:, j] * n_robots + r]
         seen += _POPCOUNT[union]
     paper_bound = n_plcs * n_robots * math.pi + n_robots * problem.full_robot_bonus
     return seen + total / (paper_bound + 1.0)
@@ -720,12 +745,14 @@ def search_anneal(
 
 @dataclass(frozen=True)
 class Coverage:
-    """What a configuration sees.
+    """What a configuration sees, under each measure.
 
     Attributes:
-        observed_mask: (R,) uint8, corners the score marked observed (two closest per PLC).
+        observed_mask: (R,) uint8, corners the score marked observed (two closest per PLC):
+            the paper's measure of coverage.
         visible_mask: (R,) uint8, corners some PLC truly sees (fan, range, line of sight).
         visible_mask_no_occlusion: (R,) uint8, the same ignoring other robots' bodies.
+        fan_mask: (R,) uint8, corners inside some fan and within range, bodies ignored.
         per_plc_visible: (M, R) uint8, corners each PLC truly sees (for the plot's rays).
         per_plc_pair: (M, R) uint8, the two closest corners of robots in each PLC's view.
         angle_sum_rad: the score's angle part; score = angle_sum_rad + bonus * fully observed.
@@ -734,6 +761,7 @@ class Coverage:
     observed_mask: np.ndarray
     visible_mask: np.ndarray
     visible_mask_no_occlusion: np.ndarray
+    fan_mask: np.ndarray
     per_plc_visible: np.ndarray
     per_plc_pair: np.ndarray
     angle_sum_rad: float
@@ -748,34 +776,47 @@ class Coverage:
         return int(sum(int(m).bit_count() for m in masks.tolist()))
 
     @property
-    def corners_visible(self) -> int:
-        """Corners truly seen by at least one PLC."""
-        return self._count(self.visible_mask)
-
-    @property
     def corners_observed(self) -> int:
-        """Corners the score counted."""
+        """Corners the score counted (the paper's coverage)."""
         return self._count(self.observed_mask)
 
     @property
+    def corners_visible(self) -> int:
+        """Corners truly seen by at least one PLC (line of sight)."""
+        return self._count(self.visible_mask)
+
+    @property
     def corners_visible_no_occlusion(self) -> int:
-        """Corners seen when other robots are taken as transparent (the paper's model)."""
+        """Corners seen when other robots are taken as transparent (own body still hides)."""
         return self._count(self.visible_mask_no_occlusion)
 
     @property
-    def visible_pct(self) -> float:
-        """Coverage as the paper defines it: percentage of robot corners visible."""
-        return 100.0 * self.corners_visible / self.corners_total
+    def corners_in_fan(self) -> int:
+        """Corners inside some fan and within range, every body taken as transparent."""
+        return self._count(self.fan_mask)
+
+    def _pct(self, count: int) -> float:
+        return 100.0 * count / self.corners_total
 
     @property
     def observed_pct(self) -> float:
-        """Percentage of robot corners the score counted as observed."""
-        return 100.0 * self.corners_observed / self.corners_total
+        """Coverage as the paper reports it: percentage of robot corners Algorithm 1 observes."""
+        return self._pct(self.corners_observed)
+
+    @property
+    def visible_pct(self) -> float:
+        """Line-of-sight coverage: percentage of robot corners some PLC can really see."""
+        return self._pct(self.corners_visible)
 
     @property
     def visible_no_occlusion_pct(self) -> float:
         """Percentage of corners visible when other robots do not hide anything."""
-        return 100.0 * self.corners_visible_no_occlusion / self.corners_total
+        return self._pct(self.corners_visible_no_occlusion)
+
+    @property
+    def in_fan_pct(self) -> float:
+        """Percentage of corners inside some fan and within range (no occlusion at all)."""
+        return self._pct(self.corners_in_fan)
 
     @property
     def robots_fully_observed(self) -> int:
@@ -806,7 +847,77 @@ def coverage(problem: Problem, tables: PoseTables, pose_indices: Sequence[int]) 
         observed_mask=np.array(observed, dtype=np.uint8),
         visible_mask=np.bitwise_or.reduce(per_visible, axis=0),
         visible_mask_no_occlusion=np.bitwise_or.reduce(tables.visible_mask_no_occlusion[poses], axis=0),
+        fan_mask=np.bitwise_or.reduce(tables.fan_mask[poses], axis=0),
         per_plc_visible=per_visible,
         per_plc_pair=per_pair,
         angle_sum_rad=angle_sum,
     )
+
+
+# --------------------------------------------------------------------------- exact corner optimum
+
+
+def _bits_of(masks: np.ndarray) -> list[int]:
+    """(P, R) uint8 corner masks -> P Python ints with robot r's corners at bits 4r..4r+3."""
+    out = np.zeros(masks.shape[0], dtype=object)
+    for r in range(masks.shape[1]):
+        out = out | (masks[:, r].astype(np.int64).astype(object) << (4 * r))
+    return [int(v) for v in out.tolist()]
+
+
+def max_corners(masks: np.ndarray, n_plcs: int) -> tuple[int, np.ndarray]:
+    """Exact maximum over all M-pose configurations of the corners covered by their union.
+
+    ``masks`` is a (P, R) uint8 table of the corners each pose covers alone under some
+    measure (``PoseTables.observed_mask()``, ``visible_mask``, ``visible_mask_no_occlusion``
+    or ``fan_mask``); a configuration covers the union of its poses' corners. Returns the
+    count and (M,) ascending pose indices reaching it (poses may repeat).
+
+    Exact, and fast on the paper's layouts: only poses whose corner set is not contained
+    in another pose's matter (a few dozen to a few hundred of the 50,000), and a branch and
+    bound over those (sets by decreasing gain; a branch is cut when the corners covered so
+    far plus the largest gains left cannot beat the best found, valid because a set's gain
+    only falls as more is covered) proves the optimum. The worst case is exponential in M.
+    """
+    _check_counts(n_plcs)
+    table = np.asarray(masks)
+    if table.ndim != 2 or table.dtype != np.uint8:
+        raise InstrumentError(f"masks must be a (P, R) uint8 table, got {table.shape} {table.dtype}")
+    bits = _bits_of(table)
+    first: dict[int, int] = {}
+    for pose, value in enumerate(bits):
+        first.setdefault(value, pose)
+    candidates = sorted(first, key=lambda v: (-v.bit_count(), first[v]))
+    sets: list[int] = []
+    for value in candidates:  # keep the maximal corner sets only
+        if value and not any(value & ~kept == 0 for kept in sets):
+            sets.append(value)
+    if not sets:
+        return 0, np.full(n_plcs, first.get(0, 0), dtype=np.int64)
+    best_count, best_sets = -1, []
+    total = 4 * table.shape[1]
+
+    def search(pool: list[int], covered: int, chosen: list[int]) -> None:
+        # Candidates by decreasing gain; branch k takes the k-th and leaves only later ones to
+        # its subtree, so each set of poses is visited once and, gains only falling as more
+        # is covered, no set in that subtree gains more than the k-th does here.
+        nonlocal best_count, best_sets
+        count = covered.bit_count()
+        left = n_plcs - len(chosen)
+        ranked = sorted(((sets[i] & ~covered).bit_count(), i) for i in pool)[::-1]
+        ranked = [(g, i) for g, i in ranked if g > 0]
+        if left == 0 or not ranked:
+            if count > best_count:
+                best_count, best_sets = count, list(chosen)
+            return
+        for k, (gain, i) in enumerate(ranked):
+            if count + sum(g for g, _ in ranked[k : k + left]) <= best_count:
+                break  # the bound only falls with k
+            search([j for _, j in ranked[k + 1 :]], covered | sets[i], [*chosen, i])
+            if best_count == total:
+                return
+
+    search(list(range(len(sets))), 0, [])
+    poses = [first[sets[i]] for i in best_sets]
+    poses += [poses[-1]] * (n_plcs - len(poses))  # fewer distinct sets than PLCs: repeat one
+    return best_count, np.sort(np.array(poses, dtype=np.int64))

@@ -61,7 +61,7 @@ class ScoreSpec(BaseModel):
     """Score rules: what is maximised, the bonus per fully observed robot, occlusion."""
 
     model_config = _STRICT
-    objective: Literal["paper", "coverage"] = "paper"
+    objective: Literal["paper", "observed", "visible"] = "paper"
     full_robot_bonus: Annotated[float, Field(ge=0)] = 10.0
     occlusion: bool = False
 
