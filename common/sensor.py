@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -107,12 +108,14 @@ class SensorModel:
 
     # ------------------------------------------------------------------ frames
 
-    @property
+    @cached_property
     def sensor_from_world(self) -> np.ndarray:
+        """The inverse of ``world_from_sensor`` (4, 4), computed once (read-only)."""
         out = np.eye(4)
         rot = self.world_from_sensor[:3, :3]
         out[:3, :3] = rot.T
         out[:3, 3] = -rot.T @ self.world_from_sensor[:3, 3]
+        out.setflags(write=False)
         return out
 
     def to_sensor(self, points_world: np.ndarray) -> np.ndarray:

@@ -442,8 +442,7 @@ def test_sensor_inside_a_grown_hull_flags_the_robot(tmp_path):
 def test_compiled_chain_is_pinocchio_and_its_speed_bound_is_the_robot_model_bound(seed):
     """The planner's compiled kinematics give Pinocchio's samples in any sensor frame, and its
     v_r (on the extreme samples only) is RobotModel's bound, exactly."""
-    from services.curtain_planner.core import extreme_point_index
-    from services.curtain_planner.kernels import Chain
+    from common.kinematics import Chain, extreme_point_index
 
     rng = np.random.default_rng(seed)
     extreme = extreme_point_index(GP4)
@@ -469,8 +468,7 @@ def test_compiled_chain_is_pinocchio_and_its_speed_bound_is_the_robot_model_boun
 
 def test_compiled_chain_refuses_a_model_it_disagrees_with():
     """The chain checks itself against Pinocchio when built: a wrong joint placement is refused."""
-    from services.curtain_planner.core import extreme_point_index
-    from services.curtain_planner.kernels import Chain
+    from common.kinematics import Chain, extreme_point_index
 
     good = Chain.from_model(GP4, extreme_point_index(GP4))
     placement = good.placement.copy()

@@ -30,7 +30,8 @@ import numpy as np
 from common.config import Cell
 from common.robot import JOINT_LIMIT_TOLERANCE_RAD, JointError, RobotModel
 from common.sensor import SensorModel
-from services.curtain_planner.kernels import PREDICT_OK, Chain, beam_angles, plan_curtain, predict_joints
+from common.kinematics import Chain, extreme_point_index
+from services.curtain_planner.kernels import PREDICT_OK, beam_angles, plan_curtain, predict_joints
 from services.curtain_planner.margin import MarginBreakdown, ResponseTimes, protective_margin, response_times
 
 __all__ = [
@@ -42,7 +43,6 @@ __all__ = [
     "CurtainPlanner",
     "static_fallback_ranges",
     "to_float32_conservative",
-    "extreme_point_index",
 ]
 
 Fallback = Literal["off", "fixed", "floor"]
@@ -157,28 +157,6 @@ def static_fallback_ranges(sensor: SensorModel, floor_z_m: float, boxes: Sequenc
         hit = (t_near <= t_far) & (t_near > 0)
         best = np.where(hit & (t_near < best), t_near, best)
     return np.where(best <= sensor.max_range_m, best, np.nan)
-
-
-def extreme_point_index(model: RobotModel) -> np.ndarray:
-    """Indices of the collision samples that can be extreme: every sample of a sphere, the end
-    rings of a cylinder (its middle rings are convex combinations of them), a box's corners.
-
-    Every other sample is a convex combination of these (a middle-ring sample lies between the
-    two end-ring samples at its angle), so the convex hull of this subset, in 3D or projected, is
-    the hull of all samples, and a convex function of the point (such as a point's speed) has its
-    maximum over the samples here. Qhull and the speed bound get this subset only."""
-    q0 = np.clip(np.zeros(len(model.joint_names)), model.lower_rad, model.upper_rad)
-    points = model.collision_points_in_world(q0, np.eye(4))
-    keep = []
-    for k, (prim, world_from_prim) in enumerate(model.primitive_poses_in_world(q0, np.eye(4))):
-        idx = np.flatnonzero(model.point_primitive_index == k)
-        local = (points[idx] - world_from_prim[:3, 3]) @ world_from_prim[:3, :3]
-        if prim.kind == "cylinder":
-            idx = idx[np.abs(np.abs(local[:, 2]) - 0.5 * prim.length_m) < 1e-9]
-        elif prim.kind == "box":
-            idx = idx[np.all(np.abs(np.abs(local) - 0.5 * np.asarray(prim.size_m)) < 1e-9, axis=1)]
-        keep.append(idx)
-    return np.sort(np.concatenate(keep)) if keep else np.zeros(0, dtype=np.intp)
 
 
 class CurtainPlanner:

@@ -48,6 +48,7 @@ from common.messages import (
     RobotStatus,
     SafetyCurtain,
 )
+from common.kinematics import Chain
 from common.sensor import SensorModel
 
 log = logging.getLogger("plcsafe.stop_arbiter")
@@ -169,6 +170,13 @@ class _Sensor:
     last_safety_ns: Optional[int] = None
     margin_m: Optional[float] = None
     alive: dict[str, bool] = field(default_factory=lambda: {s: False for s in WATCHED_SERVICES})
+    rot_t: np.ndarray = field(init=False)  # world point @ rot_t + trans = point in the sensor frame
+    trans: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        sensor_from_world = self.model.sensor_from_world
+        self.rot_t = np.ascontiguousarray(sensor_from_world[:3, :3].T)
+        self.trans = np.ascontiguousarray(sensor_from_world[:3, 3])
 
 
 @dataclass
@@ -179,6 +187,7 @@ class _Robot:
     policy: str
     stopping_time_s: float
     model: object
+    chain: Chain
     world_from_base: np.ndarray
     joints_key: str
     default_margin_m: dict[str, float]
@@ -238,6 +247,11 @@ class Arbiter:
                 keys={"detections": self.keys.detections(cfg.id), "health": self.keys.health(cfg.id), "curtain": self.keys.curtain(cfg.id)},
             )
         models = cell.robot_models
+        chains: dict[int, Chain] = {}  # one per URDF (renamed copies share it)
+        for rc in cell.robots:
+            model = models[rc.id]
+            if id(model.pin_model) not in chains:
+                chains[id(model.pin_model)] = Chain.from_model(model)
         self.robots: dict[str, _Robot] = {}
         for rc in cell.robots:
             guards = tuple(cell.guards_of(rc.id))
@@ -250,6 +264,7 @@ class Arbiter:
                 policy=cell.resume_policy(rc.id),
                 stopping_time_s=cell.stopping_time_s(rc.id),
                 model=models[rc.id],
+                chain=chains[id(models[rc.id].pin_model)],
                 world_from_base=rc.world_from_base,
                 joints_key=self.keys.joints(rc.id),
                 default_margin_m={g: default_margin_m(cell, rc.id, self.sensors[g].frame_period_s) for g in guards},
@@ -567,17 +582,17 @@ class Arbiter:
 
         With fresh joints, a hit threatens a robot when it lies within the protective distance
         ``reach`` = curtain margin + half the curtain thickness at the hit's depth + position
-        uncertainty + mapping tolerance, measured either
-
-        - in 3D, to the robot's geometry (``RobotModel.distance_to_surface``), or
-        - the way the curtain is built: to the prism swept along the sensor's y axis, over the
-          robot's y extent, by the convex hull of its x-z projection (the planner grows exactly
-          that hull by the margin). The prism contains the robot, so this distance is never
-          more than the 3D one; a hit on the curtain beside the robot is at ``margin`` from the
-          hull but can be further from the geometry (the hull fills the arm's concavities). A
-          hit far along the ruled curtain's y axis is far from the prism: no threat.
-        - A hit on the robot's own curtain columns within its y extent grown by ``reach``
-          threatens it as well.
+        uncertainty + mapping tolerance of the robot, measured the way the curtain is built: to
+        the prism swept along the sensor's y axis, over the robot's y extent, by the convex hull
+        of its x-z projection (the planner grows exactly that hull by the margin). The prism
+        is of the collision samples, which lie within ``RobotModel.sampling_error_m`` of the
+        geometry, so that error is added to the reach; the prism then contains the robot, and
+        its distance is never more than the 3D distance to the robot's geometry: every hit
+        within reach of the robot in 3D threatens it. A hit on the curtain beside the robot is
+        at ``margin`` from the hull but can be further from the geometry (the hull fills the
+        arm's concavities). A hit far along the ruled curtain's y axis is far from the prism:
+        no threat. A hit on the robot's own curtain columns within its y extent grown by
+        ``reach`` threatens it as well.
 
         Without fresh joints, the column owner decides and a hit of a column without owner
         threatens the robot (fail closed).
@@ -586,8 +601,7 @@ class Arbiter:
         k = det.points_world.shape[0]
         if k == 0:
             return {}
-        points = det.points_world.astype(np.float64)
-        in_sensor = sensor.model.to_sensor(points)
+        in_sensor = sensor.model.to_sensor(det.points_world.astype(np.float64))
         xz = in_sensor[:, [0, 2]]
         y = in_sensor[:, 1]
         half_thickness = 0.5 * sensor.model.thickness_m(np.abs(in_sensor[:, 2]))
@@ -602,7 +616,7 @@ class Arbiter:
                 mask = own | (owner_names == "")
             else:
                 margin = sensor.margin_m if sensor.margin_m is not None else robot.default_margin_m[sensor.id]
-                reach = margin + half_thickness + self.safety.position_uncertainty_m + self.mapping_tolerance_m
+                reach = margin + half_thickness + self.safety.position_uncertainty_m + self.mapping_tolerance_m + robot.model.sampling_error_m
                 y_min, y_max, hull_planes = self._footprint(robot, sensor)
                 in_band = (y >= y_min - reach) & (y <= y_max + reach)
                 # Distance to the prism (x-z hull) x [y_min, y_max], which contains the robot:
@@ -611,7 +625,6 @@ class Arbiter:
                 across = np.maximum((xz @ hull_planes[:, :2].T + hull_planes[:, 2]).max(axis=1), 0.0)
                 along = np.maximum(np.maximum(y_min - y, y - y_max), 0.0)
                 mask = (np.hypot(across, along) <= reach) | (own & in_band)
-                mask |= robot.model.distance_to_surface(points, q, robot.world_from_base) <= reach
             if mask.any():
                 out[robot_id] = mask
                 any_mask |= mask
@@ -633,7 +646,10 @@ class Arbiter:
         cached = robot.footprint.get(sensor.id)
         if cached is not None and cached[0] == robot.joints_ns:
             return cached[1]
-        body = sensor.model.to_sensor(robot.model.collision_points_in_world(robot.q, robot.world_from_base))
+        # the extreme samples span the same convex hull as all of them, so the same extents
+        chain = robot.chain
+        body = np.empty((len(chain.extreme), 3))
+        chain.geometry(robot.q, np.zeros_like(robot.q), robot.world_from_base, sensor.rot_t, sensor.trans, np.empty((len(chain.points_local), 3)), body)
         support = (body[:, [0, 2]] @ _HULL_DIRECTIONS.T).max(axis=0)  # (D,)
         planes = np.column_stack([_HULL_DIRECTIONS, -support])
         value = (float(body[:, 1].min()), float(body[:, 1].max()), planes)
