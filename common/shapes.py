@@ -1,7 +1,8 @@
 """Distances from points to the simulated world's shapes (``common.messages.Shape``).
 
-Used by evaluation tools to attribute a detection's hit points to the actor that caused them
-(ground truth); pure numpy, analytic for every shape kind.
+Used by evaluation tools to attribute a detection's hit points to the actor that caused them,
+and to time when an actor reaches a fixed curtain (ground truth); pure numpy, analytic for
+every shape kind.
 """
 
 from __future__ import annotations
@@ -36,6 +37,25 @@ def distance_to_shape(points_world: np.ndarray, shape: Shape) -> np.ndarray:
     half_e = np.asarray(shape.size_m, dtype=np.float64) / 2.0  # box
     q = np.abs(local) - half_e
     return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+
+
+def support(shape: Shape, direction: np.ndarray) -> float:
+    """max over the shape of ``p . u`` for a unit direction u (3,) in world, m: how far the shape
+    reaches along u (its support function). Same conventions as :func:`distance_to_shape`."""
+    u = np.asarray(direction, dtype=np.float64)
+    pose = np.asarray(shape.world_from_shape, dtype=np.float64)
+    centre, rot = pose[:3, 3], pose[:3, :3]
+    local_u = rot.T @ u  # u in the shape's frame
+    r = float(shape.size_m[0])
+    if shape.kind == "sphere":
+        return float(centre @ u + r)
+    if shape.kind == "capsule":
+        return float(centre @ u + abs(local_u[2]) * float(shape.size_m[1]) / 2.0 + r)
+    if shape.kind == "cylinder":
+        radial = float(np.hypot(local_u[0], local_u[1]))
+        return float(centre @ u + abs(local_u[2]) * float(shape.size_m[1]) / 2.0 + r * radial)
+    half_e = np.asarray(shape.size_m, dtype=np.float64) / 2.0  # box
+    return float(centre @ u + np.abs(local_u) @ half_e)
 
 
 def nearest_owner(points_world: np.ndarray, shapes: list[Shape]) -> tuple[list[str], np.ndarray]:

@@ -3,13 +3,16 @@ publish (for ``deploy.report``) and keeps a live view of it (rich).
 
 It subscribes like any tool would (``plcsafe echo`` style) and never talks back to the
 services. Hits are attributed to actors with the simulator's ground truth (``sim/world``),
-which only a simulated cell has.
+which only a simulated cell has; so is the instant an actor first reaches a fixed planar
+curtain (the paper's "intrusion" for its planar latency column).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -24,15 +27,52 @@ from common.messages import (
     IntrusionEvent,
     RobotStatus,
     SafetyCurtain,
+    Shape,
     WorldState,
 )
-from common.shapes import nearest_owner
+from common.sensor import SensorModel
+from common.shapes import nearest_owner, support
 from deploy.report import CurtainRecord, DetectionRecord, Recording
 
 # A hit lies on an actor when it is within this distance of the actor's surface: the curtain
 # is up to ~0.2 m thick at the far end of the sweep range, and the hit point is the sheet's
 # centre, so it can sit half a thickness from the surface.
 ATTRIBUTION_M = 0.12
+
+
+@dataclass(frozen=True)
+class _Plane:
+    """A fixed planar curtain as imaged: the slab of its thickness around sensor depth d, over
+    the lit columns' angles and the camera's rows (ground truth of "the object reached it")."""
+
+    sensor: SensorModel
+    depth_m: float
+    half_thickness_m: float
+    angle_lo: float
+    angle_hi: float
+    slope_lo: float
+    slope_hi: float
+
+    @classmethod
+    def of(cls, sensor: SensorModel, ranges_m: np.ndarray) -> "_Plane | None":
+        ranges = np.asarray(ranges_m, dtype=np.float64)
+        lit = np.isfinite(ranges)
+        if not lit.any():
+            return None
+        depth = float(np.median(ranges[lit] * sensor.column_dirs_xz[lit, 1]))
+        angles = np.arctan2(sensor.column_dirs_xz[lit, 0], sensor.column_dirs_xz[lit, 1])
+        return cls(sensor, depth, 0.5 * float(sensor.thickness_m(depth)), float(angles.min()), float(angles.max()),
+                   float(sensor.row_slopes.min()), float(sensor.row_slopes.max()))
+
+    def touches(self, shape: Shape) -> bool:
+        """Whether the shape reaches into the slab, with its centre within the curtain's extent."""
+        axis = self.sensor.world_from_sensor[:3, 2]  # the sensor's viewing direction, in world
+        far = support(shape, axis) - self.sensor.world_from_sensor[:3, 3] @ axis
+        near = -support(shape, -axis) - self.sensor.world_from_sensor[:3, 3] @ axis
+        if far < self.depth_m - self.half_thickness_m or near > self.depth_m + self.half_thickness_m:
+            return False
+        x, y, z = self.sensor.to_sensor(np.asarray(shape.world_from_shape)[:3, 3][None])[0]
+        return z > 0 and self.angle_lo <= math.atan2(x, z) <= self.angle_hi and self.slope_lo <= y / z <= self.slope_hi
 
 
 class Observer:
@@ -47,6 +87,7 @@ class Observer:
             actor_kinds=dict(actor_kinds or {}),
         )
         self._worlds: deque[WorldState] = deque(maxlen=120)
+        self._planes: dict[str, _Plane] = {}  # planar sensors, once their curtain is seen
         self.health: dict[str, Health] = {}
         self.state: dict[str, tuple[str, str]] = {}
         self.events: deque[str] = deque(maxlen=10)
@@ -87,9 +128,18 @@ class Observer:
                 self._worlds.append(msg)
                 for sh in msg.shapes:
                     self.rec.actor_kinds.setdefault(sh.owner, "other")
+                for sensor_id, plane in self._planes.items():
+                    crossed = self.rec.plane_crossings.setdefault(sensor_id, {})
+                    for sh in msg.shapes:
+                        if sh.owner not in crossed and plane.touches(sh):
+                            crossed[sh.owner] = msg.sim_time_ns
             elif isinstance(msg, Detection):
                 self._on_detection(msg, item.recv_ns)
             elif isinstance(msg, SafetyCurtain):
+                if self.rec.sensor_modes.get(msg.sensor) == "planar" and msg.sensor not in self._planes:
+                    plane = _Plane.of(SensorModel.from_config(self.cell.sensor(msg.sensor)), msg.ranges_m)
+                    if plane is not None:
+                        self._planes[msg.sensor] = plane
                 self.rec.curtains.setdefault(msg.sensor, []).append(
                     CurtainRecord(msg.stamp_ns, msg.plan_ns, msg.feasible, msg.margin_m, list(msg.flagged_robots)))
             elif isinstance(msg, IntrusionEvent):

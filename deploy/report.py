@@ -58,6 +58,7 @@ class Recording:
     guards: dict[str, list[str]] = field(default_factory=dict)  # sensor -> robots
     actor_kinds: dict[str, str] = field(default_factory=dict)  # actor -> human | hand | cap | paper_ball | lego_4x2
     intrusions: list[IntrusionEvent] = field(default_factory=list)
+    plane_crossings: dict[str, dict[str, int]] = field(default_factory=dict)  # planar sensor -> actor -> first reached its curtain (ns)
     incidents: dict[str, Incident] = field(default_factory=dict)  # latest version per incident id
     detections: dict[str, list[DetectionRecord]] = field(default_factory=dict)
     curtains: dict[str, list[CurtainRecord]] = field(default_factory=dict)
@@ -89,8 +90,39 @@ class Trial:
     stopped_ms: float | None
 
 
-def match_trials(rec: Recording, *, window_s: float = 2.0) -> tuple[list[Trial], list[IntrusionEvent]]:
-    """Pair each intrusion with the intrusion stop of its robot that followed it.
+@dataclass(frozen=True)
+class GroundTruth:
+    """The instant an actor intruded, from the simulator: into a robot's protective zone
+    (dynamic curtains guard the zone), or onto a fixed planar curtain (which guards a plane)."""
+
+    actor: str
+    robots: tuple[str, ...]  # whose stop it can cause
+    intrusion_ns: int
+    mode: str  # the curtain mode of the sensor concerned
+
+    @property
+    def robot(self) -> str:
+        return "/".join(self.robots)
+
+
+def ground_truth(rec: Recording) -> list[GroundTruth]:
+    """Every intrusion of the run in time order: zone entries of the robots of dynamic-curtain
+    sensors, and first contacts with each planar sensor's curtain (the paper times its planar
+    column from the object reaching the plane, which lies in front of the robots' zones)."""
+    events = []
+    for ev in rec.intrusions:
+        mode = rec.sensor_modes.get(rec.sensor_of(ev.robot) or "", "dynamic")
+        if mode != "planar":
+            events.append(GroundTruth(ev.actor, (ev.robot,), ev.intrusion_ns, mode))
+    for sensor, crossings in rec.plane_crossings.items():
+        for actor, t_ns in crossings.items():
+            events.append(GroundTruth(actor, tuple(rec.guards.get(sensor, [])), t_ns, "planar"))
+    return sorted(events, key=lambda e: e.intrusion_ns)
+
+
+def match_trials(rec: Recording, *, window_s: float = 2.0) -> tuple[list[Trial], list[GroundTruth]]:
+    """Pair each intrusion (:func:`ground_truth`) with the intrusion stop of its robot (or, for a
+    planar curtain, of any robot its sensor guards) that followed it.
 
     ``detected`` is the capture time of the first frame of the run of hit frames that tripped
     the stop (the incident's ``first_hit_capture_ns``); ``stop_issued`` the permit withdrawal;
@@ -98,12 +130,12 @@ def match_trials(rec: Recording, *, window_s: float = 2.0) -> tuple[list[Trial],
     stopped, or that no stop followed within window_s, are returned separately."""
     used: set[str] = set()
     trials: list[Trial] = []
-    unmatched: list[IntrusionEvent] = []
+    unmatched: list[GroundTruth] = []
     stops = sorted((i for i in rec.incidents.values() if i.cause == "intrusion"), key=lambda i: i.permit_withdrawn_ns)
-    for ev in sorted(rec.intrusions, key=lambda e: e.intrusion_ns):
+    for ev in ground_truth(rec):
         best = None
         for inc in stops:
-            if inc.robot != ev.robot or inc.incident_id in used:
+            if inc.robot not in ev.robots or inc.incident_id in used:
                 continue
             dt = (inc.permit_withdrawn_ns - ev.intrusion_ns) / 1e9
             if -0.5 <= dt <= window_s:
@@ -113,9 +145,8 @@ def match_trials(rec: Recording, *, window_s: float = 2.0) -> tuple[list[Trial],
             unmatched.append(ev)
             continue
         used.add(best.incident_id)
-        sensor = rec.sensor_of(ev.robot) or ""
         trials.append(Trial(
-            actor=ev.actor, robot=ev.robot, mode=rec.sensor_modes.get(sensor, "dynamic"), intrusion_ns=ev.intrusion_ns,
+            actor=ev.actor, robot=best.robot, mode=ev.mode, intrusion_ns=ev.intrusion_ns,
             incident_id=best.incident_id,
             detected_ms=(best.first_hit_capture_ns - ev.intrusion_ns) / 1e6,
             stop_issued_ms=(best.permit_withdrawn_ns - ev.intrusion_ns) / 1e6,
@@ -191,13 +222,15 @@ def detections_per_actor(rec: Recording) -> dict[str, dict[str, Any]]:
 def stops_summary(rec: Recording, trials: list[Trial]) -> dict[str, Any]:
     """Every stop by cause; intrusion stops that no intrusion of any actor explains are false stops."""
     matched = {t.incident_id for t in trials}
+    events = ground_truth(rec)
     by_cause: dict[str, int] = {}
     false_stops = []
     for inc in rec.incidents.values():
         by_cause[inc.cause] = by_cause.get(inc.cause, 0) + 1
         if inc.cause == "intrusion" and inc.incident_id not in matched:
-            # an actor inside the robot's zone in the 3 s before the stop (or just after) explains it
-            near = [e for e in rec.intrusions if e.robot == inc.robot and -3e9 <= e.intrusion_ns - inc.permit_withdrawn_ns <= 0.5e9]
+            # an actor intruding on the robot (its zone, or its sensor's planar curtain) in the
+            # 3 s before the stop (or just after) explains it
+            near = [e for e in events if inc.robot in e.robots and -3e9 <= e.intrusion_ns - inc.permit_withdrawn_ns <= 0.5e9]
             if not near:
                 false_stops.append({"incident_id": inc.incident_id, "robot": inc.robot, "sensor": inc.sensor,
                                     "at_s": (inc.permit_withdrawn_ns - rec.started_ns) / 1e9, "detail": inc.detail})

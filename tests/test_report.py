@@ -28,9 +28,12 @@ def _recording() -> Recording:
                     actor_kinds={"hand": "hand", "cap": "cap", "lego": "lego_4x2"})
     rec.intrusions = [
         IntrusionEvent(stamp_ns=T0, seq=0, actor="hand", robot="a1", intrusion_ns=T0 + 1000 * MS, point_world=[0, 0, 0]),
-        IntrusionEvent(stamp_ns=T0, seq=1, actor="hand", robot="b1", intrusion_ns=T0 + 5000 * MS, point_world=[0, 0, 0]),
+        # b1's sensor images a fixed plane: its ground truth is the hand reaching the plane
+        # (below), not the zone entry that follows (ignored)
+        IntrusionEvent(stamp_ns=T0, seq=1, actor="hand", robot="b1", intrusion_ns=T0 + 5300 * MS, point_world=[0, 0, 0]),
         IntrusionEvent(stamp_ns=T0, seq=2, actor="cap", robot="a2", intrusion_ns=T0 + 8000 * MS, point_world=[0, 0, 0]),
     ]
+    rec.plane_crossings = {"plc-red": {"hand": T0 + 5000 * MS}}
     rec.incidents = {
         "i1": _incident("i1", "a1", "intrusion", 1020, 1090, 1370),
         "i2": _incident("i2", "b1", "intrusion", 5010, 5040, 5320, sensor="plc-red"),
@@ -54,6 +57,7 @@ def test_trials_are_matched_to_the_stop_that_followed():
     a1 = trials[0]
     assert a1.detected_ms == pytest.approx(20) and a1.stop_issued_ms == pytest.approx(90) and a1.stopped_ms == pytest.approx(370)
     assert trials[2].stopped_ms is None  # never reported stopped
+    assert trials[1].intrusion_ns == T0 + 5000 * MS and trials[1].stop_issued_ms == pytest.approx(40)  # from the plane
     assert unmatched == []
 
 

@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common.messages import Shape
+from common.robot import pose_matrix
 from common.shapes import distance_to_shape, nearest_owner
 
 
@@ -83,3 +84,23 @@ def test_nearest_owner():
     owners, d = nearest_owner(np.array([[0, 0, 0.3], [0, 0, 5.6]]), shapes)
     assert owners == ["ball", "box"] and d == pytest.approx([0.2, 0.1])
     assert nearest_owner(np.zeros((2, 3)), [])[0] == ["", ""]
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.sampled_from(["sphere", "capsule", "cylinder", "box"]))
+def test_support_is_the_farthest_reach_of_the_shape(seed, kind):
+    """support(shape, u) is the largest p.u over the shape: no inside point beyond it, and the
+    points just short of it along u, at the right place, lie inside."""
+    from common.shapes import support
+
+    rng = np.random.default_rng(seed)
+    pose = pose_matrix(rng.uniform(-1, 1, 3), rng.uniform(-np.pi, np.pi, 3))
+    size = {"sphere": [0.2, 0, 0], "capsule": [0.1, 0.4, 0], "cylinder": [0.15, 0.3, 0], "box": list(rng.uniform(0.05, 0.5, 3))}[kind]
+    shape = Shape(owner="a", kind=kind, world_from_shape=pose, size_m=size, reflectance=0.5)
+    u = rng.normal(size=3)
+    u /= np.linalg.norm(u)
+    h = support(shape, u)
+    pts = pose[:3, 3] + rng.uniform(-0.6, 0.6, (40000, 3))
+    inside = pts[distance_to_shape(pts, shape) <= 0.0]
+    assert inside.size and np.max(inside @ u) <= h + 1e-9
+    assert np.max(inside @ u) >= h - 0.03  # the samples come close to the support
