@@ -103,4 +103,15 @@ def test_support_is_the_farthest_reach_of_the_shape(seed, kind):
     pts = pose[:3, 3] + rng.uniform(-0.6, 0.6, (40000, 3))
     inside = pts[distance_to_shape(pts, shape) <= 0.0]
     assert inside.size and np.max(inside @ u) <= h + 1e-9
-    assert np.max(inside @ u) >= h - 0.03  # the samples come close to the support
+    assert np.max(inside @ u) >= h - 0.08  # and they come close to it (a box's corner is rarely sampled)
+
+
+def test_support_hand_computed():
+    from common.shapes import support
+
+    diag = np.ones(3) / np.sqrt(3.0)
+    assert support(_shape("box", [1.0, 1.0, 1.0]), diag) == pytest.approx(1.5 / np.sqrt(3.0))
+    assert support(_shape("sphere", [0.3, 0, 0], pose_matrix([1.0, 2.0, 3.0], [0, 0, 0])), np.array([0.0, 0.0, -1.0])) == pytest.approx(-3.0 + 0.3)
+    assert support(_shape("capsule", [0.1, 0.4, 0]), np.array([0.0, 0.0, 1.0])) == pytest.approx(0.2 + 0.1)
+    assert support(_shape("cylinder", [0.1, 0.4, 0]), np.array([1.0, 0.0, 0.0])) == pytest.approx(0.1)
+    assert support(_shape("cylinder", [0.1, 0.4, 0]), np.array([0.0, 0.0, -1.0])) == pytest.approx(0.2)
