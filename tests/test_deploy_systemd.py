@@ -129,7 +129,7 @@ def test_units_parse_with_the_required_keys(rendered):
             assert last(eff, "Service", "KillSignal") == "SIGTERM"
             assert last(eff, "Service", "User") == last(eff, "Service", "Group") == "plcsafe"
             assert last(eff, "Service", "StateDirectory") == "plcsafe"
-            if "curtain-planner" in unit:  # its compiled kernels need a writable cache on a read-only install
+            if "curtain-planner" in unit or "stop-arbiter" in unit:  # compiled kernels need a writable cache on a read-only install
                 assert last(eff, "Service", "CacheDirectory") == "plcsafe"
                 assert "NUMBA_CACHE_DIR=/var/cache/plcsafe/" in " ".join(eff[("Service", "Environment")])
             for key, value in [("NoNewPrivileges", "yes"), ("ProtectSystem", "strict"), ("ProtectHome", "yes"),
