@@ -24,7 +24,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Iterator
+from typing import Any, Collection, Iterable, Iterator
 
 import zenoh
 
@@ -380,9 +380,16 @@ class Bus:
         self._entities.append(self.session.liveliness().declare_subscriber(key, on_token, history=True))
         return sub
 
-    def poll(self, timeout_s: float) -> Iterator[Received]:
-        """Wait up to timeout_s; yield what arrived, decoded (errors counted and logged)."""
-        for sub, (_n, key, recv_ns, payload) in self.inbox.wait(timeout_s):
+    def poll(self, timeout_s: float, *, first: Collection[Subscription] = ()) -> Iterator[Received]:
+        """Wait up to timeout_s; yield what arrived, decoded (errors counted and logged), in
+        arrival order — but what arrived on the subscriptions in ``first`` before the rest (a
+        service's stop path: each is decoded and handled before, say, a joint state that
+        happened to arrive just ahead of it)."""
+        items = self.inbox.wait(timeout_s)
+        if first and len(items) > 1:
+            urgent = {id(sub) for sub in first}
+            items = [it for it in items if id(it[0]) in urgent] + [it for it in items if id(it[0]) not in urgent]
+        for sub, (_n, key, recv_ns, payload) in items:
             sub.received += 1
             if isinstance(payload, bool):
                 yield Received(sub, key, recv_ns, alive=payload)

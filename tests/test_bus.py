@@ -69,6 +69,23 @@ def test_latest_only_subscription_keeps_the_newest(router):
     assert len(got) == 1 and got[0].message.seq == 49
 
 
+def test_poll_hands_out_the_urgent_subscriptions_first(router):
+    """What arrived together comes in arrival order, except that the subscriptions named
+    ``first`` (a service's stop path) come before the rest, still in their own order."""
+    with Bus(router.client(), KEYS, "p", "a") as a, Bus(router.client(), KEYS, "s", "b") as b:
+        joints = b.subscribe(KEYS.joints("r1"))
+        dets = b.subscribe(KEYS.detections("s1"))
+        pub_j = a.publisher(KEYS.joints("r1"), SAFETY)
+        pub_d = a.publisher(KEYS.detections("s1"), SAFETY)
+        time.sleep(0.3)
+        for i in range(3):
+            pub_j.put(m.JointState(stamp_ns=i, seq=i, robot="r1", names=["j"], position=[0.0], velocity=[0.0]))
+            pub_d.put(m.Permit(stamp_ns=i, seq=10 + i, robot="r", allowed=True, reason="", valid_until_ns=i))
+        assert wait_until(lambda: len(joints.queue) == 3 and len(dets.queue) == 3, 5.0)
+        got = [(r.sub is dets, r.message.seq) for r in b.poll(0.0, first=[dets])]
+    assert got == [(True, 10), (True, 11), (True, 12), (False, 0), (False, 1), (False, 2)]
+
+
 def test_malformed_payload_is_counted_and_reported_not_raised(router):
     with Bus(router.client(), KEYS, "p", "a") as a, Bus(router.client(), KEYS, "s", "b") as b:
         sub = b.subscribe(KEYS.detections("s1"))

@@ -35,6 +35,7 @@ from common.bus import SAFETY, STATE, free_loopback_port, loopback, now_ns, wait
 from common.config import load_cell
 from common.errors import ConfigError
 from common.messages import Detection, JointState, RobotStatus, decode, encode
+from common.realtime import settle_heap
 from services.stop_arbiter.core import WATCHED_SERVICES
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -154,6 +155,7 @@ def run_bench(cell_path: str, trials: int, frame_period_s: float, hits_per_frame
         player.report_stopped()
         if not player.wait_allowed(True, 20.0, step=lambda: (pace(), player.report_stopped())):
             raise RuntimeError("robot never got a run permit")
+        settle_heap()  # the measuring process's own garbage collections stay out of the figures
         latencies = []
         for _ in range(trials):
             for _ in range(tolerated):

@@ -464,8 +464,6 @@ class Arbiter:
             return self._evaluate([robot], now_ns)
         robot.q, robot.joints_ns = q, now_ns
         self._clear(robot, "joints")
-        for sensor_id in robot.guards:  # here rather than on the stop path (a detection's)
-            self._footprint(robot, self.sensors[sensor_id])
         return self._evaluate([robot], now_ns)
 
     def on_status(self, status: RobotStatus, now_ns: int) -> Actions:

@@ -83,6 +83,8 @@ def run_arbiter(
         routes[bus.subscribe(keys.arbiter_reset)] = _Route("reset", "", ResetRequest)
         for service in WATCHED_SERVICES:
             bus.watch_liveliness(keys.alive_of(service))
+        # the stop path first: of what arrived together, detections are handled before the rest
+        detection_subs = [sub for sub, route in routes.items() if route.kind == "detections"]
 
         settle_heap()
         handlers = {
@@ -150,7 +152,7 @@ def run_arbiter(
             ready.set()
         try:
             while not shutdown.is_set():
-                for item in bus.poll(max(0.0, next_beat - time.monotonic())):
+                for item in bus.poll(max(0.0, next_beat - time.monotonic()), first=detection_subs):
                     acts = dispatch(item)
                     if acts:
                         handle(acts, item.recv_ns)
