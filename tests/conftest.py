@@ -34,6 +34,21 @@ class Router:
         self.session.close()
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compiled_kernels():
+    """Build the planner's and the arbiter's compiled kernels once, in this process, before any
+    test: numba keeps them in its disk cache, so the services the subprocess tests start load
+    them instead of each compiling them at once (seconds each on a fresh clone)."""
+    from common.config import load_cell
+    from services.curtain_planner.core import CurtainPlanner
+    from services.stop_arbiter.core import Arbiter
+
+    cell = load_cell("testbed")
+    for sensor in cell.sensors:
+        CurtainPlanner.from_cell(cell, sensor.id)
+    Arbiter(cell, time.time_ns())
+
+
 @pytest.fixture
 def router():
     """A fresh router per test (a function-scoped fixture keeps tests independent)."""

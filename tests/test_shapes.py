@@ -103,7 +103,11 @@ def test_support_is_the_farthest_reach_of_the_shape(seed, kind):
     pts = pose[:3, 3] + rng.uniform(-0.6, 0.6, (40000, 3))
     inside = pts[distance_to_shape(pts, shape) <= 0.0]
     assert inside.size and np.max(inside @ u) <= h + 1e-9
-    assert np.max(inside @ u) >= h - 0.08  # and they come close to it (a box's corner is rarely sampled)
+    if kind == "box":  # a corner is rarely sampled: the corner towards u attains the support
+        corner = pose[:3, 3] + pose[:3, :3] @ (np.sign(pose[:3, :3].T @ u) * np.asarray(size) / 2.0)
+        assert abs(distance_to_shape(corner[None], shape)[0]) < 1e-9 and corner @ u == pytest.approx(h)
+    else:
+        assert np.max(inside @ u) >= h - 0.05  # and the samples come close to it
 
 
 def test_support_hand_computed():

@@ -198,6 +198,19 @@ class CurtainPlanner:
         # per-frame scratch the kernels fill (never handed out)
         self._points = np.zeros((len(self.robots), self._max_extreme, 2))
         self._hull_buf = np.empty((len(self.robots), self._max_extreme + 1, 2))
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Plan once with every robot at rest mid-range, so that the compiled kernels are built
+        (or loaded from numba's disk cache) for exactly the argument types of every later frame
+        now, not during the first frames: the planner is at full speed once it exists."""
+        now = time.time_ns()
+        joints = {}
+        for r in self.robots:
+            m = r.model
+            q = np.clip(np.zeros(len(m.joint_names)), m.lower_rad, m.upper_rad)
+            joints[r.robot_id] = JointSample(m.joint_names, q, np.zeros_like(q), now)
+        self.plan(joints, now)
         self._velocity_index: dict[tuple[str, tuple[str, ...]], np.ndarray] = {}
 
     @classmethod
@@ -244,8 +257,9 @@ class CurtainPlanner:
         model = robot.model
         dt_s = (target_ns - sample.stamp_ns) * 1e-9
         if sample.names == model.joint_names:  # the usual case: checked and predicted compiled
-            position = np.asarray(sample.position_rad, dtype=np.float64)
-            velocity = np.asarray(sample.velocity_rad_s, dtype=np.float64)
+            # copies: a message's arrays are read-only, a type the compiled code would compile anew for
+            position = np.array(sample.position_rad, dtype=np.float64)
+            velocity = np.array(sample.velocity_rad_s, dtype=np.float64)
             if position.shape == velocity.shape == model.lower_rad.shape:
                 q_target = np.empty(len(position))
                 if predict_joints(position, velocity, model.lower_rad, model.upper_rad, JOINT_LIMIT_TOLERANCE_RAD, dt_s, q_target) == PREDICT_OK:

@@ -273,6 +273,8 @@ class Arbiter:
                 runs={g: _Run() for g in guards},
             )
             self.robots[rc.id] = robot
+            for g in guards:  # build the compiled kinematics for the argument types of the stop path now
+                self._warm_footprint(robot, self.sensors[g])
             if not guards:
                 self._set(robot, "unguarded", "", "no sensor of the cell guards this robot", now_ns)
             robot.causes["joints"] = Cause("joints", "", "no joint data yet", now_ns)
@@ -636,6 +638,17 @@ class Arbiter:
                 self._last_unmapped_log = t
                 log.info("%s frame %d: %d hit(s) far from every guarded robot, not a threat (%d so far)", det.sensor, det.frame_seq, unmapped, self.unmapped_hits)
         return out
+
+    def _warm_footprint(self, robot: _Robot, sensor: _Sensor) -> None:
+        """One footprint at a mid-range pose, cached nowhere (numba compiles, or loads from its
+        disk cache, on first use; a stop must not wait for that)."""
+        model = robot.model
+        q = np.clip(np.zeros(len(model.joint_names)), model.lower_rad, model.upper_rad)
+        saved = robot.q, robot.joints_ns
+        robot.q, robot.joints_ns = q, -1
+        self._footprint(robot, sensor)
+        robot.q, robot.joints_ns = saved
+        robot.footprint.pop(sensor.id, None)
 
     def _footprint(self, robot: _Robot, sensor: _Sensor) -> tuple[float, float, np.ndarray]:
         """The robot in the sensor frame at its latest joints (cached per joint message): its
