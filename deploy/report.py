@@ -120,9 +120,21 @@ def ground_truth(rec: Recording) -> list[GroundTruth]:
     return sorted(events, key=lambda e: e.intrusion_ns)
 
 
-def match_trials(rec: Recording, *, window_s: float = 2.0) -> tuple[list[Trial], list[GroundTruth]]:
+def _first_hit_actors(rec: Recording, inc: Incident) -> dict[str, int]:
+    """The actors the hits of an incident's first hit frame lay on (ground truth), if recorded."""
+    frames = rec.detections.get(inc.sensor, [])
+    if not frames:
+        return {}
+    k = int(np.argmin([abs(f.capture_ns - inc.first_hit_capture_ns) for f in frames]))
+    return frames[k].actor_hits if abs(frames[k].capture_ns - inc.first_hit_capture_ns) <= 10_000_000 else {}
+
+
+def match_trials(rec: Recording, *, window_s: float = 2.0, lead_s: float = 3.0) -> tuple[list[Trial], list[GroundTruth]]:
     """Pair each intrusion (:func:`ground_truth`) with the intrusion stop of its robot (or, for a
-    planar curtain, of any robot its sensor guards) that followed it.
+    planar curtain, of any robot its sensor guards) that it caused: the first one from 0.5 s
+    before to window_s after it, or from lead_s before when the stop's first hit frame had hits
+    on that very actor (a dynamic curtain, grown with the robot's motion, can catch a slow hand
+    well before it reaches the protective zone).
 
     ``detected`` is the capture time of the first frame of the run of hit frames that tripped
     the stop (the incident's ``first_hit_capture_ns``); ``stop_issued`` the permit withdrawal;
@@ -138,7 +150,7 @@ def match_trials(rec: Recording, *, window_s: float = 2.0) -> tuple[list[Trial],
             if inc.robot not in ev.robots or inc.incident_id in used:
                 continue
             dt = (inc.permit_withdrawn_ns - ev.intrusion_ns) / 1e9
-            if -0.5 <= dt <= window_s:
+            if -0.5 <= dt <= window_s or (-lead_s <= dt < -0.5 and ev.actor in _first_hit_actors(rec, inc)):
                 best = inc
                 break
         if best is None:

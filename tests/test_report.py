@@ -3,6 +3,8 @@ from the recording, on a synthetic recording with known answers."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 
 import numpy as np
@@ -59,6 +61,19 @@ def test_trials_are_matched_to_the_stop_that_followed():
     assert trials[2].stopped_ms is None  # never reported stopped
     assert trials[1].intrusion_ns == T0 + 5000 * MS and trials[1].stop_issued_ms == pytest.approx(40)  # from the plane
     assert unmatched == []
+
+
+def test_a_stop_well_before_the_zone_entry_is_matched_when_its_hits_lay_on_that_actor():
+    rec = _recording()
+    # the hand's hits at frames 60-70 (1.0-1.17 s) tripped i1; say it reached the zone only at 2.5 s
+    rec.intrusions[0] = rec.intrusions[0].model_copy(update={"intrusion_ns": T0 + 2500 * MS})
+    trials, _ = match_trials(rec)
+    hand = [t for t in trials if t.actor == "hand" and t.robot == "a1"]
+    assert len(hand) == 1 and hand[0].incident_id == "i1" and hand[0].stop_issued_ms == pytest.approx(1090 - 2500)
+    # the same lead without that actor's hits on the first frame: no match
+    rec.detections["plc-blue"] = [dataclasses.replace(d, actor_hits={}) for d in rec.detections["plc-blue"]]
+    trials, unmatched = match_trials(rec)
+    assert not [t for t in trials if t.actor == "hand" and t.robot == "a1"] and any(e.actor == "hand" for e in unmatched)
 
 
 def test_report_tables():
