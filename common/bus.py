@@ -24,7 +24,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, Collection, Iterable, Iterator
+from typing import Any, Collection, Iterator
 
 import zenoh
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 from common.errors import DecodeError
 from common.messages import decode, to_jsonable

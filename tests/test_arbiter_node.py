@@ -15,7 +15,7 @@ from conftest import wait_until
 from services.stop_arbiter.incidents import read_incidents, read_lines
 from services.stop_arbiter.reset import main as reset_main
 from services.stop_arbiter.reset import request_reset
-from test_arbiter_support import NEAR_A1_ONLY, Feeder, arbiter_thread, base_cell, cell_file, cell_variant, detection
+from test_arbiter_support import NEAR_A1_ONLY, Feeder, arbiter_thread, cell_file, cell_variant, detection
 
 A = ("gp4-a1", "gp4-a2")
 B = ("gp4-b1", "gp4-b2")

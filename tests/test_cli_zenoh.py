@@ -13,12 +13,11 @@ import time
 from pathlib import Path
 
 import pytest
-import zenoh
 
 from common import messages as m
-from common.bus import SAFETY, Bus, loopback, now_ns
+from common.bus import SAFETY, Bus, loopback
 from common.keys import Keys
-from conftest import free_port, wait_until
+from conftest import free_port
 
 REPO = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent

@@ -201,17 +201,17 @@ def test_verification_catches_a_broken_unit(rendered, tmp_path):
 
 def test_devices_and_environment_reach_the_dropin(tmp_path):
     stack_file = tmp_path / "s.toml"
-    stack_file.write_text(f"""
+    stack_file.write_text("""
 [stack]
 name = "hw"
 cell = "testbed"
 router = "tcp/10.0.0.1:7447"
-env = {{ PLCSAFE_SITE = "bay 3 (50% duty)" }}
+env = { PLCSAFE_SITE = "bay 3 (50% duty)" }
 [hosts.pi]
 [[services]]
 name = "driver"
 host = "pi"
-command = ["python", "-m", "services.plc_driver", "--cell", "{{cell}}", "--id", "plc-blue", "--note", "a \\"quoted\\" $word"]
+command = ["python", "-m", "services.plc_driver", "--cell", "{cell}", "--id", "plc-blue", "--note", "a \\"quoted\\" $word"]
 restart = "always"
 max_restarts = 2
 restart_window_s = 30

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.spatial import ConvexHull
 
 from common.errors import PlcsafeError
 from common.robot import GP4_URDF, JointError, RobotModel, collision_points_many, pose_matrix

@@ -273,8 +273,7 @@ def cast_hulls(dirs, angles, hulls, counts, margins, entry):
             prv = (k - 1) % count
             vx, vz = v[k, 0], v[k, 1]
             dist = math.sqrt(vx * vx + vz * vz)
-            contains = nx[prv] * (-vz) - nz[prv] * (-vx) >= 0.0 and (-vx) * nz[k] - (-vz) * nx[k] >= 0.0
-            if contains:
+            if _in_cone(-vx, -vz, nx[prv], nz[prv], nx[k], nz[k]):  # the arc's normals include -v/|v|
                 lowest = -dist + m
             else:
                 lowest = min(nx[prv] * vx + nz[prv] * vz, h[k] - m) + m
