@@ -160,7 +160,8 @@ def static_fallback_ranges(sensor: SensorModel, floor_z_m: float, boxes: Sequenc
 
 
 class CurtainPlanner:
-    """Plans the safety curtain of one sensor. Build once, call :meth:`plan` per frame."""
+    """Plans the safety curtain of one sensor. Build once (that compiles, or loads, the kernels),
+    call :meth:`plan` per frame. Holds per-frame scratch buffers: one thread plans with it."""
 
     def __init__(self, sensor: SensorModel, robots: Sequence[GuardedRobot], options: PlannerOptions, *, floor_ranges_m: np.ndarray | None = None):
         self.sensor = sensor
