@@ -7,14 +7,12 @@ decimated full image about once a second on ``sensor/<id>/frame`` (BULK), and He
 ``sensor/<id>/health`` (STATE QoS) at 1 Hz and whenever it changes. Liveliness: service
 ``plc_driver``, id = the sensor id.
 
-Frames follow the camera's fixed slot grid: each is imaged when its exposure has ended (the slot
-[t - one period, t]), so its capture stamp (mid-exposure) lies in the past, as a camera's would;
-messages are stamped at publication. A curtain that fails to decode (or has the wrong type or
-sensor) is "no valid curtain": the previous one is kept and its age keeps growing, so the arbiter
-stops when it goes stale. A frame whose processing ran past the next slot is followed at once by
-that slot's frame, as a camera's one-frame buffer holds it; when the loop falls more than a frame
-behind, the missed slots are dropped (no burst), the effective rate drops, and a log line every
-10 s reports late and dropped frames.
+Each frame is imaged when its exposure has ended (start = now - one frame period), so its
+capture stamp (mid-exposure) lies in the past, as a camera's would; messages are stamped at
+publication. A curtain that fails to decode (or has the wrong type or sensor) is "no valid curtain": the
+previous one is kept and its age keeps growing, so the arbiter stops when it goes stale. When a
+frame takes longer than the frame period the loop does not try to catch up: the effective rate
+drops, and a log line every 10 s reports it.
 """
 
 from __future__ import annotations
@@ -89,7 +87,7 @@ def run_driver(
         next_ns = now_ns()
         last_health_ns = 0
         frames = 0
-        late = dropped = 0
+        overruns = 0
         window_start, window_frames, window_render_s = time.monotonic(), 0, 0.0
         settle_heap()
         if ready is not None:
@@ -118,7 +116,7 @@ def run_driver(
             t0 = time.perf_counter()
             # the frame whose exposure has just ended (a camera delivers a frame after its
             # exposure); it images the curtain that had arrived when that exposure began
-            start = next_ns - period_ns
+            start = t - period_ns
             while arrived and arrived[0][0] <= start:
                 core.on_curtain(arrived.popleft()[1])
             if world is not None:
@@ -137,18 +135,16 @@ def run_driver(
             frames += 1
             window_frames += 1
             next_ns += period_ns
-            if t > next_ns:
-                late += 1
-                if t > next_ns + period_ns:  # more than the buffered frame behind: drop, don't burst
-                    dropped += 1
-                    next_ns = t
+            if t > next_ns:  # behind: drop the missed slots rather than burst
+                overruns += 1
+                next_ns = t
             elapsed = time.monotonic() - window_start
             if elapsed >= RATE_LOG_PERIOD_S:
                 log.info(
-                    "driver %s: %.1f fps (target %.0f), frame work %.1f ms mean, %d late and %d dropped frames, %d curtains rejected",
-                    sensor_id, window_frames / elapsed, 1e9 / period_ns, 1e3 * window_render_s / max(1, window_frames), late, dropped, core.curtains_rejected,
+                    "driver %s: %.1f fps (target %.0f), frame work %.1f ms mean, %d late frames, %d curtains rejected",
+                    sensor_id, window_frames / elapsed, 1e9 / period_ns, 1e3 * window_render_s / max(1, window_frames), overruns, core.curtains_rejected,
                 )
-                window_start, window_frames, window_render_s, late, dropped = time.monotonic(), 0, 0.0, 0, 0
+                window_start, window_frames, window_render_s, overruns = time.monotonic(), 0, 0.0, 0
             if max_frames is not None and frames >= max_frames:
                 break
     return 0
