@@ -8,6 +8,7 @@ them, for comparison. Never imports a service.
 
 from __future__ import annotations
 
+import bisect
 import json
 import math
 from dataclasses import dataclass, field
@@ -120,6 +121,18 @@ def ground_truth(rec: Recording) -> list[GroundTruth]:
     return sorted(events, key=lambda e: e.intrusion_ns)
 
 
+def _states_at(rec: Recording):
+    """``state_at(robot, t_ns)``: the robot's arbiter state at t from the recorded ArbiterStates
+    (None when none was recorded before t)."""
+    stamps = [t for t, _ in rec.states]
+
+    def state_at(robot: str, t_ns: int) -> str | None:
+        k = bisect.bisect_right(stamps, t_ns) - 1
+        return rec.states[k][1].get(robot) if k >= 0 else None
+
+    return state_at
+
+
 def _first_hit_actors(rec: Recording, inc: Incident) -> dict[str, int]:
     """The actors the hits of an incident's first hit frame lay on (ground truth), if recorded."""
     frames = rec.detections.get(inc.sensor, [])
@@ -144,12 +157,15 @@ def match_trials(rec: Recording, *, window_s: float = 2.0, lead_s: float = 3.0) 
     trials: list[Trial] = []
     unmatched: list[GroundTruth] = []
     stops = sorted((i for i in rec.incidents.values() if i.cause == "intrusion"), key=lambda i: i.permit_withdrawn_ns)
+    state_at = _states_at(rec)
     for ev in ground_truth(rec):
         best = None
         for inc in stops:
             if inc.robot not in ev.robots or inc.incident_id in used:
                 continue
             dt = (inc.permit_withdrawn_ns - ev.intrusion_ns) / 1e9
+            if dt > 0 and state_at(inc.robot, ev.intrusion_ns) not in (None, "RUNNING"):
+                continue  # the robot was already stopped: a later stop is a re-stop, not this one's
             if -0.5 <= dt <= window_s or (-lead_s <= dt < -0.5 and ev.actor in _first_hit_actors(rec, inc)):
                 best = inc
                 break

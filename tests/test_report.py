@@ -76,6 +76,16 @@ def test_a_stop_well_before_the_zone_entry_is_matched_when_its_hits_lay_on_that_
     assert not [t for t in trials if t.actor == "hand" and t.robot == "a1"] and any(e.actor == "hand" for e in unmatched)
 
 
+def test_an_intrusion_into_a_robot_already_stopped_is_not_matched_to_its_next_stop():
+    rec = _recording()
+    rec.states = [(T0, {"a1": "RUNNING"}), (T0 + 900 * MS, {"a1": "STOPPED"})]  # stopped before the hand came
+    trials, unmatched = match_trials(rec)
+    assert not [t for t in trials if t.robot == "a1"] and any(e.robot == "a1" for e in unmatched)
+    rec.states = [(T0, {"a1": "RUNNING"})]
+    trials, _ = match_trials(rec)
+    assert [t.incident_id for t in trials if t.robot == "a1"] == ["i1"]
+
+
 def test_report_tables():
     report = build_report(_recording())
     assert report["latency"]["planar"]["trials"] == 1
