@@ -248,7 +248,10 @@ def detections_per_actor(rec: Recording) -> dict[str, dict[str, Any]]:
 
 
 def stops_summary(rec: Recording, trials: list[Trial]) -> dict[str, Any]:
-    """Every stop by cause; intrusion stops that no intrusion of any actor explains are false stops."""
+    """Every stop by cause. An intrusion stop is false when neither an actor's intrusion on that
+    robot around it nor the hits that tripped it (its first hit frame, attributed with ground
+    truth) involve any actor: a person passing close to an arm it never reached still trips a
+    curtain for real."""
     matched = {t.incident_id for t in trials}
     events = ground_truth(rec)
     by_cause: dict[str, int] = {}
@@ -259,7 +262,7 @@ def stops_summary(rec: Recording, trials: list[Trial]) -> dict[str, Any]:
             # an actor intruding on the robot (its zone, or its sensor's planar curtain) in the
             # 3 s before the stop (or just after) explains it
             near = [e for e in events if inc.robot in e.robots and -3e9 <= e.intrusion_ns - inc.permit_withdrawn_ns <= 0.5e9]
-            if not near:
+            if not near and not _first_hit_actors(rec, inc):
                 false_stops.append({"incident_id": inc.incident_id, "robot": inc.robot, "sensor": inc.sensor,
                                     "at_s": (inc.permit_withdrawn_ns - rec.started_ns) / 1e9, "detail": inc.detail})
     return {"stops": len(rec.incidents), "by_cause": by_cause, "false_stops": false_stops}

@@ -98,6 +98,10 @@ def test_report_tables():
     stops = report["stops"]
     assert stops["stops"] == 5 and stops["by_cause"] == {"intrusion": 4, "stale_detections": 1}
     assert [f["incident_id"] for f in stops["false_stops"]] == ["i5"]
+    # a stop whose tripping hits lay on an actor is no false stop, even with no zone entry near it
+    rec = _recording()
+    rec.incidents["i6"] = _incident("i6", "a2", "intrusion", 1050, 1100, 1400)  # the hand's frames, a2's zone never entered
+    assert "i6" not in [f["incident_id"] for f in build_report(rec)["stops"]["false_stops"]]
     rates = report["curtain_rates"]["plc-blue"]
     assert rates["curtains_hz"] == pytest.approx(60, rel=0.01) and rates["safety_frames_hz"] == pytest.approx(60, rel=0.01)
     assert rates["plan_ms_p50"] == pytest.approx(0.4, abs=0.001)
