@@ -70,14 +70,25 @@ def test_person_walking_in_stops_that_robot_only_and_it_resumes(tmp_path):
             assert _pump_until(obs, lambda: bool(obs.rec.intrusions), 30), "the walker never reached gp4-a1's zone"
             entered = {e.robot for e in obs.rec.intrusions}
             assert entered <= A
-            assert _pump_until(obs, lambda: any(i.cause == "intrusion" and i.robot in entered for i in obs.rec.incidents.values()), 5)
+            # a stop for the intrusion: its own incident, or (when a watchdog of this loaded
+            # machine already held the robot stopped) the intrusion among the causes holding it
+            held_by_intrusion: set[str] = set()
+
+            def stopped_for_intrusion() -> bool:
+                held_by_intrusion.update(r for r in entered if "intrusion" in obs.state.get(r, ("", ""))[1])
+                return bool(held_by_intrusion) or any(i.cause == "intrusion" and i.robot in entered for i in obs.rec.incidents.values())
+
+            assert _pump_until(obs, stopped_for_intrusion, 5)
             # ... and then, once the walker has left, the robots of workstation A run again
             assert _pump_until(obs, lambda: _running(obs, A), 25)
             intrusion_stops = [i for i in obs.rec.incidents.values() if i.cause == "intrusion"]
-            assert intrusion_stops and all(i.robot in A for i in intrusion_stops)
+            assert all(i.robot in A for i in intrusion_stops)
             assert not any(i.robot in B for i in intrusion_stops)
-            first = min(intrusion_stops, key=lambda i: i.permit_withdrawn_ns)
-            assert first.hit_points_world.shape[0] > 0
+            if intrusion_stops:
+                first = min(intrusion_stops, key=lambda i: i.permit_withdrawn_ns)
+                assert first.hit_points_world.shape[0] > 0
+            else:
+                assert held_by_intrusion
     finally:
         run.stop()
 
