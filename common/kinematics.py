@@ -50,7 +50,7 @@ def extreme_point_index(model: RobotModel) -> np.ndarray:
     two end-ring samples at its angle), so the convex hull of this subset, in 3D or projected, is
     the hull of all samples, and a convex function of the point (such as a point's speed) has its
     maximum over the samples here. Qhull and the speed bound get this subset only."""
-    q0 = np.clip(np.zeros(len(model.joint_names)), model.lower_rad, model.upper_rad)
+    q0 = model.zero_q()
     points = model.collision_points_in_world(q0, np.eye(4))
     keep = []
     for k, (prim, world_from_prim) in enumerate(model.primitive_poses_in_world(q0, np.eye(4))):

@@ -484,6 +484,10 @@ class RobotModel:
 
     # -- input checks --------------------------------------------------------------------------
 
+    def zero_q(self) -> np.ndarray:
+        """(n,) every joint at 0, clipped into its limits: a valid configuration to start from."""
+        return np.clip(np.zeros(len(self.joint_names)), self.lower_rad, self.upper_rad)
+
     def check_joints(self, names: Sequence[str], position_rad: object, *, tolerance_rad: float = JOINT_LIMIT_TOLERANCE_RAD) -> np.ndarray:
         """Validate a named joint state and return q (n,) float64 in :attr:`joint_names` order.
 

@@ -67,8 +67,9 @@ class _Plane:
     def touches(self, shape: Shape) -> bool:
         """Whether the shape reaches into the slab, with its centre within the curtain's extent."""
         axis = self.sensor.world_from_sensor[:3, 2]  # the sensor's viewing direction, in world
-        far = support(shape, axis) - self.sensor.world_from_sensor[:3, 3] @ axis
-        near = -support(shape, -axis) - self.sensor.world_from_sensor[:3, 3] @ axis
+        origin = float(self.sensor.world_from_sensor[:3, 3] @ axis)
+        far = support(shape, axis) - origin  # the shape's extent in sensor depth
+        near = -support(shape, -axis) - origin
         if far < self.depth_m - self.half_thickness_m or near > self.depth_m + self.half_thickness_m:
             return False
         x, y, z = self.sensor.to_sensor(np.asarray(shape.world_from_shape)[:3, 3][None])[0]

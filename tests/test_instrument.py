@@ -218,16 +218,20 @@ def test_visible_objective_counts_corners_truly_seen():
         core.search_paper(problem, 1, 10, 0)
 
 
-def naive_visible_corners(problem: core.Problem, poses) -> int:
-    """Corners seen by any PLC, from the scalar geometry helpers: fan, range, line of sight."""
+def _plc_poses(problem: core.Problem, poses):
+    """(x, y, cos, sin) of each flat pose index, skipping PLCs placed inside a robot."""
     _, ny, nt = problem.grid_shape
-    seen = set()
     for pose in poses:
         ix, iy, it = pose // (ny * nt), (pose // nt) % ny, pose % nt
         px, py = float(problem.x_m[ix]), float(problem.y_m[iy])
-        c, s = float(problem.cos_theta[it]), float(problem.sin_theta[it])
-        if any(core._point_in_robot(px, py, q) for q in problem.robots_xy_m):
-            continue
+        if not any(core._point_in_robot(px, py, q) for q in problem.robots_xy_m):
+            yield px, py, float(problem.cos_theta[it]), float(problem.sin_theta[it])
+
+
+def naive_visible_corners(problem: core.Problem, poses) -> int:
+    """Corners seen by any PLC, from the scalar geometry helpers: fan, range, line of sight."""
+    seen = set()
+    for px, py, c, s in _plc_poses(problem, poses):
         for r, quad in enumerate(problem.robots_xy_m):
             for k, (cx, cy) in enumerate(quad.tolist()):
                 if core._corner_in_fan(problem, cx - px, cy - py, c, s) and not any(
@@ -268,14 +272,8 @@ def test_observed_objective_counts_the_corners_algorithm_1_marks_observed():
 
 def naive_observed_corners(problem: core.Problem, poses) -> int:
     """Corners Algorithm 1 marks observed, from the scalar helpers: two closest per robot in view."""
-    _, ny, nt = problem.grid_shape
     seen = set()
-    for pose in poses:
-        ix, iy, it = pose // (ny * nt), (pose // nt) % ny, pose % nt
-        px, py = float(problem.x_m[ix]), float(problem.y_m[iy])
-        c, s = float(problem.cos_theta[it]), float(problem.sin_theta[it])
-        if any(core._point_in_robot(px, py, q) for q in problem.robots_xy_m):
-            continue
+    for px, py, c, s in _plc_poses(problem, poses):
         for r in range(problem.n_robots):
             in_view, mask, _ = core._robot_view(problem, px, py, c, s, r)
             seen |= {(r, k) for k in range(4) if in_view and mask >> k & 1}

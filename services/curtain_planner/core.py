@@ -202,15 +202,14 @@ class CurtainPlanner:
         self._warm_up()
 
     def _warm_up(self) -> None:
-        """Plan once with every robot at rest mid-range, so that the compiled kernels are built
-        (or loaded from numba's disk cache) for exactly the argument types of every later frame
-        now, not during the first frames: the planner is at full speed once it exists."""
+        """Plan once with every robot at rest at its zero pose, so that the compiled kernels are
+        built (or loaded from numba's disk cache) for exactly the argument types of every later
+        frame now, not during the first frames: the planner is at full speed once it exists."""
         now = time.time_ns()
         joints = {}
         for r in self.robots:
-            m = r.model
-            q = np.clip(np.zeros(len(m.joint_names)), m.lower_rad, m.upper_rad)
-            joints[r.robot_id] = JointSample(m.joint_names, q, np.zeros_like(q), now)
+            q = r.model.zero_q()
+            joints[r.robot_id] = JointSample(r.model.joint_names, q, np.zeros_like(q), now)
         self.plan(joints, now)
         self._velocity_index: dict[tuple[str, tuple[str, ...]], np.ndarray] = {}
 

@@ -69,7 +69,7 @@ __all__ = [
 RUNNING, STOPPING, STOPPED = "RUNNING", "STOPPING", "STOPPED"
 
 # Directions of the support lines that circumscribe a robot's projected hull (see
-# ``Arbiter._footprint``): 64 lines exceed the hull by at most ~2.5 % of an edge's length.
+# ``_footprint_at``): 64 lines exceed the hull by at most ~2.5 % of an edge's length.
 _HULL_ANGLES = np.linspace(0.0, 2.0 * np.pi, 64, endpoint=False)
 _HULL_DIRECTIONS = np.stack([np.cos(_HULL_ANGLES), np.sin(_HULL_ANGLES)], axis=1)  # (64, 2) unit
 
@@ -208,6 +208,20 @@ class _Robot:
         return self.state == RUNNING
 
 
+def _footprint_at(robot: _Robot, sensor: _Sensor, q: np.ndarray) -> tuple[float, float, np.ndarray]:
+    """The robot in the sensor frame at q: its y extent and the edge lines (D, 3)
+    ``(n_x, n_z, -h)`` of the polygon circumscribing the convex hull of its x-z projection
+    (``n . p - h <= 0`` inside, ``|n| = 1``): the support lines in D fixed directions. It
+    contains the hull (a superset: conservative) and costs one small matrix product instead of
+    a Qhull call on the stop path. The extreme samples span the same hull as all of them."""
+    chain = robot.chain
+    body = np.empty((len(chain.extreme), 3))
+    chain.geometry(q, np.zeros_like(q), robot.world_from_base, sensor.rot_t, sensor.trans, np.empty((len(chain.points_local), 3)), body)
+    support = (body[:, [0, 2]] @ _HULL_DIRECTIONS.T).max(axis=0)  # (D,)
+    planes = np.column_stack([_HULL_DIRECTIONS, -support])
+    return float(body[:, 1].min()), float(body[:, 1].max()), planes
+
+
 class Arbiter:
     """Per-robot permits for one cell. Not thread-safe: drive it from one loop.
 
@@ -273,8 +287,8 @@ class Arbiter:
                 runs={g: _Run() for g in guards},
             )
             self.robots[rc.id] = robot
-            for g in guards:  # build the compiled kinematics for the argument types of the stop path now
-                self._warm_footprint(robot, self.sensors[g])
+            for g in guards:  # numba compiles (or loads) on first use: now, not at the first stop
+                _footprint_at(robot, self.sensors[g], robot.model.zero_q())
             if not guards:
                 self._set(robot, "unguarded", "", "no sensor of the cell guards this robot", now_ns)
             robot.causes["joints"] = Cause("joints", "", "no joint data yet", now_ns)
@@ -639,33 +653,12 @@ class Arbiter:
                 log.info("%s frame %d: %d hit(s) far from every guarded robot, not a threat (%d so far)", det.sensor, det.frame_seq, unmapped, self.unmapped_hits)
         return out
 
-    def _warm_footprint(self, robot: _Robot, sensor: _Sensor) -> None:
-        """One footprint at a mid-range pose, cached nowhere (numba compiles, or loads from its
-        disk cache, on first use; a stop must not wait for that)."""
-        model = robot.model
-        q = np.clip(np.zeros(len(model.joint_names)), model.lower_rad, model.upper_rad)
-        saved = robot.q, robot.joints_ns
-        robot.q, robot.joints_ns = q, -1
-        self._footprint(robot, sensor)
-        robot.q, robot.joints_ns = saved
-        robot.footprint.pop(sensor.id, None)
-
     def _footprint(self, robot: _Robot, sensor: _Sensor) -> tuple[float, float, np.ndarray]:
-        """The robot in the sensor frame at its latest joints (cached per joint message): its
-        y extent and the edge lines (D, 3) ``(n_x, n_z, -h)`` of the polygon circumscribing the
-        convex hull of its x-z projection (``n . p - h <= 0`` inside, ``|n| = 1``): the support
-        lines in D fixed directions. It contains the hull (a superset: conservative) and costs
-        one small matrix product instead of a Qhull call on the stop path."""
+        """:func:`_footprint_at` the robot's latest joints, cached per joint message."""
         cached = robot.footprint.get(sensor.id)
         if cached is not None and cached[0] == robot.joints_ns:
             return cached[1]
-        # the extreme samples span the same convex hull as all of them, so the same extents
-        chain = robot.chain
-        body = np.empty((len(chain.extreme), 3))
-        chain.geometry(robot.q, np.zeros_like(robot.q), robot.world_from_base, sensor.rot_t, sensor.trans, np.empty((len(chain.points_local), 3)), body)
-        support = (body[:, [0, 2]] @ _HULL_DIRECTIONS.T).max(axis=0)  # (D,)
-        planes = np.column_stack([_HULL_DIRECTIONS, -support])
-        value = (float(body[:, 1].min()), float(body[:, 1].max()), planes)
+        value = _footprint_at(robot, sensor, robot.q)
         robot.footprint[sensor.id] = (robot.joints_ns, value)
         return value
 
