@@ -34,8 +34,11 @@ def _q(v: str) -> str:
 
 # SCHED_FIFO priorities of the safety path when the whole cell shares one machine: on the
 # real cell each sensor has its own Pi; here the reconstructor and the observer must not delay
-# a frame, a plan, a permit or the robot controllers (0 = normal scheduling).
-REALTIME = {"router": 30, "arbiter": 30, "driver": 25, "planner": 25, "sim": 20}
+# a frame, a plan, a permit or the robot controllers (0 = normal scheduling). The planner above
+# the driver: a plan takes ~0.3 ms, while a driver images for ~6 ms and, after a stall, works
+# off its buffered frames back to back; at the driver's level the planner could not publish the
+# curtain those frames need. The simulator (~30 % of a core) stays below both.
+REALTIME = {"router": 30, "arbiter": 30, "planner": 28, "driver": 25, "sim": 20}
 
 
 def demo_stack_text(*, cell: str, router: str, scenario: str, sim_args: list[str], planner_args: dict[str, list[str]],

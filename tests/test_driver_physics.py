@@ -324,3 +324,38 @@ def test_rolling_shutter_images_each_column_block_at_its_own_time(cell, model):
     lit_still = np.flatnonzero(still.image(planar_ranges(m, z - 0.5 * r), start).intensity[row] > 0.05)
     assert abs(lit_still.mean() - c_expected) > 2 * block_motion_cols
     del sfw
+
+
+def test_a_frame_imaged_late_shows_the_world_of_its_own_exposure(cell, model):
+    """The driver may image a buffered slot after newer snapshots have arrived (catching up after a
+    stall): the frame is rendered from the snapshots around its exposure, as the same frame
+    imaged on time, not from the newest."""
+    period = int(1e9 / cell.sensor("plc-blue").fps)
+    z, r, v = 2.3, 0.1, 4.0
+    m = SimDevice(model, cell, decimate=2).model
+
+    def world(t_ns):
+        pose = np.eye(4)
+        pose[:3, 3] = m.to_world(np.array([[-0.6 + v * t_ns / 1e9, 1.0, z]]))[0]
+        return WorldState(stamp_ns=t_ns, seq=1, sim_time_ns=t_ns, robots=[], positions=[],
+                          shapes=[Shape(owner="ball", kind="sphere", world_from_shape=pose, size_m=[r, 0.0, 0.0], reflectance=0.9)])
+
+    snapshots = [world(k * 10_000_000) for k in range(1, 31)]  # 100 Hz for 0.3 s: the ball moves 1.2 m
+    start = 100_000_000
+    row = int(round(m.cy + m.fy * 1.0 / z))
+    ranges = planar_ranges(m, z - 0.5 * r)
+    on_time = SimDevice(model, cell, seed=0, decimate=2, noise_sigma=0.0)
+    for w in snapshots:
+        if w.stamp_ns <= start + period:
+            on_time.set_world(w)
+    late = SimDevice(model, cell, seed=0, decimate=2, noise_sigma=0.0)
+    for w in snapshots:
+        late.set_world(w)
+    cols_on_time = np.flatnonzero(on_time.image(ranges, start).intensity[row] > 0.05)
+    cols_late = np.flatnonzero(late.image(ranges, start).intensity[row] > 0.05)
+    newest = SimDevice(model, cell, seed=0, decimate=2, noise_sigma=0.0)
+    newest.set_world(snapshots[-1])
+    cols_newest = np.flatnonzero(newest.image(ranges, start).intensity[row] > 0.05)
+    assert cols_on_time.size > 3 and cols_late.size > 3 and cols_newest.size > 3
+    assert abs(cols_late.mean() - cols_on_time.mean()) < 2.0
+    assert abs(cols_newest.mean() - cols_on_time.mean()) > 20.0  # the newest snapshot is 0.8 m further on

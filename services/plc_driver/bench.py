@@ -4,8 +4,9 @@ Full resolution by default (640 rows x 512 columns), the testbed's sensor plc-bl
 arms in motion (a new world every frame, their links from their joints) and a person standing in
 view, imaging a planar curtain through the arms' shoulders (the worst case for the renderer: every
 column's slab crosses the arms). Reports the median time of ``SimDevice.image()`` (fps =
-1000 / ms_p50) and, separately, of ``set_world()``. JSON names (fps, rows, cols, ms_p50) are read
-by tooling: keep them.
+1000 / ms_p50) and, separately, of ``set_world()``, which only queues the snapshot:
+``image()`` converts the snapshots it renders (robot links from their joints), so its time
+includes that. JSON names (fps, rows, cols, ms_p50) are read by tooling: keep them.
 """
 
 from __future__ import annotations

@@ -182,6 +182,15 @@ class DriverCore:
 
     # ------------------------------------------------------------------ frames
 
+    def curtain_stale_at(self, start_ns: int) -> bool:
+        """Would a safety frame starting at start_ns image a curtain older than the cell's
+        ``curtain_max_age_s`` at its capture (mid-exposure), which the arbiter refuses?"""
+        c = self.curtain
+        if c is None:
+            return False
+        capture_ns = start_ns + 0.5 * (self.model.width - 1) * self.model.column_time_s * 1e9
+        return capture_ns - c.stamp_ns > self.cell.safety.curtain_max_age_s * 1e9
+
     def step(self, start_ns: int) -> StepOutput:
         """Image one frame starting at start_ns and return what to publish."""
         slot = self.scheduler.next(start_ns)

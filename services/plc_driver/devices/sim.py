@@ -19,8 +19,13 @@ Physics per frame (DESIGN section 3; every approximation is listed in docs/plc_d
 2. Depth per pixel: the static scene (floor, configured boxes, the reference sheet) is cast
    once at construction; each frame only the dynamic primitives (robot links from their joints,
    actor shapes) are cast analytically inside the pixel rectangle each one projects to, and
-   combined by minimum depth. The world is rendered as last set (``set_world``): poses are not
-   interpolated over the rolling-shutter sweep; ``capture_ns`` is the frame's mid-exposure.
+   combined by minimum depth. ``set_world`` only queues a snapshot (the last ``WORLD_HISTORY``
+   are kept); each frame renders the two that bracket its exposure (the newest at or before
+   its start, the first at or after its end, else the newest), moving every solid linearly
+   between them over the rolling-shutter sweep in up to ``motion_blocks`` column blocks, and
+   extrapolating at most ``MAX_EXTRAPOLATION_S`` past the newest. So a frame imaged late (the
+   driver catching up on the camera's buffered slots) still shows the world of its own
+   exposure. ``capture_ns`` is the frame's mid-exposure.
 3. Return of pixel (v, c) with surface depth z and curtain depth z_c in column c:
    ``I = reflectance · max(0, 1 - |z - z_c| / (thickness(z_c)/2)) · power · (z_ref/z)²``
    with ``thickness = SensorModel.thickness_m``; zero where the surface point is shadowed from
@@ -37,6 +42,7 @@ Same world, same calls, same seed: same frames.
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 
@@ -57,6 +63,7 @@ SHADOW_EPS_M = 0.03  # a point is shadowed when the laser sees something this mu
 MOTION_BLOCKS = 8  # at most this many column blocks per frame, each rendered at its own exposure time
 MOTION_STEP_M = 0.01  # a solid gets enough blocks (1, 2, 4 or 8) to move less than this within one
 MAX_EXTRAPOLATION_S = 0.05
+WORLD_HISTORY = 24  # world snapshots kept (240 ms at the simulator's 100 Hz): the driver's backlog is shorter
 
 
 def decimated_config(cfg: SensorConfig, factor: int) -> SensorConfig:
@@ -177,6 +184,9 @@ class SimDevice:
         self._dz = m.column_dirs_xz[:, 1].copy()
         self._robot_bases: dict[str, np.ndarray] = {}
         self.motion_blocks = int(motion_blocks)
+        self._worlds: deque[WorldState] = deque(maxlen=WORLD_HISTORY)
+        self._converted: dict[int, tuple[WorldState, list[Solid]]] = {}
+        self._selected: tuple[WorldState | None, WorldState] | None = None
         self.set_solids([])
         self.world_stamp_ns = 0
 
@@ -224,8 +234,21 @@ class SimDevice:
     # ------------------------------------------------------------------ world
 
     def set_world(self, world: WorldState) -> None:
-        """Take the robots (by their joints, through the cell's robot models) and actor shapes
-        of a world snapshot. Robots the cell does not know are ignored."""
+        """Queue a world snapshot: robots (by their joints, through the cell's robot models) and
+        actor shapes; robots the cell does not know are ignored. A snapshot not newer than the
+        last one replaces the whole history (a new world, not a later instant of this one)."""
+        if self._worlds and world.stamp_ns <= self._worlds[-1].stamp_ns:
+            self._worlds.clear()
+            self._converted.clear()
+        self._worlds.append(world)
+        self.world_stamp_ns = world.stamp_ns
+
+    def _solids_of(self, world: WorldState) -> list[Solid]:
+        """The world's dynamic solids in the sensor frame (converted once per snapshot)."""
+        key = id(world)
+        cached = self._converted.get(key)
+        if cached is not None and cached[0] is world:
+            return cached[1]
         sfw = self._sensor_from_world
         solids: list[Solid] = []
         models = self.cell.robot_models
@@ -246,18 +269,39 @@ class SimDevice:
                 solids.append(solid_from_world(prim.kind, wfp, size, ROBOT_REFLECTANCE, sfw, owner=robot_id))
         for shape in world.shapes:
             solids.append(solid_from_world(shape.kind, shape.world_from_shape, shape.size_m, shape.reflectance, sfw, owner=shape.owner))
-        prev = self._solids if self._world_stamp is not None and world.stamp_ns > self._world_stamp else None
+        live = {id(w) for w in self._worlds}
+        for k in [k for k in self._converted if k not in live]:
+            del self._converted[k]
+        self._converted[key] = (world, solids)
+        return solids
+
+    def _select(self, start_ns: int) -> None:
+        """Render from the snapshots that bracket the frame starting at start_ns."""
+        if not self._worlds:
+            return
+        end_ns = start_ns + (self.model.width - 1) * self.model.column_time_s * 1e9
+        worlds = self._worlds
+        i1 = next((i for i, w in enumerate(worlds) if w.stamp_ns >= end_ns), len(worlds) - 1)
+        i0 = next((i for i in range(i1 - 1, -1, -1) if worlds[i].stamp_ns <= start_ns), i1 - 1)
+        w1, w0 = worlds[i1], (worlds[i0] if i0 >= 0 else None)
+        if self._selected is not None and self._selected[0] is w0 and self._selected[1] is w1:
+            return
+        self._selected = (w0, w1)
+        solids = self._solids_of(w1)
+        prev = self._solids_of(w0) if w0 is not None else None
         if prev is not None and _same_structure(prev, solids):
-            self._prev = (self._world_stamp, np.stack([x.sensor_from_shape for x in prev]) if prev else np.zeros((0, 4, 4)))
+            self._prev = (int(w0.stamp_ns), np.stack([x.sensor_from_shape for x in prev]) if prev else np.zeros((0, 4, 4)))
         else:
             self._prev = None
         self._set(solids)
-        self._world_stamp = int(world.stamp_ns)
-        self.world_stamp_ns = world.stamp_ns
+        self._world_stamp = int(w1.stamp_ns)
 
     def set_solids(self, solids: list[Solid]) -> None:
         """Replace the dynamic world with primitives already in the sensor frame (tests, benches);
         no motion history: the frame shows them as given."""
+        self._worlds.clear()
+        self._converted.clear()
+        self._selected = None
         self._prev = None
         self._world_stamp = None
         self._set(list(solids))
@@ -327,8 +371,10 @@ class SimDevice:
         return cmd, np.where(np.abs(actual) <= m.laser_half_fov_rad + 1e-9, actual, np.nan)  # blanked outside the FOV
 
     def depth_m(self) -> tuple[np.ndarray, np.ndarray]:
-        """Camera depth (H, W) f4 (inf = nothing) and reflectance (H, W) f4 of the current world
-        (computed once per world; do not modify)."""
+        """Camera depth (H, W) f4 (inf = nothing) and reflectance (H, W) f4 of the newest world
+        snapshot (computed once per world; do not modify)."""
+        if self._worlds:
+            self._select(self._worlds[-1].stamp_ns + 1)  # a frame starting after it: the newest, still
         if self._cache_depth is None:
             depth = self.static_depth_m.copy()
             refl = self._static_refl.copy()
@@ -401,6 +447,7 @@ class SimDevice:
         ranges = np.asarray(ranges_m, dtype=np.float64)
         if ranges.shape != (m.width,):
             raise ValueError(f"ranges_m must have shape ({m.width},), got {ranges.shape}")
+        self._select(int(start_ns))
         cmd, actual = self.galvo_angles(ranges)
         finite = np.isfinite(actual)
         if finite.any():
