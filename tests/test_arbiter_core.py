@@ -558,3 +558,50 @@ def test_a_hit_on_the_curtain_beside_the_robot_threatens_it_though_far_from_it_i
     points = grid[beside][:: max(1, beside.sum() // 20)]
     det = detection("plc-blue", 99, clock.now, points, owners=[-1] * len(points))
     assert arb.threatened("plc-blue", det, clock.now)["gp4-a1"].all()
+
+
+def _threatened_numpy(arb, sensor_id, det, now_ns):
+    """The mapping as numpy array code (the formulation the compiled kernel replaced)."""
+    sensor = arb.sensors[sensor_id]
+    in_sensor = sensor.model.to_sensor(det.points_world.astype(np.float64))
+    xz, y = in_sensor[:, [0, 2]], in_sensor[:, 1]
+    half_thickness = 0.5 * sensor.model.thickness_m(np.abs(in_sensor[:, 2]))
+    owner_names = np.array([*det.robots, ""], dtype=object)[det.owners]
+    out = {}
+    for robot_id in sensor.guards:
+        robot = arb.robots[robot_id]
+        own = owner_names == robot_id
+        if arb._fresh_q(robot, now_ns) is None:
+            mask = own | (owner_names == "")
+        else:
+            margin = sensor.margin_m if sensor.margin_m is not None else robot.default_margin_m[sensor.id]
+            reach = margin + half_thickness + arb.safety.position_uncertainty_m + arb.mapping_tolerance_m + robot.model.sampling_error_m
+            y_min, y_max, planes = arb._footprint(robot, sensor)
+            in_band = (y >= y_min - reach) & (y <= y_max + reach)
+            across = np.maximum((xz @ planes[:, :2].T + planes[:, 2]).max(axis=1), 0.0)
+            along = np.maximum(np.maximum(y_min - y, y - y_max), 0.0)
+            mask = (np.hypot(across, along) <= reach) | (own & in_band)
+        if mask.any():
+            out[robot_id] = mask
+    return out
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), stale_a1=st.booleans(), margin=st.sampled_from([None, 0.05, 1.0]))
+def test_the_compiled_mapping_equals_the_numpy_formulation(seed, stale_a1, margin):
+    rng = np.random.default_rng(seed)
+    clock = running(Clock())
+    arb = clock.arbiter
+    if margin is not None:
+        arb.on_curtain(curtain("plc-blue", clock.now, margin_m=margin), clock.now)
+    arb.on_joints(joints("gp4-a2", clock.now + 1, rng.uniform(-1.0, 1.0, 6)), clock.now + 1)
+    if stale_a1:
+        arb.robots["gp4-a1"].joints_ns = clock.now - int(2 * clock.cell.safety.joint_timeout_s * 1e9)
+    k = int(rng.integers(1, 200))
+    points = rng.uniform([1.5, 1.5, 0.0], [4.5, 4.5, 2.5], (k, 3))
+    det = detection("plc-blue", 99, clock.now, points, owners=rng.integers(-1, 2, k).tolist())
+    got = arb.threatened("plc-blue", det, clock.now)
+    want = _threatened_numpy(arb, "plc-blue", det, clock.now)
+    assert sorted(got) == sorted(want)
+    for robot_id in want:
+        assert (got[robot_id] == want[robot_id]).all()

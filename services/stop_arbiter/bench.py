@@ -15,6 +15,10 @@ every sensor, and robot statuses. Each trial:
 Frames go out every ``--frame-period-ms`` (default 4 ms: faster than a real PLC so that 1000
 trials fit in about a minute; the arbiter's per-frame work is the same). Prints
 ``{"p50_ms", "p99_ms", "trials", ...}`` with ``--json``.
+
+Beside the trials a :class:`common.stallprobe.StallProbe` measures the machine's own stalls
+(the hypervisor taking the CPUs away): the report adds their rate, how many trials overlapped
+one the probe saw, and the p99 of the other trials. ``p99_ms`` is always over every trial.
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ from common.config import load_cell
 from common.errors import ConfigError
 from common.messages import Detection, JointState, RobotStatus, decode, encode
 from common.realtime import settle_heap
+from common.stallprobe import StallProbe
 from services.stop_arbiter.core import WATCHED_SERVICES
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -157,6 +162,9 @@ def run_bench(cell_path: str, trials: int, frame_period_s: float, hits_per_frame
             raise RuntimeError("robot never got a run permit")
         settle_heap()  # the measuring process's own garbage collections stay out of the figures
         latencies = []
+        windows = []  # (t0, t1) perf_counter_ns per trial, for the stall probe
+        probe = StallProbe()
+        probe.__enter__()
         for _ in range(trials):
             for _ in range(tolerated):
                 player.frame(hits=True)
@@ -171,9 +179,11 @@ def run_bench(cell_path: str, trials: int, frame_period_s: float, hits_per_frame
             if t1 is None:
                 raise RuntimeError("the stop permit did not arrive within 2 s")
             latencies.append((t1 - t0) / 1e6)
+            windows.append((t0, t1))
             player.report_stopped()
             if not player.wait_allowed(True, 10.0, step=pace):
                 raise RuntimeError("robot did not resume after clear frames")
+        probe.__exit__(None, None, None)
         for token in tokens:
             token.undeclare()
         session.close()
@@ -189,6 +199,12 @@ def run_bench(cell_path: str, trials: int, frame_period_s: float, hits_per_frame
         router.close()
         tmp.cleanup()
     lat = np.array(latencies)
+    machine = {}
+    if probe.report is not None:
+        stalled = np.array([probe.report.overlaps(a, b) for a, b in windows])
+        machine = {**probe.report.summary(), "trials_overlapping_machine_stalls": int(stalled.sum())}
+        if (~stalled).any():
+            machine["p99_ms_outside_machine_stalls"] = round(float(np.percentile(lat[~stalled], 99)), 3)
     return {
         "p50_ms": round(float(np.percentile(lat, 50)), 3),
         "p99_ms": round(float(np.percentile(lat, 99)), 3),
@@ -200,6 +216,7 @@ def run_bench(cell_path: str, trials: int, frame_period_s: float, hits_per_frame
         "cell": cell.name,
         "realtime_priority": realtime_priority,
         **internal,
+        **machine,
     }
 
 

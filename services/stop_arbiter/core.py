@@ -50,6 +50,7 @@ from common.messages import (
 )
 from common.kinematics import Chain
 from common.sensor import SensorModel
+from services.stop_arbiter.kernels import hit_threats
 
 log = logging.getLogger("plcsafe.stop_arbiter")
 
@@ -172,11 +173,13 @@ class _Sensor:
     alive: dict[str, bool] = field(default_factory=lambda: {s: False for s in WATCHED_SERVICES})
     rot_t: np.ndarray = field(init=False)  # world point @ rot_t + trans = point in the sensor frame
     trans: np.ndarray = field(init=False)
+    planes_scratch: np.ndarray = field(init=False)  # (guards, D, 3): the guarded robots' support lines
 
     def __post_init__(self) -> None:
         sensor_from_world = self.model.sensor_from_world
         self.rot_t = np.ascontiguousarray(sensor_from_world[:3, :3].T)
         self.trans = np.ascontiguousarray(sensor_from_world[:3, 3])
+        self.planes_scratch = np.zeros((len(self.guards), len(_HULL_DIRECTIONS), 3))
 
 
 @dataclass
@@ -220,6 +223,16 @@ def _footprint_at(robot: _Robot, sensor: _Sensor, q: np.ndarray) -> tuple[float,
     support = (body[:, [0, 2]] @ _HULL_DIRECTIONS.T).max(axis=0)  # (D,)
     planes = np.column_stack([_HULL_DIRECTIONS, -support])
     return float(body[:, 1].min()), float(body[:, 1].max()), planes
+
+
+def _warm_up_hit_threats() -> None:
+    """Compile (or load) the mapping kernel for a Detection's arrays (read-only, as decoded)."""
+    points = np.zeros((1, 3), dtype=np.float32)
+    owners = np.zeros(1, dtype=np.int16)
+    points.flags.writeable = owners.flags.writeable = False
+    one = np.ones(1)
+    hit_threats(points, np.eye(3), np.zeros(3), 1e-3, 0.2, owners, np.zeros(1, dtype=np.int64), np.ones(1, dtype=np.bool_),
+                one, -one, one, np.zeros((1, len(_HULL_DIRECTIONS), 3)), np.empty((1, 1), dtype=np.bool_))
 
 
 class Arbiter:
@@ -292,6 +305,7 @@ class Arbiter:
             if not guards:
                 self._set(robot, "unguarded", "", "no sensor of the cell guards this robot", now_ns)
             robot.causes["joints"] = Cause("joints", "", "no joint data yet", now_ns)
+        _warm_up_hit_threats()
         for sensor in self.sensors.values():
             for robot_id in sensor.guards:
                 robot = self.robots[robot_id]
@@ -617,33 +631,31 @@ class Arbiter:
         k = det.points_world.shape[0]
         if k == 0:
             return {}
-        in_sensor = sensor.model.to_sensor(det.points_world.astype(np.float64))
-        xz = in_sensor[:, [0, 2]]
-        y = in_sensor[:, 1]
-        half_thickness = 0.5 * sensor.model.thickness_m(np.abs(in_sensor[:, 2]))
-        owner_names = np.array([*det.robots, ""], dtype=object)[det.owners]  # owner -1 -> ""
-        out: dict[str, np.ndarray] = {}
-        any_mask = np.zeros(k, dtype=bool)
-        for robot_id in sensor.guards:
+        guards = sensor.guards
+        n = len(guards)
+        fresh = np.zeros(n, dtype=np.bool_)
+        own_index = np.full(n, -1, dtype=np.int64)
+        reach = np.zeros(n)
+        y_min = np.zeros(n)
+        y_max = np.zeros(n)
+        planes = sensor.planes_scratch
+        slack = self.safety.position_uncertainty_m + self.mapping_tolerance_m
+        for r, robot_id in enumerate(guards):
             robot = self.robots[robot_id]
-            own = owner_names == robot_id
-            q = self._fresh_q(robot, now_ns)
-            if q is None:
-                mask = own | (owner_names == "")
-            else:
-                margin = sensor.margin_m if sensor.margin_m is not None else robot.default_margin_m[sensor.id]
-                reach = margin + half_thickness + self.safety.position_uncertainty_m + self.mapping_tolerance_m + robot.model.sampling_error_m
-                y_min, y_max, hull_planes = self._footprint(robot, sensor)
-                in_band = (y >= y_min - reach) & (y <= y_max + reach)
-                # Distance to the prism (x-z hull) x [y_min, y_max], which contains the robot:
-                # a lower bound on the 3D distance. The largest signed distance to the support
-                # lines is itself <= the distance to the polygon they bound.
-                across = np.maximum((xz @ hull_planes[:, :2].T + hull_planes[:, 2]).max(axis=1), 0.0)
-                along = np.maximum(np.maximum(y_min - y, y - y_max), 0.0)
-                mask = (np.hypot(across, along) <= reach) | (own & in_band)
-            if mask.any():
-                out[robot_id] = mask
-                any_mask |= mask
+            if robot_id in det.robots:
+                own_index[r] = det.robots.index(robot_id)
+            if self._fresh_q(robot, now_ns) is None:
+                continue
+            fresh[r] = True
+            margin = sensor.margin_m if sensor.margin_m is not None else robot.default_margin_m[sensor.id]
+            reach[r] = margin + slack + robot.model.sampling_error_m
+            y_min[r], y_max[r], planes[r] = self._footprint(robot, sensor)
+        masks = np.empty((n, k), dtype=np.bool_)
+        model = sensor.model
+        hit_threats(det.points_world, sensor.rot_t, sensor.trans, model.divergence_rad, model.baseline_m,
+                    det.owners, own_index, fresh, reach, y_min, y_max, planes, masks)
+        out = {robot_id: masks[r] for r, robot_id in enumerate(guards) if masks[r].any()}
+        any_mask = masks.any(axis=0)
         unmapped = int(k - any_mask.sum())
         if unmapped:
             self.unmapped_hits += unmapped
