@@ -31,7 +31,7 @@ from common.bus import free_loopback_port, loopback
 from common.config import load_cell
 from deploy.demo import ONE_MACHINE_SAFETY, REPO, SCENARIOS, Run, demo_stack_text, derive_cell
 from deploy.observe import Observer, scenario_actor_kinds
-from deploy.report import PAPER_DETECTION, PAPER_LATENCY_MS, curtain_rates, detections_per_actor, ground_truth, latency_table, match_trials, stops_summary
+from deploy.report import PAPER_DETECTION, PAPER_LATENCY_MS, curtain_rates, detections_per_actor, ground_truth, latency_table, match_trials, stop_after_frame, stops_summary
 
 TESTBED = REPO / "deploy" / "cells" / "testbed.toml"
 
@@ -118,6 +118,7 @@ def latency_main(argv: list[str]) -> int:
         table["intrusions"] = sum(e.mode == mode for e in ground_truth(obs.rec))
         table["unmatched"] = len(unmatched)
         table["stops_by_cause"] = stops_summary(obs.rec, trials)["by_cause"]
+        table["stop_after_frame_ms"] = stop_after_frame(obs.rec)
         result[mode] = table
     if args.json:
         print(json.dumps(result))

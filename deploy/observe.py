@@ -179,7 +179,7 @@ class Observer:
                     if d <= ATTRIBUTION_M:
                         actor_hits[o] = actor_hits.get(o, 0) + 1
         self.rec.detections.setdefault(det.sensor, []).append(DetectionRecord(
-            det.capture_ns, recv_ns, int(det.points_world.shape[0]), actor_hits, det.curtain_age_ns, det.healthy))
+            det.capture_ns, recv_ns, int(det.points_world.shape[0]), actor_hits, det.curtain_age_ns, det.healthy, det.stamp_ns))
 
     # ------------------------------------------------------------------ live view
 

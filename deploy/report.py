@@ -38,6 +38,7 @@ class DetectionRecord:
     actor_hits: dict[str, int]
     curtain_age_ns: int
     healthy: bool
+    stamp_ns: int = 0  # publication: the driver has processed the frame (0 = not recorded)
 
 
 @dataclass
@@ -201,6 +202,23 @@ def latency_table(trials: list[Trial], mode: str, curtain_hz: float | None) -> d
     }
 
 
+def stop_after_frame(rec: Recording) -> dict[str, Any]:
+    """Over every intrusion stop: the time from the publication of the Detection that tripped it
+    (the driver has processed the frame) to the permit withdrawal (the arbiter has published
+    it). The tripping Detection is the sensor's last one published before the arbiter received
+    it (the incident's ``detection_ns``); both stamps are wall clock of this machine."""
+    stamps = {s: sorted(d.stamp_ns for d in dets if d.stamp_ns) for s, dets in rec.detections.items()}
+    vals = []
+    for inc in rec.incidents.values():
+        st = stamps.get(inc.sensor)
+        if inc.cause != "intrusion" or not inc.permit_withdrawn_ns or not st:
+            continue
+        i = bisect.bisect_right(st, inc.detection_ns) - 1
+        if i >= 0:
+            vals.append((inc.permit_withdrawn_ns - st[i]) / 1e6)
+    return {"stops": len(vals), "median_ms": _stat(vals, 50), "p95_ms": _stat(vals, 95), "max_ms": max(vals) if vals else None}
+
+
 # --------------------------------------------------------------------------- rates
 
 
@@ -285,6 +303,7 @@ def build_report(rec: Recording) -> dict[str, Any]:
         "intrusions_without_new_stop": [{"actor": e.actor, "robot": e.robot, "at_s": (e.intrusion_ns - rec.started_ns) / 1e9} for e in unmatched],
         "detections_per_actor": detections_per_actor(rec),
         "stops": stops_summary(rec, trials),
+        "stop_after_frame": stop_after_frame(rec),
         "curtain_rates": rates,
     }
 
@@ -306,6 +325,10 @@ def render_markdown(report: dict[str, Any]) -> str:
                      f"{_fmt(lat['dynamic']['median_ms'][ev])} | {PAPER_LATENCY_MS['dynamic'][ev]} |")
     lines.append(f"| trials | {lat['planar']['trials']} | - | {lat['dynamic']['trials']} | - |")
     lines.append(f"| safety curtain rate, Hz | {_fmt(lat['planar']['curtain_hz'])} | 24 | {_fmt(lat['dynamic']['curtain_hz'])} | 7 |")
+    saf = report.get("stop_after_frame")
+    if saf and saf["stops"]:
+        lines += ["", f"STOP issued after the detecting frame was processed (its Detection published -> permit withdrawn), "
+                      f"over {saf['stops']} intrusion stops: median {_fmt2(saf['median_ms'])} ms, p95 {_fmt2(saf['p95_ms'])} ms, max {_fmt2(saf['max_ms'])} ms."]
     lines += ["", "## Detections per object", "", "| actor | kind | detected | frames with hits | hits |", "|---|---|---|---|---|"]
     for actor, d in report["detections_per_actor"].items():
         lines.append(f"| {actor} | {d['kind']} | {'yes' if d['detected'] else 'no'} | {d['frames']} | {d['hits']} |")

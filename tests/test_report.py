@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from common.messages import Incident, IntrusionEvent
-from deploy.report import CurtainRecord, DetectionRecord, Recording, build_report, match_trials, render_markdown, write_report
+from deploy.report import CurtainRecord, DetectionRecord, Recording, build_report, match_trials, render_markdown, stop_after_frame, write_report
 
 MS = 1_000_000
 T0 = 1_800_000_000_000_000_000
@@ -116,3 +116,17 @@ def test_write_report_files(tmp_path):
     png = (tmp_path / "timeline.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
     assert report["timeline_png"].endswith("timeline.png")
+
+
+def test_stop_after_frame_is_timed_from_the_tripping_detections_publication():
+    rec = _recording()
+    # plc-blue's Detections (60 Hz from T0) each published 3 ms after its capture
+    rec.detections["plc-blue"] = [dataclasses.replace(d, stamp_ns=d.capture_ns + 3 * MS) for d in rec.detections["plc-blue"]]
+    rec.incidents["i1"] = rec.incidents["i1"].model_copy(update={"detection_ns": T0 + 1090 * MS, "permit_withdrawn_ns": T0 + 1092 * MS})
+    out = stop_after_frame(rec)
+    # i1: received at 1090 ms, so tripped by frame 65 (captured 1083.33 ms, published 1086.33 ms),
+    # withdrawn at 1092 ms: 5.67 ms. i4 (received and withdrawn at 9650 ms): frame 578, published
+    # 9636.33 ms: 13.67 ms. i2 and i5 are plc-red's, which recorded no Detections; i3 is no intrusion.
+    assert out["stops"] == 2
+    assert out["median_ms"] == pytest.approx((5.667 + 13.667) / 2, abs=1e-2)
+    assert out["max_ms"] == pytest.approx(13.667, abs=1e-2)
