@@ -31,7 +31,7 @@ from common.bus import free_loopback_port, loopback
 from common.config import load_cell
 from deploy.demo import ONE_MACHINE_SAFETY, REPO, SCENARIOS, Run, demo_stack_text, derive_cell
 from deploy.observe import Observer, scenario_actor_kinds
-from deploy.report import PAPER_DETECTION, PAPER_LATENCY_MS, curtain_rates, detections_per_actor, ground_truth, latency_table, match_trials, stop_after_frame, stops_summary
+from deploy.report import PAPER_DETECTION, PAPER_LATENCY_MS, curtain_rates, detections_per_actor, ground_truth, latency_table, match_trials, missed_intrusions, stop_after_frame, stops_summary
 
 TESTBED = REPO / "deploy" / "cells" / "testbed.toml"
 
@@ -117,6 +117,10 @@ def latency_main(argv: list[str]) -> int:
         table = latency_table(trials, mode, hz)
         table["intrusions"] = sum(e.mode == mode for e in ground_truth(obs.rec))
         table["unmatched"] = len(unmatched)
+        missed = missed_intrusions(obs.rec, unmatched)
+        table["missed"] = len(missed)  # into a running robot, and no stop followed: a safety failure
+        table["missed_actors"] = [e.actor for e in missed]
+        table["per_trial"] = [{"actor": t.actor, "detected_ms": t.detected_ms, "stop_issued_ms": t.stop_issued_ms, "stopped_ms": t.stopped_ms} for t in trials if t.mode == mode]
         table["stops_by_cause"] = stops_summary(obs.rec, trials)["by_cause"]
         table["stop_after_frame_ms"] = stop_after_frame(obs.rec)
         result[mode] = table
@@ -158,7 +162,9 @@ def accuracy_main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="plcsafe bench accuracy", description=accuracy_main.__doc__)
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--objects", default=",".join(ACCURACY_SCENARIOS))
-    ap.add_argument("--decimate", type=int, default=2, help="simulated image decimation (default 2, as the demo)")
+    # Full resolution by default: only one sensor's services run, and at decimation 2 (the demo's)
+    # the pixel pitch at 3-4 m (~1.6 cm) exceeds a LEGO brick's 1.15 cm height (docs/experiments.md).
+    ap.add_argument("--decimate", type=int, default=1, help="simulated image decimation (default 1: full resolution)")
     ap.add_argument("--out", default="runs/bench-accuracy")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)

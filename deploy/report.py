@@ -184,6 +184,14 @@ def match_trials(rec: Recording, *, window_s: float = 2.0, lead_s: float = 3.0) 
     return trials, unmatched
 
 
+def missed_intrusions(rec: Recording, unmatched: list[GroundTruth]) -> list[GroundTruth]:
+    """The intrusions no stop answered (of :func:`match_trials`' unmatched ones): those into a
+    robot that was running — not already stopping or stopped for an earlier cause — when the
+    actor intruded. A safety failure of the run, not a matter of latency."""
+    state_at = _states_at(rec)
+    return [e for e in unmatched if any(state_at(r, e.intrusion_ns) in (None, "RUNNING") for r in e.robots)]
+
+
 def _stat(values: list[float], q: float) -> float | None:
     vals = [v for v in values if v is not None and math.isfinite(v)]
     return float(np.percentile(vals, q)) if vals else None
@@ -292,6 +300,7 @@ def stops_summary(rec: Recording, trials: list[Trial]) -> dict[str, Any]:
 def build_report(rec: Recording) -> dict[str, Any]:
     """The whole report as a JSON-able dict."""
     trials, unmatched = match_trials(rec)
+    missed = missed_intrusions(rec, unmatched)
     rates = curtain_rates(rec)
     hz = {m: _stat([r["safety_frames_hz"] for r in rates.values() if r["mode"] == m], 50) for m in ("planar", "dynamic")}
     return {
@@ -300,7 +309,8 @@ def build_report(rec: Recording) -> dict[str, Any]:
         "latency": {m: latency_table(trials, m, hz[m]) for m in ("planar", "dynamic")},
         "paper_latency_ms": PAPER_LATENCY_MS,
         "trials": [t.__dict__ for t in trials],
-        "intrusions_without_new_stop": [{"actor": e.actor, "robot": e.robot, "at_s": (e.intrusion_ns - rec.started_ns) / 1e9} for e in unmatched],
+        "intrusions_missed": [{"actor": e.actor, "robot": e.robot, "at_s": (e.intrusion_ns - rec.started_ns) / 1e9} for e in missed],
+        "intrusions_without_new_stop": [{"actor": e.actor, "robot": e.robot, "at_s": (e.intrusion_ns - rec.started_ns) / 1e9} for e in unmatched if e not in missed],
         "detections_per_actor": detections_per_actor(rec),
         "stops": stops_summary(rec, trials),
         "stop_after_frame": stop_after_frame(rec),
@@ -337,6 +347,10 @@ def render_markdown(report: dict[str, Any]) -> str:
               f"False stops (intrusion stops no actor explains): {len(st['false_stops'])}"]
     for f in st["false_stops"]:
         lines.append(f"- {f['robot']} at {f['at_s']:.1f} s ({f['sensor']}): {f['detail']}")
+    missed = report.get("intrusions_missed", [])
+    lines.append(f"Intrusions into a running robot that no stop answered within 2 s (missed): {len(missed)}")
+    for m in missed:
+        lines.append(f"- {m['actor']} into {m['robot']} at {m['at_s']:.1f} s")
     if report["intrusions_without_new_stop"]:
         lines.append(f"Intrusions into a robot already stopped (no new stop): {len(report['intrusions_without_new_stop'])}")
     lines += ["", "## Curtains", "", "| sensor | mode | curtains/s | safety frames/s | plan ms p50 / p99 | curtain age ms p50 / p99 | max frame gap ms | margin m |",

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from common.messages import Incident, IntrusionEvent
-from deploy.report import CurtainRecord, DetectionRecord, Recording, build_report, match_trials, render_markdown, stop_after_frame, write_report
+from deploy.report import CurtainRecord, DetectionRecord, Recording, build_report, match_trials, missed_intrusions, render_markdown, stop_after_frame, write_report
 
 MS = 1_000_000
 T0 = 1_800_000_000_000_000_000
@@ -84,6 +84,23 @@ def test_an_intrusion_into_a_robot_already_stopped_is_not_matched_to_its_next_st
     rec.states = [(T0, {"a1": "RUNNING"})]
     trials, _ = match_trials(rec)
     assert [t.incident_id for t in trials if t.robot == "a1"] == ["i1"]
+
+
+def test_an_intrusion_no_stop_answered_is_missed_unless_its_robot_was_already_stopped():
+    rec = _recording()
+    del rec.incidents["i1"]  # nothing stopped a1 for the hand
+    rec.states = [(T0, {"a1": "RUNNING", "a2": "RUNNING"})]
+    trials, unmatched = match_trials(rec)
+    assert [(e.actor, e.robot) for e in missed_intrusions(rec, unmatched)] == [("hand", "a1")]
+    report = build_report(rec)
+    assert [(m["actor"], m["robot"]) for m in report["intrusions_missed"]] == [("hand", "a1")]
+    assert report["intrusions_without_new_stop"] == []
+    assert "(missed): 1" in render_markdown(report)
+    # the same hand into a robot another cause had stopped already: not missed
+    rec.states = [(T0, {"a1": "RUNNING"}), (T0 + 900 * MS, {"a1": "STOPPED"})]
+    trials, unmatched = match_trials(rec)
+    assert missed_intrusions(rec, unmatched) == [] and [e.robot for e in unmatched] == ["a1"]
+    assert [m["robot"] for m in build_report(rec)["intrusions_without_new_stop"]] == ["a1"]
 
 
 def test_report_tables():
