@@ -203,7 +203,7 @@ def test_hits_follow_the_robot_through_its_joints():
     clock = running(Clock())
     arb = clock.arbiter
     q = np.array([np.pi / 2, 0, 0, 0, 0, 0])  # gp4-a1 turned to face +y
-    point = np.array([2.6, 3.9, 1.3])  # 0.55 m from the turned arm, 0.88 m from it at home
+    point = np.array([2.2, 3.95, 1.6])  # 0.76 m from the turned arm, 1.03 m from it at home
     det = detection("plc-blue", 99, clock.now, [point], owners=[-1])
     assert "gp4-a1" not in arb.threatened("plc-blue", det, clock.now)
     arb.on_joints(joints("gp4-a1", clock.now + 1, q), clock.now + 1)

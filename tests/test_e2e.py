@@ -33,8 +33,10 @@ B = {"gp4-b1", "gp4-b2"}
 
 def _start(tmp_path: Path, scenario: Path, decimate: int = 4) -> tuple[Run, int]:
     port = free_port()
+    # --repeat: the scenario's actors come back every duration_s, so that a pass made while the
+    # cell was still starting (robots stopped by its start-up watchdogs) is not the only one
     text = demo_stack_text(
-        cell=str(derive_cell(CELL.path, tmp_path, **ONE_MACHINE_SAFETY)), router=f"tcp/127.0.0.1:{port}", scenario=str(scenario), sim_args=["--duration-s", "120"],
+        cell=str(derive_cell(CELL.path, tmp_path, **ONE_MACHINE_SAFETY)), router=f"tcp/127.0.0.1:{port}", scenario=str(scenario), sim_args=["--duration-s", "120", "--repeat"],
         planner_args={}, driver_args={s: ["--decimate", str(decimate)] for s in SENSORS},
         arbiter_args=["--incident-log", str(tmp_path / "incidents.jsonl")], sensors=SENSORS, with_reconstructor=False)
     run = Run(text, tmp_path, port)
@@ -67,25 +69,30 @@ def test_person_walking_in_stops_that_robot_only_and_it_resumes(tmp_path):
     try:
         with Observer(CELL, loopback(port), actor_kinds=scenario_actor_kinds(str(scenario))) as obs:
             assert _pump_until(obs, lambda: _running(obs, A), 30), obs.state  # guarded and moving first
-            assert _pump_until(obs, lambda: bool(obs.rec.intrusions), 30), "the walker never reached gp4-a1's zone"
-            entered = {e.robot for e in obs.rec.intrusions}
-            assert entered <= A
-            # a stop for the intrusion: its own incident, or (when a watchdog of this loaded
-            # machine already held the robot stopped) the intrusion among the causes holding it
+            running_ns = time.time_ns()
+            # A stop for the walker: its own intrusion incident, or (when a watchdog of this loaded
+            # machine already held the robot stopped) the intrusion among the causes holding it.
+            # A sensor that sees the approach stops the arm before the walker reaches its zone
+            # (the curtain lies outside the zone by the arm's speed term), so the ground-truth zone
+            # entry may never come; the hits must lie on the walker.
             held_by_intrusion: set[str] = set()
 
-            def stopped_for_intrusion() -> bool:
-                held_by_intrusion.update(r for r in entered if "intrusion" in obs.state.get(r, ("", ""))[1])
-                return bool(held_by_intrusion) or any(i.cause == "intrusion" and i.robot in entered for i in obs.rec.incidents.values())
+            def stopped_for_walker() -> bool:
+                held_by_intrusion.update(r for r in A if "intrusion" in obs.state.get(r, ("", ""))[1])
+                own = any(i.cause == "intrusion" and i.robot in A and i.permit_withdrawn_ns >= running_ns for i in obs.rec.incidents.values())
+                return bool(held_by_intrusion) or own
 
-            assert _pump_until(obs, stopped_for_intrusion, 5)
+            assert _pump_until(obs, stopped_for_walker, 30), ("no stop for the walker", obs.state)
+            seen = [d for d in obs.rec.detections.get("plc-blue", []) if d.actor_hits.get("walker")]
+            assert seen, "stopped, but no plc-blue frame had hits on the walker"
+            assert {e.robot for e in obs.rec.intrusions} <= A
             # ... and then, once the walker has left, the robots of workstation A run again
             assert _pump_until(obs, lambda: _running(obs, A), 25)
             intrusion_stops = [i for i in obs.rec.incidents.values() if i.cause == "intrusion"]
-            assert all(i.robot in A for i in intrusion_stops)
             assert not any(i.robot in B for i in intrusion_stops)
-            if intrusion_stops:
-                first = min(intrusion_stops, key=lambda i: i.permit_withdrawn_ns)
+            mine = [i for i in intrusion_stops if i.robot in A and i.permit_withdrawn_ns >= running_ns]
+            if mine:
+                first = min(mine, key=lambda i: i.permit_withdrawn_ns)
                 assert first.hit_points_world.shape[0] > 0
             else:
                 assert held_by_intrusion

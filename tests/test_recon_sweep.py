@@ -130,9 +130,10 @@ def test_static_map_fed_back_silences_the_empty_cell_but_not_a_person():
     # Learn the static map from one sweep with the robots working (their joints on the bus).
     period_ns = int(1e9 / cfg.fps)
     # The sweep must reach every depth the safety curtain can put its foot at: the planner's
-    # floor fallback lies up to ~5.5 m deep from the end-wall mount, beyond the testbed's
-    # configured sweep_max_m (4.5 m), so this sweep runs on to 5.7 m.
-    depths = np.arange(cfg.sweep_min_m, 5.7, cfg.sweep_step_m) + 0.0043
+    # floor fallback lies up to ~6.5 m deep from the mount, beyond the testbed's configured
+    # sweep_max_m (4.9 m), and the 0.3 m-margin hulls come nearer than its sweep_min_m (2.9 m),
+    # so this sweep runs from 2.5 m to 6.7 m.
+    depths = np.arange(2.5, 6.7, cfg.sweep_step_m) + 0.0043
     dev = _device(sensor, world_state(CELL))
     frames = []
     for k, z in enumerate(depths):
