@@ -104,10 +104,11 @@ def latency_main(argv: list[str]) -> int:
         cell_path = derive_cell(TESTBED, run_dir, **ONE_MACHINE_SAFETY, strict=(mode == "dynamic_strict"))
         if not args.json:
             print(f"{mode}: {args.trials} reaches into gp4-a1 ...", file=sys.stderr)
-        # A fixed plane in front of the robots (as the sensor sees them) only catches what comes
-        # through it: for planar curtains the hand reaches from the sensor's side, from in
-        # front of the plane; dynamic curtains wrap the robots, so it comes from the open side.
-        scenario = (reach_scenario(args.trials, args.seed, from_azimuth_deg=180.0, dist_m=(1.7, 1.9), period_s=4.5)
+        # Both come from the table's open long side, which the sensor faces (it hangs over that
+        # side). A fixed plane in front of the robots (as the sensor sees them) only catches
+        # what comes through it: for planar curtains the hand starts further out, in front of
+        # the plane, from around the sensor's own direction (-116 deg from gp4-a1).
+        scenario = (reach_scenario(args.trials, args.seed, from_azimuth_deg=-110.0, dist_m=(1.7, 1.9), period_s=4.5)
                     if mode == "planar" else reach_scenario(args.trials, args.seed))
         obs = run_scenario(cell_path=cell_path, sensor="plc-blue", scenario_text=scenario,
                            run_dir=run_dir, mode=mode, planner_args=["--planar"] if mode == "planar" else [],

@@ -371,10 +371,11 @@ def scenario_to_toml(scenario: Scenario, header: str = "") -> str:
 
 # The generated benchmark scenarios kept in deploy/scenarios: (file, generator, kwargs).
 GENERATED = (
-    # thrown at gp4-b2 from the +x end of the cell (a face plc-red sees)
-    ("throw-cap.toml", "throw", {"kind": "cap", "seed": 1, "robot": "gp4-b2", "azimuth_deg": (-30.0, 50.0), "distance_m": (1.5, 2.2)}),
-    ("throw-paper-ball.toml", "throw", {"kind": "paper_ball", "seed": 2, "robot": "gp4-b2", "azimuth_deg": (-30.0, 50.0), "distance_m": (1.5, 2.2)}),
-    ("throw-lego.toml", "throw", {"kind": "lego_4x2", "seed": 3, "robot": "gp4-b2", "azimuth_deg": (-30.0, 50.0), "distance_m": (1.5, 2.2)}),
+    # thrown at gp4-b2 from the cell's open long side, around the direction of plc-red (which
+    # hangs over that side, -64 deg from gp4-b2's base): the faces of the zone it sees
+    ("throw-cap.toml", "throw", {"kind": "cap", "seed": 1, "robot": "gp4-b2", "azimuth_deg": (-105.0, -25.0), "distance_m": (1.5, 2.2)}),
+    ("throw-paper-ball.toml", "throw", {"kind": "paper_ball", "seed": 2, "robot": "gp4-b2", "azimuth_deg": (-105.0, -25.0), "distance_m": (1.5, 2.2)}),
+    ("throw-lego.toml", "throw", {"kind": "lego_4x2", "seed": 3, "robot": "gp4-b2", "azimuth_deg": (-105.0, -25.0), "distance_m": (1.5, 2.2)}),
     ("walk-in.toml", "walk", {"seed": 4, "robot": "gp4-a1"}),
 )
 
