@@ -88,6 +88,10 @@ class Observer:
             actor_kinds=dict(actor_kinds or {}),
         )
         self._worlds: deque[WorldState] = deque(maxlen=120)
+        # Detections wait for the world snapshot of their capture time before their hits are
+        # attributed to actors: on a loaded machine the world arrives after the Detection, and
+        # the latest snapshot then shows a walker 10-20 cm from where the frame saw him.
+        self._pending: deque[tuple[Detection, int]] = deque()
         self._planes: dict[str, _Plane] = {}  # planar sensors, once their curtain is seen
         self.health: dict[str, Health] = {}
         self.state: dict[str, tuple[str, str]] = {}
@@ -112,6 +116,7 @@ class Observer:
         return self
 
     def __exit__(self, *exc: Any) -> None:
+        self._attribute_pending(flush=True)
         self.rec.ended_ns = time.time_ns()
         if self.bus is not None:
             self.bus.close()
@@ -127,6 +132,7 @@ class Observer:
                 continue
             if isinstance(msg, WorldState):
                 self._worlds.append(msg)
+                self._attribute_pending()
                 for sh in msg.shapes:
                     self.rec.actor_kinds.setdefault(sh.owner, "other")
                 for sensor_id, plane in self._planes.items():
@@ -135,7 +141,8 @@ class Observer:
                         if sh.owner not in crossed and plane.touches(sh):
                             crossed[sh.owner] = msg.sim_time_ns
             elif isinstance(msg, Detection):
-                self._on_detection(msg, item.recv_ns)
+                self._pending.append((msg, item.recv_ns))
+                self._attribute_pending()
             elif isinstance(msg, SafetyCurtain):
                 if self.rec.sensor_modes.get(msg.sensor) == "planar" and msg.sensor not in self._planes:
                     plane = _Plane.of(SensorModel.from_config(self.cell.sensor(msg.sensor)), msg.ranges_m)
@@ -168,6 +175,18 @@ class Observer:
         if not self._worlds:
             return None
         return min(self._worlds, key=lambda w: abs(w.sim_time_ns - t_ns))
+
+    def _attribute_pending(self, flush: bool = False, wait_ns: int = 500_000_000) -> None:
+        """Record the waiting Detections whose capture time the world snapshots have reached
+        (or that waited wait_ns, or all of them when flush)."""
+        newest = self._worlds[-1].sim_time_ns if self._worlds else -1
+        now = time.time_ns()
+        while self._pending:
+            det, recv_ns = self._pending[0]
+            if not (flush or det.capture_ns <= newest or now - recv_ns > wait_ns):
+                break
+            self._pending.popleft()
+            self._on_detection(det, recv_ns)
 
     def _on_detection(self, det: Detection, recv_ns: int) -> None:
         actor_hits: dict[str, int] = {}

@@ -184,12 +184,20 @@ def match_trials(rec: Recording, *, window_s: float = 2.0, lead_s: float = 3.0) 
     return trials, unmatched
 
 
+# Actors that stay in a curtain long enough to owe a stop: a thrown object crosses one in a
+# frame or two, which the debounce (K frames) deliberately does not stop for (interference lasts
+# as long); throws are counted by detection (detections_per_actor), as the paper counts them.
+STAYING_KINDS = ("human", "hand")
+
+
 def missed_intrusions(rec: Recording, unmatched: list[GroundTruth]) -> list[GroundTruth]:
-    """The intrusions no stop answered (of :func:`match_trials`' unmatched ones): those into a
-    robot that was running — not already stopping or stopped for an earlier cause — when the
-    actor intruded. A safety failure of the run, not a matter of latency."""
+    """The intrusions no stop answered (of :func:`match_trials`' unmatched ones): those of a
+    person or a hand (:data:`STAYING_KINDS`; an actor of unknown kind counts) into a robot that
+    was running — not already stopping or stopped for an earlier cause — when it intruded. A
+    safety failure of the run, not a matter of latency."""
     state_at = _states_at(rec)
-    return [e for e in unmatched if any(state_at(r, e.intrusion_ns) in (None, "RUNNING") for r in e.robots)]
+    return [e for e in unmatched if rec.actor_kinds.get(e.actor, "human") in STAYING_KINDS
+            and any(state_at(r, e.intrusion_ns) in (None, "RUNNING") for r in e.robots)]
 
 
 def _stat(values: list[float], q: float) -> float | None:
@@ -217,14 +225,22 @@ def stop_after_frame(rec: Recording) -> dict[str, Any]:
     it (the incident's ``detection_ns``); both stamps are wall clock of this machine."""
     stamps = {s: sorted(d.stamp_ns for d in dets if d.stamp_ns) for s, dets in rec.detections.items()}
     vals = []
+    unresolved = 0
     for inc in rec.incidents.values():
         st = stamps.get(inc.sensor)
         if inc.cause != "intrusion" or not inc.permit_withdrawn_ns or not st:
             continue
         i = bisect.bisect_right(st, inc.detection_ns) - 1
-        if i >= 0:
-            vals.append((inc.permit_withdrawn_ns - st[i]) / 1e6)
-    return {"stops": len(vals), "median_ms": _stat(vals, 50), "p95_ms": _stat(vals, 95), "max_ms": max(vals) if vals else None}
+        # The observer may have missed the tripping Detection (its subscriber runs on the same
+        # loaded machine): the last one it holds is then older than a frame or two before the
+        # arbiter's receipt, and would time the stop from the wrong frame.
+        period = float(np.median(np.diff(st))) if len(st) > 1 else math.inf
+        if i < 0 or inc.detection_ns - st[i] > 2 * period:
+            unresolved += 1
+            continue
+        vals.append((inc.permit_withdrawn_ns - st[i]) / 1e6)
+    return {"stops": len(vals), "median_ms": _stat(vals, 50), "p95_ms": _stat(vals, 95), "max_ms": max(vals) if vals else None,
+            "unresolved": unresolved}
 
 
 # --------------------------------------------------------------------------- rates
@@ -338,7 +354,7 @@ def render_markdown(report: dict[str, Any]) -> str:
     saf = report.get("stop_after_frame")
     if saf and saf["stops"]:
         lines += ["", f"STOP issued after the detecting frame was processed (its Detection published -> permit withdrawn), "
-                      f"over {saf['stops']} intrusion stops: median {_fmt2(saf['median_ms'])} ms, p95 {_fmt2(saf['p95_ms'])} ms, max {_fmt2(saf['max_ms'])} ms."]
+                      f"over {saf['stops']} intrusion stops ({saf.get('unresolved', 0)} whose tripping Detection the observer missed left out): median {_fmt2(saf['median_ms'])} ms, p95 {_fmt2(saf['p95_ms'])} ms, max {_fmt2(saf['max_ms'])} ms."]
     lines += ["", "## Detections per object", "", "| actor | kind | detected | frames with hits | hits |", "|---|---|---|---|---|"]
     for actor, d in report["detections_per_actor"].items():
         lines.append(f"| {actor} | {d['kind']} | {'yes' if d['detected'] else 'no'} | {d['frames']} | {d['hits']} |")
@@ -352,7 +368,7 @@ def render_markdown(report: dict[str, Any]) -> str:
     for m in missed:
         lines.append(f"- {m['actor']} into {m['robot']} at {m['at_s']:.1f} s")
     if report["intrusions_without_new_stop"]:
-        lines.append(f"Intrusions into a robot already stopped (no new stop): {len(report['intrusions_without_new_stop'])}")
+        lines.append(f"Intrusions with no stop of their own (into a robot already stopped, or a thrown object's crossing): {len(report['intrusions_without_new_stop'])}")
     lines += ["", "## Curtains", "", "| sensor | mode | curtains/s | safety frames/s | plan ms p50 / p99 | curtain age ms p50 / p99 | max frame gap ms | margin m |",
               "|---|---|---|---|---|---|---|---|"]
     for s, r in report["curtain_rates"].items():

@@ -96,6 +96,10 @@ def test_an_intrusion_no_stop_answered_is_missed_unless_its_robot_was_already_st
     assert [(m["actor"], m["robot"]) for m in report["intrusions_missed"]] == [("hand", "a1")]
     assert report["intrusions_without_new_stop"] == []
     assert "(missed): 1" in render_markdown(report)
+    # a thrown object's crossing owes no stop (the debounce filters one-frame returns): not missed
+    rec.actor_kinds["hand"] = "cap"
+    assert missed_intrusions(rec, unmatched) == []
+    rec.actor_kinds["hand"] = "hand"
     # the same hand into a robot another cause had stopped already: not missed
     rec.states = [(T0, {"a1": "RUNNING"}), (T0 + 900 * MS, {"a1": "STOPPED"})]
     trials, unmatched = match_trials(rec)
@@ -146,4 +150,8 @@ def test_stop_after_frame_is_timed_from_the_tripping_detections_publication():
     # 9636.33 ms: 13.67 ms. i2 and i5 are plc-red's, which recorded no Detections; i3 is no intrusion.
     assert out["stops"] == 2
     assert out["median_ms"] == pytest.approx((5.667 + 13.667) / 2, abs=1e-2)
-    assert out["max_ms"] == pytest.approx(13.667, abs=1e-2)
+    assert out["max_ms"] == pytest.approx(13.667, abs=1e-2) and out["unresolved"] == 0
+    # the observer missed plc-blue's Detections after 9 s: i4 cannot be timed from its frame
+    rec.detections["plc-blue"] = [d for d in rec.detections["plc-blue"] if d.capture_ns < T0 + 9000 * MS]
+    out = stop_after_frame(rec)
+    assert out["stops"] == 1 and out["unresolved"] == 1 and out["max_ms"] == pytest.approx(5.667, abs=1e-2)
