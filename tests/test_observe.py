@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from common.config import load_cell
@@ -36,3 +38,35 @@ def test_a_shape_touches_the_plane_only_within_its_slab_and_extent():
     assert not plane.touches(_sphere_at(sensor, (unlit_x, 0.0, depth)))  # where no curtain is
     assert not plane.touches(_sphere_at(sensor, (0.0, depth * 2.0, depth)))  # above the camera's rows
     assert _Plane.of(sensor, np.full(sensor.width, np.nan)) is None
+
+
+def test_hits_are_attributed_with_the_world_of_their_frames_capture_time():
+    """On a loaded machine a Detection can arrive before the world snapshot of its capture time:
+    the observer waits for it instead of attributing the hits with an older one (a walker
+    0.3 m further back there: his true stop would count as false)."""
+    from common.messages import WorldState
+    from deploy.observe import Observer
+    from test_arbiter_support import detection
+
+    t0 = 1_800_000_000_000_000_000
+    obs = Observer(CELL, None)
+
+    def world(t_ns: int, x: float) -> WorldState:
+        pose = np.eye(4)
+        pose[:3, 3] = (x, 1.5, 1.2)
+        walker = Shape(owner="walker", kind="sphere", world_from_shape=pose, size_m=[0.1, 0, 0], reflectance=0.5)
+        return WorldState(stamp_ns=t_ns, seq=0, sim_time_ns=t_ns, robots=[], positions=[], shapes=[walker])
+
+    obs._worlds.append(world(t0, 1.0))
+    det = detection("plc-blue", 1, t0 + 101_000_000, [(1.3, 1.5, 1.2)])  # captured at t0 + 100 ms, on the walker there
+    obs._pending.append((det, time.time_ns()))
+    obs._attribute_pending()
+    assert "plc-blue" not in obs.rec.detections  # the world has not reached its capture time
+    obs._worlds.append(world(t0 + 100_000_000, 1.3))
+    obs._attribute_pending()
+    assert obs.rec.detections["plc-blue"][0].actor_hits == {"walker": 1}
+    # a Detection whose world never comes is recorded after the wait (with the nearest world)
+    late = detection("plc-blue", 2, t0 + 901_000_000, [(5.0, 5.0, 1.0)])
+    obs._pending.append((late, time.time_ns() - 600_000_000))
+    obs._attribute_pending()
+    assert len(obs.rec.detections["plc-blue"]) == 2 and obs.rec.detections["plc-blue"][1].actor_hits == {}
