@@ -717,7 +717,8 @@ class RobotModel:
         if not self.n_points:
             return 0.0
         model, data = self.pin_model, self._data()
-        jacobian = pin.computeJointJacobians(model, data, self._to_pin(qa))[:, self._idx_v]  # (6, n)
+        # (6, nv); Pinocchio hands a one-DoF model's Jacobian back as a flat (6,) array
+        jacobian = np.asarray(pin.computeJointJacobians(model, data, self._to_pin(qa))).reshape(6, -1)[:, self._idx_v]  # (6, n)
         base_from_joint = self._read_base_from_joints(data)
         points = self._points_from_joints(base_from_joint[None])[0]  # (P, 3) in base
         (vx, vy, vz), (wx, wy, wz) = jacobian[:3, :, None], jacobian[3:, :, None]  # (n, 1) each

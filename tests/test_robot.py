@@ -467,3 +467,18 @@ def test_mesh_collision_is_refused(tmp_path):
     )
     with pytest.raises(ValueError, match="unsupported collision geometry <mesh>"):
         RobotModel.from_urdf(path)
+
+
+def test_a_one_joint_robot_has_a_velocity_bound(tmp_path):
+    """Pinocchio returns a one-DoF model's Jacobian as a flat array; the bound still holds and
+    is tight: a vertical rod 0.25 m off a vertical axis, radius 0.05, turning at 2 rad/s."""
+    path = tmp_path / "one.urdf"
+    path.write_text(
+        '<robot name="one"><link name="base"/>'
+        '<link name="arm"><collision><origin xyz="0.25 0 0"/><geometry><cylinder radius="0.05" length="0.5"/></geometry></collision></link>'
+        '<joint name="j1" type="revolute"><parent link="base"/><child link="arm"/><origin xyz="0 0 0.3"/><axis xyz="0 0 1"/>'
+        '<limit lower="-3" upper="3" velocity="2" effort="10"/></joint></robot>'
+    )
+    m = RobotModel.from_urdf(path)
+    bound = m.point_velocity_bound_mps(np.zeros(1), np.array([2.0]))
+    assert 2.0 * 0.30 <= bound <= 2.0 * (0.30 + m.sampling_error_m) + 1e-9
