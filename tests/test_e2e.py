@@ -83,8 +83,9 @@ def test_person_walking_in_stops_that_robot_only_and_it_resumes(tmp_path):
                 return bool(held_by_intrusion) or own
 
             assert _pump_until(obs, stopped_for_walker, 30), ("no stop for the walker", obs.state)
-            seen = [d for d in obs.rec.detections.get("plc-blue", []) if d.actor_hits.get("walker")]
-            assert seen, "stopped, but no plc-blue frame had hits on the walker"
+            # (the observer records a Detection once the world of its capture time has come)
+            assert _pump_until(obs, lambda: any(d.actor_hits.get("walker") for d in obs.rec.detections.get("plc-blue", [])), 5), \
+                "stopped, but no plc-blue frame had hits on the walker"
             assert {e.robot for e in obs.rec.intrusions} <= A
             # ... and then, once the walker has left, the robots of workstation A run again
             assert _pump_until(obs, lambda: _running(obs, A), 25)
