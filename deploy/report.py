@@ -224,6 +224,7 @@ def stop_after_frame(rec: Recording) -> dict[str, Any]:
     it). The tripping Detection is the sensor's last one published before the arbiter received
     it (the incident's ``detection_ns``); both stamps are wall clock of this machine."""
     stamps = {s: sorted(d.stamp_ns for d in dets if d.stamp_ns) for s, dets in rec.detections.items()}
+    period = {s: float(np.median(np.diff(st))) if len(st) > 1 else math.inf for s, st in stamps.items()}  # its Detections' spacing
     vals = []
     unresolved = 0
     for inc in rec.incidents.values():
@@ -234,8 +235,7 @@ def stop_after_frame(rec: Recording) -> dict[str, Any]:
         # The observer may have missed the tripping Detection (its subscriber runs on the same
         # loaded machine): the last one it holds is then older than a frame or two before the
         # arbiter's receipt, and would time the stop from the wrong frame.
-        period = float(np.median(np.diff(st))) if len(st) > 1 else math.inf
-        if i < 0 or inc.detection_ns - st[i] > 2 * period:
+        if i < 0 or inc.detection_ns - st[i] > 2 * period[inc.sensor]:
             unresolved += 1
             continue
         vals.append((inc.permit_withdrawn_ns - st[i]) / 1e6)
@@ -313,6 +313,10 @@ def stops_summary(rec: Recording, trials: list[Trial]) -> dict[str, Any]:
 # --------------------------------------------------------------------------- report
 
 
+def _intrusion_row(rec: Recording, e: GroundTruth) -> dict[str, Any]:
+    return {"actor": e.actor, "robot": e.robot, "at_s": (e.intrusion_ns - rec.started_ns) / 1e9}
+
+
 def build_report(rec: Recording) -> dict[str, Any]:
     """The whole report as a JSON-able dict."""
     trials, unmatched = match_trials(rec)
@@ -325,8 +329,8 @@ def build_report(rec: Recording) -> dict[str, Any]:
         "latency": {m: latency_table(trials, m, hz[m]) for m in ("planar", "dynamic")},
         "paper_latency_ms": PAPER_LATENCY_MS,
         "trials": [t.__dict__ for t in trials],
-        "intrusions_missed": [{"actor": e.actor, "robot": e.robot, "at_s": (e.intrusion_ns - rec.started_ns) / 1e9} for e in missed],
-        "intrusions_without_new_stop": [{"actor": e.actor, "robot": e.robot, "at_s": (e.intrusion_ns - rec.started_ns) / 1e9} for e in unmatched if e not in missed],
+        "intrusions_missed": [_intrusion_row(rec, e) for e in missed],
+        "intrusions_without_new_stop": [_intrusion_row(rec, e) for e in unmatched if e not in missed],
         "detections_per_actor": detections_per_actor(rec),
         "stops": stops_summary(rec, trials),
         "stop_after_frame": stop_after_frame(rec),
