@@ -13,8 +13,8 @@ from hypothesis import strategies as st
 
 from common.config import load_cell
 from common.messages import Shape, WorldState
-from common.sensor import SensorModel
-from services.plc_driver.devices.sim import AMBIENT, REFERENCE_LEVEL, SimDevice, track_galvo
+from common.sensor import SensorModel, pixels_above
+from services.plc_driver.devices.sim import AMBIENT, NOISE_SIGMA, REFERENCE_LEVEL, SimDevice, track_galvo
 from services.plc_driver.geometry import Solid
 from services.plc_driver.scheduler import planar_ranges, random_ranges, reference_ranges
 
@@ -251,6 +251,30 @@ def test_same_seed_same_frames(cell, model):
         frames.append([dev.image(planar_ranges(dev.model, z), 0).intensity for z in (2.2, 2.3)])
     assert all(np.array_equal(a, b) for a, b in zip(frames[0], frames[1]))
     assert not np.array_equal(frames[0][0], frames[2][0])
+
+
+def test_read_noise_is_gaussian_and_new_in_every_frame(cell, model):
+    """The noise bank gives every pixel of every frame N(0, sigma) around the ambient level, and
+    no two frames share their noise at the same pixels (a frame may hold a shifted part of an
+    earlier one's: that is the bank)."""
+    dev = SimDevice(model, cell, seed=3, decimate=4, ambient=0.5)  # far from the clipping at 0 and 1
+    dev.set_laser(False)
+    off = np.full(dev.cols, np.nan)
+    x = np.stack([(dev.image(off, 0).intensity - 0.5) / NOISE_SIGMA for _ in range(300)])
+    assert abs(float(x.mean())) < 0.01 and abs(float(x.std()) - 1.0) < 0.01
+    assert abs(float(np.mean(np.abs(x) > 2.0)) - 0.0455) < 0.002  # the tails are Gaussian too
+    flat = x.reshape(len(x), -1)
+    r = [np.corrcoef(flat[i], flat[j])[0, 1] for i in range(0, 299, 7) for j in (i + 1, i + 5) if j < 300]
+    assert max(abs(v) for v in r) < 0.05
+
+
+@given(st.integers(1, 9), st.integers(1, 9), st.floats(0.0, 1.0), st.integers(0, 2**31))
+@settings(max_examples=50, deadline=None)
+def test_pixels_above_is_nonzero_of_the_mask(h, w, threshold, seed):
+    image = np.random.default_rng(seed).random((h, w), dtype=np.float32)
+    rows, cols = pixels_above(image, threshold)
+    r2, c2 = np.nonzero(image > threshold)
+    assert np.array_equal(rows, r2) and np.array_equal(cols, c2)
 
 
 def test_world_state_robots_and_actors_are_rendered(cell, model):

@@ -23,7 +23,7 @@ import numpy as np
 from common.config import Cell
 from common.errors import ConfigError
 from common.messages import Detection, Frame, Health, SafetyCurtain, StaticMap
-from common.sensor import SensorModel
+from common.sensor import SensorModel, pixels_above
 from services.plc_driver.detect import StaticMapIndex, find_hits, static_depth_m
 from services.plc_driver.devices.base import Device, DeviceFrame
 from services.plc_driver.health import HealthState, ReferenceMonitor
@@ -268,7 +268,7 @@ class DriverCore:
         )
 
     def _frame(self, df: DeviceFrame, slot: Slot, with_image: bool = False) -> Frame:
-        rows, cols = np.nonzero(df.intensity > self.noise_floor)
+        rows, cols = pixels_above(df.intensity, self.noise_floor)
         a, b = self.reference_columns
         keep = ((cols < a) | (cols >= b)) & np.isfinite(df.imaged_ranges_m[cols])
         rows, cols = rows[keep], cols[keep]

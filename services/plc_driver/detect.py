@@ -21,7 +21,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from common.config import StaticSection
-from common.sensor import SensorModel
+from common.sensor import SensorModel, pixels_above
 from services.plc_driver.geometry import View, cast_static
 
 
@@ -84,7 +84,7 @@ def find_hits(
 ) -> Hits:
     """Returns above noise_floor in intensity (H, W) not explained by the static scene, for a
     curtain imaged at imaged_ranges_m (W,) (NaN = laser off: such columns give no hits)."""
-    rows, cols = np.nonzero(intensity > noise_floor)
+    rows, cols = pixels_above(intensity, noise_floor)
     z_c = imaged_ranges_m * model.column_dirs_xz[:, 1]
     keep = np.isfinite(z_c[cols])
     a, b = ignore_columns

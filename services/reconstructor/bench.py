@@ -27,7 +27,7 @@ import numpy as np
 
 from common.config import Cell, load_cell
 from common.messages import Frame, WorldState
-from common.sensor import SensorModel
+from common.sensor import SensorModel, pixels_above
 from services.reconstructor.core import merge_arrays, merge_sweep, points_to_world
 from services.reconstructor.pipeline import Reconstructor
 from services.reconstructor.register import perturb_pose, pose_error
@@ -40,7 +40,7 @@ def planar_ranges(model: SensorModel, depth_m: float) -> np.ndarray:
 
 def sparse_frame(model: SensorModel, intensity: np.ndarray, ranges_m: np.ndarray, *, noise_floor: float, capture_ns: int, sweep_id: int, sweep_index: int, sweep_size: int, kind: str = "sweep") -> Frame:
     """A wire Frame of the pixels above the noise floor, as the driver publishes them."""
-    rows, cols = np.nonzero(intensity > noise_floor)
+    rows, cols = pixels_above(intensity, noise_floor)
     return Frame(
         stamp_ns=capture_ns, seq=max(sweep_index, 0), sensor=model.sensor_id, frame_seq=max(sweep_index, 0),
         capture_ns=capture_ns, kind=kind, rows=model.height, cols=model.width,

@@ -30,8 +30,12 @@ Physics per frame (DESIGN section 3; every approximation is listed in docs/plc_d
    ``I = reflectance · max(0, 1 - |z - z_c| / (thickness(z_c)/2)) · power · (z_ref/z)²``
    with ``thickness = SensorModel.thickness_m``; zero where the surface point is shadowed from
    the laser origin (a shadow map of the world seen from the laser, at half resolution).
-4. Camera: ``+ ambient + N(0, noise_sigma)`` per pixel (seeded ``numpy.random.default_rng``),
-   clipped to 0..1 (saturation).
+4. Camera: ``+ ambient + N(0, noise_sigma)`` per pixel, clipped to 0..1 (saturation). The
+   read noise is drawn ahead into a bank of unit-normal frames (seeded
+   ``numpy.random.default_rng``); each frame reads one bank frame at a random row and column
+   offset, and ``NOISE_REFRESH_ROWS`` bank rows are redrawn per frame. Every pixel of every
+   frame is N(0, noise_sigma); drawing a full frame of normals instead costs ~5 ms here, a
+   third of a 60 Hz frame.
 
 The reference sheet is a white target behind an attenuating filter, fixed at
 ``reference.range_m`` in the reference columns of every frame, so its return on a reference
@@ -63,6 +67,9 @@ SHADOW_EPS_M = 0.03  # a point is shadowed when the laser sees something this mu
 MOTION_BLOCKS = 8  # at most this many column blocks per frame, each rendered at its own exposure time
 MOTION_STEP_M = 0.01  # a solid gets enough blocks (1, 2, 4 or 8) to move less than this within one
 MAX_EXTRAPOLATION_S = 0.05
+NOISE_BANK_FRAMES = 4  # frames of read noise drawn ahead
+NOISE_BANK_PAD = 64  # a frame reads its bank frame at a random offset of up to this many rows and columns
+NOISE_REFRESH_ROWS = 16  # bank rows redrawn per frame: the whole bank is new every ~180 frames
 WORLD_HISTORY = 24  # world snapshots kept (240 ms at the simulator's 100 Hz): the driver's backlog is shorter
 
 
@@ -182,6 +189,8 @@ class SimDevice:
         self._u = self.camera.u.astype(np.float32)
         self._s = self.camera.s.astype(np.float32)
         self._dz = m.column_dirs_xz[:, 1].copy()
+        self._noise = self._rng.standard_normal((NOISE_BANK_FRAMES, m.height + NOISE_BANK_PAD, m.width + NOISE_BANK_PAD), dtype=np.float32)
+        self._noise_row = 0  # the next bank row to redraw (rows of all bank frames in turn)
         self._robot_bases: dict[str, np.ndarray] = {}
         self.motion_blocks = int(motion_blocks)
         self._worlds: deque[WorldState] = deque(maxlen=WORLD_HISTORY)
@@ -441,6 +450,20 @@ class SimDevice:
             lit[r0:r1, c0:c1] = np.abs(depth[r0:r1, c0:c1] - zc[c0:c1]) < half[c0:c1]
         return depth, refl, lit
 
+    def _read_noise(self) -> np.ndarray:
+        """(H, W) float32 ambient + N(0, noise_sigma): a window of the noise bank, then the bank's
+        next rows redrawn."""
+        m = self.model
+        k, dy, dx = self._rng.integers((NOISE_BANK_FRAMES, NOISE_BANK_PAD + 1, NOISE_BANK_PAD + 1))
+        img = np.multiply(self._noise[k, dy:dy + m.height, dx:dx + m.width], np.float32(self.noise_sigma))
+        img += np.float32(self.ambient)
+        rows = self._noise.reshape(-1, self._noise.shape[2])
+        r = self._noise_row
+        n = min(NOISE_REFRESH_ROWS, rows.shape[0] - r)
+        self._rng.standard_normal(out=rows[r:r + n], dtype=np.float32)
+        self._noise_row = (r + n) % rows.shape[0]
+        return img
+
     def image(self, ranges_m: np.ndarray, start_ns: int) -> DeviceFrame:
         """Image the curtain ranges_m (W,) (m along each column's ray; NaN = laser off)."""
         m = self.model
@@ -457,9 +480,7 @@ class SimDevice:
         imaged = m.ranges_from_laser_angles(actual)
         commanded = np.where(np.isfinite(cmd), ranges, np.nan)
 
-        img = self._rng.standard_normal((m.height, m.width), dtype=np.float32)
-        img *= self.noise_sigma
-        img += self.ambient
+        img = self._read_noise()
         if self._laser_on and self.laser_power > 0 and np.isfinite(imaged).any():
             zc = (imaged * self._dz).astype(np.float32)
             half = (0.5 * m.thickness_m(zc)).astype(np.float32)
