@@ -7,7 +7,8 @@ first hit frame (detected), the permit withdrawal (STOP issued) and the robot at
 
 ``plcsafe bench accuracy``: 20 trials each of a person walking in and a cap, a paper ball and
 a LEGO 4x2 brick thrown across the curtains; an object counts as detected when any safety frame
-has hits on it (attributed with ground truth).
+has hits on it (attributed with ground truth). ``--replay`` runs the same scenarios in one
+process instead (``deploy/replay.py``) and says why each miss was missed.
 
 Each run starts only the services it needs (router, simulator, arbiter, the planner and driver
 of the sensor concerned) under the stack supervisor, so that the frame rate is what one sensor
@@ -167,6 +168,8 @@ def accuracy_main(argv: list[str]) -> int:
     # the pixel pitch at 3-4 m (~1.6 cm) exceeds a LEGO brick's 1.15 cm height (docs/experiments.md).
     ap.add_argument("--decimate", type=int, default=1, help="simulated image decimation (default 1: full resolution)")
     ap.add_argument("--out", default="runs/bench-accuracy")
+    ap.add_argument("--replay", action="store_true",
+                    help="replay in one process, every slot of the schedule kept, and say why each miss was missed (deploy/replay.py)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     out_root = (Path(args.out) / time.strftime("%Y%m%d-%H%M%S")).resolve()
@@ -175,7 +178,12 @@ def accuracy_main(argv: list[str]) -> int:
         fname, sensor = ACCURACY_SCENARIOS[kind]
         text = _first_actors((SCENARIOS / fname).read_text(), args.trials)
         if not args.json:
-            print(f"{kind}: {args.trials} trials ({fname}, {sensor}) ...", file=sys.stderr)
+            print(f"{kind}: {args.trials} trials ({fname}, {sensor}{', replay' if args.replay else ''}) ...", file=sys.stderr)
+        if args.replay:
+            from deploy.replay import replay, replay_result
+
+            result[kind] = replay_result(replay(TESTBED, text, sensor, decimate=args.decimate), kind)
+            continue
         obs = run_scenario(cell_path=derive_cell(TESTBED, out_root / kind, **ONE_MACHINE_SAFETY), sensor=sensor, scenario_text=text, run_dir=out_root / kind, mode="dynamic",
                            planner_args=[], decimate=args.decimate, quiet=args.json)
         per = detections_per_actor(obs.rec)
@@ -189,5 +197,6 @@ def accuracy_main(argv: list[str]) -> int:
         print(json.dumps(result, indent=2))
         for kind, r in result.items():
             p = PAPER_DETECTION[kind]
-            print(f"{kind:11s} {r['detected']:2d}/{r['trials']:2d}   (paper {p[0]}/{p[1]})")
+            why = "".join(f"\n    {a}: {w}" for a, w in r.get("why_missed", {}).items())
+            print(f"{kind:11s} {r['detected']:2d}/{r['trials']:2d}   (paper {p[0]}/{p[1]}){why}")
     return 0

@@ -248,7 +248,11 @@ def scenario_actor_kinds(path: str) -> dict[str, str]:
 
     from common.tomlfile import read_toml
 
-    data = read_toml(Path(path), "scenario TOML file")
+    return actor_kinds(read_toml(Path(path), "scenario TOML file"))
+
+
+def actor_kinds(data: dict) -> dict[str, str]:
+    """Actor id -> object class from a scenario's parsed TOML."""
     out = {}
     for a in data.get("actors", []):
         kind = a.get("kind")
