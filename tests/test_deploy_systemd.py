@@ -109,6 +109,14 @@ def test_each_host_gets_its_units(rendered):
         assert "u plcsafe " in (r.out / "sysusers.d" / "plcsafe.conf").read_text()
 
 
+def test_the_safety_path_runs_under_sched_fifo_and_the_reconstructor_does_not(rendered):
+    stack, _ = rendered
+    prio = {s.name: s.systemd.realtime_priority for s in stack.services if s.systemd.unit}
+    assert prio["router"] == prio["arbiter"] == 30
+    assert prio["planner-blue"] == prio["planner-red"] == 28 > prio["driver-blue"] == prio["driver-red"] == 25
+    assert prio["reconstructor"] is None
+
+
 def test_units_parse_with_the_required_keys(rendered):
     stack, by_host = rendered
     for host, r in by_host.items():
@@ -134,9 +142,12 @@ def test_units_parse_with_the_required_keys(rendered):
                 assert "NUMBA_CACHE_DIR=/var/cache/plcsafe/" in " ".join(eff[("Service", "Environment")])
             for key, value in [("NoNewPrivileges", "yes"), ("ProtectSystem", "strict"), ("ProtectHome", "yes"),
                                ("PrivateTmp", "yes"), ("ProtectKernelTunables", "yes"), ("ProtectKernelModules", "yes"),
-                               ("ProtectControlGroups", "yes"), ("LockPersonality", "yes"), ("RestrictSUIDSGID", "yes"),
-                               ("RestrictRealtime", "yes")]:
+                               ("ProtectControlGroups", "yes"), ("LockPersonality", "yes"), ("RestrictSUIDSGID", "yes")]:
                 assert last(eff, "Service", key) == value, (unit, key)
+            rt = svc.systemd.realtime_priority  # the safety path runs under SCHED_FIFO, set by systemd
+            assert last(eff, "Service", "RestrictRealtime") == ("yes" if rt is None else "no"), unit
+            if rt is not None:
+                assert (last(eff, "Service", "CPUSchedulingPolicy"), last(eff, "Service", "CPUSchedulingPriority")) == ("fifo", str(rt)), unit
             assert eff[("Service", "CapabilityBoundingSet")] == [""]  # no capabilities at all
             families = set(last(eff, "Service", "RestrictAddressFamilies").split())
             assert {"AF_INET", "AF_INET6", "AF_UNIX"} <= families and "AF_PACKET" not in families
