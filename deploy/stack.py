@@ -7,7 +7,10 @@ restarts a service that fails (``restart = "on-failure"``) with exponential back
 ``max_restarts`` within ``restart_window_s`` and then leaves it down — the arbiter's
 watchdogs turn a missing driver or planner into a stop, so down is the safe state. Each
 service logs to ``<run-dir>/logs/<service>.log`` (stdout and stderr, appended, with a header
-line per start). ``<run-dir>/state.json`` and ``<run-dir>/supervisor.pid`` let ``ps`` and
+line per start). A log that grows past the stack's ``log_max_mb`` is rotated in place
+(copied to ``<service>.log.1``, older ones shifted up to ``log_keep``, then truncated: the
+service keeps writing to the same open file, so it is never blocked and needs no signal; a
+line written during the copy may be lost). ``<run-dir>/state.json`` and ``<run-dir>/supervisor.pid`` let ``ps`` and
 ``down`` find the supervisor from another shell.
 
 The supervisor starts services as processes and never imports one. It opens its Zenoh
@@ -21,6 +24,7 @@ import json
 import logging
 import os
 import shlex
+import shutil
 import signal
 import socket
 import subprocess
@@ -39,6 +43,21 @@ log = logging.getLogger("plcsafe.stack")
 
 STEP_S = 0.05  # supervision loop period
 STATE_PERIOD_S = 1.0  # state.json is rewritten at least this often (and on every change)
+LOG_CHECK_S = 5.0  # the services' log sizes are checked this often
+
+
+def rotate_log(path: Path, keep: int) -> None:
+    """Rotate a log another process appends to: shift ``path.1..`` up (the oldest beyond keep is
+    dropped), copy path to ``path.1``, truncate path. The writer keeps its descriptor (opened
+    with O_APPEND, so its next write lands at the new end)."""
+    oldest = path.with_name(f"{path.name}.{keep}")
+    oldest.unlink(missing_ok=True)
+    for i in range(keep - 1, 0, -1):
+        older = path.with_name(f"{path.name}.{i}")
+        if older.exists():
+            older.rename(path.with_name(f"{path.name}.{i + 1}"))
+    shutil.copyfile(path, path.with_name(f"{path.name}.1"))
+    os.truncate(path, 0)
 
 
 def _iso(t: float) -> str:
@@ -214,6 +233,7 @@ class Supervisor:
         self._by_name = {c.name: c for c in self.children}
         self._dirty = True
         self._last_state = 0.0
+        self._next_log_check = 0.0
         self.started_at = time.time()
 
     # ------------------------------------------------------------------ loop
@@ -235,8 +255,12 @@ class Supervisor:
             self.close()
 
     def step(self) -> None:
-        """One pass over every service: reap, start, check readiness, escalate stops."""
+        """One pass over every service: reap, start, check readiness, escalate stops (and, every
+        LOG_CHECK_S, rotate the logs grown past the stack's limit)."""
         now = time.monotonic()
+        if now >= self._next_log_check:
+            self._next_log_check = now + LOG_CHECK_S
+            self.rotate_logs()
         for c in self.children:
             if c.proc is not None and c.proc.poll() is not None:
                 self._on_exit(c, now)
@@ -298,6 +322,25 @@ class Supervisor:
         if c.status != status or c.note != note:
             c.status, c.note = status, note
             self._dirty = True
+
+    def rotate_logs(self) -> None:
+        """Rotate every service log (and the detached supervisor's own) larger than the stack's
+        ``log_max_bytes``."""
+        for c, path in [(c, c.log_path) for c in self.children] + [(None, self.logs_dir / "supervisor.log")]:
+            try:
+                size = path.stat().st_size
+            except OSError:
+                continue
+            if size <= self.stack.log_max_bytes:
+                continue
+            try:
+                rotate_log(path, self.stack.log_keep)
+            except OSError as exc:
+                log.warning("cannot rotate the log %s: %s", path, exc)
+                continue
+            if c is not None:
+                self._log_line(c, f"log rotated at {size} bytes (previous: {path.name}.1)")
+            log.info("log %s rotated at %d bytes", path.name, size)
 
     def _log_line(self, c: Child, text: str) -> None:
         line = f"==== {_iso(time.time())} plcsafe up: {text}\n".encode()

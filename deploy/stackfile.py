@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import re
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal, Optional
 
@@ -67,6 +67,8 @@ class StackSection(_Strict):
     router: str = Field("tcp/127.0.0.1:7447", description="the central router endpoint every client connects to")
     prefix: Optional[str] = Field(None, description="key prefix; default: the cell file's prefix")
     env: dict[str, str] = Field(default_factory=dict, description="environment of every service")
+    log_max_mb: float = Field(64.0, gt=0, le=100_000, description="plcsafe up: a service's log is rotated once it grows past this many MB")
+    log_keep: int = Field(3, ge=1, le=100, description="plcsafe up: rotated logs kept per service (<service>.log.1 is the newest)")
 
     @field_validator("name")
     @classmethod
@@ -164,6 +166,8 @@ class Stack:
     env: dict[str, str]
     hosts: dict[str, HostSection]
     services: tuple[ServiceSpec, ...]  # topological order: every service after its dependencies
+    log_max_bytes: int = 64 << 20  # plcsafe up: rotate a service's log past this size
+    log_keep: int = 3  # rotated logs kept per service
 
     def service(self, name: str) -> ServiceSpec:
         for s in self.services:
@@ -192,7 +196,7 @@ class Stack:
             parse_endpoint(router)
         except ValueError as exc:
             raise ConfigError(self.path, "--router", router, str(exc)) from None
-        return Stack(self.path, self.name, self.cell, router, self.prefix, self.env, self.hosts, self.services)
+        return replace(self, router=router)
 
     def values(self, host: str) -> dict[str, str]:
         """What the ``{placeholders}`` of a command stand for."""
@@ -287,7 +291,8 @@ def _check(path: Path, doc: StackFile) -> Stack:
         if s.restart_backoff_max_s < s.restart_backoff_s:
             raise ConfigError(path, f"{f}.restart_backoff_max_s", s.restart_backoff_max_s, f">= restart_backoff_s ({s.restart_backoff_s})")
     order = _topological(path, services)
-    return Stack(path.resolve(), doc.stack.name, cell, doc.stack.router, prefix, dict(doc.stack.env), dict(doc.hosts), order)
+    return Stack(path.resolve(), doc.stack.name, cell, doc.stack.router, prefix, dict(doc.stack.env), dict(doc.hosts), order,
+                 log_max_bytes=int(doc.stack.log_max_mb * (1 << 20)), log_keep=doc.stack.log_keep)
 
 
 def _cell_arg(path: Path, cell: str) -> str:
