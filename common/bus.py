@@ -131,14 +131,25 @@ def loopback(port: int, *, mode: str = "client") -> ZenohOptions:
 
 
 def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
-    """Build a zenoh.Config from the standard options. A bad --cfg raises ValueError naming it."""
-    conf = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
+    """Build a zenoh.Config from the standard options. An option zenoh refuses (--config file,
+    --mode, --connect, --listen, --cfg) raises ValueError naming it."""
+
+    def insert(option: str, key: str, value: str) -> None:
+        try:
+            conf.insert_json5(key, value)
+        except Exception as exc:  # zenoh.ZError
+            raise ValueError(f"{option}: zenoh rejected it: {exc}") from None
+
+    try:
+        conf = zenoh.Config.from_file(opts.config_file) if opts.config_file else zenoh.Config()
+    except Exception as exc:  # zenoh.ZError: unreadable or invalid
+        raise ValueError(f"--config {opts.config_file}: {exc}") from None
     mode = opts.mode or ("client" if opts.connect else "peer")
-    conf.insert_json5("mode", json.dumps(mode))
+    insert(f"--mode {mode}", "mode", json.dumps(mode))
     if opts.connect:
-        conf.insert_json5("connect/endpoints", json.dumps(list(opts.connect)))
+        insert(f"--connect {' '.join(opts.connect)}", "connect/endpoints", json.dumps(list(opts.connect)))
     if opts.listen:
-        conf.insert_json5("listen/endpoints", json.dumps(list(opts.listen)))
+        insert(f"--listen {' '.join(opts.listen)}", "listen/endpoints", json.dumps(list(opts.listen)))
     if opts.no_multicast_scouting:
         conf.insert_json5("scouting/multicast/enabled", "false")
     overridden = set()
@@ -146,10 +157,7 @@ def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
         key, sep, value = item.partition(":")
         if not sep or not key:
             raise ValueError(f"--cfg {item!r}: expected KEY:VALUE with a JSON5 value")
-        try:
-            conf.insert_json5(key, value)
-        except Exception as exc:
-            raise ValueError(f"--cfg {item!r}: zenoh rejected it: {exc}") from None
+        insert(f"--cfg {item!r}", key, value)
         overridden.add(key)
     if "transport/link/tx/lease" not in overridden:
         conf.insert_json5("transport/link/tx/lease", str(DEFAULT_LEASE_MS))

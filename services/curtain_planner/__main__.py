@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 
-from common.bus import Shutdown, ZenohOptions, add_zenoh_args
-from common.config import load_cell
+from common.bus import Shutdown
+from common.cli import UsageError, add_common_args, load_service_cell, service_main, setup_logging, zenoh_options
 from common.errors import ConfigError
-from common.realtime import add_realtime_arg, apply_realtime
+from common.realtime import apply_realtime
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -23,36 +22,31 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--capture-lead-ms", type=float, default=None, help="plan for the pose this long after now (default: planning + transport + half a frame)")
     ap.add_argument("--fixed-margin-m", type=float, default=None, help="grow hulls by this fixed margin instead of the computed one (the paper: 0.30)")
     ap.add_argument("--flag-unlit", action="store_true", help="flag (stop) a robot when some of its curtain lies outside the laser's fan")
-    add_realtime_arg(ap)
     ap.add_argument("--planar", action="store_true", help="image a fixed planar curtain instead (the paper's baseline), placed at the front of the first envelope unless --planar-depth-m")
     ap.add_argument("--planar-depth-m", type=float, default=None, help="depth of the fixed planar curtain along the optical axis, m")
-    ap.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
-    add_zenoh_args(ap)
+    add_common_args(ap)
     return ap
 
 
+@service_main
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    log = logging.getLogger("plcsafe.curtain_planner")
-    try:
-        cell = load_cell(args.cell)
-        sensor_ids = [s.id for s in cell.sensors]
-        sensor_id = args.sensor or (args.id if args.id in sensor_ids else sensor_ids[0])
-        if sensor_id not in sensor_ids:
-            raise ConfigError(cell.path, "sensors", sensor_id, f"--sensor must name a sensor of the cell, one of {sensor_ids}")
-        from services.curtain_planner.core import CurtainPlanner  # Pinocchio loads here, after argparse
-        from services.curtain_planner.node import NodeOptions, run
+    setup_logging(args.log_level)
+    cell = load_service_cell(args.cell)  # Pinocchio loads here, after argparse
+    sensor_ids = [s.id for s in cell.sensors]
+    sensor_id = args.sensor or (args.id if args.id in sensor_ids else sensor_ids[0])
+    if sensor_id not in sensor_ids:
+        raise ConfigError(cell.path, "sensors", sensor_id, f"--sensor must name a sensor of the cell, one of {sensor_ids}")
+    from services.curtain_planner.core import CurtainPlanner
+    from services.curtain_planner.node import NodeOptions, run
 
-        overrides: dict[str, object] = {"fallback": args.fallback, "fallback_range_m": args.fallback_range_m, "flag_unlit": args.flag_unlit}
-        if args.capture_lead_ms is not None:
-            overrides["capture_lead_s"] = args.capture_lead_ms / 1000.0
-        if args.fixed_margin_m is not None:
-            overrides["fixed_margin_m"] = args.fixed_margin_m
-        planner = CurtainPlanner.from_cell(cell, sensor_id, **overrides)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    overrides: dict[str, object] = {"fallback": args.fallback, "fallback_range_m": args.fallback_range_m, "flag_unlit": args.flag_unlit}
+    if args.capture_lead_ms is not None:
+        overrides["capture_lead_s"] = args.capture_lead_ms / 1000.0
+    if args.fixed_margin_m is not None:
+        overrides["fixed_margin_m"] = args.fixed_margin_m
+    planner = CurtainPlanner.from_cell(cell, sensor_id, **overrides)
+    opts = zenoh_options(args)
     apply_realtime(args.realtime_priority, f"curtain planner of {sensor_id}")
     shutdown = Shutdown()
     try:
@@ -61,11 +55,9 @@ def main(argv: list[str]) -> int:
             from services.curtain_planner.planar import FixedPlanar
 
             planar = FixedPlanar(planner.sensor, args.planar_depth_m)
-        return run(cell, sensor_id, ZenohOptions.from_args(args), shutdown, planner,
-                   NodeOptions(rate_hz=args.rate_hz, node_id=args.id, planar=planar))
-    except ValueError as exc:  # a bad --cfg and the like
-        log.error("%s", exc)
-        return 2
+        return run(cell, sensor_id, opts, shutdown, planner, NodeOptions(rate_hz=args.rate_hz, node_id=args.id, planar=planar))
+    except ValueError as exc:  # a planar depth the laser cannot reach, a --cfg zenoh refuses, and the like
+        raise UsageError(str(exc)) from None
 
 
 if __name__ == "__main__":

@@ -3,15 +3,15 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 
-from common.bus import Shutdown, ZenohOptions, add_zenoh_args
-from common.config import load_cell
+from common.bus import Shutdown
+from common.cli import UsageError, add_common_args, load_service_cell, service_main, setup_logging, zenoh_options
 from common.errors import ConfigError
-from common.realtime import add_realtime_arg, apply_realtime
+from common.realtime import apply_realtime
 
 
+@service_main
 def main(argv: list[str]) -> int:
     """Parse the command line and run the driver until SIGINT/SIGTERM."""
     ap = argparse.ArgumentParser(prog="plcsafe driver", description="Image safety, sweep and reference curtains on a PLC; publish detections, frames and health.")
@@ -22,46 +22,31 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--decimate", type=int, default=1, metavar="N", help="simulated device at 1/N resolution (default 1: full)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the simulated noise and random curtains")
     ap.add_argument("--inject-fault", action="append", default=[], metavar="KIND@S", help="simulated fault after S seconds: galvo_stuck@5.0, laser_power_drop:0.5@3 (repeatable)")
-    ap.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
-    add_realtime_arg(ap)
-    add_zenoh_args(ap)
+    add_common_args(ap)
     args = ap.parse_args(argv)
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    setup_logging(args.log_level)
     if args.id is not None and args.id != args.sensor:
-        print(f"error: --id {args.id!r}: a driver's instance id is its sensor id ({args.sensor!r})", file=sys.stderr)
-        return 2
+        raise UsageError(f"--id {args.id!r}: a driver's instance id is its sensor id ({args.sensor!r})")
     if args.decimate < 1:
-        print(f"error: --decimate {args.decimate}: must be >= 1", file=sys.stderr)
-        return 2
+        raise UsageError(f"--decimate {args.decimate}: must be >= 1")
     from services.plc_driver.devices.sim import FAULTS
     from services.plc_driver.node import FaultPlan
 
     try:
         faults = tuple(FaultPlan.parse(f) for f in args.inject_fault)
     except ValueError as exc:
-        print(f"error: --inject-fault: {exc} (expected KIND[:FACTOR]@SECONDS)", file=sys.stderr)
-        return 2
+        raise UsageError(f"--inject-fault: {exc} (expected KIND[:FACTOR]@SECONDS)")
     for f in faults:
         if f.kind not in FAULTS:
-            print(f"error: --inject-fault {f.kind!r}: one of {', '.join(FAULTS)}", file=sys.stderr)
-            return 2
-    try:
-        cell = load_cell(args.cell)
-        cfg = cell.sensor(args.sensor) if args.sensor in [s.id for s in cell.sensors] else None
-        if cfg is None:
-            raise ConfigError(cell.path, "sensors", args.sensor, f"one of {[s.id for s in cell.sensors]}")
-        cell.robot_models  # noqa: B018 - load and check the URDFs before going live
-        from services.plc_driver.core import check_reference_reachable
+            raise UsageError(f"--inject-fault {f.kind!r}: one of {', '.join(FAULTS)}")
+    cell = load_service_cell(args.cell)
+    cfg = cell.sensor(args.sensor) if args.sensor in [s.id for s in cell.sensors] else None
+    if cfg is None:
+        raise ConfigError(cell.path, "sensors", args.sensor, f"one of {[s.id for s in cell.sensors]}")
+    from services.plc_driver.core import check_reference_reachable
 
-        check_reference_reachable(cell, args.sensor)
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    try:
-        opts = ZenohOptions.from_args(args)
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    check_reference_reachable(cell, args.sensor)
+    opts = zenoh_options(args)
     from common.sensor import SensorModel
     from services.plc_driver.devices.sim import SimDevice
     from services.plc_driver.node import run_driver
@@ -69,8 +54,7 @@ def main(argv: list[str]) -> int:
     try:
         device = SimDevice(SensorModel.from_config(cfg), cell, seed=args.seed, decimate=args.decimate)
     except ValueError as exc:
-        print(f"error: --decimate {args.decimate}: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(f"--decimate {args.decimate}: {exc}")
     apply_realtime(args.realtime_priority, f"driver {args.sensor}")
     return run_driver(cell, args.sensor, device, opts, seed=args.seed, faults=faults, shutdown=Shutdown())
 

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 
-from common.bus import Shutdown, ZenohOptions, add_zenoh_args
-from common.config import load_cell
-from common.errors import ConfigError
+from common.bus import Shutdown
+from common.cli import UsageError, add_common_args, load_service_cell, service_main, setup_logging, zenoh_options
 
 
+@service_main
 def main(argv: list[str]) -> int:
     """Parse the command line and run the reconstructor until SIGINT/SIGTERM."""
     ap = argparse.ArgumentParser(prog="plcsafe reconstructor", description="Merge the PLCs' sweeps into registered clouds, the cell's map and the static map the drivers discount.")
@@ -28,31 +27,18 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--max-missing", type=int, default=2, help="frames of a sweep that may be lost on the way (BULK drops) before it is discarded (default 2; 0 = all required)")
     ap.add_argument("--republish-s", type=float, default=2.0, help="re-publish the static map this often (default 2 s)")
     ap.add_argument("--map-republish-s", type=float, default=10.0, help="re-publish the merged map this often (default 10 s)")
-    ap.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
-    add_zenoh_args(ap)
+    add_common_args(ap, realtime=False)  # off the safety path: never above a frame, a plan or a permit
     args = ap.parse_args(argv)
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    setup_logging(args.log_level)
     for name in ("static_voxel_m", "sweep_timeout_s", "republish_s", "map_republish_s"):
         if getattr(args, name) <= 0:
-            print(f"error: --{name.replace('_', '-')} {getattr(args, name)}: must be > 0", file=sys.stderr)
-            return 2
+            raise UsageError(f"--{name.replace('_', '-')} {getattr(args, name)}: must be > 0")
     if args.max_missing < 0:
-        print(f"error: --max-missing {args.max_missing}: must be >= 0", file=sys.stderr)
-        return 2
+        raise UsageError(f"--max-missing {args.max_missing}: must be >= 0")
     if not 1 <= args.min_sweeps <= args.learn_sweeps:
-        print(f"error: --min-sweeps {args.min_sweeps} must be between 1 and --learn-sweeps ({args.learn_sweeps})", file=sys.stderr)
-        return 2
-    try:
-        cell = load_cell(args.cell)
-        cell.robot_models  # noqa: B018 - load and check the URDFs before going live
-    except ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    try:
-        opts = ZenohOptions.from_args(args)
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(f"--min-sweeps {args.min_sweeps} must be between 1 and --learn-sweeps ({args.learn_sweeps})")
+    cell = load_service_cell(args.cell)
+    opts = zenoh_options(args)
     from services.reconstructor.node import NodeOptions, run
 
     shutdown = Shutdown()

@@ -3,15 +3,14 @@
 from __future__ import annotations
 
 import argparse
-import logging
 import sys
 
-from common.bus import Shutdown, ZenohOptions, add_zenoh_args
-from common.config import load_cell
-from common.errors import ConfigError
-from common.realtime import add_realtime_arg, apply_realtime
+from common.bus import Shutdown
+from common.cli import UsageError, add_common_args, load_service_cell, service_main, setup_logging, zenoh_options
+from common.realtime import apply_realtime
 
 
+@service_main
 def main(argv: list[str]) -> int:
     """Parse the command line and run the simulated cell."""
     ap = argparse.ArgumentParser(
@@ -29,35 +28,31 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--duration-s", type=float, default=None, help="exit after this many seconds (default: run until SIGINT/SIGTERM)")
     ap.add_argument("--repeat", action="store_true", help="replay the scenario's actors every duration_s (for a demo left running)")
     ap.add_argument("--speed-scale", type=float, default=1.0, help="robots' speed relative to their program (default: 1.0)")
-    ap.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
-    add_realtime_arg(ap)
-    add_zenoh_args(ap)
+    add_common_args(ap)
     args = ap.parse_args(argv)
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    setup_logging(args.log_level)
     shutdown = Shutdown()
 
     from services.testbed_sim.node import SimOptions, run
     from services.testbed_sim.scenario import check_against_cell, load_scenario
 
+    cell = load_service_cell(args.cell)
+    scenario = load_scenario(args.scenario)
+    check_against_cell(scenario, cell, args.scenario)
     try:
-        cell = load_cell(args.cell)
-        scenario = load_scenario(args.scenario)
-        check_against_cell(scenario, cell, args.scenario)
         options = SimOptions(
             joint_rate_hz=args.joint_rate_hz, world_rate_hz=args.world_rate_hz, status_rate_hz=args.status_rate_hz,
             permit_timeout_s=args.permit_timeout_s, duration_s=args.duration_s, speed_scale=args.speed_scale, seed=args.seed,
             repeat=args.repeat,
         )
-        zopts = ZenohOptions.from_args(args)
-    except (ConfigError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    zopts = zenoh_options(args)
     apply_realtime(args.realtime_priority, "testbed_sim (robot controllers)")
     try:
         return run(cell, scenario, zopts, options, node_id=args.id, shutdown=shutdown)
     except ValueError as exc:  # e.g. a speed scale beyond the joints' velocity limits
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        raise UsageError(str(exc)) from None
 
 
 if __name__ == "__main__":
