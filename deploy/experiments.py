@@ -194,7 +194,8 @@ def accuracy_main(argv: list[str]) -> int:
     if args.json:
         print(json.dumps(result))
     else:
-        print(json.dumps(result, indent=2))
+        # per actor only in the JSON (--json): 20 entries per object
+        print(json.dumps({k: {f: v for f, v in r.items() if f != "per_actor"} for k, r in result.items()}, indent=2))
         for kind, r in result.items():
             p = PAPER_DETECTION[kind]
             why = "".join(f"\n    {a}: {w}" for a, w in r.get("why_missed", {}).items())

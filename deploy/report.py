@@ -143,7 +143,10 @@ def _first_hit_actors(rec: Recording, inc: Incident) -> dict[str, int]:
     return frames[k].actor_hits if abs(frames[k].capture_ns - inc.first_hit_capture_ns) <= 10_000_000 else {}
 
 
-def match_trials(rec: Recording, *, window_s: float = 2.0, lead_s: float = 3.0) -> tuple[list[Trial], list[GroundTruth]]:
+MATCH_WINDOW_S = 2.0  # a stop up to this long after an intrusion answers it
+
+
+def match_trials(rec: Recording, *, window_s: float = MATCH_WINDOW_S, lead_s: float = 3.0) -> tuple[list[Trial], list[GroundTruth]]:
     """Pair each intrusion (:func:`ground_truth`) with the intrusion stop of its robot (or, for a
     planar curtain, of any robot its sensor guards) that it caused: the first one from 0.5 s
     before to window_s after it, or from lead_s before when the stop's first hit frame had hits
@@ -368,7 +371,7 @@ def render_markdown(report: dict[str, Any]) -> str:
     for f in st["false_stops"]:
         lines.append(f"- {f['robot']} at {f['at_s']:.1f} s ({f['sensor']}): {f['detail']}")
     missed = report.get("intrusions_missed", [])
-    lines.append(f"Intrusions into a running robot that no stop answered within 2 s (missed): {len(missed)}")
+    lines.append(f"Intrusions into a running robot that no stop answered within {MATCH_WINDOW_S:g} s (missed): {len(missed)}")
     for m in missed:
         lines.append(f"- {m['actor']} into {m['robot']} at {m['at_s']:.1f} s")
     if report["intrusions_without_new_stop"]:
