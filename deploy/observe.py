@@ -171,10 +171,26 @@ class Observer:
             elif isinstance(msg, Health):
                 self.health[msg.sensor] = msg
 
-    def _world_at(self, t_ns: int) -> WorldState | None:
+    def _shapes_at(self, t_ns: int) -> list[Shape]:
+        """The actors' shapes at t_ns: moved linearly between the two world snapshots that bracket
+        it (the simulator publishes at up to 100 Hz and skips ticks under load: a thrown object
+        flies 4-12 cm between two snapshots), else those of the nearest snapshot."""
         if not self._worlds:
-            return None
-        return min(self._worlds, key=lambda w: abs(w.sim_time_ns - t_ns))
+            return []
+        before = max((w for w in self._worlds if w.sim_time_ns <= t_ns), key=lambda w: w.sim_time_ns, default=None)
+        after = min((w for w in self._worlds if w.sim_time_ns > t_ns), key=lambda w: w.sim_time_ns, default=None)
+        if before is None or after is None:
+            return list(min(self._worlds, key=lambda w: abs(w.sim_time_ns - t_ns)).shapes)
+        a, b = list(before.shapes), list(after.shapes)
+        if [(x.owner, x.kind) for x in a] != [(x.owner, x.kind) for x in b]:  # an actor came or went
+            return a if t_ns - before.sim_time_ns <= after.sim_time_ns - t_ns else b
+        f = (t_ns - before.sim_time_ns) / (after.sim_time_ns - before.sim_time_ns)
+        out = []
+        for x, y in zip(a, b):
+            pose = np.array(x.world_from_shape if f < 0.5 else y.world_from_shape, dtype=np.float64)  # the nearer attitude
+            pose[:3, 3] = (1.0 - f) * x.world_from_shape[:3, 3] + f * y.world_from_shape[:3, 3]
+            out.append(x.model_copy(update={"world_from_shape": pose}))
+        return out
 
     def _attribute_pending(self, flush: bool = False, wait_ns: int = 500_000_000) -> None:
         """Record the waiting Detections whose capture time the world snapshots have reached
@@ -191,9 +207,9 @@ class Observer:
     def _on_detection(self, det: Detection, recv_ns: int) -> None:
         actor_hits: dict[str, int] = {}
         if det.points_world.shape[0]:
-            world = self._world_at(det.capture_ns)
-            if world is not None and world.shapes:
-                owners, dist = nearest_owner(det.points_world, list(world.shapes))
+            shapes = self._shapes_at(det.capture_ns)
+            if shapes:
+                owners, dist = nearest_owner(det.points_world, shapes)
                 for o, d in zip(owners, dist):
                     if d <= ATTRIBUTION_M:
                         actor_hits[o] = actor_hits.get(o, 0) + 1

@@ -70,3 +70,31 @@ def test_hits_are_attributed_with_the_world_of_their_frames_capture_time():
     obs._pending.append((late, time.time_ns() - 600_000_000))
     obs._attribute_pending()
     assert len(obs.rec.detections["plc-blue"]) == 2 and obs.rec.detections["plc-blue"][1].actor_hits == {}
+
+
+def test_hits_on_a_fast_object_are_attributed_between_two_world_snapshots():
+    """Under load the simulator skips world ticks: a thrown object flies 0.3 m between two
+    snapshots 80 ms apart, and its hit, captured halfway, lies 0.14 m from its surface in
+    both. Moved to the capture time, it lies on it."""
+    from common.messages import WorldState
+    from deploy.observe import ATTRIBUTION_M, Observer
+    from test_arbiter_support import detection
+
+    t0 = 1_800_000_000_000_000_000
+    obs = Observer(CELL, None)
+
+    def world(t_ns: int, x: float) -> WorldState:
+        pose = np.eye(4)
+        pose[:3, 3] = (x, 2.0, 1.3)
+        brick = Shape(owner="lego", kind="sphere", world_from_shape=pose, size_m=[0.02, 0, 0], reflectance=0.6)
+        return WorldState(stamp_ns=t_ns, seq=0, sim_time_ns=t_ns, robots=[], positions=[], shapes=[brick])
+
+    obs._worlds.extend([world(t0, 6.0), world(t0 + 80_000_000, 6.32)])
+    hit = (6.16, 2.0, 1.3)
+    assert 0.16 - 0.02 > ATTRIBUTION_M  # too far from the object in either snapshot
+    shapes = obs._shapes_at(t0 + 40_000_000)
+    assert np.allclose(shapes[0].world_from_shape[:3, 3], hit)
+    det = detection("plc-red", 1, t0 + 41_000_000, [hit])  # captured at t0 + 40 ms
+    obs._pending.append((det, time.time_ns()))
+    obs._attribute_pending()
+    assert obs.rec.detections["plc-red"][0].actor_hits == {"lego": 1}
