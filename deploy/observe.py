@@ -205,14 +205,8 @@ class Observer:
             self._on_detection(det, recv_ns)
 
     def _on_detection(self, det: Detection, recv_ns: int) -> None:
-        actor_hits: dict[str, int] = {}
-        if det.points_world.shape[0]:
-            shapes = self._shapes_at(det.capture_ns)
-            if shapes:
-                owners, dist = nearest_owner(det.points_world, shapes)
-                for o, d in zip(owners, dist):
-                    if d <= ATTRIBUTION_M:
-                        actor_hits[o] = actor_hits.get(o, 0) + 1
+        actor_hits = ({o: int(m.sum()) for o, m in attributed(det.points_world, self._shapes_at(det.capture_ns)).items()}
+                      if det.points_world.shape[0] else {})
         self.rec.detections.setdefault(det.sensor, []).append(DetectionRecord(
             det.capture_ns, recv_ns, int(det.points_world.shape[0]), actor_hits, det.curtain_age_ns, det.healthy, det.stamp_ns))
 
@@ -256,6 +250,17 @@ class Observer:
         for e in list(self.events)[-8:]:
             events.add_row(e)
         return Group(f"[bold]{title}[/]", robots, sensors, events)
+
+
+def attributed(points_world: np.ndarray, shapes: list[Shape]) -> dict[str, np.ndarray]:
+    """Per actor: the mask of the points (K, 3) that lie within ATTRIBUTION_M of its surface
+    (each point goes to its nearest actor)."""
+    if not shapes or points_world.shape[0] == 0:
+        return {}
+    owners, dist = nearest_owner(points_world, shapes)
+    owners = np.asarray(owners)
+    near = dist <= ATTRIBUTION_M
+    return {o: near & (owners == o) for o in dict.fromkeys(owners[near].tolist())}
 
 
 def scenario_actor_kinds(path: str) -> dict[str, str]:

@@ -29,8 +29,9 @@ Per actor:
   ``"below the noise floor"`` (its return never exceeded the floor above the ambient level), or
   ``"lost in the noise"`` (bright enough in the noiseless image, but no pixel crossed the floor).
 
-Hits and returns are attributed to actors as the live observer does (``ATTRIBUTION_M`` of the
-actor's surface, with the world of the frame's mid-exposure). The robots always hold a permit:
+Hits and returns are attributed to actors as the live observer does
+(``deploy.observe.attributed``: within ``ATTRIBUTION_M`` of the actor's surface), with the world
+of the frame's mid-exposure. The robots always hold a permit:
 this replays detection, not stopping.
 """
 
@@ -45,8 +46,7 @@ import numpy as np
 from common.config import load_cell
 from common.messages import Permit
 from common.sensor import SensorModel, pixels_above
-from common.shapes import nearest_owner
-from deploy.observe import ATTRIBUTION_M, actor_kinds
+from deploy.observe import actor_kinds, attributed
 from services.curtain_planner.core import CurtainPlanner, JointSample
 from services.curtain_planner.node import curtain_message
 from services.plc_driver.core import DriverCore
@@ -55,16 +55,6 @@ from services.testbed_sim.core import SimCore
 from services.testbed_sim.scenario import parse_scenario
 
 PERMIT_S = 10.0  # the robots' permit in the replay: always valid
-
-
-def _attributed(points_world: np.ndarray, shapes: list) -> dict[str, np.ndarray]:
-    """Per actor: the mask of the points that lie within ATTRIBUTION_M of it."""
-    if not shapes or points_world.shape[0] == 0:
-        return {}
-    owners, dist = nearest_owner(points_world, shapes)
-    owners = np.asarray(owners)
-    near = dist <= ATTRIBUTION_M
-    return {o: near & (owners == o) for o in set(owners[near].tolist())}
 
 
 def _track_sides(stats: dict[str, dict], shapes: list, model: SensorModel, imaged_ranges_m: np.ndarray) -> None:
@@ -134,7 +124,7 @@ def replay(cell_path: str | Path, scenario_text: str, sensor: str, *, decimate: 
         rows, cols = pixels_above(lit.intensity, 0.0)
         points = model.to_world(model.pixel_points_sensor(rows, cols, lit.imaged_ranges_m)) if rows.size else np.zeros((0, 3))
         _track_sides(stats, shapes, model, lit.imaged_ranges_m)
-        for actor, mask in _attributed(points, shapes).items():
+        for actor, mask in attributed(points, shapes).items():
             s = stats[actor]
             s["frames_lit"] += 1
             if out.kind == "safety":
@@ -142,7 +132,7 @@ def replay(cell_path: str | Path, scenario_text: str, sensor: str, *, decimate: 
                 s["peak_return"] = max(s["peak_return"], float(lit.intensity[rows[mask], cols[mask]].max()))
         if out.detection is not None:
             safety += 1
-            for actor in _attributed(np.asarray(out.detection.points_world, dtype=np.float64), shapes):
+            for actor in attributed(np.asarray(out.detection.points_world, dtype=np.float64), shapes):
                 stats[actor]["hit_frames"] += 1
         t += period_ns
         seq += 1

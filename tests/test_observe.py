@@ -6,12 +6,23 @@ import time
 
 import numpy as np
 
+from test_arbiter_support import detection
+
 from common.config import load_cell
-from common.messages import Shape
+from common.messages import Shape, WorldState
 from common.sensor import SensorModel
-from deploy.observe import _Plane
+from deploy.observe import ATTRIBUTION_M, Observer, _Plane
 
 CELL = load_cell("testbed")
+T0 = 1_800_000_000_000_000_000
+
+
+def _world(t_ns: int, owner: str, xyz, r: float) -> WorldState:
+    """A world snapshot at t_ns holding one actor: a sphere of radius r at xyz."""
+    pose = np.eye(4)
+    pose[:3, 3] = xyz
+    ball = Shape(owner=owner, kind="sphere", world_from_shape=pose, size_m=[r, 0, 0], reflectance=0.5)
+    return WorldState(stamp_ns=t_ns, seq=0, sim_time_ns=t_ns, robots=[], positions=[], shapes=[ball])
 
 
 def _sphere_at(sensor: SensorModel, point_sensor, r=0.05) -> Shape:
@@ -44,18 +55,11 @@ def test_hits_are_attributed_with_the_world_of_their_frames_capture_time():
     """On a loaded machine a Detection can arrive before the world snapshot of its capture time:
     the observer waits for it instead of attributing the hits with an older one (a walker
     0.3 m further back there: his true stop would count as false)."""
-    from common.messages import WorldState
-    from deploy.observe import Observer
-    from test_arbiter_support import detection
-
-    t0 = 1_800_000_000_000_000_000
+    t0 = T0
     obs = Observer(CELL, None)
 
     def world(t_ns: int, x: float) -> WorldState:
-        pose = np.eye(4)
-        pose[:3, 3] = (x, 1.5, 1.2)
-        walker = Shape(owner="walker", kind="sphere", world_from_shape=pose, size_m=[0.1, 0, 0], reflectance=0.5)
-        return WorldState(stamp_ns=t_ns, seq=0, sim_time_ns=t_ns, robots=[], positions=[], shapes=[walker])
+        return _world(t_ns, "walker", (x, 1.5, 1.2), 0.1)
 
     obs._worlds.append(world(t0, 1.0))
     det = detection("plc-blue", 1, t0 + 101_000_000, [(1.3, 1.5, 1.2)])  # captured at t0 + 100 ms, on the walker there
@@ -76,20 +80,9 @@ def test_hits_on_a_fast_object_are_attributed_between_two_world_snapshots():
     """Under load the simulator skips world ticks: a thrown object flies 0.3 m between two
     snapshots 80 ms apart, and its hit, captured halfway, lies 0.14 m from its surface in
     both. Moved to the capture time, it lies on it."""
-    from common.messages import WorldState
-    from deploy.observe import ATTRIBUTION_M, Observer
-    from test_arbiter_support import detection
-
-    t0 = 1_800_000_000_000_000_000
+    t0 = T0
     obs = Observer(CELL, None)
-
-    def world(t_ns: int, x: float) -> WorldState:
-        pose = np.eye(4)
-        pose[:3, 3] = (x, 2.0, 1.3)
-        brick = Shape(owner="lego", kind="sphere", world_from_shape=pose, size_m=[0.02, 0, 0], reflectance=0.6)
-        return WorldState(stamp_ns=t_ns, seq=0, sim_time_ns=t_ns, robots=[], positions=[], shapes=[brick])
-
-    obs._worlds.extend([world(t0, 6.0), world(t0 + 80_000_000, 6.32)])
+    obs._worlds.extend([_world(t0, "lego", (6.0, 2.0, 1.3), 0.02), _world(t0 + 80_000_000, "lego", (6.32, 2.0, 1.3), 0.02)])
     hit = (6.16, 2.0, 1.3)
     assert 0.16 - 0.02 > ATTRIBUTION_M  # too far from the object in either snapshot
     shapes = obs._shapes_at(t0 + 40_000_000)
