@@ -14,7 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from deploy.instrument import cli, core
+from deploy.instrument import bench, cli, core
 from deploy.instrument.layout import LAYOUT_DIR, LayoutError, layout_path, load_layout, parse_layout, to_problem
 
 TINY = LAYOUT_DIR / "tiny.toml"
@@ -316,6 +316,28 @@ def test_measures_are_nested_on_a_paper_layout():
     assert np.all(tables.observed_mask() & ~tables.fan_mask == 0)
 
 
+def _with_fan(layout, fov_deg):
+    return layout.model_copy(update={"plc": layout.plc.model_copy(update={"fov_deg": fov_deg})})
+
+
+def test_a_wider_fan_only_adds_to_what_the_paper_measure_observes():
+    layout = load_layout(TINY)
+    narrow, wide = (core.precompute(to_problem(_with_fan(layout, f))) for f in (30.0, 75.0))
+    assert np.array_equal(narrow.pair_mask, wide.pair_mask)
+    assert not np.any(narrow.in_view & ~wide.in_view)
+    assert np.any(wide.in_view & ~narrow.in_view)
+
+
+def test_fan_needed_is_the_narrowest_whole_degree_fan_reaching_the_count():
+    layout = load_layout(TINY)
+    full = 4 * len(layout.robots)
+    optimum = {f: core.max_corners(core.precompute(to_problem(_with_fan(layout, f))).observed_mask(), 2)[0]
+               for f in range(bench.FAN_SEARCH_DEG[0], bench.FAN_SEARCH_DEG[1] + 1)}
+    for corners in range(1, full + 1):
+        reaching = [f for f, count in optimum.items() if count >= corners]
+        assert bench.fan_needed_deg(layout, 2, corners) == (min(reaching) if reaching else None)
+
+
 def test_bad_requests_raise_clear_errors():
     problem = to_problem(load_layout(TINY))
     tables = core.precompute(problem)
@@ -332,12 +354,12 @@ def test_bad_requests_raise_clear_errors():
 # --------------------------------------------------------------------------- layouts
 
 
-@pytest.mark.parametrize("name", ["three", "grid6", "staggered6", "random7", "octagon8", "tiny"])
+@pytest.mark.parametrize("name", ["three", "grid6", "staggered6", "random7", "octagon8", "octagon8_vertex", "tiny"])
 def test_bundled_layouts_load(name):
     layout = load_layout(LAYOUT_DIR / f"{name}.toml")
     problem = to_problem(layout)
     assert problem.n_robots == len(layout.robots) and problem.n_poses > 0
-    expected_robots = {"three": 3, "grid6": 6, "staggered6": 6, "random7": 7, "octagon8": 8, "tiny": 2}[name]
+    expected_robots = {"three": 3, "grid6": 6, "staggered6": 6, "random7": 7, "octagon8": 8, "octagon8_vertex": 8, "tiny": 2}[name]
     assert problem.n_robots == expected_robots
 
 

@@ -26,6 +26,12 @@ Supporting figures:
   coverage ``coverage_of_paper_score``, the corners it observes ``coverage_observed`` and
   ``coverage_no_occlusion``.
 * ``coverage_anneal_s``: time of the ``observed`` run per layout, pose tables included.
+* ``coverage_fan_needed_deg``: per layout, the narrowest fan (whole degrees, 10 to 120) at
+  which the exact grid optimum of the paper's measure reaches the paper's figure; ``None``
+  if not even 120 deg does. The layouts use the laser's 40 deg.
+* ``coverage_alternatives``: the exact grid optimum of the paper's measure on the
+  reconstructions of a paper layout that are bundled but not used for its figure
+  (``octagon8_vertex``: the octagon turned 22.5 deg), with the paper's PLC count.
 """
 
 from __future__ import annotations
@@ -36,7 +42,7 @@ import time
 from typing import Any
 
 from deploy.instrument import core
-from deploy.instrument.layout import layout_path, load_layout, to_problem
+from deploy.instrument.layout import Layout, layout_path, load_layout, to_problem
 
 # The paper's Fig. 5: layout -> number of PLCs it used (and the coverage it reported, %).
 PAPER_COVERAGE = {
@@ -50,12 +56,42 @@ SEED = 0
 # layouts the paper's own budget of 10^6 samples, per objective.
 ANNEAL_SMALL_EVALUATIONS = 100_000
 ANNEAL_COVERAGE_EVALUATIONS = 1_000_000
+# Bundled reconstructions not used for the paper's figure -> the figure they reconstruct.
+ALTERNATIVES = {"octagon8_vertex": "octagon"}
+FAN_SEARCH_DEG = (10, 120)
 
 
 def _timed(fn, *args, **kwargs) -> tuple[Any, float]:
     start = time.perf_counter()
     out = fn(*args, **kwargs)
     return out, time.perf_counter() - start
+
+
+def _observed_optimum(layout: Layout, n_plcs: int, fov_deg: float | None = None) -> int:
+    """Exact grid optimum of the paper's measure (corners observed) with n_plcs PLCs."""
+    if fov_deg is not None:
+        layout = layout.model_copy(update={"plc": layout.plc.model_copy(update={"fov_deg": float(fov_deg)})})
+    problem = to_problem(layout)
+    return core.max_corners(core.precompute(problem).observed_mask(), n_plcs)[0]
+
+
+def fan_needed_deg(layout: Layout, n_plcs: int, corners: int) -> int | None:
+    """Narrowest whole-degree fan in FAN_SEARCH_DEG whose grid optimum observes ``corners``.
+
+    Bisection is exact here: widening the fan only adds poses' robots to the view (the fan
+    test is monotone in the half angle) and never changes which two corners are closest, so
+    the optimum never falls as the fan widens.
+    """
+    lo, hi = FAN_SEARCH_DEG
+    if _observed_optimum(layout, n_plcs, hi) < corners:
+        return None
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if _observed_optimum(layout, n_plcs, mid) >= corners:
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
 
 
 def measure() -> dict[str, Any]:
@@ -92,6 +128,7 @@ def measure() -> dict[str, Any]:
     coverage_s: dict[str, float] = {}
     target_corners: dict[str, str] = {}
     meets: dict[str, bool] = {}
+    fan_needed: dict[str, int | None] = {}
     for key, (name, n_plcs, paper_pct) in PAPER_COVERAGE.items():
         layout = load_layout(layout_path(name))
         start = time.perf_counter()
@@ -120,6 +157,11 @@ def measure() -> dict[str, Any]:
         }
         for measure, masks in measures.items():
             grid_max[measure][key] = 100.0 * core.max_corners(masks, n_plcs)[0] / (4 * len(layout.robots))
+        fan_needed[key] = fan_needed_deg(layout, n_plcs, round(paper_pct / 100.0 * 4 * len(layout.robots)))
+    alternatives = {}
+    for name, key in ALTERNATIVES.items():
+        layout = load_layout(layout_path(name))
+        alternatives[name] = 100.0 * _observed_optimum(layout, PAPER_COVERAGE[key][1]) / (4 * len(layout.robots))
 
     return {
         "paper_1e4_s": paper_s,
@@ -146,6 +188,8 @@ def measure() -> dict[str, Any]:
         "coverage_observed": coverage_observed,
         "coverage_no_occlusion": coverage_no_occlusion,
         "coverage_anneal_s": coverage_s,
+        "coverage_fan_needed_deg": fan_needed,
+        "coverage_alternatives": alternatives,
     }
 
 
@@ -183,4 +227,12 @@ def main(argv: list[str]) -> int:
             f"  | {f['coverage_line_of_sight'][key]:5.1f} {grid_max['line_of_sight'][key]:5.1f}"
             f"  | {grid_max['no_occlusion'][key]:5.1f} | {grid_max['in_fan'][key]:5.1f}"
         )
+    hi = FAN_SEARCH_DEG[1]
+    needed = f["coverage_fan_needed_deg"]
+    print(
+        "narrowest fan at which the exact optimum reaches the paper's figure (the layouts use 40 deg): "
+        + ", ".join(f"{key} {needed[key] if needed[key] is not None else f'> {hi}'} deg" for key in PAPER_COVERAGE)
+    )
+    for name, key in ALTERNATIVES.items():
+        print(f"  other reconstruction {name} ({key}): exact optimum {f['coverage_alternatives'][name]:.1f} %")
     return 0
