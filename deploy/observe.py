@@ -127,49 +127,55 @@ class Observer:
         """Take what arrived (waiting up to timeout_s) into the recording."""
         assert self.bus is not None
         for item in self.bus.poll(timeout_s):
-            msg = item.message
-            if msg is None:
-                continue
-            if isinstance(msg, WorldState):
-                self._worlds.append(msg)
-                self._attribute_pending()
+            if item.message is not None:
+                self.record(item.message, item.recv_ns)
+
+    def record(self, msg: Any, recv_ns: int) -> None:
+        """Take one message, received at recv_ns, into the recording. Times come from the
+        messages' own stamps (this machine's wall clock, like the services'), not from when the
+        observer got them: the observer shares the machine, and after a stall of its own a
+        second of messages arrives at once (an arbiter state stamped before an intrusion but
+        received after it would make a stopped robot look running)."""
+        if isinstance(msg, WorldState):
+            self._worlds.append(msg)
+            self._attribute_pending()
+            for sh in msg.shapes:
+                self.rec.actor_kinds.setdefault(sh.owner, "other")
+            for sensor_id, plane in self._planes.items():
+                crossed = self.rec.plane_crossings.setdefault(sensor_id, {})
                 for sh in msg.shapes:
-                    self.rec.actor_kinds.setdefault(sh.owner, "other")
-                for sensor_id, plane in self._planes.items():
-                    crossed = self.rec.plane_crossings.setdefault(sensor_id, {})
-                    for sh in msg.shapes:
-                        if sh.owner not in crossed and plane.touches(sh):
-                            crossed[sh.owner] = msg.sim_time_ns
-            elif isinstance(msg, Detection):
-                self._pending.append((msg, item.recv_ns))
-                self._attribute_pending()
-            elif isinstance(msg, SafetyCurtain):
-                if self.rec.sensor_modes.get(msg.sensor) == "planar" and msg.sensor not in self._planes:
-                    plane = _Plane.of(SensorModel.from_config(self.cell.sensor(msg.sensor)), msg.ranges_m)
-                    if plane is not None:
-                        self._planes[msg.sensor] = plane
-                self.rec.curtains.setdefault(msg.sensor, []).append(
-                    CurtainRecord(msg.stamp_ns, msg.plan_ns, msg.feasible, msg.margin_m, list(msg.flagged_robots)))
-            elif isinstance(msg, IntrusionEvent):
-                self.rec.intrusions.append(msg)
-                self.events.append(f"{_clock(msg.intrusion_ns)} {msg.actor} entered the zone of {msg.robot}")
-            elif isinstance(msg, Incident):
-                first = msg.incident_id not in self.rec.incidents
-                self.rec.incidents[msg.incident_id] = msg
-                if first:
-                    self.events.append(f"{_clock(msg.permit_withdrawn_ns)} STOP {msg.robot}: {msg.cause} ({msg.sensor})")
-            elif isinstance(msg, ArbiterState):
-                new = dict(zip(msg.robots, msg.states))
-                for r, s in new.items():
-                    old = self.state.get(r, ("", ""))[0]
-                    if old and old != s and s == "RUNNING":
-                        self.events.append(f"{_clock(msg.stamp_ns)} {r} resumed")
-                self.state = {r: (s, c) for r, s, c in zip(msg.robots, msg.states, msg.causes)}
-                self.rec.states.append((item.recv_ns, new))
-            elif isinstance(msg, RobotStatus):
-                self.rec.statuses.setdefault(msg.robot, []).append((msg.stamp_ns, msg.mode, msg.speed_mps))
-            elif isinstance(msg, Health):
-                self.health[msg.sensor] = msg
+                    if sh.owner not in crossed and plane.touches(sh):
+                        crossed[sh.owner] = msg.sim_time_ns
+        elif isinstance(msg, Detection):
+            self._pending.append((msg, recv_ns))
+            self._attribute_pending()
+        elif isinstance(msg, SafetyCurtain):
+            if self.rec.sensor_modes.get(msg.sensor) == "planar" and msg.sensor not in self._planes:
+                plane = _Plane.of(SensorModel.from_config(self.cell.sensor(msg.sensor)), msg.ranges_m)
+                if plane is not None:
+                    self._planes[msg.sensor] = plane
+            self.rec.curtains.setdefault(msg.sensor, []).append(
+                CurtainRecord(msg.stamp_ns, msg.plan_ns, msg.feasible, msg.margin_m, list(msg.flagged_robots)))
+        elif isinstance(msg, IntrusionEvent):
+            self.rec.intrusions.append(msg)
+            self.events.append(f"{_clock(msg.intrusion_ns)} {msg.actor} entered the zone of {msg.robot}")
+        elif isinstance(msg, Incident):
+            first = msg.incident_id not in self.rec.incidents
+            self.rec.incidents[msg.incident_id] = msg
+            if first:
+                self.events.append(f"{_clock(msg.permit_withdrawn_ns)} STOP {msg.robot}: {msg.cause} ({msg.sensor})")
+        elif isinstance(msg, ArbiterState):
+            new = dict(zip(msg.robots, msg.states))
+            for r, s in new.items():
+                old = self.state.get(r, ("", ""))[0]
+                if old and old != s and s == "RUNNING":
+                    self.events.append(f"{_clock(msg.stamp_ns)} {r} resumed")
+            self.state = {r: (s, c) for r, s, c in zip(msg.robots, msg.states, msg.causes)}
+            self.rec.states.append((msg.stamp_ns, new))
+        elif isinstance(msg, RobotStatus):
+            self.rec.statuses.setdefault(msg.robot, []).append((msg.stamp_ns, msg.mode, msg.speed_mps))
+        elif isinstance(msg, Health):
+            self.health[msg.sensor] = msg
 
     def _shapes_at(self, t_ns: int) -> list[Shape]:
         """The actors' shapes at t_ns: moved linearly between the two world snapshots that bracket

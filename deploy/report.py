@@ -64,7 +64,7 @@ class Recording:
     incidents: dict[str, Incident] = field(default_factory=dict)  # latest version per incident id
     detections: dict[str, list[DetectionRecord]] = field(default_factory=dict)
     curtains: dict[str, list[CurtainRecord]] = field(default_factory=dict)
-    states: list[tuple[int, dict[str, str]]] = field(default_factory=list)  # (recv_ns, robot -> state)
+    states: list[tuple[int, dict[str, str]]] = field(default_factory=list)  # (stamp_ns: published, robot -> state)
     statuses: dict[str, list[tuple[int, str, float]]] = field(default_factory=dict)  # robot -> (stamp, mode, speed)
     notes: list[str] = field(default_factory=list)  # how the run was set up, printed in the report
 
@@ -123,13 +123,14 @@ def ground_truth(rec: Recording) -> list[GroundTruth]:
 
 
 def _states_at(rec: Recording):
-    """``state_at(robot, t_ns)``: the robot's arbiter state at t from the recorded ArbiterStates
-    (None when none was recorded before t)."""
-    stamps = [t for t, _ in rec.states]
+    """``state_at(robot, t_ns)``: the robot's arbiter state at t from the recorded ArbiterStates,
+    by their publication stamps (None when none was published before t)."""
+    states = sorted(rec.states, key=lambda st: st[0])
+    stamps = [t for t, _ in states]
 
     def state_at(robot: str, t_ns: int) -> str | None:
         k = bisect.bisect_right(stamps, t_ns) - 1
-        return rec.states[k][1].get(robot) if k >= 0 else None
+        return states[k][1].get(robot) if k >= 0 else None
 
     return state_at
 

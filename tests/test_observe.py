@@ -91,3 +91,33 @@ def test_hits_on_a_fast_object_are_attributed_between_two_world_snapshots():
     obs._pending.append((det, time.time_ns()))
     obs._attribute_pending()
     assert obs.rec.detections["plc-red"][0].actor_hits == {"lego": 1}
+
+
+def test_arbiter_states_are_recorded_at_their_publication_not_their_arrival():
+    """The observer shares the machine: after a stall of its own, a second of messages arrives
+    at once. A stop the arbiter published before an intrusion, received after it, still means
+    the robot was stopped when the actor came in: that intrusion is not a missed one."""
+    from common.messages import ArbiterState, IntrusionEvent
+    from deploy.report import match_trials, missed_intrusions
+
+    obs = Observer(CELL, None)
+    ms = 1_000_000
+    robots = ["gp4-a1", "gp4-a2"]
+
+    def state(t_ns: int, s: str) -> ArbiterState:
+        return ArbiterState(stamp_ns=t_ns, seq=0, robots=robots, states=[s, s], causes=["", ""] if s == "RUNNING" else ["curtain_stale"] * 2)
+
+    obs.record(state(T0, "RUNNING"), T0 + 1 * ms)
+    intrusion = IntrusionEvent(stamp_ns=T0 + 400 * ms, seq=0, actor="hand", robot="gp4-a1", intrusion_ns=T0 + 400 * ms, point_world=[0, 0, 0])
+    # the arbiter stopped both robots at 200 ms (a stale curtain); the observer stalled and
+    # got that state, and the intrusion, only at 1.2 s
+    obs.record(state(T0 + 200 * ms, "STOPPED"), T0 + 1200 * ms)
+    obs.record(intrusion, T0 + 1200 * ms)
+    assert [t for t, _ in obs.rec.states] == [T0, T0 + 200 * ms]
+    obs.rec.actor_kinds["hand"] = "hand"
+    trials, unmatched = match_trials(obs.rec)
+    assert trials == [] and [e.actor for e in unmatched] == ["hand"]
+    assert missed_intrusions(obs.rec, unmatched) == []
+    # had it been running at the intrusion, no stop answering it is a missed intrusion
+    obs.rec.states = [(T0, dict.fromkeys(robots, "RUNNING")), (T0 + 600 * ms, dict.fromkeys(robots, "STOPPED"))]
+    assert [e.actor for e in missed_intrusions(obs.rec, unmatched)] == ["hand"]
