@@ -392,8 +392,14 @@ class ResetReply(Message):
     reason: str
 
 
+# What free flight means in a Shape: gravity alone, world frame (z up), m/s^2.
+GRAVITY_MPS2 = (0.0, 0.0, -9.81)
+
+
 class Shape(BaseModel):
-    """A primitive of the simulated world (ground truth)."""
+    """A primitive of the simulated world (ground truth). A body in free flight (a thrown
+    object) also carries its velocity and how long it stays in free flight, so that a receiver
+    can move it exactly to a later instant (p + v t + g t^2 / 2) when the next snapshot is late."""
 
     model_config = ConfigDict(frozen=True, extra="forbid", arbitrary_types_allowed=True, allow_inf_nan=False)
 
@@ -402,6 +408,12 @@ class Shape(BaseModel):
     world_from_shape: Array("<f8", (4, 4))
     size_m: list[float] = Field(min_length=3, max_length=3, description="box: extents; sphere: (r,0,0); capsule/cylinder: (r, length, 0) along local z")
     reflectance: float = Field(ge=0, le=1, description="NIR reflectance 0..1")
+    velocity_mps: Optional[list[float]] = Field(
+        None, min_length=3, max_length=3,
+        description="velocity of the shape's origin, world frame, m/s, for a body in free flight (None: not given)")
+    free_flight_s: float = Field(
+        0.0, ge=0,
+        description="how much longer the body flies under gravity alone (GRAVITY_MPS2) from this instant, s (0: not in free flight)")
 
 
 class WorldState(Message):

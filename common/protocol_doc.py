@@ -90,6 +90,11 @@ def _fields_table(cls: type) -> list[str]:
     return rows
 
 
+def _doc(cls: type) -> str:
+    """A model's docstring as one paragraph."""
+    return (cls.__doc__ or "").strip().replace("\n    ", " ")
+
+
 def generate() -> str:
     """The generated reference section (markdown)."""
     out = [BEGIN, "", "## Keys", "", "All keys are under the cell prefix (default `plcsafe/<cell>`).", "",
@@ -100,10 +105,10 @@ def generate() -> str:
     out += [f"- **{k}**: {v}" for k, v in QOS.items()]
     out += ["", "## Messages", ""]
     for schema, cls in REGISTRY.items():
-        out += [f"### {cls.__name__} (`{schema}`)", "", (cls.__doc__ or "").strip().replace("\n    ", " "), ""]
+        out += [f"### {cls.__name__} (`{schema}`)", "", _doc(cls), ""]
         out += _fields_table(cls)
         out.append("")
-    out += ["### Shape (inside WorldState)", "", (Shape.__doc__ or "").strip(), ""]
+    out += ["### Shape (inside WorldState)", "", _doc(Shape), ""]
     out += _fields_table(Shape)
     out += ["", END]
     return "\n".join(out)

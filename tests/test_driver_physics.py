@@ -383,3 +383,54 @@ def test_a_frame_imaged_late_shows_the_world_of_its_own_exposure(cell, model):
     assert cols_on_time.size > 3 and cols_late.size > 3 and cols_newest.size > 3
     assert abs(cols_late.mean() - cols_on_time.mean()) < 2.0
     assert abs(cols_newest.mean() - cols_on_time.mean()) > 20.0  # the newest snapshot is 0.8 m further on
+
+
+def test_a_body_in_free_flight_is_drawn_on_its_parabola_when_the_world_is_late(cell, model):
+    """On a loaded machine the newest world snapshot can be 100 ms old when a frame is imaged.
+    Anything else is moved on at most MAX_EXTRAPOLATION_S; a thrown object, whose shape says it
+    is in free flight, follows its parabola (gravity included) until it lands, so it still
+    crosses the curtain in the frame it truly crosses it in."""
+    from common.messages import GRAVITY_MPS2
+    from services.plc_driver.devices.sim import MAX_EXTRAPOLATION_S
+
+    dev_args = dict(seed=0, decimate=2, noise_sigma=0.0)
+    m = SimDevice(model, cell, **dev_args).model
+    g = np.asarray(GRAVITY_MPS2)
+    z_c, r = 2.3, 0.05
+    at_frame = m.to_world(np.array([[0.0, 0.6, z_c]]))[0]  # where it truly is at the frame's mid-exposure
+    rot_ws = m.world_from_sensor[:3, :3]
+    v = rot_ws @ np.array([0.0, 0.0, 4.0])  # 4 m/s away from the sensor, through the curtain
+    lag_s = 0.15  # the frame is imaged this long after the newest snapshot
+    t1 = 1_000_000_000
+    mid = int(0.5 * (m.width - 1) * m.column_time_s * 1e9)
+    start = t1 + int(lag_s * 1e9) - mid
+    assert lag_s > 2 * MAX_EXTRAPOLATION_S
+
+    def snapshot(t_ns, *, flying=True, flight_left_s=1.0):
+        dt = (t_ns - t1) / 1e9 - lag_s  # time from the frame's mid-exposure
+        pose = np.eye(4)
+        pose[:3, 3] = at_frame + v * dt + 0.5 * g * dt * dt
+        extra = dict(velocity_mps=list(v + g * dt), free_flight_s=flight_left_s) if flying else {}
+        return WorldState(stamp_ns=t_ns, seq=1, sim_time_ns=t_ns, robots=[], positions=[],
+                          shapes=[Shape(owner="cap", kind="sphere", world_from_shape=pose, size_m=[r, 0.0, 0.0], reflectance=0.9, **extra)])
+
+    ranges = planar_ranges(m, z_c)
+    row = int(round(m.cy + m.fy * 0.6 / z_c))
+    col = int(round(m.cx))
+
+    def lit(worlds) -> np.ndarray:
+        dev = SimDevice(model, cell, **dev_args)
+        for w in worlds:
+            dev.set_world(w)
+        return dev.image(ranges, start).intensity > 0.05
+
+    for history in ([snapshot(t1 - 10_000_000), snapshot(t1)], [snapshot(t1)]):  # also with no history (it just appeared)
+        img = lit(history)
+        rows, cols = np.nonzero(img)
+        assert rows.size > 3
+        assert abs(rows.mean() - row) < 4 and abs(cols.mean() - col) < 4  # gravity left out would put it ~10 rows off
+    # the same motion not in free flight (a person, a robot) is moved on MAX_EXTRAPOLATION_S only:
+    # at the frame it is drawn 0.4 m short of the curtain
+    assert not lit([snapshot(t1 - 10_000_000, flying=False), snapshot(t1, flying=False)]).any()
+    # and a body that lands before the frame is not carried past its landing
+    assert not lit([snapshot(t1 - 10_000_000, flight_left_s=0.06), snapshot(t1, flight_left_s=0.05)]).any()

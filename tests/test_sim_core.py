@@ -286,6 +286,11 @@ def test_throw_follows_the_ballistic_path(cell):
             assert len(shapes) == 1 and shapes[0].kind == "sphere"
             np.testing.assert_allclose(shapes[0].world_from_shape[:3, 3], expected, atol=1e-9)
             assert shapes[0].size_m == [0.035, 0.0, 0.0] and shapes[0].reflectance == 0.8
+            # in free flight: its velocity, and how long it flies on (it lands on the floor then)
+            np.testing.assert_allclose(shapes[0].velocity_mps, v0 + g * tau, atol=1e-9)
+            left = shapes[0].free_flight_s
+            landing = expected + np.asarray(shapes[0].velocity_mps) * left + 0.5 * g * left * left
+            assert left > 0 and landing[2] == pytest.approx(0.035, abs=1e-6)
             seen += 1
         else:
             assert shapes == []  # vanished on the floor
@@ -328,6 +333,7 @@ def test_person_walks_the_path_at_its_speed(cell):
     np.testing.assert_allclose(person.state_at(4.5)[0], [4.0, 1.75])
     np.testing.assert_allclose(person.state_at(60.0)[0], [4.0, 3.0])  # stays at the end
     bodies = person.bodies_at(2.0)
+    assert all(b.velocity_mps is None and b.free_flight_s == 0.0 for b in bodies)  # walking is not free flight
     names = [b.name for b in bodies]
     assert names == ["torso", "head", "arm_left", "arm_right"]
     top = bodies[1].world_from_shape[2, 3] + bodies[1].spec.size_m[0]

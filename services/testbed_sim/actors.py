@@ -33,6 +33,7 @@ from typing import Literal, Sequence
 
 import numpy as np
 
+from common import messages
 from common.messages import Shape
 
 __all__ = [
@@ -47,7 +48,7 @@ __all__ = [
     "to_shape",
 ]
 
-GRAVITY_MPS2 = np.array([0.0, 0.0, -9.81])
+GRAVITY_MPS2 = np.array(messages.GRAVITY_MPS2)
 
 ShapeKind = Literal["box", "sphere", "capsule", "cylinder"]
 
@@ -80,6 +81,8 @@ class Body:
     name: str
     spec: ShapeSpec
     world_from_shape: np.ndarray
+    velocity_mps: np.ndarray | None = None  # in free flight only: the origin's velocity, world frame
+    free_flight_s: float = 0.0  # how much longer it flies under gravity alone
 
 
 OBJECTS: dict[str, ShapeSpec] = {
@@ -97,6 +100,8 @@ def to_shape(owner: str, body: Body) -> Shape:
         world_from_shape=body.world_from_shape,
         size_m=list(body.spec.size_m),
         reflectance=body.spec.reflectance,
+        velocity_mps=None if body.velocity_mps is None else [float(v) for v in body.velocity_mps],
+        free_flight_s=body.free_flight_s,
     )
 
 
@@ -444,4 +449,9 @@ class Throw:
 
     def bodies_at(self, t_s: float) -> list[Body]:
         pose = self.pose_at(t_s)
-        return [] if pose is None else [Body("object", self.spec, pose)]
+        if pose is None:
+            return []
+        tau = t_s - self.start_s
+        if tau >= self.contact_s:  # resting where it landed
+            return [Body("object", self.spec, pose)]
+        return [Body("object", self.spec, pose, self.v0 + GRAVITY_MPS2 * tau, self.contact_s - tau)]

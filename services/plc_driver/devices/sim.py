@@ -25,7 +25,12 @@ Physics per frame (DESIGN section 3; every approximation is listed in docs/plc_d
    between them over the rolling-shutter sweep in up to ``motion_blocks`` column blocks, and
    extrapolating at most ``MAX_EXTRAPOLATION_S`` past the newest. So a frame imaged late (the
    driver catching up on the camera's buffered slots) still shows the world of its own
-   exposure. ``capture_ns`` is the frame's mid-exposure.
+   exposure. A shape in free flight (a thrown object: its snapshot carries its velocity and
+   how long it flies on) follows its parabola past the newest snapshot instead, up to
+   ``FREE_FLIGHT_EXTRAPOLATION_S`` and never past its landing: on a loaded machine the newest
+   snapshot is sometimes 100 ms old, and capped there a thrown object would be drawn 20-40 cm
+   behind, missing the one frame it lies in the curtain. ``capture_ns`` is the frame's
+   mid-exposure.
 3. Return of pixel (v, c) with surface depth z and curtain depth z_c in column c:
    ``I = reflectance · max(0, 1 - |z - z_c| / (thickness(z_c)/2)) · power · (z_ref/z)²``
    with ``thickness = SensorModel.thickness_m``; zero where the surface point is shadowed from
@@ -51,7 +56,7 @@ from collections import deque
 import numpy as np
 
 from common.config import Cell, SensorConfig
-from common.messages import WorldState
+from common.messages import GRAVITY_MPS2, WorldState
 from common.sensor import SensorModel
 from services.plc_driver.devices.base import DeviceFrame
 from services.plc_driver.geometry import Solid, View, cast_solid, cast_static, pixel_rects, solid_from_world
@@ -66,7 +71,8 @@ REFERENCE_LEVEL = 0.7
 SHADOW_EPS_M = 0.03  # a point is shadowed when the laser sees something this much nearer
 MOTION_BLOCKS = 8  # at most this many column blocks per frame, each rendered at its own exposure time
 MOTION_STEP_M = 0.01  # a solid gets enough blocks (1, 2, 4 or 8) to move less than this within one
-MAX_EXTRAPOLATION_S = 0.05
+MAX_EXTRAPOLATION_S = 0.05  # past the latest world snapshot, for everything but free flight
+FREE_FLIGHT_EXTRAPOLATION_S = 0.24  # a body in free flight follows its parabola this far past it
 NOISE_BANK_FRAMES = 4  # frames of read noise drawn ahead
 NOISE_BANK_PAD = 64  # a frame reads its bank frame at a random offset of up to this many rows and columns
 NOISE_REFRESH_ROWS = 16  # bank rows redrawn per frame: the whole bank is new every ~180 frames
@@ -134,6 +140,9 @@ class _Scene:
         return b if b.sensor_from_shape is self.poses[n] else Solid(b.kind, self.poses[n], b.size_m, b.reflectance, b.owner)
 
 
+_NO_FREE_FLIGHT = (np.zeros(0, dtype=np.intp), np.zeros((0, 3)), np.zeros(0))
+
+
 def _same_structure(a: list[Solid], b: list[Solid]) -> bool:
     return len(a) == len(b) and all(x.kind == y.kind and x.owner == y.owner and x.size_m == y.size_m for x, y in zip(a, b))
 
@@ -169,6 +178,7 @@ class SimDevice:
         self._last_angle = 0.0
         m = self.model
         self._sensor_from_world = m.sensor_from_world
+        self._gravity_sensor = self._sensor_from_world[:3, :3] @ np.asarray(GRAVITY_MPS2)
         self.camera = View(np.zeros(3), m.fx, m.fy, m.cx, m.cy, m.height, m.width)
         # the laser's shadow map: a half-resolution view from the laser origin over its FOV
         fx_l, fy_l = m.fx / 2.0, m.fy / 2.0
@@ -303,7 +313,20 @@ class SimDevice:
         else:
             self._prev = None
         self._set(solids)
+        self._free = self._free_flight(w1, len(solids))
         self._world_stamp = int(w1.stamp_ns)
+
+    def _free_flight(self, world: WorldState, n_solids: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(solid indices, velocities (n, 3) in the sensor frame, seconds of flight left) of the
+        world's bodies in free flight (its shapes are the last of its solids)."""
+        first = n_solids - len(world.shapes)
+        rot = self._sensor_from_world[:3, :3]
+        free = [(first + k, rot @ np.asarray(sh.velocity_mps, dtype=np.float64), sh.free_flight_s)
+                for k, sh in enumerate(world.shapes) if sh.velocity_mps is not None and sh.free_flight_s > 0]
+        if not free:
+            return _NO_FREE_FLIGHT
+        idx, vel, left = zip(*free)
+        return np.array(idx, dtype=np.intp), np.array(vel), np.array(left)
 
     def set_solids(self, solids: list[Solid]) -> None:
         """Replace the dynamic world with primitives already in the sensor frame (tests, benches);
@@ -313,6 +336,7 @@ class SimDevice:
         self._selected = None
         self._prev = None
         self._world_stamp = None
+        self._free = _NO_FREE_FLIGHT
         self._set(list(solids))
 
     def _set(self, solids: list[Solid]) -> None:
@@ -327,23 +351,51 @@ class SimDevice:
     def _scenes(self, start_ns: int) -> list[tuple[int, int, _Scene]]:
         """(col0, col1, scene) per block of columns: the world at each block's exposure time,
         moved linearly from the two latest world snapshots (extrapolated up to MAX_EXTRAPOLATION_S
-        past the latest); a single block showing the latest world when there is no history."""
+        past the latest), bodies in free flight moved on their parabola past the latest (up to
+        FREE_FLIGHT_EXTRAPOLATION_S, and never past their landing); a single block showing the
+        latest world when nothing moves."""
         w = self.model.width
-        if self._prev is None or self.motion_blocks <= 1 or not self._solids:
+        free_idx, free_v, free_left = self._free
+        if (self._prev is None and not free_idx.size) or self.motion_blocks <= 1 or not self._solids:
             return [(0, w, self._scene)]
-        t0, p0 = self._prev
         t1 = self._world_stamp
         p1 = self._poses
+        if self._prev is not None:
+            t0, p0 = self._prev
+            p0 = p0.copy()
+            turned = np.abs(p1[:, :3, :3] - p0[:, :3, :3]).max(axis=(1, 2)) > 0.3  # > ~17 deg: do not blend
+            p0[turned, :3, :3] = p1[turned, :3, :3]
+        else:  # no history (an actor came or went): as in the latest, but free flight goes on
+            t0, p0 = t1 - 1, p1
         span = t1 - t0
         alpha_max = 1.0 + MAX_EXTRAPOLATION_S * 1e9 / span
-        turned = np.abs(p1[:, :3, :3] - p0[:, :3, :3]).max(axis=(1, 2)) > 0.3  # > ~17 deg: do not blend
-        ct_ns = self.model.column_time_s * 1e9
-        alpha = np.clip((start_ns + np.array([0.0, w - 1]) * ct_ns - t0) / span, 0.0, alpha_max)  # first, last column
-        p0 = p0.copy()
-        p0[turned, :3, :3] = p1[turned, :3, :3]
         delta = p1 - p0
+        flying = np.zeros(len(self._solids), dtype=bool)
+        flying[free_idx] = True
+        velocity = np.zeros((len(self._solids), 3))
+        velocity[free_idx] = free_v
+        horizon_s = np.zeros(len(self._solids))
+        horizon_s[free_idx] = np.minimum(free_left, FREE_FLIGHT_EXTRAPOLATION_S)
+        gravity = self._gravity_sensor
+
+        def poses_at(idx: np.ndarray, t_ns: np.ndarray) -> np.ndarray:
+            """(k, n, 4, 4) poses of the solids idx at the k instants t_ns."""
+            a = np.clip((t_ns - t0) / span, 0.0, alpha_max)
+            poses = p0[idx][None] + a[:, None, None, None] * delta[idx][None]
+            fly = idx[flying[idx]]
+            later = t_ns > t1
+            if fly.size and later.any():
+                dt = np.minimum((t_ns[later] - t1)[:, None] / 1e9, horizon_s[fly][None])  # (k', f)
+                sub = poses[np.ix_(later, flying[idx])]
+                sub[..., :3, 3] = p1[fly][None, :, :3, 3] + dt[..., None] * velocity[fly][None] + 0.5 * dt[..., None] ** 2 * gravity
+                poses[np.ix_(later, flying[idx])] = sub
+            return poses
+
+        ct_ns = self.model.column_time_s * 1e9
+        everyone = np.arange(len(self._solids))
+        ends = poses_at(everyone, start_ns + np.array([0.0, w - 1]) * ct_ns)  # first, last column
         # how far each solid moves during the frame (translation plus rotation times its size)
-        sweep = (alpha[-1] - alpha[0]) * (np.linalg.norm(delta[:, :3, 3], axis=1) + np.abs(delta[:, :3, :3]).max(axis=(1, 2)) * self._half.max(axis=1))
+        sweep = np.linalg.norm(ends[1, :, :3, 3] - ends[0, :, :3, 3], axis=1) + np.abs(ends[1, :, :3, :3] - ends[0, :, :3, :3]).max(axis=(1, 2)) * self._half.max(axis=1)
         # blocks per solid: the smallest power of two that keeps its motion per block under MOTION_STEP_M
         need = np.clip(np.ceil(np.log2(np.maximum(sweep / MOTION_STEP_M, 1.0))), 0, math.log2(self.motion_blocks))
         out = []
@@ -352,8 +404,7 @@ class SimDevice:
             k = 1 << int(level)
             edges = np.linspace(0, w, k + 1).round().astype(int)
             mids = start_ns + 0.5 * (edges[:-1] + edges[1:] - 1) * ct_ns
-            a_k = np.clip((mids - t0) / span, 0.0, alpha_max)
-            poses = p0[idx][None] + a_k[:, None, None, None] * delta[idx][None]  # (k, n, 4, 4)
+            poses = poses_at(idx, mids)  # (k, n, 4, 4)
             n = idx.size
             flat = poses.reshape(-1, 4, 4)
             half = np.tile(self._half[idx], (k, 1))
