@@ -39,6 +39,18 @@ def distance_to_shape(points_world: np.ndarray, shape: Shape) -> np.ndarray:
     return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
 
 
+def bounding_radius(shape: Shape) -> float:
+    """Radius of the smallest sphere around the shape's origin that holds the whole shape, m."""
+    r = float(shape.size_m[0])
+    if shape.kind == "sphere":
+        return r
+    if shape.kind == "capsule":
+        return r + float(shape.size_m[1]) / 2.0
+    if shape.kind == "cylinder":
+        return float(np.hypot(r, float(shape.size_m[1]) / 2.0))
+    return float(np.linalg.norm(np.asarray(shape.size_m, dtype=np.float64))) / 2.0  # box
+
+
 def support(shape: Shape, direction: np.ndarray) -> float:
     """max over the shape of ``p . u`` for a unit direction u (3,) in world, m: how far the shape
     reaches along u (its support function). Same conventions as :func:`distance_to_shape`."""

@@ -236,6 +236,9 @@ def main(argv: list[str]) -> int:
                     if time.monotonic() - last > 5:
                         last = time.monotonic()
                         console.print(f"{t_end - last:4.0f} s left; states: {obs.state and {r: s for r, (s, _) in obs.state.items()}}")
+            behind_s = obs.catch_up(time.time_ns())
+            obs.rec.notes.append("observer: " + (f"caught up {behind_s:.1f} s after the observation window" if behind_s is not None
+                                                 else "did not catch up with the world snapshots: the end of the run may be missing"))
     finally:
         run.stop()
     obs.rec.notes.append(f"cell {cell_path.name}" + ("" if args.cell_budgets else f", watchdog budgets for one machine: {ONE_MACHINE_SAFETY}")

@@ -61,8 +61,10 @@ def _observe(run: Run, cell, port: int, duration_s: float, modes: dict[str, str]
         t_end = time.monotonic() + duration_s
         while time.monotonic() < t_end:
             obs.pump(0.1)
+        behind_s = obs.catch_up(time.time_ns())
     if not quiet:
-        print(f"  observed {duration_s:.0f} s", file=sys.stderr)
+        print(f"  observed {duration_s:.0f} s (the observer caught up {behind_s:.1f} s later)" if behind_s is not None
+              else f"  observed {duration_s:.0f} s; the observer did not catch up with the world snapshots", file=sys.stderr)
     return obs
 
 

@@ -31,13 +31,16 @@ from common.messages import (
     WorldState,
 )
 from common.sensor import SensorModel
-from common.shapes import nearest_owner, support
+from common.shapes import bounding_radius, nearest_owner, support
 from deploy.report import CurtainRecord, DetectionRecord, Recording
 
 # A hit lies on an actor when it is within this distance of the actor's surface: the curtain
 # is up to ~0.2 m thick at the far end of the sweep range, and the hit point is the sheet's
 # centre, so it can sit half a thickness from the surface.
 ATTRIBUTION_M = 0.12
+# Waiting Detections are recorded without the world of their capture time only once the
+# Detections run this far ahead of the world snapshots (the simulator has stopped).
+WORLD_SILENCE_S = 3.0
 
 
 @dataclass(frozen=True)
@@ -93,6 +96,7 @@ class Observer:
         # the latest snapshot then shows a walker 10-20 cm from where the frame saw him.
         self._pending: deque[tuple[Detection, int]] = deque()
         self._planes: dict[str, _Plane] = {}  # planar sensors, once their curtain is seen
+        self._window_end_ns = 0  # set by catch_up
         self.health: dict[str, Health] = {}
         self.state: dict[str, tuple[str, str]] = {}
         self.events: deque[str] = deque(maxlen=10)
@@ -117,7 +121,7 @@ class Observer:
 
     def __exit__(self, *exc: Any) -> None:
         self._attribute_pending(flush=True)
-        self.rec.ended_ns = time.time_ns()
+        self.rec.ended_ns = self._window_end_ns or time.time_ns()
         if self.bus is not None:
             self.bus.close()
 
@@ -129,6 +133,19 @@ class Observer:
         for item in self.bus.poll(timeout_s):
             if item.message is not None:
                 self.record(item.message, item.recv_ns)
+
+    def catch_up(self, until_ns: int, timeout_s: float = 60.0) -> float | None:
+        """Keep taking what arrives until the world snapshots taken in have reached until_ns
+        (wall clock): the observer, at normal priority beside the SCHED_FIFO services, can fall
+        seconds behind, and without this the end of a run would be missing from its record.
+        Returns how long it took (s), or None if timeout_s passed first or no world ever came."""
+        self._window_end_ns = until_ns  # the record ends here, however long catching up takes
+        start = time.monotonic()
+        while self._worlds and self._worlds[-1].sim_time_ns < until_ns:
+            if time.monotonic() - start > timeout_s:
+                return None
+            self.pump(0.1)
+        return time.monotonic() - start if self._worlds else None
 
     def record(self, msg: Any, recv_ns: int) -> None:
         """Take one message, received at recv_ns, into the recording. Times come from the
@@ -198,14 +215,21 @@ class Observer:
             out.append(x.model_copy(update={"world_from_shape": pose}))
         return out
 
-    def _attribute_pending(self, flush: bool = False, wait_ns: int = 500_000_000) -> None:
-        """Record the waiting Detections whose capture time the world snapshots have reached
-        (or that waited wait_ns, or all of them when flush)."""
+    def _attribute_pending(self, flush: bool = False) -> None:
+        """Record the waiting Detections whose capture time the world snapshots have reached;
+        all of them when flush, or once the Detections run WORLD_SILENCE_S ahead of the world
+        snapshots (the simulator is gone: they are recorded with the nearest world there is).
+
+        Waiting on the world stream itself, not on a Detection's age or the wall clock: under
+        load the world snapshots (state priority) queue behind the Detections (real-time
+        priority) for up to a second, and the observer itself, at normal priority beside the
+        SCHED_FIFO services, falls seconds behind; a thrown object attributed with a snapshot
+        from 60-180 ms before its frame lies 0.3-0.7 m from its own hits."""
         newest = self._worlds[-1].sim_time_ns if self._worlds else -1
-        now = time.time_ns()
+        silent = bool(self._pending) and self._pending[-1][0].capture_ns - newest > WORLD_SILENCE_S * 1e9
         while self._pending:
             det, recv_ns = self._pending[0]
-            if not (flush or det.capture_ns <= newest or now - recv_ns > wait_ns):
+            if not (flush or silent or det.capture_ns <= newest):
                 break
             self._pending.popleft()
             self._on_detection(det, recv_ns)
@@ -261,12 +285,28 @@ class Observer:
 def attributed(points_world: np.ndarray, shapes: list[Shape]) -> dict[str, np.ndarray]:
     """Per actor: the mask of the points (K, 3) that lie within ATTRIBUTION_M of its surface
     (each point goes to its nearest actor)."""
-    if not shapes or points_world.shape[0] == 0:
+    pts = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+    if not shapes or pts.shape[0] == 0:
         return {}
-    owners, dist = nearest_owner(points_world, shapes)
+    # Only shapes whose bounding sphere comes within ATTRIBUTION_M of a point can hold it, and
+    # a point that lies on an actor has its nearest shape among those: the same result as
+    # measuring every point against every shape, at a fraction of the cost.
+    centres = np.array([np.asarray(sh.world_from_shape)[:3, 3] for sh in shapes])
+    reach = np.array([bounding_radius(sh) for sh in shapes]) + ATTRIBUTION_M
+    close = np.linalg.norm(pts[:, None, :] - centres[None], axis=2) <= reach[None]  # (K, S)
+    keep = np.flatnonzero(close.any(axis=0))
+    rows = np.flatnonzero(close[:, keep].any(axis=1))
+    if not rows.size:
+        return {}
+    owners, dist = nearest_owner(pts[rows], [shapes[i] for i in keep])
     owners = np.asarray(owners)
     near = dist <= ATTRIBUTION_M
-    return {o: near & (owners == o) for o in dict.fromkeys(owners[near].tolist())}
+    out = {}
+    for o in dict.fromkeys(owners[near].tolist()):
+        mask = np.zeros(pts.shape[0], dtype=bool)
+        mask[rows] = near & (owners == o)
+        out[o] = mask
+    return out
 
 
 def scenario_actor_kinds(path: str) -> dict[str, str]:

@@ -11,7 +11,7 @@ from test_arbiter_support import detection
 from common.config import load_cell
 from common.messages import Shape, WorldState
 from common.sensor import SensorModel
-from deploy.observe import ATTRIBUTION_M, Observer, _Plane
+from deploy.observe import ATTRIBUTION_M, WORLD_SILENCE_S, Observer, _Plane
 
 CELL = load_cell("testbed")
 T0 = 1_800_000_000_000_000_000
@@ -69,11 +69,18 @@ def test_hits_are_attributed_with_the_world_of_their_frames_capture_time():
     obs._worlds.append(world(t0 + 100_000_000, 1.3))
     obs._attribute_pending()
     assert obs.rec.detections["plc-blue"][0].actor_hits == {"walker": 1}
-    # a Detection whose world never comes is recorded after the wait (with the nearest world)
-    late = detection("plc-blue", 2, t0 + 901_000_000, [(5.0, 5.0, 1.0)])
-    obs._pending.append((late, time.time_ns() - 600_000_000))
+    # the world may lag far behind the Detections (lower priority; the observer itself seconds
+    # behind): however long ago it arrived, a Detection waits for the world of its capture time...
+    ahead = detection("plc-blue", 2, t0 + 901_000_000, [(5.0, 5.0, 1.0)])
+    obs._pending.append((ahead, time.time_ns() - 5_000_000_000))
     obs._attribute_pending()
-    assert len(obs.rec.detections["plc-blue"]) == 2 and obs.rec.detections["plc-blue"][1].actor_hits == {}
+    assert len(obs.rec.detections["plc-blue"]) == 1
+    # ...until the Detections run WORLD_SILENCE_S ahead of the worlds (the simulator stopped):
+    # then they are recorded with the nearest world there is
+    later = detection("plc-blue", 3, t0 + 100_000_000 + int((WORLD_SILENCE_S + 0.1) * 1e9), [(5.0, 5.0, 1.0)])
+    obs._pending.append((later, time.time_ns()))
+    obs._attribute_pending()
+    assert [d.actor_hits for d in obs.rec.detections["plc-blue"]] == [{"walker": 1}, {}, {}]
 
 
 def test_hits_on_a_fast_object_are_attributed_between_two_world_snapshots():

@@ -119,3 +119,38 @@ def test_support_hand_computed():
     assert support(_shape("capsule", [0.1, 0.4, 0]), np.array([0.0, 0.0, 1.0])) == pytest.approx(0.2 + 0.1)
     assert support(_shape("cylinder", [0.1, 0.4, 0]), np.array([1.0, 0.0, 0.0])) == pytest.approx(0.1)
     assert support(_shape("cylinder", [0.1, 0.4, 0]), np.array([0.0, 0.0, -1.0])) == pytest.approx(0.2)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.sampled_from(["sphere", "capsule", "cylinder", "box"]), st.floats(0.01, 1.0), st.floats(0.01, 2.0))
+def test_bounding_radius_holds_the_whole_shape_and_is_reached(kind, r, length):
+    from common.shapes import bounding_radius
+
+    size = {"sphere": [r, 0, 0], "capsule": [r, length, 0], "cylinder": [r, length, 0], "box": [r, length, r * 0.7]}[kind]
+    surface = _surface_samples(kind, size)
+    radius = bounding_radius(_shape(kind, size))
+    reach = np.linalg.norm(surface, axis=1)
+    assert reach.max() <= radius + 1e-9
+    far = {"sphere": [r, 0, 0], "capsule": [0, 0, length / 2 + r], "cylinder": [r, 0, length / 2], "box": [r / 2, length / 2, r * 0.35]}[kind]
+    assert abs(distance_to_shape(np.array([far]), _shape(kind, size))[0]) < 1e-9 and np.linalg.norm(far) == pytest.approx(radius)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_attribution_equals_measuring_every_point_against_every_shape(seed):
+    from deploy.observe import ATTRIBUTION_M, attributed
+
+    rng = np.random.default_rng(seed)
+    kinds = ["sphere", "capsule", "cylinder", "box"]
+    shapes = []
+    for i in range(int(rng.integers(1, 6))):
+        kind = kinds[int(rng.integers(0, 4))]
+        size = {"sphere": [0.05, 0, 0], "capsule": [0.05, 0.3, 0], "cylinder": [0.09, 0.08, 0], "box": list(rng.uniform(0.02, 0.4, 3))}[kind]
+        shapes.append(_shape(kind, size, pose_matrix(rng.uniform(-1, 1, 3), rng.uniform(-np.pi, np.pi, 3)), owner=f"a{i % 3}"))
+    pts = rng.uniform(-1.3, 1.3, (400, 3))
+    owners, dist = nearest_owner(pts, shapes)
+    owners = np.asarray(owners)
+    near = dist <= ATTRIBUTION_M
+    brute = {o: near & (owners == o) for o in set(owners[near].tolist())}
+    got = attributed(pts, shapes)
+    assert got.keys() == brute.keys() and all(np.array_equal(got[o], brute[o]) for o in got)
