@@ -9,9 +9,10 @@ import numpy as np
 from test_arbiter_support import detection
 
 from common.config import load_cell
-from common.messages import Shape, WorldState
+from common.messages import ArbiterState, IntrusionEvent, Shape, WorldState
 from common.sensor import SensorModel
 from deploy.observe import ATTRIBUTION_M, WORLD_SILENCE_S, Observer, _Plane
+from deploy.report import match_trials, missed_intrusions
 
 CELL = load_cell("testbed")
 T0 = 1_800_000_000_000_000_000
@@ -104,9 +105,6 @@ def test_arbiter_states_are_recorded_at_their_publication_not_their_arrival():
     """The observer shares the machine: after a stall of its own, a second of messages arrives
     at once. A stop the arbiter published before an intrusion, received after it, still means
     the robot was stopped when the actor came in: that intrusion is not a missed one."""
-    from common.messages import ArbiterState, IntrusionEvent
-    from deploy.report import match_trials, missed_intrusions
-
     obs = Observer(CELL, None)
     ms = 1_000_000
     robots = ["gp4-a1", "gp4-a2"]

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from common.messages import Shape
 from common.robot import pose_matrix
-from common.shapes import distance_to_shape, nearest_owner
+from common.shapes import bounding_radius, distance_to_shape, nearest_owner
 
 
 def _shape(kind, size, pose=None, owner="a"):
@@ -124,8 +124,6 @@ def test_support_hand_computed():
 @settings(max_examples=40, deadline=None)
 @given(st.sampled_from(["sphere", "capsule", "cylinder", "box"]), st.floats(0.01, 1.0), st.floats(0.01, 2.0))
 def test_bounding_radius_holds_the_whole_shape_and_is_reached(kind, r, length):
-    from common.shapes import bounding_radius
-
     size = {"sphere": [r, 0, 0], "capsule": [r, length, 0], "cylinder": [r, length, 0], "box": [r, length, r * 0.7]}[kind]
     surface = _surface_samples(kind, size)
     radius = bounding_radius(_shape(kind, size))

@@ -382,13 +382,14 @@ class SimDevice:
             """(k, n, 4, 4) poses of the solids idx at the k instants t_ns."""
             a = np.clip((t_ns - t0) / span, 0.0, alpha_max)
             poses = p0[idx][None] + a[:, None, None, None] * delta[idx][None]
-            fly = idx[flying[idx]]
+            in_flight = flying[idx]
+            fly = idx[in_flight]
             later = t_ns > t1
             if fly.size and later.any():
                 dt = np.minimum((t_ns[later] - t1)[:, None] / 1e9, horizon_s[fly][None])  # (k', f)
-                sub = poses[np.ix_(later, flying[idx])]
+                sub = poses[np.ix_(later, in_flight)]
                 sub[..., :3, 3] = p1[fly][None, :, :3, 3] + dt[..., None] * velocity[fly][None] + 0.5 * dt[..., None] ** 2 * gravity
-                poses[np.ix_(later, flying[idx])] = sub
+                poses[np.ix_(later, in_flight)] = sub
             return poses
 
         ct_ns = self.model.column_time_s * 1e9
