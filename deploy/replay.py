@@ -47,8 +47,7 @@ from common.config import load_cell
 from common.messages import Permit
 from common.sensor import SensorModel, pixels_above
 from deploy.observe import actor_kinds, attributed
-from services.curtain_planner.core import CurtainPlanner, JointSample
-from services.curtain_planner.node import curtain_message
+from services.curtain_planner.core import CurtainPlanner, JointSample, curtain_message
 from services.plc_driver.core import DriverCore
 from services.plc_driver.devices.sim import SimDevice
 from services.testbed_sim.core import SimCore

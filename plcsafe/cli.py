@@ -32,10 +32,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 # plcsafe bench <name> -> (target, one-line help); every benchmark prints JSON with --json
 BENCHES: dict[str, tuple[str, str]] = {
-    "render": ("services.plc_driver.bench:main", "simulated device frame rate"),
-    "planner": ("services.curtain_planner.bench:main", "safety-curtain planning latency"),
-    "arbiter": ("services.stop_arbiter.bench:main", "detection -> permit withdrawal latency"),
-    "recon": ("services.reconstructor.bench:main", "sweep merge and ICP registration"),
+    "render": ("lab.bench.render:main", "simulated device frame rate"),
+    "planner": ("lab.bench.planner:main", "safety-curtain planning latency"),
+    "arbiter": ("lab.bench.arbiter:main", "detection -> permit withdrawal latency"),
+    "recon": ("lab.bench.recon:main", "sweep merge and ICP registration"),
+    "sim": ("lab.bench.sim:main", "what the simulated cell costs per step"),
     "instrument": ("deploy.instrument.bench:main", "PLC placement search"),
     "latency": ("deploy.experiments:latency_main", "the paper's latency table, in simulation"),
     "accuracy": ("deploy.experiments:accuracy_main", "the paper's detection table, in simulation"),

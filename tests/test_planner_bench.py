@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from services.curtain_planner import bench
+from lab.bench import planner as bench
 
 
 def test_bench_json_keeps_its_names_and_the_naive_reference_agrees(capsys):
@@ -15,3 +15,4 @@ def test_bench_json_keeps_its_names_and_the_naive_reference_agrees(capsys):
     assert result["columns"] == 512 and result["robots"] == 2
     assert result["naive_owners_agree"] and result["naive_max_abs_diff_m"] <= 1e-6
     assert result["naive_n"] >= 1 and result["p50_ms"] > 0 and result["speedup"] > 0
+    assert result["probe"]["iterations"] == 3_000_000 and result["probe"]["loop_3m_s"] > 0

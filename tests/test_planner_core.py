@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from common.config import IntrinsicsConfig, SensorConfig, load_cell
 from common.robot import RobotModel, pose_matrix
 from common.sensor import SensorModel
-from services.curtain_planner import naive
+from lab.bench import naive_planner as naive
 from services.curtain_planner.core import (
     CurtainPlanner,
     GuardedRobot,
@@ -23,8 +23,8 @@ from services.curtain_planner.core import (
     to_float32_conservative,
 )
 from services.curtain_planner.galvo import make_feasible
-from services.curtain_planner.geometry import distance_to_polygon, grown_entry_ranges, hull_xz
 from services.curtain_planner.margin import ResponseTimes, protective_margin, response_times
+from reference.planner_geometry import distance_to_polygon, grown_entry_ranges, hull_xz
 
 CELL = load_cell("testbed")
 GP4 = CELL.robot_models["gp4-a1"]
@@ -506,7 +506,7 @@ def test_galvo_lower_hull_is_the_qhull_lower_hull(seed, n):
 @settings(max_examples=60, deadline=None)
 @given(st.integers(0, 2**31 - 1), st.sampled_from(["cloud", "collinear", "coincident", "near"]))
 def test_compiled_hull_and_cast_agree_with_the_numpy_reference(seed, kind):
-    """kernels.hull_ccw is Qhull's hull, and kernels.cast_hulls gives geometry.py's entry ranges
+    """kernels.hull_ccw is Qhull's hull, and kernels.cast_hulls gives the numpy reference's entry ranges
     (and its "sensor inside" verdict) to 1e-9 m, on ordinary, degenerate and close hulls."""
     from services.curtain_planner.kernels import cast_hulls, hull_ccw
 

@@ -18,7 +18,7 @@ from common.config import load_cell
 from common.messages import Cloud, JointState, StaticMap, encode
 from common.sensor import SensorModel
 from services.plc_driver.devices.sim import SimDevice
-from services.reconstructor.bench import sim_sweep, sweep_depths, world_state
+from lab.bench.recon import sim_sweep, sweep_depths, world_state
 from services.reconstructor.node import NodeOptions, run
 
 CELL = load_cell("testbed")

@@ -16,7 +16,7 @@ from services.curtain_planner.core import CurtainPlanner, GuardedRobot, JointSam
 from services.curtain_planner.margin import response_times
 from services.plc_driver.detect import StaticMapIndex, find_hits
 from services.plc_driver.devices.sim import SimDevice
-from services.reconstructor.bench import sim_sweep, sweep_depths, world_state
+from lab.bench.recon import sim_sweep, sweep_depths, world_state
 from services.reconstructor.pipeline import Reconstructor
 from services.reconstructor.register import perturb_pose, pose_error
 
@@ -227,7 +227,7 @@ def test_a_straight_down_mount_is_registered_on_the_table_edges():
 
 def test_random_curtain_returns_accumulate_into_the_map_between_sweeps():
     from services.plc_driver.scheduler import random_ranges
-    from services.reconstructor.bench import sparse_frame
+    from lab.bench.recon import sparse_frame
 
     cfg = CELL.sensor("plc-blue")
     dev = _device("plc-blue", world_state(CELL))

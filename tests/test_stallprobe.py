@@ -6,7 +6,7 @@ import os
 import signal
 import time
 
-from common.stallprobe import StallProbe, StallReport
+from lab.stallprobe import StallProbe, StallReport
 
 
 def test_a_stopped_probe_reports_the_stall_it_lived_through():

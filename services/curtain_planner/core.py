@@ -3,8 +3,8 @@
 Per frame (DESIGN section 4, the paper's Section IV-B), for each guarded robot with valid,
 fresh joints: predict its pose at the expected capture instant (latency compensation), run
 forward kinematics (Pinocchio) to the samples on its collision primitives, move them to the
-sensor frame, drop y, take the 2D convex hull (Qhull), grow it by the robot's protective
-margin (margin.py) and cast every camera column's ray against it exactly (geometry.py). Each
+sensor frame, drop y, take the 2D convex hull, grow it by the robot's protective margin
+(margin.py) and cast every camera column's ray against it exactly (compiled, kernels.py). Each
 column takes the nearest entry over all robots (its owner); columns that meet no hull take
 the configured fallback. The galvo stage (galvo.py) then only ever pulls control points
 towards the sensor until the mirror can follow them.
@@ -28,6 +28,7 @@ from typing import Literal, Mapping, Sequence
 import numpy as np
 
 from common.config import Cell
+from common.messages import SafetyCurtain
 from common.robot import JOINT_LIMIT_TOLERANCE_RAD, JointError, RobotModel
 from common.sensor import SensorModel
 from common.kinematics import Chain, extreme_point_index
@@ -43,6 +44,7 @@ __all__ = [
     "CurtainPlanner",
     "static_fallback_ranges",
     "to_float32_conservative",
+    "curtain_message",
 ]
 
 Fallback = Literal["off", "fixed", "floor"]
@@ -374,3 +376,20 @@ def to_float32_conservative(ranges_m: np.ndarray) -> np.ndarray:
         out[up] = np.nextafter(out[up], np.float32(0.0))
     return out
 
+
+def curtain_message(sensor_id: str, plan: CurtainPlan, seq: int, stamp_ns: int) -> SafetyCurtain:
+    """The wire form of a plan (ranges rounded to float32 towards the sensor)."""
+    return SafetyCurtain(
+        stamp_ns=stamp_ns,
+        seq=seq,
+        sensor=sensor_id,
+        ranges_m=to_float32_conservative(plan.ranges_m),
+        owners=plan.owners.astype(np.int16),
+        robots=list(plan.robots),
+        joint_stamps_ns=[int(s) for s in plan.joint_stamps_ns],
+        margin_m=float(plan.margin_m),
+        plan_ns=int(plan.plan_ns),
+        feasible=bool(plan.feasible),
+        target_capture_ns=int(plan.target_capture_ns),
+        flagged_robots=plan.flagged_robots,
+    )

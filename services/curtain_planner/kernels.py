@@ -6,9 +6,9 @@ sample in the sensor's x-z plane and bounds the speed of any sample; then
 :func:`plan_curtain` takes the convex hull of each robot's extreme samples (Andrew's monotone
 chain), casts every camera column's ray against the hulls grown by their margins (exact:
 offset edges and vertex arcs), takes the nearest entry and its owner, fills the rest with the
-fallback and runs the galvo stage (only ever lowering beam angles). The geometry is the one
-``geometry.py`` (numpy, Qhull) and ``naive.py`` (pure Python) implement; the tests hold the
-three to each other.
+fallback and runs the galvo stage (only ever lowering beam angles). The geometry is the one the
+numpy/Qhull reference (``tests/reference/planner_geometry.py``) and the pure-Python baseline
+(``lab/bench/naive_planner.py``) implement; the tests hold the three to each other.
 
 Why compiled: the same steps as numpy array code cost ~0.8 ms per frame, nearly all of it
 per-call overhead of small arrays (a hull has ~20 vertices, a frame 512 columns); as loops

@@ -16,13 +16,11 @@ import logging
 import time
 from dataclasses import dataclass
 
-import numpy as np
-
 from common.realtime import settle_heap
 from common.bus import SAFETY, Bus, Shutdown, ZenohOptions, now_ns
 from common.config import Cell
-from common.messages import JointState, SafetyCurtain
-from services.curtain_planner.core import CurtainPlan, CurtainPlanner, JointSample, to_float32_conservative
+from common.messages import JointState
+from services.curtain_planner.core import CurtainPlanner, JointSample, curtain_message
 from services.curtain_planner.planar import FixedPlanar
 
 log = logging.getLogger("plcsafe.curtain_planner")
@@ -37,24 +35,6 @@ class NodeOptions:
     rate_hz: float | None = None  # None = the sensor's fps
     node_id: str | None = None  # None = the sensor id
     planar: FixedPlanar | None = None  # fixed planar curtains instead of dynamic ones
-
-
-def curtain_message(sensor_id: str, plan: CurtainPlan, seq: int, stamp_ns: int) -> SafetyCurtain:
-    """The wire form of a plan (ranges rounded to float32 towards the sensor)."""
-    return SafetyCurtain(
-        stamp_ns=stamp_ns,
-        seq=seq,
-        sensor=sensor_id,
-        ranges_m=to_float32_conservative(plan.ranges_m),
-        owners=plan.owners.astype(np.int16),
-        robots=list(plan.robots),
-        joint_stamps_ns=[int(s) for s in plan.joint_stamps_ns],
-        margin_m=float(plan.margin_m),
-        plan_ns=int(plan.plan_ns),
-        feasible=bool(plan.feasible),
-        target_capture_ns=int(plan.target_capture_ns),
-        flagged_robots=plan.flagged_robots,
-    )
 
 
 class _FlagLog:

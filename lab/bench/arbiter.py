@@ -16,7 +16,7 @@ Frames go out every ``--frame-period-ms`` (default 4 ms: faster than a real PLC 
 trials fit in about a minute; the arbiter's per-frame work is the same). Prints
 ``{"p50_ms", "p99_ms", "trials", ...}`` with ``--json``.
 
-Beside the trials a :class:`common.stallprobe.StallProbe` measures the machine's own stalls
+Beside the trials a :class:`lab.stallprobe.StallProbe` measures the machine's own stalls
 (the hypervisor taking the CPUs away): the report adds their rate, how many trials overlapped
 one the probe saw, and the p99 of the other trials. ``p99_ms`` is always over every trial.
 """
@@ -40,8 +40,9 @@ from common.config import load_cell
 from common.errors import ConfigError
 from common.messages import Detection, JointState, RobotStatus, decode, encode
 from common.realtime import settle_heap
-from common.stallprobe import StallProbe
+from lab.stallprobe import StallProbe
 from services.stop_arbiter.core import WATCHED_SERVICES
+from lab.probe import probe_record
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -252,9 +253,11 @@ def main(argv: list[str]) -> int:
     except RuntimeError as exc:
         print(f"bench failed: {exc}", file=sys.stderr)
         return 1
+    result["probe"] = probe_record()
     if args.json:
         print(json.dumps(result))
     else:
+        print(f"  machine-speed probe: {result['probe']['loop_3m_s']} s for the 3 M-iteration loop")
         print(f"detection -> permit withdrawn: p50 {result['p50_ms']:.2f} ms, p99 {result['p99_ms']:.2f} ms, max {result['max_ms']:.2f} ms over {result['trials']} trials ({result['hits_per_frame']} hits per frame)")
     return 0
 

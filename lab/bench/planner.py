@@ -4,7 +4,7 @@ Plans the curtain of one sensor of the testbed (2 robots, 512 columns) for many 
 states (positions uniform within the limits, velocities up to ``--speed-fraction`` of the limits,
 default a quarter, stamps up to 25 ms old) and times the whole pipeline: input checks, prediction, forward kinematics,
 projection, hulls, margins, ray casts, fallback and the galvo stage. The naive reference
-(naive.py: per-ray, per-edge Python, like the paper's planner; the core runs compiled kernels, kernels.py) runs on the first ``--naive-n``
+(lab/bench/naive_planner.py: per-ray, per-edge Python, like the paper's planner; the core runs compiled kernels, kernels.py) runs on the first ``--naive-n``
 states right after the core on each (so both see the same machine load), and its ranges and
 owners are checked against the core's; the ray-cast step alone is also timed both ways.
 ``cpu_*`` figures are thread CPU time, which leaves out time the process was preempted on a
@@ -25,6 +25,8 @@ import time
 
 import numpy as np
 
+from lab.probe import probe_record
+
 
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="plcsafe bench planner", description="safety-curtain planning latency")
@@ -43,7 +45,7 @@ def main(argv: list[str]) -> int:
     from common.config import load_cell
     from services.curtain_planner.core import CurtainPlanner, JointSample
     from services.curtain_planner.kernels import cast_hulls
-    from services.curtain_planner.naive import naive_plan, plan_ranges
+    from lab.bench.naive_planner import naive_plan, plan_ranges
 
     realtime = 0
     if args.realtime_priority:
@@ -157,9 +159,11 @@ def main(argv: list[str]) -> int:
         "sched_fifo_priority": realtime,
         "pace_ms": pace_s * 1000.0,
     }
+    result["probe"] = probe_record()
     if args.json:
         print(json.dumps(result))
     else:
+        print(f"  machine-speed probe: {result['probe']['loop_3m_s']} s for the 3 M-iteration loop")
         print(f"curtain planning, {result['robots']} robots x {result['columns']} columns, {args.n} random joint states")
         print(f"  core : p50 {p50:.3f} ms  p99 {p99:.3f} ms  max {result['max_ms']:.3f} ms")
         print(f"  core CPU time: p50 {result['cpu_p50_ms']:.3f} ms  p99 {result['cpu_p99_ms']:.3f} ms (excludes time preempted)")

@@ -8,9 +8,9 @@ the smallest positive hit over the offset edge segments and the full vertex circ
 point of either lies in the grown hull, and the boundary is covered by them): exact, with no
 discretised arcs.
 
-This is the numpy reference (Qhull for the hull, arrays over columns x pieces): the planner's
-per-frame path runs the same geometry compiled (``kernels.py``), and the tests hold the two
-to each other. Never imports zenoh.
+This is the numpy reference (Qhull for the hull, arrays over columns x pieces), used only by the
+tests: the planner's per-frame path runs the same geometry compiled
+(``services/curtain_planner/kernels.py``), and the tests hold the two to each other.
 """
 
 from __future__ import annotations

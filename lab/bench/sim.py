@@ -1,4 +1,4 @@
-"""``python -m services.testbed_sim.bench [--json]``: what the simulated cell costs per step.
+"""``plcsafe bench sim [--json]``: what the simulated cell costs per step.
 
 Runs the core in simulated time (no network) over a scenario with the robots permitted,
 and reports per-step costs (median and p99, microseconds): ``step`` (robots, actors,
@@ -21,6 +21,7 @@ from common.config import load_cell
 from common.messages import Permit, encode
 from services.testbed_sim.core import SimCore
 from services.testbed_sim.scenario import load_scenario
+from lab.probe import probe_record
 
 _MS = 1_000_000
 
@@ -78,7 +79,7 @@ def measure(cell_name: str, scenario_name: str, seconds: float, step_ms: float) 
 
 def main(argv: list[str]) -> int:
     """Parse the command line, measure, print."""
-    ap = argparse.ArgumentParser(prog="python -m services.testbed_sim.bench", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="plcsafe bench sim", description=__doc__.split("\n\n")[0])
     ap.add_argument("--cell", default="testbed")
     ap.add_argument("--scenario", default="demo")
     ap.add_argument("--seconds", type=float, default=24.0, help="simulated seconds to run (default: 24)")
@@ -86,6 +87,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--json", action="store_true", help="print JSON only")
     args = ap.parse_args(argv)
     result = measure(args.cell, args.scenario, args.seconds, args.step_ms)
+    result["probe"] = probe_record()
     if args.json:
         print(json.dumps(result))
     else:

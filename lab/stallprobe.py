@@ -7,7 +7,7 @@ overlaps such a stall takes at least as long as the stall. A benchmark that repo
 (p99) runs this probe beside its trials so the report can say how much of the tail the machine
 made.
 
-``StallProbe`` starts ``python -m common.stallprobe`` as a subprocess (its own process: a
+``StallProbe`` starts ``python -m lab.stallprobe`` as a subprocess (its own process: a
 thread would need this process's GIL to wake up), stops it with SIGTERM and returns the stalls
 it saw as ``(from_ns, to_ns)`` intervals of ``time.perf_counter_ns`` (CLOCK_MONOTONIC: the same
 clock in every process of the machine). The probe only sees the CPU it runs on at the time:
@@ -64,7 +64,7 @@ class StallProbe:
         self._proc: subprocess.Popen | None = None
 
     def __enter__(self) -> "StallProbe":
-        self._proc = subprocess.Popen([sys.executable, "-m", "common.stallprobe", "--priority", str(self.priority)],
+        self._proc = subprocess.Popen([sys.executable, "-m", "lab.stallprobe", "--priority", str(self.priority)],
                                       stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         line = self._proc.stdout.readline()  # "ready": it is sleeping on its period now
         if line.strip() != "ready":
@@ -119,6 +119,6 @@ def _run(priority: int) -> int:
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(prog="python -m common.stallprobe", description="Sleep 2 ms at a time and record every wake-up more than 2 ms late (stdout: JSON on SIGTERM).")
+    ap = argparse.ArgumentParser(prog="python -m lab.stallprobe", description="Sleep 2 ms at a time and record every wake-up more than 2 ms late (stdout: JSON on SIGTERM).")
     ap.add_argument("--priority", type=int, default=PRIORITY)
     sys.exit(_run(ap.parse_args().priority))

@@ -22,6 +22,7 @@ from common.config import load_cell
 from common.messages import Shape, WorldState
 from common.sensor import SensorModel
 from services.plc_driver.scheduler import planar_ranges
+from lab.probe import probe_record
 
 
 def _pose(xyz) -> np.ndarray:
@@ -135,9 +136,11 @@ def main(argv: list[str]) -> int:
             "lit_pixels_p50": int(np.median(lit)),
         },
     }
+    out["probe"] = probe_record()
     if args.json:
         print(json.dumps(out))
     else:
+        print(f"  machine-speed probe: {out['probe']['loop_3m_s']} s for the 3 M-iteration loop")
         print(f"render {out['rows']}x{out['cols']}: {out['fps']} fps (image() p50 {out['ms_p50']} ms, p90 {out['ms_p90']} ms; set_world p50 {out['set_world_ms_p50']} ms)")
         print(f"  {out['rendered']}")
     return 0

@@ -31,6 +31,7 @@ from common.sensor import SensorModel, pixels_above
 from services.reconstructor.core import merge_arrays, merge_sweep, points_to_world
 from services.reconstructor.pipeline import Reconstructor
 from services.reconstructor.register import perturb_pose, pose_error
+from lab.probe import probe_record
 
 
 def planar_ranges(model: SensorModel, depth_m: float) -> np.ndarray:
@@ -122,7 +123,7 @@ def dense_sweep_arrays(cfg, rows: int, cols: int, depth_map: np.ndarray, depths:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from services.plc_driver.devices.sim import SimDevice  # a tool may use the driver's simulated device
+    from services.plc_driver.devices.sim import SimDevice
 
     cell = load_cell(args.cell)
     rng = np.random.default_rng(args.seed)
@@ -229,9 +230,11 @@ def main(argv: list[str]) -> int:
     if args.frames == 0:
         args.frames = None
     out = run(args)
+    out["probe"] = probe_record()
     if args.json:
         print(json.dumps(out))
     else:
+        print(f"  machine-speed probe: {out['probe']['loop_3m_s']} s for the 3 M-iteration loop")
         for k in ("frames_per_sweep", "merge_s", "icp_s", "trans_err_m", "rot_err_deg", "cloud_median_err_m", "merge_dense_s", "lit_fraction_dense"):
             if k in out:
                 print(f"{k:>20}: {out[k]}")
