@@ -30,6 +30,7 @@ import pinocchio as pin
 from scipy.spatial import ConvexHull
 
 from common.errors import PlcsafeError
+from common.shapes import box_distance, cylinder_distance, sphere_distance
 
 __all__ = [
     "GP4_URDF",
@@ -685,19 +686,13 @@ class RobotModel:
         local = (points[None] - world_from_prim[:, None, :3, 3]) @ world_from_prim[:, :3, :3]
         if len(self._sphere_idx):
             s = self._sphere_idx
-            sdf[s] = np.linalg.norm(local[s], axis=2) - self._radius[s, None]
+            sdf[s] = sphere_distance(local[s], self._radius[s, None])
         if len(self._cylinder_idx):
             c = self._cylinder_idx
-            local_c = local[c]
-            radial = np.hypot(local_c[..., 0], local_c[..., 1]) - self._radius[c, None]
-            axial = np.abs(local_c[..., 2]) - self._half_length[c, None]
-            outside = np.hypot(np.maximum(radial, 0.0), np.maximum(axial, 0.0))
-            sdf[c] = outside + np.minimum(np.maximum(radial, axial), 0.0)
+            sdf[c] = cylinder_distance(local[c], self._radius[c, None], self._half_length[c, None])
         if len(self._box_idx):
             x = self._box_idx
-            excess = np.abs(local[x]) - self._half_size[x, None, :]
-            outside = np.linalg.norm(np.maximum(excess, 0.0), axis=2)
-            sdf[x] = outside + np.minimum(excess.max(axis=2), 0.0)
+            sdf[x] = box_distance(local[x], self._half_size[x, None, :])
         return sdf
 
     # -- speed bounds -------------------------------------------------------------------------

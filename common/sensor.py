@@ -22,6 +22,7 @@ from functools import cached_property
 import numpy as np
 
 from common.config import SensorConfig
+from common.safety import curtain_thickness_m
 
 
 def pixels_above(image: np.ndarray, threshold: float) -> tuple[np.ndarray, np.ndarray]:
@@ -31,12 +32,6 @@ def pixels_above(image: np.ndarray, threshold: float) -> tuple[np.ndarray, np.nd
     (1.3 ms against 0.07 ms on a 640 x 512 frame here): the flat index is split instead."""
     rows, cols = np.divmod(np.flatnonzero(image.ravel() > threshold), image.shape[1])
     return rows, cols
-
-
-def curtain_thickness_m(depth_m: np.ndarray | float, divergence_rad: float, baseline_m: float) -> np.ndarray:
-    """Curtain thickness at depth z: 2·δ·(z² + b²)/b (about 4 cm at 2 m for δ=0.055°, b=0.2 m)."""
-    z = np.asarray(depth_m, dtype=np.float64)
-    return 2.0 * divergence_rad * (z * z + baseline_m * baseline_m) / baseline_m
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,8 +1,10 @@
-"""Distances from points to the simulated world's shapes (``common.messages.Shape``).
+"""Signed distances from points to solid primitives, and to the simulated world's shapes.
 
-Used by evaluation tools to attribute a detection's hit points to the actor that caused them,
-and to time when an actor reaches a fixed curtain (ground truth); pure numpy, analytic for
-every shape kind.
+The one home of the analytic signed distances (negative inside) to a sphere, a capsule, a
+capped cylinder and a box, each in the primitive's own frame: :func:`distance_to_shape` uses
+them for a ``common.messages.Shape`` (evaluation tools attribute a detection's hit points to
+the actor that caused them, and time when an actor reaches a fixed curtain), and
+``RobotModel.distances_to_primitives`` for a robot's collision geometry. Pure numpy.
 """
 
 from __future__ import annotations
@@ -10,6 +12,34 @@ from __future__ import annotations
 import numpy as np
 
 from common.messages import Shape
+
+
+def sphere_distance(local: np.ndarray, radius) -> np.ndarray:
+    """Signed distance (...) of points (..., 3) in the sphere's frame to a sphere of ``radius``
+    about its origin (``radius`` broadcasts against the leading axes)."""
+    return np.linalg.norm(local, axis=-1) - radius
+
+
+def capsule_distance(local: np.ndarray, radius, half_length) -> np.ndarray:
+    """Signed distance (...) of points (..., 3) to a capsule along its local z: the segment
+    ``z in [-half_length, half_length]`` grown by ``radius``."""
+    z = np.clip(local[..., 2], -half_length, half_length)
+    return np.linalg.norm(local - np.stack([np.zeros_like(z), np.zeros_like(z), z], axis=-1), axis=-1) - radius
+
+
+def cylinder_distance(local: np.ndarray, radius, half_length) -> np.ndarray:
+    """Signed distance (...) of points (..., 3) to a capped cylinder along its local z, centred,
+    ``2 * half_length`` long; exact inside and out."""
+    radial = np.hypot(local[..., 0], local[..., 1]) - radius
+    axial = np.abs(local[..., 2]) - half_length
+    outside = np.hypot(np.maximum(radial, 0.0), np.maximum(axial, 0.0))
+    return outside + np.minimum(np.maximum(radial, axial), 0.0)
+
+
+def box_distance(local: np.ndarray, half_extents) -> np.ndarray:
+    """Signed distance (...) of points (..., 3) to a centred box of ``half_extents`` (..., 3)."""
+    excess = np.abs(local) - half_extents
+    return np.linalg.norm(np.maximum(excess, 0.0), axis=-1) + np.minimum(excess.max(axis=-1), 0.0)
 
 
 def distance_to_shape(points_world: np.ndarray, shape: Shape) -> np.ndarray:
@@ -23,20 +53,12 @@ def distance_to_shape(points_world: np.ndarray, shape: Shape) -> np.ndarray:
     local = (pts - pose[:3, 3]) @ pose[:3, :3]
     r = float(shape.size_m[0])
     if shape.kind == "sphere":
-        return np.linalg.norm(local, axis=1) - r
+        return sphere_distance(local, r)
     if shape.kind == "capsule":
-        half = float(shape.size_m[1]) / 2.0
-        z = np.clip(local[:, 2], -half, half)
-        return np.linalg.norm(local - np.stack([np.zeros_like(z), np.zeros_like(z), z], axis=1), axis=1) - r
+        return capsule_distance(local, r, float(shape.size_m[1]) / 2.0)
     if shape.kind == "cylinder":
-        half = float(shape.size_m[1]) / 2.0
-        radial = np.hypot(local[:, 0], local[:, 1]) - r
-        axial = np.abs(local[:, 2]) - half
-        outside = np.hypot(np.maximum(radial, 0.0), np.maximum(axial, 0.0))
-        return outside + np.minimum(np.maximum(radial, axial), 0.0)
-    half_e = np.asarray(shape.size_m, dtype=np.float64) / 2.0  # box
-    q = np.abs(local) - half_e
-    return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+        return cylinder_distance(local, r, float(shape.size_m[1]) / 2.0)
+    return box_distance(local, np.asarray(shape.size_m, dtype=np.float64) / 2.0)
 
 
 def bounding_radius(shape: Shape) -> float:

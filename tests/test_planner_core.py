@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from common.config import IntrinsicsConfig, SensorConfig, load_cell
 from common.robot import RobotModel, pose_matrix
+from common.safety import ResponseTimes, protective_margin, response_times
 from common.sensor import SensorModel
 from lab.bench import naive_planner as naive
 from services.curtain_planner.core import (
@@ -23,7 +24,6 @@ from services.curtain_planner.core import (
     to_float32_conservative,
 )
 from services.curtain_planner.galvo import make_feasible
-from services.curtain_planner.margin import ResponseTimes, protective_margin, response_times
 from reference.planner_geometry import distance_to_polygon, grown_entry_ranges, hull_xz
 
 CELL = load_cell("testbed")

@@ -13,7 +13,7 @@ from common.config import load_cell
 from common.messages import Shape
 from common.sensor import SensorModel
 from services.curtain_planner.core import CurtainPlanner, GuardedRobot, JointSample, PlannerOptions, static_fallback_ranges
-from services.curtain_planner.margin import response_times
+from common.safety import response_times
 from services.plc_driver.detect import StaticMapIndex, find_hits
 from services.plc_driver.devices.sim import SimDevice
 from lab.bench.recon import sim_sweep, sweep_depths, world_state

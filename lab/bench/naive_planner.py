@@ -92,7 +92,7 @@ def naive_plan(planner, joints, now_ns: int, target_capture_ns: int) -> tuple[li
     (raw ranges before the galvo stage, owners, margins). Kinematics, the speed bound and the
     hull are the same library calls as the core; projection, prediction and the ray cast are
     Python loops. Joints must be valid and fresh (the bench feeds only such)."""
-    from services.curtain_planner.margin import protective_margin
+    from common.safety import protective_margin
 
     opts = planner.options
     sfw = planner.sensor.sensor_from_world

@@ -4,7 +4,7 @@ Per frame (DESIGN section 4, the paper's Section IV-B), for each guarded robot w
 fresh joints: predict its pose at the expected capture instant (latency compensation), run
 forward kinematics (Pinocchio) to the samples on its collision primitives, move them to the
 sensor frame, drop y, take the 2D convex hull, grow it by the robot's protective margin
-(margin.py) and cast every camera column's ray against it exactly (compiled, kernels.py). Each
+(``common.safety``) and cast every camera column's ray against it exactly (compiled, kernels.py). Each
 column takes the nearest entry over all robots (its owner); columns that meet no hull take
 the configured fallback. The galvo stage (galvo.py) then only ever pulls control points
 towards the sensor until the mirror can follow them.
@@ -30,10 +30,10 @@ import numpy as np
 from common.config import Cell
 from common.messages import SafetyCurtain
 from common.robot import JOINT_LIMIT_TOLERANCE_RAD, JointError, RobotModel
+from common.safety import MarginBreakdown, ResponseTimes, protective_margin, response_times
 from common.sensor import SensorModel
 from common.kinematics import Chain, extreme_point_index
 from services.curtain_planner.kernels import PREDICT_OK, beam_angles, plan_curtain, predict_joints
-from services.curtain_planner.margin import MarginBreakdown, ResponseTimes, protective_margin, response_times
 
 __all__ = [
     "Fallback",

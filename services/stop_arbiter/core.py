@@ -49,6 +49,7 @@ from common.messages import (
     SafetyCurtain,
 )
 from common.kinematics import Chain
+from common.safety import stationary_margin_m
 from common.sensor import SensorModel
 from services.stop_arbiter.kernels import hit_threats
 
@@ -93,12 +94,7 @@ def default_margin_m(cell: Cell, robot_id: str, frame_period_s: float) -> float:
     stationary robot plus the position uncertainty, with ``T`` = the debounce window
     (K + 1 frames, one frame when strict) + planning + transport + the robot's stopping time.
     """
-    s = cell.safety
-    if s.margin_mode == "fixed":
-        return s.fixed_margin_m
-    frames = 1 if cell.strict(robot_id) else cell.debounce_frames(robot_id) + 1
-    t_s = frame_period_s * frames + s.planning_s + s.transport_s + cell.stopping_time_s(robot_id)
-    return s.human_speed_mps * t_s + s.intrusion_allowance_m + s.position_uncertainty_m
+    return stationary_margin_m(cell, robot_id, frame_period_s)
 
 
 def safety_gap_frames(schedule: Iterable[str]) -> int:

@@ -18,7 +18,13 @@ import math
 import numba
 import numpy as np
 
+from common.safety import curtain_half_thickness_m
+
 __all__ = ["hit_threats"]
+
+# The one formula of the curtain's thickness, compiled into the kernel. numba's disk cache keys
+# on this file only: after changing the formula in common/safety.py, clear __pycache__.
+_half_thickness_m = numba.njit(inline="always")(curtain_half_thickness_m)
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -36,8 +42,6 @@ def hit_threats(points_world, rot_t, trans, divergence_rad, baseline_m, owners, 
     n_hits = points_world.shape[0]
     n_robots = fresh.shape[0]
     n_dirs = planes.shape[1]
-    scale = divergence_rad / baseline_m  # half of the thickness 2·δ·(z² + b²)/b
-    b2 = baseline_m * baseline_m
     for i in range(n_hits):
         px = np.float64(points_world[i, 0])
         py = np.float64(points_world[i, 1])
@@ -45,7 +49,7 @@ def hit_threats(points_world, rot_t, trans, divergence_rad, baseline_m, owners, 
         x = px * rot_t[0, 0] + py * rot_t[1, 0] + pz * rot_t[2, 0] + trans[0]
         y = px * rot_t[0, 1] + py * rot_t[1, 1] + pz * rot_t[2, 1] + trans[1]
         z = px * rot_t[0, 2] + py * rot_t[1, 2] + pz * rot_t[2, 2] + trans[2]
-        half_thickness = scale * (z * z + b2)
+        half_thickness = _half_thickness_m(z, divergence_rad, baseline_m)
         owner = owners[i]
         for r in range(n_robots):
             own = owner >= 0 and owner == own_index[r]

@@ -18,12 +18,10 @@ time from full speed); with one again it accelerates back over ``resume_s``. Exp
 resolved at their exact instant, not at the next step.
 
 Intrusions. An actor enters a robot's protective zone when any of its shapes comes within
-the robot's protective distance of the robot's collision geometry. That distance mirrors the
-curtain planner's stationary margin (ISO 13855 S = K T + C), computed here from the cell's
-safety section: ``human_speed_mps * (frame_period * (debounce_frames + 1) + planning_s +
-transport_s + stopping_time_s) + position_uncertainty_m + intrusion_allowance_m`` (one frame
-instead of debounce + 1 for a strict robot; ``fixed_margin_m`` in fixed margin mode), or the
-scenario's override. The entry instant is
+the robot's protective distance of the robot's collision geometry. That distance is the
+curtain planner's stationary margin (ISO 13855 S = K T + C plus the position uncertainty,
+``common.safety.stationary_margin_m``) at the slowest frame period of the robot's guards, or
+the scenario's override. The entry instant is
 refined by bisection between steps. One event per entry; after the actor has left by
 ``rearm_m`` more it can enter (and be reported) again.
 
@@ -43,6 +41,7 @@ from scipy.optimize import least_squares
 
 from common.config import Cell
 from common.messages import IntrusionEvent, JointState, Permit, RobotStatus, WorldState
+from common.safety import stationary_margin_m
 from services.testbed_sim import actors as act
 from services.testbed_sim.scenario import PersonSpec, ReachSpec, Scenario, ThrowSpec
 
@@ -186,15 +185,10 @@ def build_trajectory(model, program: PickPlaceProgram = DEFAULT_PROGRAM) -> Loop
 
 
 def protective_distance_m(cell: Cell, robot: str) -> float:
-    """The planner's stationary protective margin for a robot, computed from the cell (see module doc)."""
-    s = cell.safety
-    if s.margin_mode == "fixed":
-        return s.fixed_margin_m
+    """The planner's stationary protective margin for a robot, at its guards' slowest frame period."""
     guards = [cell.sensor(g) for g in cell.guards_of(robot)]
     frame_period_s = max((g.frame_period_s for g in guards), default=1.0 / 60.0)
-    frames = 1 if cell.strict(robot) else cell.debounce_frames(robot) + 1  # strict: trips on the first frame
-    response_s = frame_period_s * frames + s.planning_s + s.transport_s + cell.stopping_time_s(robot)
-    return s.human_speed_mps * response_s + s.position_uncertainty_m + s.intrusion_allowance_m
+    return stationary_margin_m(cell, robot, frame_period_s)
 
 
 # --------------------------------------------------------------------------- robots

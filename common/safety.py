@@ -1,9 +1,15 @@
-"""The protective margin a robot's hull is grown by: computed from the cell's response time.
+"""The safety arithmetic, in one place: separation distances and the curtain's thickness.
 
-ISO 13855 gives the minimum distance of a protective device from a hazard for a person
-approaching at speed K during the system's response time T: ``S = K·T + C``. ISO/TS 15066
-(speed and separation monitoring) adds the robot's own motion and the uncertainties:
-``S_p = S_h + S_r + S_s + C + Z_d + Z_r``. Here, per robot:
+The planner grows each robot's hull by :func:`protective_margin`, the arbiter maps hits to
+robots with :func:`stationary_margin_m` until a curtain reports its margin, and the simulator
+aims and times its approaches with it; the planner, the driver, the arbiter and the
+reconstructor all take a curtain's thickness from :func:`curtain_half_thickness_m`. Nothing
+else computes these: change a formula here and every service follows.
+
+**Separation distance.** ISO 13855 gives the minimum distance of a protective device from a
+hazard for a person approaching at speed K during the system's response time T:
+``S = K·T + C``. ISO/TS 15066 (speed and separation monitoring) adds the robot's own motion and
+the uncertainties: ``S_p = S_h + S_r + S_s + C + Z_d + Z_r``. Here, per robot:
 
 - ``T_r`` (reaction) = frame period x (debounce + 1) + planning + transport: the time from a
   person crossing the curtain to the stop being issued (the debounce window of K frames plus
@@ -23,16 +29,31 @@ approaching at speed K during the system's response time T: ``S = K·T + C``. IS
 For a stationary robot the margin is ISO 13855's ``K·T + C`` plus ``Z``. ``margin_mode =
 "fixed"`` replaces all of this by ``fixed_margin_m`` (the paper's code used 0.30 m).
 
-Pure arithmetic: no zenoh, no numpy state.
+**Curtain thickness.** The lit slab around a curtain point at depth z is
+``2·δ·(z² + b²)/b`` thick (δ the laser's divergence, b the baseline; about 4 cm at 2 m for
+δ = 0.055°, b = 0.2 m): a hit anywhere in it is the curtain's.
+
+Pure arithmetic: no zenoh, no state. :func:`curtain_half_thickness_m` is plain arithmetic on
+purpose, so that the arbiter's compiled kernel compiles this very function.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from common.config import Cell
 
-__all__ = ["ResponseTimes", "MarginBreakdown", "response_times", "protective_margin"]
+__all__ = [
+    "ResponseTimes",
+    "MarginBreakdown",
+    "response_times",
+    "protective_margin",
+    "stationary_margin_m",
+    "curtain_half_thickness_m",
+    "curtain_thickness_m",
+]
 
 
 @dataclass(frozen=True)
@@ -103,3 +124,33 @@ def protective_margin(
         uncertainty_m=position_uncertainty_m + sampling_error_m + v_r * times.frame_period_s,
         robot_speed_mps=v_r,
     )
+
+
+def stationary_margin_m(cell: Cell, robot_id: str, frame_period_s: float) -> float:
+    """The margin of a robot at rest (m): ISO 13855's ``K·T + C`` plus the position uncertainty,
+    or ``fixed_margin_m`` when ``margin_mode = "fixed"``; ``T`` as in :func:`response_times`.
+
+    What the arbiter maps hits with until a curtain reports its margin, and what the simulator
+    takes as a robot's protective distance; the planner's margin for a robot with no speed and
+    no sampling error is the same number."""
+    s = cell.safety
+    return protective_margin(
+        response_times(cell, robot_id, frame_period_s),
+        human_speed_mps=s.human_speed_mps,
+        robot_speed_mps=0.0,
+        intrusion_allowance_m=s.intrusion_allowance_m,
+        position_uncertainty_m=s.position_uncertainty_m,
+        fixed_margin_m=s.fixed_margin_m if s.margin_mode == "fixed" else None,
+    ).total_m
+
+
+def curtain_half_thickness_m(depth_m, divergence_rad, baseline_m):
+    """Half the curtain's thickness at depth z, ``δ·(z² + b²)/b`` (m), for a float or an array.
+
+    Plain arithmetic (no numpy call), so numba compiles it into the arbiter's kernel."""
+    return divergence_rad * (depth_m * depth_m + baseline_m * baseline_m) / baseline_m
+
+
+def curtain_thickness_m(depth_m: np.ndarray | float, divergence_rad: float, baseline_m: float) -> np.ndarray:
+    """Curtain thickness at depth z (m): ``2·δ·(z² + b²)/b``, as a float64 array."""
+    return 2.0 * curtain_half_thickness_m(np.asarray(depth_m, dtype=np.float64), divergence_rad, baseline_m)
