@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Annotated, Any, ClassVar, Literal, Optional
+from enum import StrEnum
+from typing import Annotated, Any, ClassVar, Literal, Optional, get_args
 
 import msgpack
 import numpy as np
@@ -58,6 +59,8 @@ __all__ = [
     "Shape",
     "WorldState",
     "IntrusionEvent",
+    "StopCause",
+    "StopCauseName",
     "REGISTRY",
     "MAX_PAYLOAD_BYTES",
     "encode",
@@ -171,6 +174,33 @@ class Message(BaseModel):
 RobotMode = Literal["moving", "stopping", "stopped", "fault"]
 FrameKind = Literal["safety", "random", "sweep", "reference"]
 ArbiterRobotState = Literal["RUNNING", "STOPPING", "STOPPED"]
+
+# Why the arbiter stopped a robot: the strings on the wire (Incident.cause) ...
+StopCauseName = Literal[
+    "intrusion", "stale_detections", "no_safety_frames", "health_fault", "liveliness",
+    "curtain_stale", "uncovered", "curtain_flagged", "decode_error", "joints", "unguarded",
+]
+
+
+class StopCause(StrEnum):
+    """... and the same vocabulary in code: each member's value is its wire string, so it
+    compares equal to it (``StopCause.INTRUSION == "intrusion"``) wherever a reader has the string."""
+
+    INTRUSION = "intrusion"  # hits within a robot's protective distance for the debounce window
+    STALE_DETECTIONS = "stale_detections"  # no Detection from a guarding sensor within its deadline
+    NO_SAFETY_FRAMES = "no_safety_frames"  # Detections arrive, but no safety frame within its deadline
+    HEALTH_FAULT = "health_fault"  # a Health fault, laser or galvo not ok, or a Detection saying unhealthy
+    LIVELINESS = "liveliness"  # a guarding sensor's driver or planner liveliness token is gone
+    CURTAIN_STALE = "curtain_stale"  # the safety frame imaged no curtain, or one too old
+    UNCOVERED = "uncovered"  # the safety frame did not cover the robot
+    CURTAIN_FLAGGED = "curtain_flagged"  # the planner flagged the robot: it has no curtain
+    DECODE_ERROR = "decode_error"  # an undecodable message on one of the robot's safety keys
+    JOINTS = "joints"  # no, stale or invalid joints
+    UNGUARDED = "unguarded"  # no sensor of the cell guards the robot
+
+
+if {c.value for c in StopCause} != set(get_args(StopCauseName)):
+    raise TypeError("StopCause and StopCauseName must hold the same strings")
 
 
 class JointState(Message):
@@ -361,10 +391,10 @@ class ArbiterState(Message):
 class Incident(Message):
     """One stop, with its timeline. Times are wall clock, ns; 0 = not (yet) known."""
 
-    SCHEMA: ClassVar[str] = "plcsafe/Incident@1"
+    SCHEMA: ClassVar[str] = "plcsafe/Incident@2"
     incident_id: str
     robot: str
-    cause: str = Field(description="intrusion | stale_detections | health_fault | liveliness | curtain_stale | decode_error | joints | ...")
+    cause: StopCauseName = Field(description="the cause that tripped the stop (common.messages.StopCause)")
     sensor: str
     first_hit_capture_ns: int = Field(ge=0)
     detection_ns: int = Field(ge=0)

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.messages import decode, encode
+from common.messages import StopCause, decode, encode
 from services.stop_arbiter.core import RUNNING, STOPPED, STOPPING, Arbiter, default_margin_m, safety_gap_frames
 from test_arbiter_support import (
     FAR_ALONG_Y,
@@ -512,6 +512,31 @@ def test_a_corrupted_health_message_is_cleared_by_the_next_healthy_frame():
     clock.report_stopped(A)
     clock.frames(20, healthy=False)  # (every sensor: plc-red's robots stop for that too)
     assert "decode_error" in {c.kind for c in clock.arbiter.causes_of("gp4-a1")}  # an unhealthy frame vouches for nothing
+
+
+def test_a_health_fault_is_cleared_only_by_the_kind_of_message_that_raised_it():
+    clock = running(Clock())
+    clock.now += 1_000_000
+    clock.arbiter.on_health(health("plc-blue", clock.now, fault="reference sheet 40% dark"), clock.now)
+    clock.report_stopped(A)
+    clock.frames(clock.cell.safety.resume_clear_frames + 1)  # healthy Detections do not clear a Health fault
+    assert only_stopped(clock, A)
+    assert [(c.kind, c.sensor) for c in clock.arbiter.causes_of("gp4-a1")] == [(StopCause.HEALTH_FAULT, "plc-blue")]
+    clock.arbiter.on_health(health("plc-blue", clock.now), clock.now)
+    clock.frames(clock.cell.safety.resume_clear_frames + 1)
+    assert all(clock.permitted().values())
+    clock.frames(1, healthy=False)  # the Detection's own verdict (every sensor's): the same cause name, its own entry
+    assert {c.kind for c in clock.arbiter.causes_of("gp4-a1")} == {"health_fault"}
+    clock.report_stopped()
+    clock.frames(clock.cell.safety.resume_clear_frames + 1)
+    assert all(clock.permitted().values())
+
+
+def test_every_cause_the_arbiter_holds_is_a_stop_cause_keyed_by_its_kind():
+    arb = Arbiter(base_cell(), T0)  # at start-up every input is missing: the most causes at once
+    causes = arb.robots["gp4-a1"].causes
+    assert causes and all(isinstance(c.kind, StopCause) and key.kind is c.kind and key.sensor == c.sensor for key, c in causes.items())
+    assert {c.kind for c in causes.values()} == {StopCause.JOINTS, StopCause.STALE_DETECTIONS, StopCause.NO_SAFETY_FRAMES, StopCause.LIVELINESS}
 
 
 def test_replayed_or_reordered_input_vouches_for_nothing():

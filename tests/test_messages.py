@@ -4,6 +4,7 @@ error naming the field, and nothing else ever escapes ``decode``."""
 from __future__ import annotations
 
 import math
+from typing import get_args
 
 import msgpack
 import numpy as np
@@ -165,6 +166,20 @@ def test_wrong_field_type_names_field():
     with pytest.raises(FieldTypeError) as e:
         m.decode(_pack(raw))
     assert e.value.field == "robot"
+
+
+def test_an_incident_cause_is_one_of_the_stop_causes_on_the_wire():
+    incident = m.Incident(stamp_ns=1, seq=0, incident_id="a-gp4-a1-1", robot="gp4-a1", cause=m.StopCause.HEALTH_FAULT, sensor="plc-blue",
+                          first_hit_capture_ns=0, detection_ns=1, permit_withdrawn_ns=1, robot_stopped_ns=0,
+                          hit_points_world=np.zeros((0, 3), np.float32))
+    assert m.decode(m.encode(incident)).cause == "health_fault" == m.StopCause.HEALTH_FAULT
+    assert [c.value for c in m.StopCause] == list(get_args(m.StopCauseName))
+    for old in ("unhealthy", "Intrusion", ""):
+        raw = _raw(incident)
+        raw["cause"] = old
+        with pytest.raises(FieldTypeError) as e:
+            m.decode(_pack(raw))
+        assert e.value.field == "cause"
 
 
 def test_missing_and_extra_fields_name_them():

@@ -31,7 +31,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Iterable, Optional
+from typing import Iterable, NamedTuple, Optional
 
 import numpy as np
 
@@ -47,6 +47,7 @@ from common.messages import (
     ResetRequest,
     RobotStatus,
     SafetyCurtain,
+    StopCause,
 )
 from common.kinematics import Chain
 from common.safety import stationary_margin_m
@@ -63,6 +64,7 @@ __all__ = [
     "MAX_INCIDENT_POINTS",
     "Actions",
     "Cause",
+    "CauseKey",
     "Arbiter",
     "default_margin_m",
     "safety_gap_frames",
@@ -107,11 +109,22 @@ def safety_gap_frames(schedule: Iterable[str]) -> int:
     return max(gaps) + 1
 
 
+class CauseKey(NamedTuple):
+    """Where a robot keeps one cause: its kind, the sensor concerned ('' when none) and, where one
+    sensor can raise the same kind two ways, which: the service whose liveliness token went
+    away, the key that failed to decode, or whether a Health message or a Detection reported the
+    fault (each cleared only by its own kind of message)."""
+
+    kind: StopCause
+    sensor: str = ""
+    source: str = ""
+
+
 @dataclass
 class Cause:
     """One reason a robot may not move."""
 
-    kind: str  # Incident.cause vocabulary
+    kind: StopCause  # Incident.cause
     sensor: str  # the sensor concerned ('' when none)
     detail: str
     since_ns: int
@@ -193,7 +206,7 @@ class _Robot:
     state: str = STOPPING
     withdrawn_ns: int = 0
     needs_reset: bool = False
-    causes: dict[str, Cause] = field(default_factory=dict)
+    causes: dict[CauseKey, Cause] = field(default_factory=dict)
     runs: dict[str, _Run] = field(default_factory=dict)
     q: Optional[np.ndarray] = None
     joints_ns: Optional[int] = None
@@ -299,16 +312,16 @@ class Arbiter:
             for g in guards:  # numba compiles (or loads) on first use: now, not at the first stop
                 _footprint_at(robot, self.sensors[g], robot.model.zero_q())
             if not guards:
-                self._set(robot, "unguarded", "", "no sensor of the cell guards this robot", now_ns)
-            robot.causes["joints"] = Cause("joints", "", "no joint data yet", now_ns)
+                self._set(robot, StopCause.UNGUARDED, "", "no sensor of the cell guards this robot", now_ns)
+            self._set(robot, StopCause.JOINTS, "", "no joint data yet", now_ns)
         _warm_up_hit_threats()
         for sensor in self.sensors.values():
             for robot_id in sensor.guards:
                 robot = self.robots[robot_id]
-                robot.causes[f"stale_detections:{sensor.id}"] = Cause("stale_detections", sensor.id, "no detection yet", now_ns)
-                robot.causes[f"no_safety_frames:{sensor.id}"] = Cause("no_safety_frames", sensor.id, "no safety frame yet", now_ns)
+                self._set(robot, StopCause.STALE_DETECTIONS, sensor.id, "no detection yet", now_ns)
+                self._set(robot, StopCause.NO_SAFETY_FRAMES, sensor.id, "no safety frame yet", now_ns)
                 for service in WATCHED_SERVICES:
-                    robot.causes[f"liveliness:{service}/{sensor.id}"] = Cause("liveliness", sensor.id, f"no {service} liveliness token yet", now_ns)
+                    self._set(robot, StopCause.LIVELINESS, sensor.id, f"no {service} liveliness token yet", now_ns, source=service)
         self._key_robots: dict[str, tuple[str, ...]] = {}
         for sensor in self.sensors.values():
             for key in sensor.keys.values():
@@ -402,31 +415,31 @@ class Arbiter:
         sensor.last_detection_ns = now_ns
         robots = [self.robots[r] for r in sensor.guards]
         for robot in robots:
-            self._clear(robot, f"stale_detections:{sensor.id}")
-            self._clear(robot, f"decode_error:{sensor.keys['detections']}")
+            self._clear(robot, StopCause.STALE_DETECTIONS, sensor.id)
+            self._clear(robot, StopCause.DECODE_ERROR, sensor.id, sensor.keys["detections"])
             if det.healthy:
-                self._clear(robot, f"unhealthy:{sensor.id}")
+                self._clear(robot, StopCause.HEALTH_FAULT, sensor.id, "detection")
                 # Health is published on change only, so a corrupted one may never be followed
                 # by another: a healthy Detection (the driver's own verdict) vouches instead.
-                self._clear(robot, f"decode_error:{sensor.keys['health']}")
+                self._clear(robot, StopCause.DECODE_ERROR, sensor.id, sensor.keys["health"])
             else:
-                self._set(robot, "health_fault", sensor.id, "detection reports the sensor unhealthy", now_ns, key=f"unhealthy:{sensor.id}")
+                self._set(robot, StopCause.HEALTH_FAULT, sensor.id, "detection reports the sensor unhealthy", now_ns, source="detection")
         if det.kind == "safety":
             sensor.last_safety_ns = now_ns
             age_s = det.curtain_age_ns / 1e9
             stale = det.curtain_seq < 0 or age_s > self.safety.curtain_max_age_s
             threatened = self.threatened(sensor.id, det, now_ns)
             for robot in robots:
-                self._clear(robot, f"no_safety_frames:{sensor.id}")
+                self._clear(robot, StopCause.NO_SAFETY_FRAMES, sensor.id)
                 if stale:
                     detail = "frame imaged no curtain" if det.curtain_seq < 0 else f"curtain {age_s * 1e3:.0f} ms old > {self.safety.curtain_max_age_s * 1e3:.0f} ms"
-                    self._set(robot, "curtain_stale", sensor.id, detail, now_ns)
+                    self._set(robot, StopCause.CURTAIN_STALE, sensor.id, detail, now_ns)
                 else:
-                    self._clear(robot, f"curtain_stale:{sensor.id}")
+                    self._clear(robot, StopCause.CURTAIN_STALE, sensor.id)
                 if robot.id in det.uncovered_robots:
-                    self._set(robot, "uncovered", sensor.id, "frame did not cover the robot", now_ns)
+                    self._set(robot, StopCause.UNCOVERED, sensor.id, "frame did not cover the robot", now_ns)
                 else:
-                    self._clear(robot, f"uncovered:{sensor.id}")
+                    self._clear(robot, StopCause.UNCOVERED, sensor.id)
                 self._count(robot, sensor.id, det, threatened.get(robot.id), now_ns)
         return self._evaluate(robots, now_ns)
 
@@ -444,11 +457,11 @@ class Arbiter:
             if not getattr(health, flag):
                 problems.append(f"{flag} = false")
         for robot in robots:
-            self._clear(robot, f"decode_error:{sensor.keys['health']}")
+            self._clear(robot, StopCause.DECODE_ERROR, sensor.id, sensor.keys["health"])
             if problems:
-                self._set(robot, "health_fault", sensor.id, "; ".join(problems), now_ns)
+                self._set(robot, StopCause.HEALTH_FAULT, sensor.id, "; ".join(problems), now_ns, source="health")
             else:
-                self._clear(robot, f"health_fault:{sensor.id}")
+                self._clear(robot, StopCause.HEALTH_FAULT, sensor.id, "health")
         return self._evaluate(robots, now_ns)
 
     def on_curtain(self, curtain: SafetyCurtain, now_ns: int) -> Actions:
@@ -460,11 +473,11 @@ class Arbiter:
         sensor.margin_m = float(curtain.margin_m)
         robots = [self.robots[r] for r in sensor.guards]
         for robot in robots:
-            self._clear(robot, f"decode_error:{sensor.keys['curtain']}")
+            self._clear(robot, StopCause.DECODE_ERROR, sensor.id, sensor.keys["curtain"])
             if robot.id in curtain.flagged_robots:
-                self._set(robot, "curtain_flagged", sensor.id, "planner flagged the robot: no curtain", now_ns)
+                self._set(robot, StopCause.CURTAIN_FLAGGED, sensor.id, "planner flagged the robot: no curtain", now_ns)
             else:
-                self._clear(robot, f"curtain_flagged:{sensor.id}")
+                self._clear(robot, StopCause.CURTAIN_FLAGGED, sensor.id)
         return self._evaluate(robots, now_ns)
 
     def on_joints(self, joints: JointState, now_ns: int) -> Actions:
@@ -477,19 +490,19 @@ class Arbiter:
             self.out_of_order += 1  # reordered or replayed: not fresh input
             return Actions()
         robot.joints_stamp_ns = joints.stamp_ns
-        self._clear(robot, f"decode_error:{robot.joints_key}")
+        self._clear(robot, StopCause.DECODE_ERROR, "", robot.joints_key)
         try:
             q = robot.model.check_joints(joints.names, joints.position)
         except ValueError as exc:  # JointError: unknown/missing joint, NaN, out of limits
             robot.q, robot.joints_ns = None, None
-            self._set(robot, "joints", "", f"invalid joints: {exc}", now_ns)
+            self._set(robot, StopCause.JOINTS, "", f"invalid joints: {exc}", now_ns)
             return self._evaluate([robot], now_ns)
         age_s = (now_ns - joints.stamp_ns) / 1e9
         if age_s > self.safety.joint_timeout_s:
-            self._set(robot, "joints", "", f"joint message {age_s * 1e3:.0f} ms old at receipt", now_ns)
+            self._set(robot, StopCause.JOINTS, "", f"joint message {age_s * 1e3:.0f} ms old at receipt", now_ns)
             return self._evaluate([robot], now_ns)
         robot.q, robot.joints_ns = q, now_ns
-        self._clear(robot, "joints")
+        self._clear(robot, StopCause.JOINTS)
         return self._evaluate([robot], now_ns)
 
     def on_status(self, status: RobotStatus, now_ns: int) -> Actions:
@@ -513,9 +526,9 @@ class Arbiter:
         robots = [self.robots[r] for r in sensor.guards]
         for robot in robots:
             if alive:
-                self._clear(robot, f"liveliness:{service}/{sensor.id}")
+                self._clear(robot, StopCause.LIVELINESS, sensor.id, service)
             else:
-                self._set(robot, "liveliness", sensor.id, f"{service} liveliness token gone", now_ns, key=f"liveliness:{service}/{sensor.id}")
+                self._set(robot, StopCause.LIVELINESS, sensor.id, f"{service} liveliness token gone", now_ns, source=service)
         return self._evaluate(robots, now_ns)
 
     def on_decode_error(self, key: str, now_ns: int, reason: str = "") -> Actions:
@@ -526,7 +539,7 @@ class Arbiter:
         robots = [self.robots[r] for r in robot_ids]
         sensor = next((s.id for s in self.sensors.values() if key in s.keys.values()), "")
         for robot in robots:
-            self._set(robot, "decode_error", sensor, f"undecodable message on {key}{': ' + reason if reason else ''}", now_ns, key=f"decode_error:{key}")
+            self._set(robot, StopCause.DECODE_ERROR, sensor, f"undecodable message on {key}{': ' + reason if reason else ''}", now_ns, source=key)
         return self._evaluate(robots, now_ns)
 
     def on_reset(self, req: ResetRequest, now_ns: int) -> Actions:
@@ -561,14 +574,14 @@ class Arbiter:
             for robot_id in sensor.guards:
                 robot = self.robots[robot_id]
                 if late is not None:
-                    self._set(robot, "stale_detections", sensor.id, late, now_ns)
+                    self._set(robot, StopCause.STALE_DETECTIONS, sensor.id, late, now_ns)
                 if late_safety is not None:
-                    self._set(robot, "no_safety_frames", sensor.id, late_safety, now_ns)
+                    self._set(robot, StopCause.NO_SAFETY_FRAMES, sensor.id, late_safety, now_ns)
         timeout_ns = int(self.safety.joint_timeout_s * 1e9)
         for robot in self.robots.values():
             if robot.joints_ns is not None and now_ns - robot.joints_ns > timeout_ns:
                 robot.q, robot.joints_ns = None, None
-                self._set(robot, "joints", "", f"no joint data for more than {timeout_ns / 1e6:.0f} ms", now_ns)
+                self._set(robot, StopCause.JOINTS, "", f"no joint data for more than {timeout_ns / 1e6:.0f} ms", now_ns)
         return self._evaluate(self.robots.values(), now_ns)
 
     # ------------------------------------------------------------------ internals
@@ -581,8 +594,8 @@ class Arbiter:
             return f"last one {(now_ns - last_ns) / 1e6:.0f} ms ago > deadline {deadline_ns / 1e6:.0f} ms"
         return None
 
-    def _set(self, robot: _Robot, kind: str, sensor: str, detail: str, now_ns: int, *, key: Optional[str] = None, **extra: object) -> None:
-        key = key or (f"{kind}:{sensor}" if sensor else kind)
+    def _set(self, robot: _Robot, kind: StopCause, sensor: str, detail: str, now_ns: int, *, source: str = "", **extra: object) -> None:
+        key = CauseKey(kind, sensor, source)
         cause = robot.causes.get(key)
         if cause is None:
             robot.causes[key] = Cause(kind, sensor, detail, now_ns, **extra)  # type: ignore[arg-type]
@@ -592,8 +605,8 @@ class Arbiter:
             run.clear = 0  # frames count towards resume only once the robot is vouched for again
 
     @staticmethod
-    def _clear(robot: _Robot, key: str) -> None:
-        robot.causes.pop(key, None)
+    def _clear(robot: _Robot, kind: StopCause, sensor: str = "", source: str = "") -> None:
+        robot.causes.pop(CauseKey(kind, sensor, source), None)
 
     def _fresh_q(self, robot: _Robot, now_ns: int) -> Optional[np.ndarray]:
         if robot.q is None or robot.joints_ns is None:
@@ -680,10 +693,10 @@ class Arbiter:
             run.clear = 0
             if run.hits >= robot.limit:
                 points = det.points_world[mask]
-                key = f"intrusion:{sensor_id}"
+                key = CauseKey(StopCause.INTRUSION, sensor_id)
                 if key not in robot.causes:
                     robot.causes[key] = Cause(
-                        "intrusion", sensor_id,
+                        StopCause.INTRUSION, sensor_id,
                         f"{int(mask.sum())} hit(s) for {run.hits} consecutive frame(s)",
                         now_ns, first_hit_capture_ns=run.first_capture_ns, points_world=points[:MAX_INCIDENT_POINTS],
                     )
@@ -693,13 +706,13 @@ class Arbiter:
                     robot.causes[key].detail = f"{int(mask.sum())} hit(s) for {run.hits} consecutive frame(s)"
             return
         run.hits = 0
-        if any(c.kind != "intrusion" for c in robot.causes.values()):
+        if any(c.kind != StopCause.INTRUSION for c in robot.causes.values()):
             run.clear = 0
         else:
             run.clear += 1
         n = self.safety.resume_clear_frames
         if all(r.clear >= n for r in robot.runs.values()):
-            for key in [k for k, c in robot.causes.items() if c.kind == "intrusion"]:
+            for key in [k for k in robot.causes if k.kind == StopCause.INTRUSION]:
                 del robot.causes[key]
 
     def _stop_complete(self, robot: _Robot, now_ns: int) -> bool:
@@ -745,7 +758,7 @@ class Arbiter:
             seq=self._incident_seq,
             incident_id=f"{self.arbiter_id}-{robot.id}-{now_ns}-{self._incident_seq}",
             robot=robot.id,
-            cause=cause.kind,
+            cause=cause.kind.value,
             sensor=cause.sensor,
             first_hit_capture_ns=cause.first_hit_capture_ns,
             detection_ns=cause.since_ns,
