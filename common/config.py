@@ -14,7 +14,7 @@ import math
 import sys
 from functools import cached_property
 from pathlib import Path
-from typing import Any, Literal, Optional
+from typing import TYPE_CHECKING, Literal, Optional
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -22,6 +22,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from common.errors import ConfigError
 from common.keys import Keys, check_id, default_prefix
 from common.tomlfile import config_error, field_path, read_toml
+
+if TYPE_CHECKING:  # Pinocchio loads only when a robot model is first asked for
+    from common.robot import RobotModel
 
 CELLS_DIR = Path(__file__).resolve().parent.parent / "deploy" / "cells"
 BUILTIN_URDFS = {"gp4": Path(__file__).resolve().parent / "urdf" / "gp4.urdf"}
@@ -293,12 +296,12 @@ class Cell:
         return p
 
     @cached_property
-    def robot_models(self) -> dict[str, Any]:
+    def robot_models(self) -> dict[str, RobotModel]:
         """RobotModel per robot id (Pinocchio), loaded once."""
         from common.robot import RobotModel
 
-        models = {}
-        cache: dict[Path, Any] = {}
+        models: dict[str, RobotModel] = {}
+        cache: dict[Path, RobotModel] = {}
         for r in self.doc.robots:
             path = self.urdf_path(r)
             if path not in cache:

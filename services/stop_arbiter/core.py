@@ -50,6 +50,7 @@ from common.messages import (
     StopCause,
 )
 from common.kinematics import Chain
+from common.robot import RobotModel
 from common.safety import stationary_margin_m
 from common.sensor import SensorModel
 from services.stop_arbiter.kernels import hit_threats
@@ -198,7 +199,7 @@ class _Robot:
     limit: int  # consecutive hit frames that trip (K + 1, or 1 when strict)
     policy: str
     stopping_time_s: float
-    model: object
+    model: RobotModel
     chain: Chain
     world_from_base: np.ndarray
     joints_key: str
