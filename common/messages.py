@@ -14,7 +14,7 @@ in agreement. This module must never import zenoh: the codec is pure.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Annotated, Any, ClassVar, Literal, Optional, get_args
 
@@ -81,6 +81,10 @@ class _ArraySpec:
     dtype: str  # numpy dtype string, little-endian, e.g. "<f4"
     shape: tuple[int | None, ...]  # None = any length on that axis
     finite: bool  # reject NaN/inf
+    np_dtype: np.dtype = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "np_dtype", np.dtype(self.dtype))
 
 
 class _ArrayError(ValueError):
@@ -105,6 +109,8 @@ def _check_array(spec: _ArraySpec, arr: np.ndarray) -> np.ndarray:
 
 def _array_validator(spec: _ArraySpec):
     def validate(value: Any, handler: Any, info: Any) -> np.ndarray:
+        if type(value) is np.ndarray and info.context is _FAST_CHECKED:
+            return value  # checked by _fast_array already (decode's fast path)
         if isinstance(value, dict):  # wire form: strict about dtype
             if set(value) != {"dtype", "shape", "data"}:
                 raise _ArrayError(FieldTypeError, "array must be a map of dtype, shape, data")
@@ -134,7 +140,52 @@ def _array_validator(spec: _ArraySpec):
             return _check_array(spec, arr)
         raise _ArrayError(FieldTypeError, f"expected an array, got {type(value).__name__}")
 
+    validate.spec = spec  # type: ignore[attr-defined]  # read by _array_fields
     return validate
+
+
+# The validation context of decode's fast path: only decode passes it (checked by identity), so
+# an ndarray skips the array validator only when _fast_array produced it.
+_FAST_CHECKED: dict[str, str] = {"arrays": "checked by _fast_array"}
+
+
+def _fast_array(spec: _ArraySpec, value: Any) -> np.ndarray | None:
+    """The wire form of an array in its usual case, checked in a few steps: the read-only array,
+    or None for anything else (then the generic validator decides, with its typed error).
+
+    Accepts only what :func:`_array_validator` accepts, giving the same array: a map of exactly
+    dtype (the spec's), shape (a list of non-negative ints matching the spec) and data (bytes
+    of that size), finite where the spec says so."""
+    if type(value) is not dict or len(value) != 3:
+        return None
+    dtype, shape, data = value.get("dtype"), value.get("shape"), value.get("data")
+    if type(dtype) is not str or dtype != spec.dtype or type(data) is not bytes or type(shape) is not list or len(shape) != len(spec.shape):
+        return None
+    count = 1
+    for got, want in zip(shape, spec.shape):
+        if type(got) is not int or got < 0 or (want is not None and got != want):
+            return None
+        count *= got
+    np_dtype = spec.np_dtype
+    if count * np_dtype.itemsize != len(data):
+        return None
+    arr = np.frombuffer(data, dtype=np_dtype)
+    if len(shape) != 1:
+        arr = arr.reshape(shape)
+    if spec.finite and np_dtype.kind == "f" and not np.isfinite(arr).all():
+        return None
+    arr.flags.writeable = False
+    return arr
+
+
+def _array_fields(cls: type[BaseModel]) -> tuple[tuple[str, _ArraySpec], ...]:
+    """(field name, spec) of every Array field of a model."""
+    return tuple(
+        (name, meta.func.spec)
+        for name, info in cls.model_fields.items()
+        for meta in info.metadata
+        if isinstance(meta, WrapValidator) and hasattr(meta.func, "spec")
+    )
 
 
 def _array_serializer(arr: np.ndarray) -> dict[str, Any]:
@@ -475,6 +526,11 @@ REGISTRY: dict[str, type[Message]] = {
     )
 }
 
+# Messages decoded on a fast path: their arrays checked by _fast_array instead of through
+# pydantic's wrap validators (the Detection is on the arbiter's stop path; the property tests
+# in tests/test_messages.py hold the two paths to the same messages and the same errors).
+_FAST_DECODE: dict[type[Message], tuple[tuple[str, _ArraySpec], ...]] = {Detection: _array_fields(Detection)}
+
 
 # --------------------------------------------------------------------------- codec
 
@@ -489,9 +545,13 @@ def _field_path(loc: tuple[Any, ...]) -> str:
     return ".".join(str(p) for p in loc) if loc else "<payload>"
 
 
-def decode(data: bytes | bytearray | memoryview, *, max_bytes: int = MAX_PAYLOAD_BYTES) -> Message:
+def decode(data: bytes | bytearray | memoryview, *, max_bytes: int = MAX_PAYLOAD_BYTES, fast: bool = True) -> Message:
     """Parse a wire payload into its message. Raises only DecodeError subclasses, each
-    naming the field at fault; never returns a partially valid message."""
+    naming the field at fault; never returns a partially valid message.
+
+    A Detection's arrays are checked on a fast path first (same result, same errors: anything
+    unusual goes the generic way); ``fast=False`` takes the generic path only (the reference
+    the tests and ``plcsafe bench decode`` compare with)."""
     if len(data) > max_bytes:
         raise PayloadTooLarge("<payload>", f"{len(data)} bytes > limit {max_bytes}")
     try:
@@ -508,6 +568,16 @@ def decode(data: bytes | bytearray | memoryview, *, max_bytes: int = MAX_PAYLOAD
         raise UnknownSchema("schema", f"unknown schema {schema!r}")
     if len(data) > cls.MAX_BYTES:
         raise PayloadTooLarge("<payload>", f"{len(data)} bytes > {schema} limit {cls.MAX_BYTES}")
+    arrays = _FAST_DECODE.get(cls) if fast else None
+    if arrays is not None:
+        msg = _decode_fast(cls, arrays, raw)
+        if msg is not None:
+            return msg
+    return _decode_generic(cls, raw)
+
+
+def _decode_generic(cls: type[Message], raw: dict[str, Any]) -> Message:
+    """Validate a payload's fields through the model (every check, every typed error)."""
     try:
         return cls.model_validate(raw, strict=True)
     except ValidationError as exc:
@@ -516,6 +586,21 @@ def decode(data: bytes | bytearray | memoryview, *, max_bytes: int = MAX_PAYLOAD
         raise exc.error_cls(exc.field or "<payload>", exc.reason) from None
     except Exception as exc:  # defensive: nothing but DecodeError may escape
         raise FieldTypeError("<payload>", f"{type(exc).__name__}: {exc}") from None
+
+
+def _decode_fast(cls: type[Message], arrays: tuple[tuple[str, _ArraySpec], ...], raw: dict[str, Any]) -> Message | None:
+    """The message when its arrays pass :func:`_fast_array` and the rest validates; None for
+    anything else, so that the generic path names the error exactly as it always has."""
+    checked = dict(raw)
+    for name, spec in arrays:
+        arr = _fast_array(spec, raw.get(name))
+        if arr is None:
+            return None
+        checked[name] = arr
+    try:
+        return cls.model_validate(checked, strict=True, context=_FAST_CHECKED)
+    except Exception:  # ValidationError or _ArrayError: the generic path gives the typed error
+        return None
 
 
 def _translate(exc: ValidationError) -> DecodeError:

@@ -37,6 +37,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "arbiter": ("lab.bench.arbiter:main", "detection -> permit withdrawal latency"),
     "recon": ("lab.bench.recon:main", "sweep merge and ICP registration"),
     "sim": ("lab.bench.sim:main", "what the simulated cell costs per step"),
+    "decode": ("lab.bench.decode:main", "decoding one Detection, fast path against generic"),
     "instrument": ("deploy.instrument.bench:main", "PLC placement search"),
     "latency": ("deploy.experiments:latency_main", "the paper's latency table, in simulation"),
     "accuracy": ("deploy.experiments:accuracy_main", "the paper's detection table, in simulation"),
