@@ -528,7 +528,7 @@ REGISTRY: dict[str, type[Message]] = {
 
 # Messages decoded on a fast path: their arrays checked by _fast_array instead of through
 # pydantic's wrap validators (the Detection is on the arbiter's stop path; the property tests
-# in tests/test_messages.py hold the two paths to the same messages and the same errors).
+# in tests/test_decode_fast.py hold the two paths to the same messages and the same errors).
 _FAST_DECODE: dict[type[Message], tuple[tuple[str, _ArraySpec], ...]] = {Detection: _array_fields(Detection)}
 
 

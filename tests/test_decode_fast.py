@@ -7,6 +7,7 @@ range; missing and extra fields; owners outside the robots; rows that disagree."
 
 from __future__ import annotations
 
+import json
 import math
 
 import msgpack
@@ -151,10 +152,13 @@ def test_valid_detections_take_the_fast_path(monkeypatch):
     det = m.Detection(stamp_ns=1, seq=1, sensor="plc-blue", frame_seq=3, curtain_seq=2, capture_ns=1, kind="safety",
                       points_world=np.ones((4, 3)), intensities=np.full(4, 0.5), owners=[0, -1, 0, 0], robots=["gp4-a1"],
                       curtain_age_ns=5, healthy=True)
-    calls = []
+    calls, checked = [], []
     monkeypatch.setattr(m, "_decode_generic", lambda cls, raw: calls.append(cls))
+    check_array = m._check_array
+    monkeypatch.setattr(m, "_check_array", lambda spec, arr: checked.append(spec) or check_array(spec, arr))
     out = m.decode(m.encode(det))
     assert not calls and isinstance(out, m.Detection) and m.encode(out) == m.encode(det)
+    assert not checked  # the arrays skipped the wrap validator: the fast-path context reached it
     bad = msgpack.unpackb(m.encode(det), raw=False)
     bad["intensities"]["shape"] = [5]
     m.decode(msgpack.packb(bad, use_bin_type=True))
@@ -170,3 +174,12 @@ def test_a_python_side_array_never_skips_the_generic_validator(name):
     raw[name] = np.array([[math.nan] * 3]) if name == "points_world" else np.array([math.nan] if name == "intensities" else [7], dtype="<f4" if name == "intensities" else "<i2")
     with pytest.raises(ValueError):  # pydantic's ValidationError or the model's own check
         m.Detection.model_validate(raw)  # no fast-path context: NaN and out-of-range owners are refused
+
+
+def test_the_decode_bench_runs_both_paths_and_prints_the_probe(capsys):
+    from lab.bench import decode as bench
+
+    assert bench.main(["--hits", "8", "--rounds", "1", "--number", "5", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["hits"] == 8 and result["fast_us"] > 0 and result["generic_us"] > 0
+    assert result["probe"]["iterations"] == 3_000_000
