@@ -1,7 +1,8 @@
 """The Zenoh bus every service uses: session flags, QoS presets, an inbox, liveliness, shutdown.
 
 - ``add_zenoh_args`` / ``zenoh_config``: the standard flags (``--mode``, ``--connect``,
-  ``--listen``, ``--config FILE`` (JSON5), ``--no-multicast-scouting``, ``--cfg KEY:VALUE``).
+  ``--listen``, ``--config FILE`` (JSON5), ``--no-multicast-scouting``, ``--cfg KEY:VALUE``,
+  ``--tls DIR``: mTLS with the identity ``plcsafe certs`` wrote, see ``common/tls.py``).
 - ``SAFETY``/``STATE``/``BULK``: QoS presets. Safety messages go REAL_TIME, express, BLOCK;
   bulk images and clouds DATA with DROP, so a big payload never delays a stop.
 - ``Bus``: a context manager around one session. Subscriptions never run service logic in
@@ -31,6 +32,7 @@ import zenoh
 from common.errors import DecodeError
 from common.keys import Keys
 from common.messages import Message, decode, encode
+from common.tls import identity_settings
 
 log = logging.getLogger("plcsafe.bus")
 
@@ -71,6 +73,7 @@ def add_zenoh_args(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     g.add_argument("--config", dest="zenoh_config", default=None, metavar="FILE", help="Zenoh JSON5 configuration file")
     g.add_argument("--no-multicast-scouting", action="store_true", help="disable multicast scouting")
     g.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE", help="set a Zenoh config key to a JSON5 value, e.g. --cfg 'transport/link/tx/lease:500' (repeatable)")
+    g.add_argument("--tls", dest="tls_dir", default=None, metavar="DIR", help="identity directory from 'plcsafe certs issue': TLS with client certificates on every link (endpoints tls/HOST:PORT); a router also enforces the cell's access control")
     return parser
 
 
@@ -84,6 +87,7 @@ class ZenohOptions:
     config_file: str | None = None
     no_multicast_scouting: bool = False
     cfg: tuple[str, ...] = ()
+    tls_dir: str | None = None
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "ZenohOptions":
@@ -94,6 +98,7 @@ class ZenohOptions:
             config_file=args.zenoh_config,
             no_multicast_scouting=args.no_multicast_scouting,
             cfg=tuple(args.cfg),
+            tls_dir=getattr(args, "tls_dir", None),
         )
 
     def to_argv(self) -> list[str]:
@@ -111,6 +116,8 @@ class ZenohOptions:
             argv.append("--no-multicast-scouting")
         for c in self.cfg:
             argv += ["--cfg", c]
+        if self.tls_dir:
+            argv += ["--tls", self.tls_dir]
         return argv
 
 
@@ -123,11 +130,13 @@ def free_loopback_port() -> int:
         return s.getsockname()[1]
 
 
-def loopback(port: int, *, mode: str = "client") -> ZenohOptions:
-    """Options for a session on a local router at 127.0.0.1:port, scouting off (tests, demo)."""
+def loopback(port: int, *, mode: str = "client", tls_dir: str | None = None) -> ZenohOptions:
+    """Options for a session on a local router at 127.0.0.1:port, scouting off (tests, demo);
+    with ``tls_dir`` (an identity directory) over TLS."""
+    endpoint = f"{'tls' if tls_dir else 'tcp'}/127.0.0.1:{port}"
     if mode == "router":
-        return ZenohOptions(mode="router", listen=(f"tcp/127.0.0.1:{port}",), no_multicast_scouting=True)
-    return ZenohOptions(mode=mode, connect=(f"tcp/127.0.0.1:{port}",), no_multicast_scouting=True)
+        return ZenohOptions(mode="router", listen=(endpoint,), no_multicast_scouting=True, tls_dir=tls_dir)
+    return ZenohOptions(mode=mode, connect=(endpoint,), no_multicast_scouting=True, tls_dir=tls_dir)
 
 
 def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
@@ -152,6 +161,9 @@ def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
         insert(f"--listen {' '.join(opts.listen)}", "listen/endpoints", json.dumps(list(opts.listen)))
     if opts.no_multicast_scouting:
         conf.insert_json5("scouting/multicast/enabled", "false")
+    if opts.tls_dir:
+        for key, value in identity_settings(opts.tls_dir, mode).items():
+            insert(f"--tls {opts.tls_dir}", key, value if isinstance(value, str) else json.dumps(value))
     overridden = set()
     for item in opts.cfg:
         key, sep, value = item.partition(":")

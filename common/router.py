@@ -2,7 +2,9 @@
 a Python session in router mode is a full router).
 
 Prints one readiness line (``router listening on ...``) once the session is open and runs
-until SIGINT/SIGTERM, then closes the session within a second.
+until SIGINT/SIGTERM, then closes the session within a second. With ``--tls DIR`` (a router
+identity from ``plcsafe certs``) it accepts only TLS links from certificates of the cell CA and
+enforces the cell's access control; without, it warns that anyone may publish anything.
 """
 
 from __future__ import annotations
@@ -10,11 +12,13 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from dataclasses import replace
 
 import zenoh
 
 from common.bus import Shutdown, ZenohOptions, add_zenoh_args, zenoh_config
 from common.realtime import add_realtime_arg, apply_realtime
+from common.tls import INSECURE_WARNING
 
 
 def main(argv: list[str]) -> int:
@@ -28,9 +32,8 @@ def main(argv: list[str]) -> int:
     opts = ZenohOptions.from_args(args)
     if opts.mode not in (None, "router"):
         ap.error(f"--mode {opts.mode}: a router runs in mode router")
-    listen = opts.listen or ("tcp/127.0.0.1:7447",)
-    opts = ZenohOptions(mode="router", connect=opts.connect, listen=listen, config_file=opts.config_file,
-                        no_multicast_scouting=opts.no_multicast_scouting, cfg=opts.cfg)
+    listen = opts.listen or (f"{'tls' if opts.tls_dir else 'tcp'}/127.0.0.1:7447",)
+    opts = replace(opts, mode="router", listen=listen)
     apply_realtime(args.realtime_priority, "router")
     shutdown = Shutdown()
     try:
@@ -38,6 +41,8 @@ def main(argv: list[str]) -> int:
     except ValueError as exc:
         print(f"plcsafe router: {exc}", file=sys.stderr)
         return 2
+    if not opts.tls_dir:
+        logging.getLogger("router").warning(INSECURE_WARNING)
     with zenoh.open(conf) as session:
         print(f"router listening on {', '.join(listen)} (zid {session.zid()})", flush=True)
         while not shutdown.wait(0.2):

@@ -37,7 +37,8 @@ from pathlib import Path
 from typing import IO, Any
 
 from common.errors import ConfigError
-from deploy.stackfile import ServiceSpec, Stack, decide_restart, load_stack, parse_endpoint
+from common.tls import CERT_FILE, INSECURE_WARNING
+from deploy.stackfile import SUPERVISOR_IDENTITY, ServiceSpec, Stack, decide_restart, load_stack, parse_endpoint
 
 log = logging.getLogger("plcsafe.stack")
 
@@ -85,8 +86,8 @@ class Readiness:
     lock. The session is opened lazily, once the router's port accepts connections.
     """
 
-    def __init__(self, router: str, prefix: str):
-        self.router, self.prefix = router, prefix
+    def __init__(self, router: str, prefix: str, tls_dir: str | None = None):
+        self.router, self.prefix, self.tls_dir = router, prefix, tls_dir
         self._lock = threading.Lock()
         self._tokens: dict[str, tuple[bool, float]] = {}
         self._session: Any = None
@@ -114,7 +115,7 @@ class Readiness:
         from common.bus import ZenohOptions, zenoh_config
 
         try:
-            session = zenoh.open(zenoh_config(ZenohOptions(mode="client", connect=(self.router,), no_multicast_scouting=True)))
+            session = zenoh.open(zenoh_config(ZenohOptions(mode="client", connect=(self.router,), no_multicast_scouting=True, tls_dir=self.tls_dir)))
         except Exception as exc:  # the router went away between the TCP probe and the open
             log.warning("readiness session to %s failed: %s (retrying)", self.router, exc)
             return False
@@ -243,6 +244,8 @@ class Supervisor:
         (kill_now set: SIGKILL what is left at once)."""
         self.logs_dir.mkdir(parents=True, exist_ok=True)
         log.info("stack %s (%s), host %s: %s", self.stack.name, self.stack.path, self.host, ", ".join(c.name for c in self.children) or "no services")
+        if not self.stack.tls:
+            log.warning(INSECURE_WARNING)
         self.write_state(force=True)
         try:
             while not stop.is_set():
@@ -296,7 +299,8 @@ class Supervisor:
         router = self.stack.router_of(host)
         r = self._readiness.get(router)
         if r is None:
-            r = self._readiness[router] = Readiness(router, self.stack.prefix)
+            tls_dir = self.stack.identity_dir(SUPERVISOR_IDENTITY) if self.stack.tls else None
+            r = self._readiness[router] = Readiness(router, self.stack.prefix, tls_dir)
         return r
 
     def close(self) -> None:
@@ -537,8 +541,23 @@ def _default_host(stack: Stack) -> str:
                       f"--host one of {sorted(stack.hosts)}, or --host all to run every service here (simulation)")
 
 
+def check_identities(stack: Stack, services: tuple[ServiceSpec, ...]) -> None:
+    """In a TLS stack, every identity this host's services and its supervisor need must be
+    issued into the stack's tls_dir: a ConfigError saying how, before anything starts."""
+    if not stack.tls:
+        return
+    needed = [SUPERVISOR_IDENTITY] + [s.identity for s in services if s.identity]
+    missing = [cn for cn in needed if not (Path(stack.identity_dir(cn)) / CERT_FILE).is_file()]
+    if missing:
+        raise ConfigError(stack.path, "stack.tls_dir", stack.tls_dir,
+                          f"the identities {', '.join(missing)} (the router is {stack.router}: TLS with client certificates). "
+                          f"Issue them with 'plcsafe certs init --dir {stack.tls_dir} --stack {stack.path}' (a new CA) or "
+                          f"'plcsafe certs issue --dir DIR --stack {stack.path}', or run without TLS for development: plcsafe up --insecure")
+
+
 def _print_plan(stack: Stack, host: str) -> None:
-    print(f"stack {stack.name} ({stack.path}), host {host}, router {stack.router}, key prefix {stack.prefix}")
+    tls = f"TLS, identities in {stack.tls_dir}" if stack.tls else "NO TLS"
+    print(f"stack {stack.name} ({stack.path}), host {host}, router {stack.router} ({tls}), key prefix {stack.prefix}")
     for s in stack.on_host(host):
         target = stack.ready_target(s)
         ready = f"{target[0]} {target[1]}" if target else "none"
@@ -556,6 +575,8 @@ def up_main(argv: list[str]) -> int:
     ap.add_argument("--host", default=None, help="which host's services to run ('all': every service; default: this machine's hostname)")
     ap.add_argument("--run-dir", default="run", type=Path, help="state, pid file and logs (default: run)")
     ap.add_argument("--router", default=None, metavar="ENDPOINT", help="override the stack's router endpoint")
+    ap.add_argument("--tls-dir", default=None, metavar="DIR", help="the identity directories (plcsafe certs; default: the stack's tls_dir)")
+    ap.add_argument("--insecure", action="store_true", help="development only: plain TCP, no certificates, no access control")
     ap.add_argument("--detach", action="store_true", help="run the supervisor in the background; return once every service is ready")
     ap.add_argument("--wait-timeout", type=float, default=None, metavar="S", help="--detach: how long to wait for readiness (default: the sum of the ready timeouts)")
     ap.add_argument("--dry-run", action="store_true", help="print what would run, start nothing")
@@ -564,13 +585,20 @@ def up_main(argv: list[str]) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s plcsafe up: %(message)s")
     try:
         stack = load_stack(args.stack)
+        if args.insecure:
+            stack = stack.insecure()
         if args.router:
             stack = stack.with_router(args.router)
+        stack = stack.with_tls_dir(Path(args.tls_dir or stack.tls_dir).resolve())
         host = args.host or _default_host(stack)
         services = stack.on_host(host)
+        if not args.dry_run:
+            check_identities(stack, services)
     except ConfigError as exc:
         print(f"plcsafe up: {exc}", file=sys.stderr)
         return 2
+    if not stack.tls:
+        print(f"plcsafe up: WARNING: {INSECURE_WARNING}", file=sys.stderr)
     if args.dry_run:
         _print_plan(stack, host)
         return 0

@@ -5,7 +5,8 @@ A stack file is TOML (``deploy/stacks/<name>.toml``), compose-like::
     [stack]
     name = "testbed"
     cell = "testbed"                    # a cell name (deploy/cells) or a path to a cell file
-    router = "tcp/127.0.0.1:7447"       # the central router every client connects to
+    router = "tls/127.0.0.1:7447"       # the central router every client connects to (tls/: mTLS + access control)
+    tls_dir = "pki"                     # where the identity directories are (plcsafe certs)
 
     [hosts.pi-blue]
     address = "192.168.10.11"           # informational
@@ -17,6 +18,11 @@ A stack file is TOML (``deploy/stacks/<name>.toml``), compose-like::
     command = ["python", "-m", "services.plc_driver", "--cell", "{cell}", "--sensor", "plc-blue"]
     ready = "alive/plc_driver/plc-blue" # liveliness key under the cell prefix, "tcp/HOST:PORT", or "none"
     depends_on = ["router", "planner-blue"]
+    identity = "driver.plc-blue"        # its certificate's common name: --tls <tls_dir>/driver.plc-blue
+
+With a ``tls/`` router every service runs with ``--tls <tls_dir>/<identity>`` (TLS with client
+certificates, the router enforcing the access control of ``deploy/acl.py``); a ``tcp/`` router,
+or ``plcsafe up --insecure``, runs without, which ``plcsafe up`` warns about at start.
 
 This module only reads and checks the file, resolves commands and holds the pure restart
 policy; it never starts a process and never imports zenoh or a service (``deploy/stack.py``
@@ -46,25 +52,32 @@ STACKS_DIR = Path(__file__).resolve().parent / "stacks"
 CLIENT_FLAGS = ("--connect", "{router}", "--no-multicast-scouting", "--cfg", "connect/timeout_ms:-1")
 
 _PLACEHOLDERS = ("cell", "router", "central_router", "host", "stack", "prefix")
-_ENDPOINT = re.compile(r"^tcp/(?:\[(?P<v6>[0-9A-Fa-f:.]+)\]|(?P<host>[A-Za-z0-9_.-]+)):(?P<port>\d{1,5})$")
+_ENDPOINT = re.compile(r"^(?:tcp|tls)/(?:\[(?P<v6>[0-9A-Fa-f:.]+)\]|(?P<host>[A-Za-z0-9_.-]+)):(?P<port>\d{1,5})$")
 
 
 class _Strict(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
 
+# The identity of the readiness session of 'plcsafe up' (a subscriber only).
+SUPERVISOR_IDENTITY = "observer.supervisor"
+_IDENTITY = re.compile(r"^[a-z]+\.[A-Za-z0-9][A-Za-z0-9_.-]*$")
+
+
 def parse_endpoint(endpoint: str) -> tuple[str, int]:
-    """(host, port) of a ``tcp/HOST:PORT`` Zenoh endpoint; ValueError for anything else."""
+    """(host, port) of a ``tcp/HOST:PORT`` or ``tls/HOST:PORT`` Zenoh endpoint; ValueError for
+    anything else."""
     m = _ENDPOINT.match(endpoint)
     if not m or not 0 < int(m["port"]) < 65536:
-        raise ValueError(f"{endpoint!r} is not a tcp/HOST:PORT endpoint")
+        raise ValueError(f"{endpoint!r} is not a tcp/HOST:PORT or tls/HOST:PORT endpoint")
     return (m["v6"] or m["host"], int(m["port"]))
 
 
 class StackSection(_Strict):
     name: str
     cell: str = Field("testbed", description="cell name (deploy/cells/<name>.toml) or path to a cell file, relative to the stack file")
-    router: str = Field("tcp/127.0.0.1:7447", description="the central router endpoint every client connects to")
+    router: str = Field("tls/127.0.0.1:7447", description="the central router endpoint every client connects to; tls/: mTLS and access control, tcp/: neither")
+    tls_dir: str = Field("pki", description="the directory of the identity directories (plcsafe certs), relative to where plcsafe up runs")
     prefix: Optional[str] = Field(None, description="key prefix; default: the cell file's prefix")
     env: dict[str, str] = Field(default_factory=dict, description="environment of every service")
     log_max_mb: float = Field(64.0, gt=0, le=100_000, description="plcsafe up: a service's log is rotated once it grows past this many MB")
@@ -127,6 +140,7 @@ class ServiceSpec(_Strict):
     no_restart_exit_codes: list[int] = Field([2], description="exit codes that mean 'restarting will not help' (2: usage or configuration error)")
     zenoh_client: bool = Field(True, description="append --connect {router} --no-multicast-scouting --cfg connect/timeout_ms:-1")
     simulation_only: bool = Field(False, description="run only with --host all (the cell simulated on one machine); never on a named host, never as a systemd unit")
+    identity: Optional[str] = Field(None, description="its certificate's common name ROLE.NAME (plcsafe certs); with a tls/ router it runs with --tls <tls_dir>/<identity>")
     env: dict[str, str] = Field(default_factory=dict)
     systemd: SystemdSection = Field(default_factory=SystemdSection)
 
@@ -134,6 +148,13 @@ class ServiceSpec(_Strict):
     @classmethod
     def _ids(cls, v: str) -> str:
         return check_id("service", v)
+
+    @field_validator("identity")
+    @classmethod
+    def _identity(cls, v: Optional[str]) -> Optional[str]:
+        if v is not None and not _IDENTITY.match(v):
+            raise ValueError("a certificate common name ROLE.NAME, e.g. arbiter.main or driver.plc-blue")
+        return v
 
     @field_validator("ready")
     @classmethod
@@ -168,6 +189,7 @@ class Stack:
     services: tuple[ServiceSpec, ...]  # topological order: every service after its dependencies
     log_max_bytes: int = 64 << 20  # plcsafe up: rotate a service's log past this size
     log_keep: int = 3  # rotated logs kept per service
+    tls_dir: str = "pki"  # the identity directories; used when the router endpoint is tls/
 
     def service(self, name: str) -> ServiceSpec:
         for s in self.services:
@@ -196,19 +218,43 @@ class Stack:
             parse_endpoint(router)
         except ValueError as exc:
             raise ConfigError(self.path, "--router", router, str(exc)) from None
+        if router.split("/")[0] != self.router.split("/")[0]:
+            raise ConfigError(self.path, "--router", router, f"the stack's scheme ({self.router.split('/')[0]}/); --insecure for tcp/")
         return replace(self, router=router)
+
+    @property
+    def tls(self) -> bool:
+        """Whether the stack runs with mTLS and access control (its router endpoints are tls/)."""
+        return self.router.startswith("tls/")
+
+    def insecure(self) -> "Stack":
+        """The same stack over plain TCP, without certificates or access control (development)."""
+        def tcp(ep: str | None) -> str | None:
+            return "tcp/" + ep.split("/", 1)[1] if ep else ep
+
+        hosts = {n: h.model_copy(update={"router": tcp(h.router)}) for n, h in self.hosts.items()}
+        return replace(self, router=tcp(self.router), hosts=hosts)
+
+    def with_tls_dir(self, tls_dir: str | Path) -> "Stack":
+        return replace(self, tls_dir=str(tls_dir))
+
+    def identity_dir(self, identity: str, tls_dir: str | None = None) -> str:
+        return f"{(tls_dir or self.tls_dir).rstrip('/')}/{identity}"
 
     def values(self, host: str) -> dict[str, str]:
         """What the ``{placeholders}`` of a command stand for."""
         return {"cell": self.cell, "router": self.router_of(host), "central_router": self.router, "host": host,
                 "stack": self.name, "prefix": self.prefix}
 
-    def argv(self, svc: ServiceSpec, *, python: str | None = None) -> list[str]:
+    def argv(self, svc: ServiceSpec, *, python: str | None = None, tls_dir: str | None = None) -> list[str]:
         """The service's command line: placeholders filled, ``python``/``plcsafe`` resolved,
-        the client flags appended. ``python`` defaults to this interpreter."""
+        the client flags and (in a TLS stack) ``--tls <tls_dir>/<identity>`` appended.
+        ``python`` defaults to this interpreter, ``tls_dir`` to the stack's."""
         py = python or sys.executable
         words = list(svc.command) + (list(CLIENT_FLAGS) if svc.zenoh_client else [])
         out = [_fill(w, self.values(svc.host)) for w in words]
+        if self.tls and svc.identity:
+            out += ["--tls", self.identity_dir(svc.identity, tls_dir)]
         if out[0] == "python":
             out[0] = py
         elif out[0] == "plcsafe":
@@ -270,6 +316,11 @@ def _check(path: Path, doc: StackFile) -> Stack:
             check_id("host", name)
         except ValueError as exc:
             raise ConfigError(path, f"hosts.{name}", name, str(exc)) from None
+    tls = doc.stack.router.startswith("tls/")
+    for name, h in doc.hosts.items():
+        if h.router and h.router.startswith("tls/") != tls:
+            raise ConfigError(path, f"hosts.{name}.router", h.router, f"the scheme of stack.router ({doc.stack.router.split('/')[0]}/): "
+                              "a stack runs all TLS or all TCP")
     prefix = doc.stack.prefix or _cell_prefix(path, doc.stack.cell)
     cell = _cell_arg(path, doc.stack.cell)
     probe = {k: "x" for k in _PLACEHOLDERS}
@@ -290,9 +341,12 @@ def _check(path: Path, doc: StackFile) -> Stack:
                 raise ConfigError(path, field, word, f"placeholders only from {{{', '.join(_PLACEHOLDERS)}}} ({exc!r}); write {{{{ for a literal brace") from None
         if s.restart_backoff_max_s < s.restart_backoff_s:
             raise ConfigError(path, f"{f}.restart_backoff_max_s", s.restart_backoff_max_s, f">= restart_backoff_s ({s.restart_backoff_s})")
+        if tls and s.zenoh_client and not s.identity:
+            raise ConfigError(path, f"{f}.identity", None, "the certificate common name ROLE.NAME it runs with: the router is tls/ "
+                              "(or make the router tcp/ for a stack without TLS)")
     order = _topological(path, services)
     return Stack(path.resolve(), doc.stack.name, cell, doc.stack.router, prefix, dict(doc.stack.env), dict(doc.hosts), order,
-                 log_max_bytes=int(doc.stack.log_max_mb * (1 << 20)), log_keep=doc.stack.log_keep)
+                 log_max_bytes=int(doc.stack.log_max_mb * (1 << 20)), log_keep=doc.stack.log_keep, tls_dir=doc.stack.tls_dir)
 
 
 def _cell_arg(path: Path, cell: str) -> str:

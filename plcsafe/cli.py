@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "ps": ("deploy.stack:ps_main", "list the services started by 'plcsafe up'"),
     "logs": ("deploy.stack:logs_main", "print a service's log"),
     "deploy": ("deploy.systemd:main", "render deployment files (systemd units)"),
+    "certs": ("deploy.certs:main", "the cell CA, service certificates and the router's access control"),
     "demo": ("deploy.demo:main", "run the simulated testbed end to end and write a report"),
     "check-config": ("common.config:check_main", "validate a cell configuration file"),
 }
