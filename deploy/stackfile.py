@@ -161,7 +161,7 @@ class ServiceSpec(_Strict):
     def _ready(cls, v: str) -> str:
         if v == "none" or v == "{router}":
             return v
-        if v.startswith("tcp/"):
+        if v.startswith(("tcp/", "tls/")):
             parse_endpoint(v)
             return v
         if v.startswith("/") or v.endswith("/") or not v:
@@ -271,7 +271,7 @@ class Stack:
         if svc.ready == "none":
             return None
         ready = _fill(svc.ready, self.values(svc.host))
-        if ready.startswith("tcp/"):
+        if ready.startswith(("tcp/", "tls/")):  # a TLS listener is a TCP port: ready when it accepts
             return ("tcp", ready)
         return ("alive", f"{self.prefix}/{ready}")
 

@@ -9,7 +9,11 @@ in the stack file) it writes, into ``--out DIR``:
   instance: the exact command (``ExecStart=``), environment, restart policy and start limits,
   stop timeout, ordering after its same-host dependencies, and the driver's devices;
 - ``sysusers.d/plcsafe.conf`` (the dedicated system user), ``units.txt`` (the units to
-  enable) and ``install.sh`` (copies, creates the user, enables and starts them).
+  enable) and ``install.sh`` (copies, creates the user, enables and starts them);
+- with ``--pki DIR``, ``tls/<identity>/``: the host's identities from ``plcsafe certs``, which
+  ``install.sh`` installs under ``/etc/plcsafe/tls`` (key readable by the service group only).
+  In a TLS stack every service runs with ``--tls /etc/plcsafe/tls/<identity>``; ``install.sh``
+  refuses to start a unit whose identity is not installed.
 
 Nothing here starts a process or imports a service.
 """
@@ -26,11 +30,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from common.errors import ConfigError
+from common.tls import INSECURE_WARNING
 from deploy.stackfile import ServiceSpec, Stack, load_stack
 
 TEMPLATES_DIR = Path(__file__).resolve().parent / "systemd"
 DEFAULT_PREFIX = "/opt/plcsafe"
 DEFAULT_USER = "plcsafe"
+DEFAULT_TLS_DIR = "/etc/plcsafe/tls"
 
 _PLAIN = re.compile(r"^[A-Za-z0-9_./:=@+,\[\]-]+$")
 
@@ -76,7 +82,7 @@ def template_name(unit: str) -> str:
     return f"{base}{at}.service"
 
 
-def render_template(name: str, stack: Stack, host: str, *, prefix: str, user: str) -> str:
+def render_template(name: str, stack: Stack, host: str, *, prefix: str, user: str, tls_dir: str = DEFAULT_TLS_DIR) -> str:
     """A unit template from deploy/systemd with its @PLACEHOLDERS@ filled."""
     path = TEMPLATES_DIR / name
     try:
@@ -92,6 +98,7 @@ def render_template(name: str, stack: Stack, host: str, *, prefix: str, user: st
         "@USER@": user,
         "@GROUP@": user,
         "@STACK@": stack.name,
+        "@TLS_DIR@": tls_dir,
     }
     for k, v in values.items():
         text = text.replace(k, v)
@@ -101,10 +108,10 @@ def render_template(name: str, stack: Stack, host: str, *, prefix: str, user: st
     return text
 
 
-def render_dropin(svc: ServiceSpec, stack: Stack, *, prefix: str) -> str:
+def render_dropin(svc: ServiceSpec, stack: Stack, *, prefix: str, tls_dir: str = DEFAULT_TLS_DIR) -> str:
     """The drop-in that makes one instance run exactly what the stack says."""
     bin_dir = f"{prefix}/.venv/bin"
-    argv = stack.argv(svc, python=f"{bin_dir}/python")
+    argv = stack.argv(svc, python=f"{bin_dir}/python", tls_dir=tls_dir)
     local = {s.name: s for s in stack.on_host(svc.host)}
     after = [f"{local[d].systemd.unit}.service" for d in svc.depends_on if d in local and local[d].systemd.unit]
     remote = [d for d in svc.depends_on if d not in local or not local[d].systemd.unit]
@@ -153,11 +160,30 @@ def sysusers(user: str) -> str:
             f'u {user} - "plcsafe services" /var/lib/plcsafe -\n')
 
 
-def install_script(units: list[str], user: str) -> str:
+def install_script(units: list[str], user: str, identities: list[str] = (), tls_dir: str = DEFAULT_TLS_DIR) -> str:
     q = " ".join(shlex.quote(u) for u in units)
+    tls = ""
+    if identities:
+        ids = " ".join(shlex.quote(i) for i in identities)
+        t = shlex.quote(tls_dir)
+        tls = f"""# the identities (plcsafe certs): readable by root and the service group only
+install -d -m 0755 {t}
+for cn in {ids}; do
+  if [ -d "$here/tls/$cn" ]; then
+    install -d -m 0750 -o root -g {user} {t}/"$cn"
+    install -m 0644 "$here/tls/$cn/ca.pem" "$here/tls/$cn/cert.pem" {t}/"$cn"/
+    install -m 0640 -o root -g {user} "$here/tls/$cn/key.pem" {t}/"$cn"/key.pem
+    if [ -f "$here/tls/$cn/access_control.json5" ]; then install -m 0644 "$here/tls/$cn/access_control.json5" {t}/"$cn"/; fi
+  fi
+  if [ ! -f {t}/"$cn"/key.pem ]; then
+    echo "install.sh: no identity $cn in {tls_dir} (render with --pki DIR, or copy it from the PKI: see docs/deploy.md)" >&2
+    exit 1
+  fi
+done
+"""
     return f"""#!/bin/sh
 # Install the rendered plcsafe units on this host (as root): copy them, create the '{user}'
-# user, enable and start the instances. Rendered by 'plcsafe deploy systemd'.
+# user, install the TLS identities, enable and start the instances. Rendered by 'plcsafe deploy systemd'.
 set -eu
 here=$(cd "$(dirname "$0")" && pwd)
 install -d /etc/systemd/system /etc/sysusers.d
@@ -169,13 +195,15 @@ for d in "$here"/*.service.d; do
 done
 install -m 0644 "$here/sysusers.d/plcsafe.conf" /etc/sysusers.d/plcsafe.conf
 systemd-sysusers /etc/sysusers.d/plcsafe.conf
-systemctl daemon-reload
+{tls}systemctl daemon-reload
 systemctl enable --now {q}
 """
 
 
-def render_host(stack: Stack, host: str, out: Path, *, prefix: str = DEFAULT_PREFIX, user: str = DEFAULT_USER) -> Rendered:
-    """Write the units of one host of the stack into out (created; our files overwritten)."""
+def render_host(stack: Stack, host: str, out: Path, *, prefix: str = DEFAULT_PREFIX, user: str = DEFAULT_USER,
+                tls_dir: str = DEFAULT_TLS_DIR, pki: Path | None = None) -> Rendered:
+    """Write the units of one host of the stack into out (created; our files overwritten); with
+    pki (a plcsafe certs directory), also the host's identities under out/tls."""
     if host == "all":
         raise ConfigError(stack.path, "--host", host, f"one host ({sorted(stack.hosts)}): units are rendered per machine")
     if not prefix.startswith("/"):
@@ -196,23 +224,35 @@ def render_host(stack: Stack, host: str, out: Path, *, prefix: str = DEFAULT_PRE
         tname = template_name(unit)
         if tname not in templates:
             path = out / tname
-            path.write_text(render_template(tname, stack, host, prefix=prefix, user=user))
+            path.write_text(render_template(tname, stack, host, prefix=prefix, user=user, tls_dir=tls_dir))
             files.append(path)
             templates.add(tname)
         dropin_dir = out / f"{unit}.service.d"
         dropin_dir.mkdir(exist_ok=True)
         path = dropin_dir / "10-stack.conf"
         try:
-            text = render_dropin(svc, stack, prefix=prefix)
+            text = render_dropin(svc, stack, prefix=prefix, tls_dir=tls_dir)
         except ValueError as exc:
             raise ConfigError(stack.path, f"services[{svc.name}]", svc.command, str(exc)) from None
         path.write_text(text)
         files.append(path)
         units.append(f"{unit}.service")
+    identities = [s.identity for s in services if s.systemd.unit and s.identity] if stack.tls else []
+    if pki is not None:
+        for cn in identities:
+            src = pki / cn
+            if not (src / "key.pem").is_file():
+                raise ConfigError(stack.path, "--pki", str(pki), f"the identity {cn} (plcsafe certs issue --dir {pki} --stack {stack.path})")
+            dst = out / "tls" / cn
+            dst.mkdir(parents=True, exist_ok=True, mode=0o700)
+            for f in sorted(src.iterdir()):
+                shutil.copyfile(f, dst / f.name)
+                (dst / f.name).chmod(0o600 if f.name == "key.pem" else 0o644)
+                files.append(dst / f.name)
     (out / "sysusers.d").mkdir(exist_ok=True)
     for path, text in ((out / "sysusers.d" / "plcsafe.conf", sysusers(user)),
                        (out / "units.txt", "".join(f"{u}\n" for u in units)),
-                       (out / "install.sh", install_script(units, user))):
+                       (out / "install.sh", install_script(units, user, identities, tls_dir))):
         path.write_text(text)
         files.append(path)
     (out / "install.sh").chmod(0o755)
@@ -244,13 +284,16 @@ def main(argv: list[str]) -> int:
     sd.add_argument("--prefix", default=DEFAULT_PREFIX, help=f"install prefix holding .venv (default: {DEFAULT_PREFIX})")
     sd.add_argument("--user", default=DEFAULT_USER, help=f"the dedicated service user (default: {DEFAULT_USER})")
     sd.add_argument("--router", default=None, metavar="ENDPOINT", help="override the stack's router endpoint")
+    sd.add_argument("--tls-dir", default=DEFAULT_TLS_DIR, help=f"where the identities are installed on the host (default: {DEFAULT_TLS_DIR})")
+    sd.add_argument("--pki", default=None, type=Path, help="the plcsafe certs directory: copy the host's identities into OUT/tls for install.sh")
     sd.add_argument("--verify", action="store_true", help="run systemd-analyze verify on the result")
     args = ap.parse_args(argv)
     try:
         stack = load_stack(args.stack)
         if args.router:
             stack = stack.with_router(args.router)
-        rendered = render_host(stack, args.host, args.out, prefix=args.prefix.rstrip("/") or "/", user=args.user)
+        rendered = render_host(stack, args.host, args.out, prefix=args.prefix.rstrip("/") or "/", user=args.user,
+                               tls_dir=args.tls_dir.rstrip("/") or "/", pki=args.pki)
     except ConfigError as exc:
         print(f"plcsafe deploy: {exc}", file=sys.stderr)
         return 2
@@ -259,6 +302,10 @@ def main(argv: list[str]) -> int:
         print(f"  {u}")
     for name in rendered.skipped:
         print(f"  (service {name!r} has no systemd.unit in the stack: not rendered)")
+    if not stack.tls:
+        print(f"WARNING: {INSECURE_WARNING}", file=sys.stderr)
+    elif args.pki is None:
+        print(f"the units use the identities in {args.tls_dir} on {args.host}: install them first, or render with --pki DIR")
     print(f"install on {args.host} with: sudo {rendered.out / 'install.sh'}")
     if args.verify:
         code, text = verify(rendered)

@@ -72,23 +72,49 @@ def test_testbed_commands_resolve_to_this_interpreter_and_the_router():
         argv = stack.argv(svc)
         assert argv[0] == sys.executable
         assert not any("{" in a for a in argv), argv
+        # the testbed runs with TLS: every service, the router too, with its identity
+        assert stack.router.startswith("tls/") and argv[-2:] == ["--tls", f"pki/{svc.identity}"]
         if svc.name == "router":
             assert "--connect" not in argv and argv[argv.index("--listen") + 1] == stack.router
             assert stack.ready_target(svc) == ("tcp", stack.router)
         else:
-            assert argv[-5:] == ["--connect", stack.router, "--no-multicast-scouting", "--cfg", "connect/timeout_ms:-1"]
+            assert argv[-7:-2] == ["--connect", stack.router, "--no-multicast-scouting", "--cfg", "connect/timeout_ms:-1"]
             assert "router" in svc.depends_on
             if "--cell" in argv:
                 assert argv[argv.index("--cell") + 1] == "testbed"
 
 
 def test_router_override_changes_every_client():
-    stack = load_stack("testbed").with_router("tcp/127.0.0.1:17001")
+    stack = load_stack("testbed").with_router("tls/127.0.0.1:17001")
     for svc in stack.services:
-        assert "tcp/127.0.0.1:17001" in stack.argv(svc)
+        assert "tls/127.0.0.1:17001" in stack.argv(svc)
     with pytest.raises(ConfigError) as exc:
         load_stack("testbed").with_router("udp/1.2.3.4")
     assert exc.value.field == "--router" and exc.value.value == "udp/1.2.3.4"
+    # leaving TLS takes the one explicit step, never a changed endpoint
+    with pytest.raises(ConfigError, match="--insecure"):
+        load_stack("testbed").with_router("tcp/127.0.0.1:17001")
+    plain = load_stack("testbed").insecure().with_router("tcp/127.0.0.1:17001")
+    assert all("--tls" not in plain.argv(svc) for svc in plain.services)
+
+
+def test_a_tls_stack_needs_an_identity_for_every_client(tmp_path):
+    text = BASE.replace('router = "tcp/127.0.0.1:7447"', 'router = "tls/127.0.0.1:7447"') + ROUTER.replace(
+        'zenoh_client = false', 'zenoh_client = false\nidentity = "router.main"') + """
+[[services]]
+name = "arbiter"
+host = "here"
+command = ["python", "-m", "services.stop_arbiter"]
+"""
+    with pytest.raises(ConfigError) as exc:
+        load_stack(write(tmp_path, text))
+    assert exc.value.field == "services[arbiter].identity"
+    stack = load_stack(write(tmp_path, text + 'identity = "arbiter.main"\n'))
+    assert stack.argv(stack.service("arbiter"))[-2:] == ["--tls", "pki/arbiter.main"]
+    assert stack.argv(stack.service("router"))[-2:] == ["--tls", "pki/router.main"]
+    with pytest.raises(ConfigError) as exc:
+        load_stack(write(tmp_path, text.replace("[hosts.there]", '[hosts.there]\nrouter = "tcp/127.0.0.1:7500"')))
+    assert exc.value.field == "hosts.there.router"
 
 
 def test_every_shipped_stack_loads():

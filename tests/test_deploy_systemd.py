@@ -161,7 +161,8 @@ def test_units_parse_with_the_required_keys(rendered):
             exec_start = eff[("Service", "ExecStart")]
             assert len(exec_start) == 1, exec_start
             argv = [w.replace("%%", "%").replace("$$", "$") for w in shlex.split(exec_start[0])]
-            assert argv == stack.argv(svc, python=f"{REPO}/.venv/bin/python")
+            assert argv == stack.argv(svc, python=f"{REPO}/.venv/bin/python", tls_dir="/etc/plcsafe/tls")
+            assert argv[-2:] == ["--tls", f"/etc/plcsafe/tls/{svc.identity}"]  # TLS by default, the identity installed
             assert Path(argv[0]).exists()
             assert last(eff, "Install", "WantedBy") == "multi-user.target"
 
@@ -278,12 +279,33 @@ def test_bad_requests(tmp_path):
 
 def test_cli_renders_and_verifies(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "plcsafe", "deploy", "systemd", "--stack", "testbed", "--host", "pi-red",
-                           "--out", str(tmp_path), "--prefix", str(REPO), "--router", "tcp/192.168.10.1:7447",
+                           "--out", str(tmp_path), "--prefix", str(REPO), "--router", "tls/192.168.10.1:7447",
                            *(["--verify"] if SYSTEMD_ANALYZE else [])],
                           cwd=REPO, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "plcsafe-plc-driver@plc-red.service" in proc.stdout
-    assert "--connect tcp/192.168.10.1:7447" in (tmp_path / "plcsafe-plc-driver@plc-red.service.d" / "10-stack.conf").read_text()
+    assert "--connect tls/192.168.10.1:7447" in (tmp_path / "plcsafe-plc-driver@plc-red.service.d" / "10-stack.conf").read_text()
     bad = subprocess.run([sys.executable, "-m", "plcsafe", "deploy", "systemd", "--host", "pi-green", "--out", str(tmp_path)],
                          cwd=REPO, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "pi-green" in bad.stderr
+
+
+def test_a_host_bundle_carries_its_identities_and_install_refuses_without(tmp_path):
+    """--pki copies exactly the host's identities (key mode 0600) and install.sh installs them
+    (key readable by the service group only); without them it stops before enabling a unit."""
+    from deploy.certs import Pki, issue_stack
+
+    stack = load_stack("testbed")
+    pki = Pki(tmp_path / "pki")
+    pki.init("testbed")
+    issue_stack(pki, stack)
+    r = render_host(stack, "pi-blue", tmp_path / "out", prefix=str(REPO), pki=pki.root)
+    assert sorted(p.name for p in (r.out / "tls").iterdir()) == ["driver.plc-blue", "planner.plc-blue"]
+    assert oct((r.out / "tls" / "driver.plc-blue" / "key.pem").stat().st_mode & 0o777) == "0o600"
+    script = (r.out / "install.sh").read_text()
+    assert "for cn in planner.plc-blue driver.plc-blue; do" in script
+    assert "install -m 0640 -o root -g plcsafe" in script and script.index("exit 1") < script.index("systemctl enable")
+    subprocess.run(["sh", "-n", str(r.out / "install.sh")], check=True)
+    with pytest.raises(ConfigError) as exc:
+        render_host(stack, "pi-red", tmp_path / "out2", prefix=str(REPO), pki=tmp_path / "empty")
+    assert exc.value.field == "--pki"
