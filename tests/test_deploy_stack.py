@@ -348,3 +348,65 @@ def test_a_client_started_before_its_router_waits_for_it(tmp_path):
         assert plcsafe("down", "--run-dir", str(run)).returncode == 0
     finally:
         kill_everything(run)
+
+
+def test_a_tls_stack_runs_with_identities_and_refuses_to_start_without(tmp_path):
+    """A tls/ stack: without its identities 'up' stops before starting anything and says how
+    to make them; with them the real router and arbiter run over mTLS, the arbiter's permits
+    reach a certified client, and a plain TCP client gets nowhere. --insecure warns."""
+    from deploy.certs import Pki, issue_stack
+    from deploy.stackfile import load_stack
+
+    port = free_port()
+    stack = tmp_path / "stack.toml"
+    stack.write_text(textwrap.dedent(f"""
+        [stack]
+        name = "t"
+        cell = "testbed"
+        router = "tls/127.0.0.1:{port}"
+        tls_dir = "{tmp_path / 'pki'}"
+
+        [hosts.here]
+
+        [[services]]
+        name = "router"
+        host = "here"
+        command = ["python", "-m", "plcsafe", "router", "--listen", "{{router}}", "--no-multicast-scouting"]
+        identity = "router.main"
+        zenoh_client = false
+        ready = "{{router}}"
+
+        [[services]]
+        name = "arbiter"
+        host = "here"
+        command = ["python", "-m", "services.stop_arbiter", "--cell", "{{cell}}", "--id", "main", "--incident-log", "{tmp_path / 'incidents.jsonl'}"]
+        identity = "arbiter.main"
+        ready = "alive/stop_arbiter/main"
+        depends_on = ["router"]
+        ready_timeout_s = 60
+        """))
+    run = tmp_path / "run"
+    refused = plcsafe("up", str(stack), "--host", "all", "--run-dir", str(run), "--detach")
+    assert refused.returncode == 2 and "plcsafe certs init" in refused.stderr and "router.main" in refused.stderr
+    assert not (run / "state.json").exists()
+    dry = plcsafe("up", str(stack), "--host", "all", "--insecure", "--dry-run")
+    assert dry.returncode == 0 and "WARNING: TLS and access control are OFF" in dry.stderr
+    assert f"--connect tcp/127.0.0.1:{port}" in dry.stdout and "--tls" not in dry.stdout
+
+    pki = Pki(tmp_path / "pki")
+    pki.init("testbed")
+    issue_stack(pki, load_stack(stack))
+    pki.issue("observer", "test")
+    try:
+        up = plcsafe("up", str(stack), "--host", "all", "--run-dir", str(run), "--detach", "--wait-timeout", "90", timeout=120)
+        assert up.returncode == 0, up.stdout + up.stderr + (run / "logs" / "arbiter.log").read_text()
+        assert "WARNING" not in up.stderr
+        got: list[bytes] = []
+        with zenoh.open(zenoh_config(loopback(port, tls_dir=str(pki.identity_dir("observer.test"))))) as session:
+            session.declare_subscriber(f"{PREFIX}/robot/*/permit", lambda s: got.append(s.payload.to_bytes()))
+            assert wait_until(lambda: len(got) >= 3, timeout_s=10)
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(zenoh_config(loopback(port)))
+        assert plcsafe("down", "--run-dir", str(run)).returncode == 0
+    finally:
+        kill_everything(run)
