@@ -293,6 +293,17 @@ def issue_stack(pki: Pki, stack: Any, *, days: int = LEAF_DAYS, only_missing: bo
     return done
 
 
+def throwaway_pki(stack: Any, *extra: str) -> Path:
+    """A CA and every identity of a stack (and the extra common names) in its tls_dir, for one
+    simulated run (the demo, the experiments); returns the directory of the last extra one."""
+    pki = Pki(Path(stack.tls_dir))
+    pki.init(stack.cell)
+    issue_stack(pki, stack)
+    for cn in extra:
+        pki.issue(*split_cn(cn))
+    return pki.identity_dir(extra[-1]) if extra else pki.root
+
+
 # --------------------------------------------------------------------------- zenoh config
 
 

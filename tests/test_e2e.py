@@ -38,7 +38,8 @@ def _start(tmp_path: Path, scenario: Path, decimate: int = 4) -> tuple[Run, int]
     text = demo_stack_text(
         cell=str(derive_cell(CELL.path, tmp_path, **ONE_MACHINE_SAFETY)), router=f"tcp/127.0.0.1:{port}", scenario=str(scenario), sim_args=["--duration-s", "120", "--repeat"],
         planner_args={}, driver_args={s: ["--decimate", str(decimate)] for s in SENSORS},
-        arbiter_args=["--incident-log", str(tmp_path / "incidents.jsonl")], sensors=SENSORS, with_reconstructor=False)
+        arbiter_args=["--incident-log", str(tmp_path / "incidents.jsonl")], sensors=SENSORS, with_reconstructor=False,
+        tls_dir=str(tmp_path / "pki"))  # as deployed: mTLS, each service allowed only its own keys
     run = Run(text, tmp_path, port)
     run.start()
     try:
@@ -67,7 +68,7 @@ def test_person_walking_in_stops_that_robot_only_and_it_resumes(tmp_path):
     scenario = SCENARIOS / "walk.toml"
     run, port = _start(tmp_path, scenario)
     try:
-        with Observer(CELL, loopback(port), actor_kinds=scenario_actor_kinds(str(scenario))) as obs:
+        with Observer(CELL, loopback(port, tls_dir=run.observer_tls), actor_kinds=scenario_actor_kinds(str(scenario))) as obs:
             assert _pump_until(obs, lambda: _running(obs, A), 30), obs.state  # guarded and moving first
             running_ns = time.time_ns()
             # A stop for the walker: its own intrusion incident, or (when a watchdog of this loaded
@@ -105,7 +106,7 @@ def test_person_walking_in_stops_that_robot_only_and_it_resumes(tmp_path):
 def test_killing_a_driver_stops_its_robots_and_the_restart_resumes_them(tmp_path):
     run, port = _start(tmp_path, SCENARIOS / "empty.toml")
     try:
-        with Observer(CELL, loopback(port)) as obs:
+        with Observer(CELL, loopback(port, tls_dir=run.observer_tls)) as obs:
             assert _pump_until(obs, lambda: _running(obs, A | B), 40), obs.state
             driver = next(c for c in run.supervisor.children if c.name == "driver-plc-blue")
             killed_ns = time.time_ns()
