@@ -41,6 +41,9 @@ def identity_settings(directory: str | Path, mode: str) -> dict[str, Any]:
         "root_ca_certificate": str(d / CA_FILE),
         "enable_mtls": True,
         "verify_name_on_connect": True,
+        # an expired certificate ends its link at once (the services stop, so do the robots)
+        # rather than only at the next reconnection
+        "close_link_on_expiration": True,
         "connect_certificate": str(d / CERT_FILE),
         "connect_private_key": str(d / KEY_FILE),
     }

@@ -40,6 +40,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "instrument": ("deploy.instrument.bench:main", "PLC placement search"),
     "latency": ("deploy.experiments:latency_main", "the paper's latency table, in simulation"),
     "accuracy": ("deploy.experiments:accuracy_main", "the paper's detection table, in simulation"),
+    "tls": ("lab.tls_bench:main", "permit latency over plain TCP vs mTLS + access control"),
 }
 
 

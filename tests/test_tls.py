@@ -34,7 +34,7 @@ from deploy.stackfile import load_stack
 REPO = Path(__file__).resolve().parent.parent
 KEYS = Keys("plcsafe/testbed")
 IDENTITIES = [("arbiter", "main"), ("operator", "alice"), ("planner", "plc-blue"), ("planner", "plc-red"),
-              ("driver", "plc-blue"), ("observer", "viewer"), ("operator", "mallory")]
+              ("driver", "plc-blue"), ("observer", "viewer"), ("sim", "main"), ("operator", "mallory")]
 
 
 @pytest.fixture(scope="module")
@@ -288,3 +288,52 @@ def test_certs_command_line(tmp_path):
     assert json.loads(conf.stdout)["transport"]["link"]["tls"]["enable_mtls"] is True
     assert run("revoke", "operator.bob").returncode == 0
     assert "revoked" in run("list").stdout
+
+
+# --------------------------------------------------------------------------- the rogue permit
+
+
+@pytest.mark.subprocess
+def test_rogue_permits_do_not_move_the_robot(pki, tls_router):
+    """Issue 16's experiment with TLS on: the simulated testbed (no arbiter, so every robot
+    holds still for want of a permit) and a client putting hand-built msgpack Permits for
+    gp4-a1 at 50 Hz. Without a certificate it is refused; with an operator's, gp4-a1 never
+    moves; the same permits from the arbiter's identity do move it (the experiment can fail)."""
+    from common.bus import wait_for_liveliness
+    from common.messages import Permit, decode, encode
+
+    port, _ = tls_router
+    sim = subprocess.Popen([sys.executable, "-m", "services.testbed_sim", "--cell", "testbed", "--id", "main",
+                            "--connect", f"tls/127.0.0.1:{port}", "--no-multicast-scouting", "--tls", str(pki.identity_dir("sim.main"))],
+                           cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        with client(pki, port, "observer.viewer") as obs:
+            assert wait_for_liveliness(obs, KEYS.alive("testbed_sim", "main"), 60.0), "the simulator never came up"
+            status = Inbox(obs, KEYS.status("gp4-a1"))
+            modes = lambda: {decode(p).mode for p in status.payloads()}  # noqa: E731
+            assert wait_until(lambda: len(status.payloads()) >= 3, 10.0) and modes() == {"stopped"}
+
+            def flood(session, seconds: float) -> None:
+                end = time.monotonic() + seconds
+                seq = 0
+                while time.monotonic() < end:
+                    now = time.time_ns()
+                    session.put(KEYS.permit("gp4-a1"), encode(Permit(stamp_ns=now, seq=seq, robot="gp4-a1", allowed=True,
+                                                                      reason="rogue", valid_until_ns=now + 60_000_000)))
+                    seq += 1
+                    time.sleep(0.02)
+
+            with pytest.raises(zenoh.ZError):
+                zenoh.open(zenoh_config(loopback(port)))  # the rogue without a certificate
+            with client(pki, port, "operator.alice") as rogue:
+                settle(rogue)
+                flood(rogue, 1.5)
+            assert modes() == {"stopped"}
+            with client(pki, port, "arbiter.main") as arbiter:
+                settle(arbiter)
+                flood(arbiter, 1.5)
+            assert "moving" in modes()
+    finally:
+        sim.terminate()
+        out, _ = sim.communicate(timeout=20)
+    assert sim.returncode == 0, out.decode(errors="replace")[-2000:]
