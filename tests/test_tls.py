@@ -276,8 +276,8 @@ def test_the_testbed_stack_names_an_identity_for_every_service():
 
 
 def test_certs_command_line(tmp_path):
-    run = lambda *a: subprocess.run([sys.executable, "-m", "plcsafe", "certs", "--dir", str(tmp_path / "p"), *a],
-                                    capture_output=True, text=True, cwd=REPO, timeout=60)
+    run = lambda cmd, *a: subprocess.run([sys.executable, "-m", "plcsafe", "certs", cmd, "--dir", str(tmp_path / "p"), *a],
+                                         capture_output=True, text=True, cwd=REPO, timeout=60)
     assert run("init", "--cell", "testbed").returncode == 0
     assert run("issue", "operator", "bob").returncode == 0
     bad = run("issue", "planner", "nowhere")
