@@ -54,7 +54,3 @@ def identity_settings(directory: str | Path, mode: str) -> dict[str, Any]:
     if mode == "router":
         out["access_control"] = (d / ACL_FILE).read_text()
     return out
-
-
-def is_tls_endpoint(endpoint: str) -> bool:
-    return endpoint.startswith("tls/")

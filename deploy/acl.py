@@ -115,9 +115,7 @@ ROLE_PUTS: dict[str, Callable[[Keys, CellIds, str], list[str]]] = {
 
 
 def tokens_of(cell: CellIds, role: str, name: str) -> list[str]:
-    """The liveliness tokens an identity may declare."""
-    if role == "router":
-        return ["**"]
+    """The liveliness tokens an identity of a role other than router may declare."""
     service = ROLE_SERVICE[role]
     return [cell.keys.alive(service, name)] if service else list(TOOL_TOKENS)
 

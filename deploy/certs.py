@@ -267,9 +267,7 @@ def stack_identities(stack: Any) -> dict[str, list[str]]:
             continue
         hosts: list[str] = []
         if svc.identity.startswith("router."):
-            own = stack.hosts[svc.host].router
-            for ep in ([own] if own else []) + ([stack.router] if not own else []):
-                hosts.append(parse_endpoint(ep)[0])
+            hosts.append(parse_endpoint(stack.router_of(svc.host))[0])
             if stack.hosts[svc.host].address:
                 hosts.append(stack.hosts[svc.host].address)
             hosts += ["localhost", "127.0.0.1"]

@@ -34,7 +34,8 @@ from deploy.stackfile import load_stack
 REPO = Path(__file__).resolve().parent.parent
 KEYS = Keys("plcsafe/testbed")
 IDENTITIES = [("arbiter", "main"), ("operator", "alice"), ("planner", "plc-blue"), ("planner", "plc-red"),
-              ("driver", "plc-blue"), ("observer", "viewer"), ("sim", "main"), ("operator", "mallory")]
+              ("driver", "plc-blue"), ("observer", "viewer"), ("sim", "main"), ("bridge", "gp4-a1"),
+              ("reconstructor", "main"), ("operator", "mallory")]
 
 
 @pytest.fixture(scope="module")
@@ -168,6 +169,27 @@ def test_a_planner_puts_its_own_sensors_curtain_only(pki, tls_router):
         blue.put(KEYS.curtain("plc-blue"), b"blue curtain")
         assert wait_until(lambda: b"blue curtain" in inbox.payloads(), 5.0), inbox.got
         assert inbox.got == [(KEYS.curtain("plc-blue"), b"blue curtain")]
+
+
+@pytest.mark.parametrize("cn", ["arbiter.main", "bridge.gp4-a1", "sim.main", "planner.plc-red", "driver.plc-blue",
+                                "reconstructor.main", "operator.alice"])
+def test_each_role_puts_every_key_of_its_table_through_the_router(pki, tls_router, cn):
+    """The table of deploy/acl.py as Zenoh enforces it: every key the role's services publish
+    reaches a subscriber; gp4-a2's joints (only the simulator and gp4-a2's bridge) do not,
+    except from the simulator."""
+    from deploy.acl import ROLE_PUTS, split_cn
+
+    port, _ = tls_router
+    role, name = split_cn(cn)
+    keys = ROLE_PUTS[role](KEYS, CellIds(KEYS.prefix, ("gp4-a1", "gp4-a2", "gp4-b1", "gp4-b2"), ("plc-blue", "plc-red")), name)
+    with client(pki, port, "observer.viewer") as obs, client(pki, port, cn) as pub:
+        inbox = Inbox(obs, KEYS.everything)
+        settle(obs)
+        if role != "sim":
+            pub.put(KEYS.joints("gp4-a2"), b"not yours")
+        for key in keys:
+            pub.put(key, b"mine")
+        assert wait_until(lambda: sorted(k for k, _ in inbox.got) == sorted(keys), 5.0), (inbox.got, keys)
 
 
 def test_every_certified_client_may_subscribe(pki, tls_router):
