@@ -257,13 +257,14 @@ class Pki:
 # --------------------------------------------------------------------------- stacks
 
 
-def stack_identities(stack: Any) -> dict[str, list[str]]:
+def stack_identities(stack: Any, *, simulation: bool = True) -> dict[str, list[str]]:
     """Every identity a stack needs -> the addresses of a router's certificate: the identity of
-    each service, the readiness session of 'plcsafe up', and for each router the host of the
-    endpoint it listens on (its host's router, else the central one) and its host's address."""
+    each service (of the simulation-only ones too when simulation), the readiness session of
+    'plcsafe up', and for each router the host of the endpoint it listens on (its host's
+    router, else the central one), its host's address, localhost and 127.0.0.1."""
     out: dict[str, list[str]] = {SUPERVISOR_IDENTITY: []}
     for svc in stack.services:
-        if not svc.identity:
+        if not svc.identity or (svc.simulation_only and not simulation):
             continue
         hosts: list[str] = []
         if svc.identity.startswith("router."):
@@ -276,12 +277,13 @@ def stack_identities(stack: Any) -> dict[str, list[str]]:
     return out
 
 
-def issue_stack(pki: Pki, stack: Any, *, days: int = LEAF_DAYS, only_missing: bool = True) -> list[str]:
+def issue_stack(pki: Pki, stack: Any, *, simulation: bool = False, days: int = LEAF_DAYS, only_missing: bool = True) -> list[str]:
     """Issue every identity the stack needs (those not issued yet, unless only_missing is
-    False); returns the common names issued."""
+    False); returns the common names issued. The simulation-only services' identities (the
+    simulator may put every robot's joints) only with simulation: never for a real cell."""
     inv = pki.load()
     done = []
-    for cn, hosts in stack_identities(stack).items():
+    for cn, hosts in stack_identities(stack, simulation=simulation).items():
         have = cn in inv["identities"] and not inv["identities"][cn].get("revoked_at") and pki.identity_dir(cn).is_dir()
         if have and only_missing:
             continue
@@ -296,7 +298,7 @@ def throwaway_pki(stack: Any, *extra: str) -> Path:
     simulated run (the demo, the experiments); returns the directory of the last extra one."""
     pki = Pki(Path(stack.tls_dir))
     pki.init(stack.cell)
-    issue_stack(pki, stack)
+    issue_stack(pki, stack, simulation=True)
     for cn in extra:
         pki.issue(*split_cn(cn))
     return pki.identity_dir(extra[-1]) if extra else pki.root
@@ -345,6 +347,7 @@ def main(argv: list[str]) -> int:
     p = add("init", help="create the cell CA (and, with --stack, every identity the stack names)")
     p.add_argument("--cell", default=None, help="cell name or file (default: the stack's cell, else testbed)")
     p.add_argument("--stack", default=None, help="also issue every identity of this stack (file or name in deploy/stacks)")
+    p.add_argument("--simulation", action="store_true", help="with --stack: the simulation-only services' too (testbed_sim; never for a real cell)")
     p.add_argument("--days", type=int, default=LEAF_DAYS, help=f"validity of the service certificates (default {LEAF_DAYS})")
     p.add_argument("--ca-days", type=int, default=CA_DAYS, help=f"validity of the CA (default {CA_DAYS})")
     p = add("issue", help="issue (or rotate) one certificate: ROLE NAME, or --stack for all of a stack")
@@ -352,6 +355,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("name", nargs="?")
     p.add_argument("--host", action="append", default=[], metavar="ADDRESS", help="router only: an address or DNS name its clients connect to (repeatable)")
     p.add_argument("--stack", default=None, help="issue every identity of this stack not issued yet")
+    p.add_argument("--simulation", action="store_true", help="with --stack: the simulation-only services' too (testbed_sim; never for a real cell)")
     p.add_argument("--days", type=int, default=LEAF_DAYS)
     p = add("revoke", help="take an identity out of the access control")
     p.add_argument("cn", help="common name, e.g. operator.alice")
@@ -371,11 +375,11 @@ def main(argv: list[str]) -> int:
             ca = pki.init(cell, days=args.ca_days)
             print(f"CA {ca} for cell {cell}; its key {pki.root / CA_DIR / 'ca.key'} signs every certificate: keep it off the cell")
             if stack is not None:
-                for cn in issue_stack(pki, stack, days=args.days):
+                for cn in issue_stack(pki, stack, simulation=args.simulation, days=args.days):
                     print(f"issued {pki.identity_dir(cn)}")
         elif args.cmd == "issue":
             if args.stack:
-                issued = issue_stack(pki, load_stack(args.stack), days=args.days)
+                issued = issue_stack(pki, load_stack(args.stack), simulation=args.simulation, days=args.days)
                 print("\n".join(f"issued {pki.identity_dir(cn)}" for cn in issued) or "every identity of the stack is issued already")
             elif not (args.role and args.name):
                 ap.error("issue: ROLE NAME, or --stack STACK")

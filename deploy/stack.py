@@ -549,10 +549,11 @@ def check_identities(stack: Stack, services: tuple[ServiceSpec, ...]) -> None:
     needed = [SUPERVISOR_IDENTITY] + [s.identity for s in services if s.identity]
     missing = [cn for cn in needed if not (Path(stack.identity_dir(cn)) / CERT_FILE).is_file()]
     if missing:
+        sim = " --simulation" if any(s.simulation_only and s.identity in missing for s in services) else ""
         raise ConfigError(stack.path, "stack.tls_dir", stack.tls_dir,
                           f"the identities {', '.join(missing)} (the router is {stack.router}: TLS with client certificates). "
-                          f"Issue them with 'plcsafe certs init --dir {stack.tls_dir} --stack {stack.path}' (a new CA) or "
-                          f"'plcsafe certs issue --dir DIR --stack {stack.path}', or run without TLS for development: plcsafe up --insecure")
+                          f"Issue them with 'plcsafe certs init --dir {stack.tls_dir} --stack {stack.path}{sim}' (a new CA) or "
+                          f"'plcsafe certs issue --dir {stack.tls_dir} --stack {stack.path}{sim}' (the CA exists), or run without TLS for development: plcsafe up --insecure")
 
 
 def _print_plan(stack: Stack, host: str) -> None:

@@ -291,6 +291,7 @@ def test_the_testbed_stack_names_an_identity_for_every_service():
     assert set(ids) == {"observer.supervisor", "router.main", "sim.main", "arbiter.main", "reconstructor.main",
                         "planner.plc-blue", "planner.plc-red", "driver.plc-blue", "driver.plc-red"}
     assert ids["router.main"][:2] == ["127.0.0.1", "192.168.10.1"]
+    assert "sim.main" not in stack_identities(stack, simulation=False)  # a real cell gets no simulator identity
     assert stack.tls and stack.argv(stack.service("arbiter"))[-2:] == ["--tls", "pki/arbiter.main"]
     insecure = stack.insecure()
     assert not insecure.tls and "--tls" not in insecure.argv(insecure.service("arbiter"))
