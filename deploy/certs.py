@@ -170,10 +170,11 @@ class Pki:
         self.save({"version": 1, "cell": ref, "ca_not_after": cert.not_valid_after_utc.isoformat(), "identities": {}})
         return self.root / CA_DIR / CA_FILE
 
-    def issue(self, role: str, name: str, *, hosts: list[str] = (), days: int = LEAF_DAYS) -> Path:
+    def issue(self, role: str, name: str, *, hosts: list[str] = (), days: int = LEAF_DAYS, reinstate: bool = False) -> Path:
         """Issue (or issue again: a new key, for rotation) the certificate of role.name into its
         identity directory; re-render every router's access control. A router needs the
-        addresses its clients connect to (hosts)."""
+        addresses its clients connect to (hosts). A revoked name only with reinstate: the
+        access control keys on the name, so its revoked certificate would be accepted again."""
         from cryptography import x509
         from cryptography.hazmat.primitives import hashes
         from cryptography.hazmat.primitives.asymmetric import ec
@@ -186,6 +187,10 @@ class Pki:
         except ValueError as exc:
             raise CertsError(str(exc)) from None
         hosts = list(dict.fromkeys(hosts))
+        revoked = inv["identities"].get(cn, {}).get("revoked_at")
+        if revoked and not reinstate:
+            raise CertsError(f"{cn} was revoked at {revoked}: issuing it again lets its revoked certificate in again "
+                             f"(the access control keys on the name). Issue under a new name, or --reinstate if the old key is destroyed")
         if role == "router" and not hosts:
             raise CertsError(f"{cn}: a router's certificate names the addresses its clients connect to: --host ADDRESS (repeatable)")
         if role != "router" and hosts:
@@ -357,6 +362,7 @@ def main(argv: list[str]) -> int:
     p.add_argument("--stack", default=None, help="issue every identity of this stack not issued yet")
     p.add_argument("--simulation", action="store_true", help="with --stack: the simulation-only services' too (testbed_sim; never for a real cell)")
     p.add_argument("--days", type=int, default=LEAF_DAYS)
+    p.add_argument("--reinstate", action="store_true", help="issue a revoked name again (its old certificate is accepted again too)")
     p = add("revoke", help="take an identity out of the access control")
     p.add_argument("cn", help="common name, e.g. operator.alice")
     add("list", help="every certificate issued, its expiry and status")
@@ -384,7 +390,7 @@ def main(argv: list[str]) -> int:
             elif not (args.role and args.name):
                 ap.error("issue: ROLE NAME, or --stack STACK")
             else:
-                d = pki.issue(args.role, args.name, hosts=args.host, days=args.days)
+                d = pki.issue(args.role, args.name, hosts=args.host, days=args.days, reinstate=args.reinstate)
                 print(f"issued {d} (install it on the service's host, then restart the service; see docs/deploy.md)")
         elif args.cmd == "revoke":
             routers = pki.revoke(args.cn)

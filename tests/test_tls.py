@@ -283,6 +283,8 @@ def test_issue_checks_names_against_the_cell(pki):
         pki.issue("arbiter", "two", hosts=["10.0.0.1"])
     with pytest.raises(CertsError, match="exists"):
         pki.init("testbed")
+    with pytest.raises(CertsError, match="revoked"):
+        pki.issue("operator", "mallory")  # her kept certificate would be accepted again
 
 
 def test_the_testbed_stack_names_an_identity_for_every_service():
