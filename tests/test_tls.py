@@ -17,6 +17,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -362,3 +363,22 @@ def test_rogue_permits_do_not_move_the_robot(pki, tls_router):
         sim.terminate()
         out, _ = sim.communicate(timeout=20)
     assert sim.returncode == 0, out.decode(errors="replace")[-2000:]
+
+
+def test_a_host_router_relays_its_clients_and_filters_them_itself(pki):
+    """A host's own router (router.edge) connected to the central one: the central router lets
+    it relay, and it enforces the same access control on its own clients."""
+    pki.issue("router", "edge", hosts=["127.0.0.1"])  # re-renders every router's access control
+    central, edge = free_loopback_port(), free_loopback_port()
+    with zenoh.open(zenoh_config(loopback(central, mode="router", tls_dir=str(pki.identity_dir("router.main"))))):
+        edge_opts = replace(loopback(edge, mode="router", tls_dir=str(pki.identity_dir("router.edge"))),
+                            connect=(f"tls/127.0.0.1:{central}",))
+        with zenoh.open(zenoh_config(edge_opts)), client(pki, central, "observer.viewer") as obs, \
+                client(pki, edge, "operator.alice") as op, client(pki, edge, "arbiter.main") as arb:
+            inbox = Inbox(obs, KEYS.everything)
+            settle(obs)
+            op.put(KEYS.permit("gp4-a1"), b"forged at the edge")
+            op.put(KEYS.arbiter_reset, b"operator flush")
+            arb.put(KEYS.permit("gp4-a1"), b"from the arbiter at the edge")
+            assert wait_until(lambda: {b"operator flush", b"from the arbiter at the edge"} <= set(inbox.payloads()), 10.0), inbox.got
+            assert b"forged at the edge" not in inbox.payloads()
