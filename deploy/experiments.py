@@ -57,7 +57,7 @@ def reach_scenario(n: int, seed: int, *, robot: str = "gp4-a1", target_xy: tuple
 
 def _observe(run: Run, cell, port: int, duration_s: float, modes: dict[str, str], kinds: dict[str, str], quiet: bool) -> Observer:
     run.wait_ready()
-    with Observer(cell, loopback(port), sensor_modes=modes, actor_kinds=kinds) as obs:
+    with Observer(cell, loopback(port, tls_dir=run.observer_tls), sensor_modes=modes, actor_kinds=kinds) as obs:
         t_end = time.monotonic() + duration_s
         while time.monotonic() < t_end:
             obs.pump(0.1)
@@ -80,7 +80,8 @@ def run_scenario(*, cell_path: Path, sensor: str, scenario_text: str, run_dir: P
     text = demo_stack_text(
         cell=str(cell_path), router=f"tcp/127.0.0.1:{port}", scenario=str(scenario), sim_args=["--duration-s", f"{duration_s + 60:.0f}"],
         planner_args={sensor: planner_args}, driver_args={sensor: (["--decimate", str(decimate)] if decimate > 1 else [])},
-        arbiter_args=["--incident-log", str(run_dir / "incidents.jsonl")], sensors=[sensor], with_reconstructor=False)
+        arbiter_args=["--incident-log", str(run_dir / "incidents.jsonl")], sensors=[sensor], with_reconstructor=False,
+        tls_dir=str(run_dir / "pki"))  # measured as deployed: mTLS and the access control
     run = Run(text, run_dir, port)
     run.start()
     try:
