@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "ps": ("deploy.stack:ps_main", "list the services started by 'plcsafe up'"),
     "logs": ("deploy.stack:logs_main", "print a service's log"),
     "deploy": ("deploy.systemd:main", "render deployment files (systemd units)"),
+    "certs": ("deploy.certs:main", "the cell CA, service certificates and the router's access control"),
     "demo": ("deploy.demo:main", "run the simulated testbed end to end and write a report"),
     "check-config": ("common.config:check_main", "validate a cell configuration file"),
 }
@@ -41,6 +42,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "instrument": ("deploy.instrument.bench:main", "PLC placement search"),
     "latency": ("deploy.experiments:latency_main", "the paper's latency table, in simulation"),
     "accuracy": ("deploy.experiments:accuracy_main", "the paper's detection table, in simulation"),
+    "tls": ("lab.tls_bench:main", "permit latency over plain TCP vs mTLS + access control"),
 }
 
 
