@@ -57,6 +57,9 @@ class Keys:
     def frame(self, sensor: str) -> str:
         return self._k("sensor", check_id("sensor", sensor), "frame")
 
+    def raw_frame(self, sensor: str) -> str:
+        return self._k("sensor", check_id("sensor", sensor), "raw")
+
     def health(self, sensor: str) -> str:
         return self._k("sensor", check_id("sensor", sensor), "health")
 

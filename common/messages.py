@@ -49,6 +49,7 @@ __all__ = [
     "Detection",
     "Health",
     "Frame",
+    "RawFrame",
     "Cloud",
     "StaticMap",
     "ArbiterState",
@@ -63,6 +64,7 @@ __all__ = [
     "encode",
     "decode",
     "to_jsonable",
+    "json_schema",
 ]
 
 # Hard ceiling for any payload, checked before unpacking; each type may set a lower one.
@@ -313,6 +315,55 @@ class Frame(Message):
         return self
 
 
+class RawFrame(Message):
+    """Every frame as the device imaged it, for recordings and the replay device: every pixel
+    above the noise floor (the only ones detection looks at), the ranges commanded and imaged,
+    and the reference columns in full on reference frames (the eye-safety check averages them,
+    noise included). Published only when the driver runs with ``--publish-raw``."""
+
+    SCHEMA: ClassVar[str] = "plcsafe/RawFrame@1"
+    MAX_BYTES: ClassVar[int] = 32 * 1024 * 1024
+    sensor: str
+    frame_seq: int = Field(ge=0)
+    kind: FrameKind
+    start_ns: int = Field(ge=0, description="exposure start of column 0, ns")
+    capture_ns: int = Field(ge=0, description="mid-exposure time, ns")
+    column_time_s: float = Field(gt=0, description="rolling-shutter time per column, s")
+    rows: int = Field(gt=0, description="image rows of the device")
+    cols: int = Field(gt=0, description="image columns of the device")
+    commanded_ranges_m: Array("<f8", (None,), finite=False) = Field(description="range per column the driver asked for, m; NaN = laser off")
+    imaged_ranges_m: Array("<f8", (None,), finite=False) = Field(description="range per column where the sheet was, m; NaN = none")
+    clamped: bool = Field(description="the galvo could not follow the command")
+    laser_on: bool
+    laser_power: float = Field(ge=0, le=1)
+    threshold: float = Field(ge=0, description="the pixels sent are those above this (the noise floor)")
+    pixel_rows: Array("<u2", (None,))
+    pixel_cols: Array("<u2", (None,))
+    pixel_intensities: Array("<f4", (None,))
+    reference_columns: list[int] = Field(min_length=2, max_length=2, description="[start, stop) of the reference columns")
+    reference_strip: Optional[Array("<f4", (None, None))] = Field(None, description="reference frames: the full (rows, stop - start) intensity of the reference columns")
+    sweep_id: int = Field(-1, ge=-1)
+    sweep_index: int = Field(-1, ge=-1)
+    sweep_size: int = Field(0, ge=0)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "RawFrame":
+        k = self.pixel_rows.shape[0]
+        if self.pixel_cols.shape[0] != k or self.pixel_intensities.shape[0] != k:
+            raise _ArrayError(ArrayShapeError, "pixel_rows, pixel_cols and pixel_intensities must have one length", "pixel_cols" if self.pixel_cols.shape[0] != k else "pixel_intensities")
+        for name in ("commanded_ranges_m", "imaged_ranges_m"):
+            if getattr(self, name).shape[0] != self.cols:
+                raise _ArrayError(ArrayShapeError, f"{name} has {getattr(self, name).shape[0]} values for {self.cols} columns", name)
+        if k and (int(self.pixel_rows.max()) >= self.rows or int(self.pixel_cols.max()) >= self.cols):
+            raise _ArrayError(ArrayShapeError, f"a pixel lies outside the {self.rows} x {self.cols} image", "pixel_rows")
+        a, b = self.reference_columns
+        if not 0 <= a < b <= self.cols:
+            raise _ArrayError(FieldTypeError, f"reference columns [{a}, {b}) outside [0, {self.cols})", "reference_columns")
+        if self.reference_strip is not None and self.reference_strip.shape != (self.rows, b - a):
+            raise _ArrayError(ArrayShapeError, f"reference_strip {list(self.reference_strip.shape)} vs [{self.rows}, {b - a}]", "reference_strip")
+        return self
+
+
 class Cloud(Message):
     """A point cloud in world: one sensor's sweep, or the registered map."""
 
@@ -440,7 +491,7 @@ class IntrusionEvent(Message):
 REGISTRY: dict[str, type[Message]] = {
     cls.SCHEMA: cls
     for cls in (
-        JointState, RobotStatus, Permit, SafetyCurtain, Detection, Health, Frame, Cloud,
+        JointState, RobotStatus, Permit, SafetyCurtain, Detection, Health, Frame, RawFrame, Cloud,
         StaticMap, ArbiterState, Incident, ResetRequest, ResetReply, WorldState, IntrusionEvent,
     )
 }
@@ -503,6 +554,27 @@ def _translate(exc: ValidationError) -> DecodeError:
 def _short(value: Any) -> str:
     text = repr(value)
     return text if len(text) <= 60 else text[:57] + "..."
+
+
+# --------------------------------------------------------------------------- JSON Schema
+
+
+def json_schema(cls: type[Message]) -> dict[str, Any]:
+    """The JSON Schema of a message's wire form (a recording's schema record): arrays as their
+    ``{dtype, shape, data}`` map, with the field's dtype and shape pattern under ``x-array``."""
+    from pydantic.json_schema import GenerateJsonSchema
+
+    class _Wire(GenerateJsonSchema):
+        def is_instance_schema(self, schema: Any) -> dict[str, Any]:  # the ndarray fields
+            return {"type": "object", "required": ["dtype", "shape", "data"], "properties": {
+                "dtype": {"type": "string"}, "shape": {"type": "array", "items": {"type": "integer", "minimum": 0}},
+                "data": {"type": "string", "contentEncoding": "binary", "description": "msgpack bin"}}}
+
+    out = cls.model_json_schema(schema_generator=_Wire, mode="validation")
+    out["properties"] = {"schema": {"const": cls.SCHEMA}, **out.get("properties", {})}
+    out["required"] = ["schema", *out.get("required", [])]
+    out["$id"] = cls.SCHEMA
+    return out
 
 
 # --------------------------------------------------------------------------- JSON view

@@ -26,6 +26,7 @@ KEYS: list[tuple[str, str, str, str, str]] = [
     ("sensor/<sensor>/detections", "Detection", "plc_driver", "safety", "every safety frame (the sensor's heartbeat)"),
     ("sensor/<sensor>/health", "Health", "plc_driver", "state", "1 Hz + on change"),
     ("sensor/<sensor>/frame", "Frame", "plc_driver", "bulk", "every sweep/random frame; decimated images ~1 Hz"),
+    ("sensor/<sensor>/raw", "RawFrame", "plc_driver --publish-raw", "bulk", "every frame (for recordings and the replay device)"),
     ("sensor/<sensor>/cloud", "Cloud", "reconstructor", "bulk", "per sweep"),
     ("map", "Cloud", "reconstructor", "bulk", "per registration"),
     ("map/static", "StaticMap", "reconstructor", "state", "per registration + periodic"),

@@ -79,6 +79,18 @@ def messages(draw, cls):
                   ranges_m=arr(draw, "<f4", (w,), nan=True), pixel_rows=arr(draw, "<u2", (k,)), pixel_cols=arr(draw, "<u2", (k,)),
                   pixel_intensities=arr(draw, "<f4", (k,)), sweep_id=draw(st.integers(-1, 99)), sweep_index=draw(st.integers(-1, 99)),
                   sweep_size=draw(st.integers(0, 99)), image=draw(st.one_of(st.none(), st.just(np.zeros((2, 3), "<f4")))))
+    elif cls is m.RawFrame:
+        rows, kind = draw(st.integers(1, 9)), draw(st.sampled_from(["safety", "random", "sweep", "reference"]))
+        a = draw(st.integers(0, w - 1))
+        b = draw(st.integers(a + 1, w))
+        kw = dict(sensor=draw(ids), frame_seq=draw(ns), kind=kind, start_ns=draw(ns), capture_ns=draw(ns),
+                  column_time_s=draw(st.floats(1e-6, 1e-3)), rows=rows, cols=w,
+                  commanded_ranges_m=arr(draw, "<f8", (w,), nan=True), imaged_ranges_m=arr(draw, "<f8", (w,), nan=True),
+                  clamped=draw(st.booleans()), laser_on=draw(st.booleans()), laser_power=draw(st.floats(0, 1)),
+                  threshold=draw(st.floats(0, 1)), pixel_rows=np.array(draw(st.lists(st.integers(0, rows - 1), min_size=k, max_size=k)), "<u2"),
+                  pixel_cols=np.array(draw(st.lists(st.integers(0, w - 1), min_size=k, max_size=k)), "<u2"),
+                  pixel_intensities=arr(draw, "<f4", (k,)), reference_columns=[a, b],
+                  reference_strip=draw(st.one_of(st.none(), st.just(np.zeros((rows, b - a), "<f4")))))
     elif cls is m.Cloud:
         kw = dict(source=draw(ids), points_world=arr(draw, "<f4", (k, 3)), intensities=arr(draw, "<f4", (k,)),
                   world_from_sensor=draw(st.one_of(st.none(), st.just(np.eye(4)))), fitness=draw(pos), rmse_m=draw(pos))
@@ -287,6 +299,29 @@ def test_messages_are_frozen_and_arrays_read_only():
 def test_every_registered_type_has_a_versioned_schema():
     for schema, cls in m.REGISTRY.items():
         assert schema == cls.SCHEMA and schema.startswith("plcsafe/") and "@" in schema
+
+
+def test_every_message_has_a_json_schema_of_its_wire_form():
+    for schema, cls in m.REGISTRY.items():
+        js = m.json_schema(cls)
+        assert js["$id"] == schema and js["properties"]["schema"] == {"const": schema}
+        assert set(cls.model_fields) <= set(js["properties"]) and "schema" in js["required"]
+    det = m.json_schema(m.Detection)["properties"]["points_world"]
+    assert det["x-array"] == {"dtype": "<f4", "shape": [None, 3], "finite": True}
+    assert det["required"] == ["dtype", "shape", "data"]
+
+
+def test_raw_frame_rejects_a_pixel_outside_its_image():
+    kw = dict(stamp_ns=1, seq=1, sensor="s", frame_seq=1, kind="safety", start_ns=0, capture_ns=0, column_time_s=1e-5,
+              rows=4, cols=3, commanded_ranges_m=np.ones(3), imaged_ranges_m=np.ones(3), clamped=False, laser_on=True,
+              laser_power=1.0, threshold=0.05, pixel_rows=np.array([4], "<u2"), pixel_cols=np.array([0], "<u2"),
+              pixel_intensities=np.array([0.5], "<f4"), reference_columns=[2, 3])
+    with pytest.raises(ValueError):
+        m.RawFrame(**kw)
+    raw = _raw(m.RawFrame(**{**kw, "pixel_rows": np.array([3], "<u2")}))
+    raw["pixel_cols"] = {"dtype": "<u2", "shape": [1], "data": np.array([3], "<u2").tobytes()}
+    with pytest.raises(ArrayShapeError):
+        m.decode(_pack(raw))
 
 
 def test_json_view_summarises_large_arrays():
