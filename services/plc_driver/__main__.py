@@ -18,7 +18,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--cell", default="testbed", help="cell TOML file or the name of one in deploy/cells (default: testbed)")
     ap.add_argument("--sensor", required=True, help="sensor id of the cell")
     ap.add_argument("--id", default=None, help="instance id (liveliness alive/plc_driver/<id>); must be the sensor id (default)")
-    ap.add_argument("--device", default="sim", choices=("sim",), help="device backend (default: sim)")
+    ap.add_argument("--device", default="sim", metavar="sim|replay:FILE", help="device backend: the simulator (default), or replay:FILE to play back the frames of an MCAP recording made with --publish-raw (docs/recording.md)")
+    ap.add_argument("--publish-raw", action="store_true", help="also publish every frame as imaged on sensor/<id>/raw (for recordings and the replay device)")
     ap.add_argument("--decimate", type=int, default=1, metavar="N", help="simulated device at 1/N resolution (default 1: full)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the simulated noise and random curtains")
     ap.add_argument("--inject-fault", action="append", default=[], metavar="KIND@S", help="simulated fault after S seconds: galvo_stuck@5.0, laser_power_drop:0.5@3 (repeatable)")
@@ -29,6 +30,11 @@ def main(argv: list[str]) -> int:
         raise UsageError(f"--id {args.id!r}: a driver's instance id is its sensor id ({args.sensor!r})")
     if args.decimate < 1:
         raise UsageError(f"--decimate {args.decimate}: must be >= 1")
+    replay = args.device.partition(":")[2] if args.device.startswith("replay:") else None
+    if args.device != "sim" and not replay:
+        raise UsageError(f"--device {args.device!r}: 'sim' or 'replay:FILE'")
+    if replay and (args.decimate != 1 or args.inject_fault):
+        raise UsageError(f"--device {args.device}: --decimate and --inject-fault are for the simulator (a recording fixes the resolution and holds its faults)")
     from services.plc_driver.devices.sim import FAULTS
     from services.plc_driver.node import FaultPlan
 
@@ -48,15 +54,24 @@ def main(argv: list[str]) -> int:
     check_reference_reachable(cell, args.sensor)
     opts = zenoh_options(args)
     from common.sensor import SensorModel
-    from services.plc_driver.devices.sim import SimDevice
     from services.plc_driver.node import run_driver
 
-    try:
-        device = SimDevice(SensorModel.from_config(cfg), cell, seed=args.seed, decimate=args.decimate)
-    except ValueError as exc:
-        raise UsageError(f"--decimate {args.decimate}: {exc}")
+    if replay:
+        from services.plc_driver.devices.replay import ReplayDevice, ReplayError
+
+        try:
+            device = ReplayDevice(replay, cell, args.sensor)
+        except ReplayError as exc:
+            raise UsageError(f"--device {args.device}: {exc}")
+    else:
+        from services.plc_driver.devices.sim import SimDevice
+
+        try:
+            device = SimDevice(SensorModel.from_config(cfg), cell, seed=args.seed, decimate=args.decimate)
+        except ValueError as exc:
+            raise UsageError(f"--decimate {args.decimate}: {exc}")
     apply_realtime(args.realtime_priority, f"driver {args.sensor}")
-    return run_driver(cell, args.sensor, device, opts, seed=args.seed, faults=faults, shutdown=Shutdown())
+    return run_driver(cell, args.sensor, device, opts, seed=args.seed, faults=faults, shutdown=Shutdown(), publish_raw=args.publish_raw)
 
 
 if __name__ == "__main__":

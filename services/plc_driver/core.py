@@ -3,7 +3,10 @@
 ``DriverCore.step(start_ns)`` runs one frame on a Device and returns the messages to publish:
 a Detection on every safety frame (empty or not: it is the sensor's heartbeat), a sparse Frame
 for sweep and random frames, a decimated full image about once a second, and Health when it
-changed. Inputs arrive through ``on_curtain`` (a SafetyCurtain) and ``on_static_map``.
+changed; with ``publish_raw`` also a RawFrame of every frame (for recordings and the replay
+device). Inputs arrive through ``on_curtain`` (a SafetyCurtain) and ``on_static_map``. A device
+that can only play back what it recorded (devices/replay.py) also dictates the schedule: its
+``recorded_slots()`` replaces the scheduler, so each frame is asked for as it was imaged.
 
 Fail closed: a malformed curtain is rejected (the previous one is kept and its age keeps
 growing, so the arbiter stops when it is stale); with no curtain the laser images nothing and
@@ -22,7 +25,7 @@ import numpy as np
 
 from common.config import Cell
 from common.errors import ConfigError
-from common.messages import Detection, Frame, Health, SafetyCurtain, StaticMap
+from common.messages import Detection, Frame, Health, RawFrame, SafetyCurtain, StaticMap
 from common.sensor import SensorModel, pixels_above
 from services.plc_driver.detect import StaticMapIndex, find_hits, static_depth_m
 from services.plc_driver.devices.base import Device, DeviceFrame
@@ -101,6 +104,7 @@ class StepOutput:
     detection: Detection | None = None
     frame: Frame | None = None
     health: Health | None = None
+    raw: RawFrame | None = None
 
 
 class DriverCore:
@@ -117,6 +121,7 @@ class DriverCore:
         image_decimation: int = 4,
         image_period_s: float = 1.0,
         check_reference: bool = True,
+        publish_raw: bool = False,
     ):
         if check_reference:
             check_reference_reachable(cell, sensor_id)
@@ -134,7 +139,10 @@ class DriverCore:
         self.static_depth = static_depth_m(self.model, cell.static)
         self.noise_floor = self.config.noise_floor
         self.tolerance_m = cell.safety.position_uncertainty_m
-        self.scheduler = Scheduler(self.config, self.model, seed=seed, start_ns=start_ns, reference_columns=self.reference_columns)
+        recorded = getattr(device, "recorded_slots", None)
+        self.scheduler = recorded() if recorded is not None else Scheduler(self.config, self.model, seed=seed, start_ns=start_ns, reference_columns=self.reference_columns)
+        self.publish_raw = publish_raw
+        self._raw_seq = 0
         self.health = HealthState(laser_on=device.laser_on)
         self.monitor = ReferenceMonitor(self.config.reference, self.noise_floor)
         self.curtain: SafetyCurtain | None = None
@@ -214,7 +222,8 @@ class DriverCore:
         health = None
         if self.health.key() != self._health_key:
             health = self.health_message(df.capture_ns)
-        return StepOutput(slot.kind, df, detection, frame, health)
+        raw = self._raw(df, slot) if self.publish_raw else None
+        return StepOutput(slot.kind, df, detection, frame, health, raw)
 
     def _reference(self, df: DeviceFrame) -> None:
         if self.health.fault is not None:
@@ -282,6 +291,25 @@ class DriverCore:
             sweep_id=slot.sweep_id, sweep_index=slot.sweep_index, sweep_size=slot.sweep_size,
             image=self._decimated(df.intensity) if with_image else None,
             decimation=self.image_decimation if with_image else 1,
+        )
+
+    def _raw(self, df: DeviceFrame, slot: Slot) -> RawFrame:
+        """The frame as imaged: the pixels above the noise floor (all that detection reads), and
+        on reference frames the reference columns in full (the check averages them, noise and
+        all)."""
+        rows, cols = pixels_above(df.intensity, self.noise_floor)
+        a, b = self.reference_columns
+        self._raw_seq += 1
+        return RawFrame(
+            stamp_ns=df.capture_ns, seq=self._raw_seq, sensor=self.sensor_id, frame_seq=self.frame_seq, kind=slot.kind,
+            start_ns=df.start_ns, capture_ns=df.capture_ns, column_time_s=df.column_time_s,
+            rows=self.model.height, cols=self.model.width,
+            commanded_ranges_m=df.commanded_ranges_m, imaged_ranges_m=df.imaged_ranges_m,
+            clamped=df.clamped, laser_on=df.laser_on, laser_power=min(1.0, max(0.0, df.laser_power)),
+            threshold=self.noise_floor, pixel_rows=rows.astype(np.uint16), pixel_cols=cols.astype(np.uint16),
+            pixel_intensities=df.intensity[rows, cols].astype(np.float32), reference_columns=[a, b],
+            reference_strip=df.intensity[:, a:b].astype(np.float32) if slot.kind == "reference" else None,
+            sweep_id=slot.sweep_id, sweep_index=slot.sweep_index, sweep_size=slot.sweep_size,
         )
 
     def _decimated(self, intensity: np.ndarray) -> np.ndarray:

@@ -5,8 +5,9 @@ when its exposure began), every snapshot of the simulated world (for the SimDevi
 reconstructor's static map (latest only). Publishes per frame: the Detection of every
 safety frame on ``sensor/<id>/detections`` (SAFETY QoS), sparse sweep/random Frames and a
 decimated full image about once a second on ``sensor/<id>/frame`` (BULK), and Health on
-``sensor/<id>/health`` (STATE QoS) at 1 Hz and whenever it changes. Liveliness: service
-``plc_driver``, id = the sensor id.
+``sensor/<id>/health`` (STATE QoS) at 1 Hz and whenever it changes; with ``publish_raw`` also
+every frame as imaged on ``sensor/<id>/raw`` (BULK: a recorder's copy, never worth a stall of
+the loop; docs/recording.md). Liveliness: service ``plc_driver``, id = the sensor id.
 
 Frames follow the camera's clock: a fixed grid of slots one frame period long. Each slot is
 imaged once its exposure has ended, so its capture stamp (mid-exposure) lies in the past, as a
@@ -77,16 +78,18 @@ def run_driver(
     shutdown: Shutdown | None = None,
     ready: threading.Event | None = None,
     max_frames: int | None = None,
+    publish_raw: bool = False,
 ) -> int:
     """Run the driver for one sensor until shutdown (or max_frames); returns the exit code."""
     shutdown = shutdown or Shutdown(install=False)
     keys = cell.keys
     start_ns = now_ns()
-    core = DriverCore(cell, sensor_id, device, seed=seed, start_ns=start_ns)
+    core = DriverCore(cell, sensor_id, device, seed=seed, start_ns=start_ns, publish_raw=publish_raw)
     with Bus(opts, keys, SERVICE, sensor_id, shutdown=shutdown) as bus:
         det_pub = bus.publisher(keys.detections(sensor_id), SAFETY)
         frame_pub = bus.publisher(keys.frame(sensor_id), BULK)
         health_pub = bus.publisher(keys.health(sensor_id), STATE)
+        raw_pub = bus.publisher(keys.raw_frame(sensor_id), BULK) if publish_raw else None
         curtain_sub = bus.subscribe(keys.curtain(sensor_id), depth=4)
         arrived: deque[tuple[int, SafetyCurtain]] = deque(maxlen=8)  # (receive time, curtain) not yet loaded
         world_sub = bus.subscribe(keys.sim_world, depth=16)  # every snapshot: a late frame needs its own
@@ -151,6 +154,8 @@ def run_driver(
             if out.health is not None or t - last_health_ns >= HEALTH_PERIOD_S * 1e9:
                 health_pub.put(out.health if out.health is not None else core.health_message(t))
                 last_health_ns = t
+            if raw_pub is not None and out.raw is not None:
+                raw_pub.put(out.raw.model_copy(update={"stamp_ns": t}))
             frames += 1
             window_frames += 1
             next_ns += period_ns
