@@ -43,9 +43,11 @@ REALTIME = {"router": 30, "arbiter": 30, "planner": 28, "driver": 25, "sim": 20}
 
 def demo_stack_text(*, cell: str, router: str, scenario: str, sim_args: list[str], planner_args: dict[str, list[str]],
                     driver_args: dict[str, list[str]], arbiter_args: list[str], sensors: list[str], with_reconstructor: bool = True,
-                    realtime: bool = True) -> str:
+                    realtime: bool = True, record: str | None = None) -> str:
     """A stack file running the whole cell on this machine (written into the run directory, so
-    the run can be repeated with ``plcsafe up RUN/stack.toml --host all``)."""
+    the run can be repeated with ``plcsafe up RUN/stack.toml --host all``). ``record``: an MCAP
+    file the recorder (``plcsafe record``, at normal scheduling) writes the whole run to; it
+    starts before the drivers, which publish their raw frames for it (docs/recording.md)."""
 
     def rt(role: str) -> list[str]:
         return ["--realtime-priority", str(REALTIME[role])] if realtime else []
@@ -62,14 +64,19 @@ def demo_stack_text(*, cell: str, router: str, scenario: str, sim_args: list[str
         'ready = "alive/stop_arbiter/main"', 'depends_on = ["router"]', "ready_timeout_s = 60", "",
     ]
     deps = ["arbiter"]
+    if record:
+        lines += recorder_service(record)
+        deps.append("recorder")
     for s in sensors:
         lines += [
             "[[services]]", f'name = "planner-{s}"', 'host = "local"',
             "command = " + json.dumps(["python", "-m", "services.curtain_planner", "--cell", "{cell}", "--sensor", s, *planner_args.get(s, []), *rt("planner")]),
             f'ready = "alive/curtain_planner/{s}"', 'depends_on = ["router"]', "ready_timeout_s = 60", "",
             "[[services]]", f'name = "driver-{s}"', 'host = "local"',
-            "command = " + json.dumps(["python", "-m", "services.plc_driver", "--cell", "{cell}", "--sensor", s, *driver_args.get(s, []), *rt("driver")]),
-            f'ready = "alive/plc_driver/{s}"', f'depends_on = ["router", "planner-{s}"]', "ready_timeout_s = 60", "",
+            "command = " + json.dumps(["python", "-m", "services.plc_driver", "--cell", "{cell}", "--sensor", s, *driver_args.get(s, []),
+                                       *(["--publish-raw"] if record else []), *rt("driver")]),
+            f'ready = "alive/plc_driver/{s}"', "depends_on = " + json.dumps(["router", f"planner-{s}", *(["recorder"] if record else [])]),
+            "ready_timeout_s = 60", "",
         ]
         deps += [f"planner-{s}", f"driver-{s}"]
     if with_reconstructor:
@@ -85,6 +92,16 @@ def demo_stack_text(*, cell: str, router: str, scenario: str, sim_args: list[str
         'ready = "alive/testbed_sim/main"', "depends_on = " + json.dumps(deps), "ready_timeout_s = 60", "restart = \"no\"", "",
     ]
     return "\n".join(lines)
+
+
+def recorder_service(path: str) -> list[str]:
+    """The stack-file lines of a recorder writing the whole cell to path."""
+    return [
+        "[[services]]", 'name = "recorder"', 'host = "local"',
+        "command = " + json.dumps(["python", "-m", "plcsafe", "record", "--cell", "{cell}", "--id", "main", "--out", path]),
+        'ready = "alive/recorder/main"', 'depends_on = ["router"]', "ready_timeout_s = 60",
+        "stop_timeout_s = 30", "",  # SIGTERM: it writes what is queued and the file's index
+    ]
 
 
 # Watchdog budgets for a cell simulated whole on one 2-core machine: three sensor hosts' worth of
@@ -180,6 +197,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--no-live", action="store_true", help="no live view (also when stdout is not a terminal)")
     ap.add_argument("--no-reconstructor", action="store_true")
     ap.add_argument("--no-realtime", action="store_true", help="normal scheduling for every service (default: SCHED_FIFO for the safety path)")
+    ap.add_argument("--no-record", dest="record", action="store_false", help="no recording (default: the run is recorded to OUT/<time>/recording.mcap)")
     ap.add_argument("--cell-budgets", action="store_true", help="keep the cell's own watchdog budgets (default: widened for one machine, see ONE_MACHINE_SAFETY)")
     args = ap.parse_args(argv)
 
@@ -206,7 +224,8 @@ def main(argv: list[str]) -> int:
     text = demo_stack_text(cell=str(cell_path), router=router, scenario=str(scenario),
                            sim_args=["--duration-s", f"{duration_s + 30:.0f}"], planner_args=planner_args,
                            driver_args=driver_args, arbiter_args=["--incident-log", str(out_dir / "incidents.jsonl")],
-                           sensors=sensors, with_reconstructor=not args.no_reconstructor, realtime=not args.no_realtime)
+                           sensors=sensors, with_reconstructor=not args.no_reconstructor, realtime=not args.no_realtime,
+                           record=str(out_dir / "recording.mcap") if args.record else None)
     from deploy.observe import Observer, scenario_actor_kinds
     from deploy.report import render_markdown, write_report
 
@@ -241,9 +260,14 @@ def main(argv: list[str]) -> int:
                                                  else "did not catch up with the world snapshots: the end of the run may be missing"))
     finally:
         run.stop()
+    if args.record:
+        obs.rec.notes.append("the run is recorded in recording.mcap (docs/recording.md: plcsafe play, the driver's --device replay:FILE)")
     obs.rec.notes.append(f"cell {cell_path.name}" + ("" if args.cell_budgets else f", watchdog budgets for one machine: {ONE_MACHINE_SAFETY}")
                          + f"; simulated images decimated by {args.decimate}; SCHED_FIFO: {not args.no_realtime}")
     report = write_report(obs.rec, out_dir)
     console.print(render_markdown(report))
     console.print(f"report: {out_dir / 'report.md'} (json: report.json{', timeline: timeline.png' if 'timeline_png' in report else ''})")
+    if args.record:
+        console.print(f"recording: {out_dir / 'recording.mcap'}; replay it with: plcsafe play {out_dir / 'recording.mcap'} --connect tcp/127.0.0.1:7447 "
+                      "(into a router of its own: plcsafe router --listen tcp/127.0.0.1:7447)")
     return 0

@@ -559,6 +559,8 @@ def up_main(argv: list[str]) -> int:
     ap.add_argument("--detach", action="store_true", help="run the supervisor in the background; return once every service is ready")
     ap.add_argument("--wait-timeout", type=float, default=None, metavar="S", help="--detach: how long to wait for readiness (default: the sum of the ready timeouts)")
     ap.add_argument("--dry-run", action="store_true", help="print what would run, start nothing")
+    ap.add_argument("--record", default=None, metavar="FILE", help="also run a recorder of the whole cell to this MCAP file (docs/recording.md)")
+    ap.add_argument("--record-incidents", default=None, metavar="DIR", help="also run a recorder writing one MCAP file per incident into DIR")
     ap.add_argument("--log-level", default="INFO")
     args = ap.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s plcsafe up: %(message)s")
@@ -567,6 +569,8 @@ def up_main(argv: list[str]) -> int:
         if args.router:
             stack = stack.with_router(args.router)
         host = args.host or _default_host(stack)
+        if args.record or args.record_incidents:
+            stack = stack.with_recorder(host, out=args.record, incidents=args.record_incidents)
         services = stack.on_host(host)
     except ConfigError as exc:
         print(f"plcsafe up: {exc}", file=sys.stderr)

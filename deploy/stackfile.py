@@ -198,6 +198,23 @@ class Stack:
             raise ConfigError(self.path, "--router", router, str(exc)) from None
         return replace(self, router=router)
 
+    def with_recorder(self, host: str, *, out: str | None = None, incidents: str | None = None) -> "Stack":
+        """The same stack with a recorder (``plcsafe record``) of the whole cell to the MCAP
+        file ``out`` and/or one file per incident in ``incidents`` (``plcsafe up --record``),
+        on the host of the stack's router service (on ``host`` when there is none), after it."""
+        if "recorder" in {s.name for s in self.services}:
+            raise ConfigError(self.path, "services", "recorder", "no service named recorder when plcsafe up adds one")
+        routers = [s for s in self.services if s.name == "router"]
+        where = routers[0].host if routers else (host if host in self.hosts else next(iter(self.hosts)))
+        command = ["plcsafe", "record", "--cell", "{cell}", "--id", "main"]
+        command += ["--out", str(Path(out).resolve())] if out else []
+        command += ["--incidents", str(Path(incidents).resolve())] if incidents else []
+        svc = ServiceSpec(name="recorder", host=where, command=command, ready="alive/recorder/main",
+                          depends_on=["router"] if routers else [], ready_timeout_s=60,
+                          stop_timeout_s=30)  # SIGTERM: it writes what is queued and the file's index
+        i = self.services.index(routers[0]) + 1 if routers else 0
+        return replace(self, services=(*self.services[:i], svc, *self.services[i:]))
+
     def values(self, host: str) -> dict[str, str]:
         """What the ``{placeholders}`` of a command stand for."""
         return {"cell": self.cell, "router": self.router_of(host), "central_router": self.router, "host": host,
