@@ -123,6 +123,8 @@ class McapFile:
         self._channels: dict[tuple[str, str | None], int] = {}
         self.messages = 0
         self.first_log_ns: int | None = None
+        self._flushed = 0  # file size when a chunk was last written out
+        self._open_chunk = 0  # message bytes since (uncompressed)
 
     def _schema_id(self, schema: str | None) -> int:
         if schema is None or schema not in REGISTRY:
@@ -139,12 +141,18 @@ class McapFile:
             cid = self._channels[(e.key, e.schema)] = self._w.register_channel(e.key, MESSAGE_ENCODING, self._schema_id(e.schema))
         self._w.add_message(cid, e.recv_ns, e.data, e.stamp_ns, e.seq & 0xFFFFFFFF)
         self.messages += 1
+        tell = self._f.tell()
+        if tell != self._flushed:
+            self._flushed, self._open_chunk = tell, 0
+        else:
+            self._open_chunk += len(e.data)
         if self.first_log_ns is None:
             self.first_log_ns = e.recv_ns
 
     @property
     def size_bytes(self) -> int:
-        return self._f.tell()
+        """Bytes in the file, counting the chunk still open at its uncompressed size."""
+        return self._flushed + self._open_chunk
 
     def close(self, stats: dict[str, Any] | None = None) -> None:
         if stats:
@@ -173,7 +181,7 @@ class RotatingRecording:
         cur = self._cur
         if cur is not None and cur.messages and (
                 (self.max_bytes is not None and cur.size_bytes >= self.max_bytes)
-                or (self.max_s is not None and e.recv_ns - (cur.first_log_ns or e.recv_ns) >= self.max_s * 1e9)):
+                or (self.max_s is not None and e.recv_ns - cur.first_log_ns >= self.max_s * 1e9)):
             self._close_current()
             cur = None
         if cur is None:
@@ -223,6 +231,7 @@ class IncidentRecordings:
         self.files: list[Path] = []
 
     def write(self, e: Entry) -> None:
+        self.tick(e.recv_ns)
         for o in self._open:
             o.file.write(e)
         self._ring.append(e)
@@ -237,7 +246,6 @@ class IncidentRecordings:
             if isinstance(inc, Incident) and inc.incident_id not in self._seen:
                 self._seen.add(inc.incident_id)
                 self._start(inc, e)
-        self.tick(e.recv_ns)
 
     def _start(self, inc: Incident, e: Entry) -> None:
         t0 = inc.permit_withdrawn_ns or inc.stamp_ns or e.recv_ns
@@ -495,7 +503,7 @@ def read_recording(paths: Iterable[Path], *, keys: list[str] | None = None, star
             if not topics:
                 continue
             iters.append(((m.log_time, i, Played(c.topic, s.name if s else "", m.log_time, m.publish_time, m.data))
-                          for i, (s, c, m) in enumerate(reader.iter_messages(topics=topics, start_time=start_ns, log_time_order=True))))
+                          for i, (s, c, m) in enumerate(reader.iter_messages(topics=topics, starting_at=start_ns, log_time_order=True))))
         for _t, _i, played in heapq.merge(*iters, key=lambda x: (x[0], x[1])):
             yield played
     finally:
