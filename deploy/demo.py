@@ -39,6 +39,9 @@ def _q(v: str) -> str:
 # off its buffered frames back to back; at the driver's level the planner could not publish the
 # curtain those frames need. The simulator (~30 % of a core) stays below both.
 REALTIME = {"router": 30, "arbiter": 30, "planner": 28, "driver": 25, "sim": 20}
+# The recorder's receiving threads (its writer thread drops to normal scheduling): a recorder
+# starved of the CPU would stall the router's BLOCK traffic like any slow subscriber.
+REALTIME["recorder"] = 20
 
 
 def demo_stack_text(*, cell: str, router: str, scenario: str, sim_args: list[str], planner_args: dict[str, list[str]],
@@ -65,7 +68,7 @@ def demo_stack_text(*, cell: str, router: str, scenario: str, sim_args: list[str
     ]
     deps = ["arbiter"]
     if record:
-        lines += recorder_service(record)
+        lines += recorder_service(record, rt("recorder"))
         deps.append("recorder")
     for s in sensors:
         lines += [
@@ -94,11 +97,11 @@ def demo_stack_text(*, cell: str, router: str, scenario: str, sim_args: list[str
     return "\n".join(lines)
 
 
-def recorder_service(path: str) -> list[str]:
+def recorder_service(path: str, extra_args: list[str] | None = None) -> list[str]:
     """The stack-file lines of a recorder writing the whole cell to path."""
     return [
         "[[services]]", 'name = "recorder"', 'host = "local"',
-        "command = " + json.dumps(["python", "-m", "plcsafe", "record", "--cell", "{cell}", "--id", "main", "--out", path]),
+        "command = " + json.dumps(["python", "-m", "plcsafe", "record", "--cell", "{cell}", "--id", "main", "--out", path, *(extra_args or [])]),
         'ready = "alive/recorder/main"', 'depends_on = ["router"]', "ready_timeout_s = 60",
         "stop_timeout_s = 30", "",  # SIGTERM: it writes what is queued and the file's index
     ]

@@ -3,10 +3,10 @@
 Recording. A subscriber on a key expression (default: the whole cell) takes every message, its
 wire bytes unchanged, into an MCAP file: one channel per key (topic = the key; message encoding
 ``msgpack``), whose schema record is the message's schema string (``plcsafe/<Type>@<v>``) with
-the JSON Schema of its wire form (``common.messages.json_schema``); log time = when the recorder
-received it, publish time = its ``stamp_ns``, sequence = its ``seq``. Files are chunked and
-compressed (zstd by default) and end with MCAP's summary and chunk/message indexes, so a reader
-seeks straight to a time or topic of an hour-long file. ``--max-size-mb`` / ``--max-duration-s``
+the JSON Schema of its wire form (``common.messages.json_schema``); log time = its receipt (the
+router's arrival timestamp), publish time = its ``stamp_ns``, sequence = its ``seq``. Files are
+chunked and compressed (lz4 by default; zstd on request) and end with MCAP's summary and
+chunk/message indexes, so a reader seeks straight to a time or topic of an hour-long file. ``--max-size-mb`` / ``--max-duration-s``
 rotate to ``<stem>-0000.mcap``, ``<stem>-0001.mcap``, ...; every file is complete on its own.
 
 ``--incidents DIR`` keeps the last ``--before-s`` seconds in a ring buffer and writes, for each
@@ -15,13 +15,15 @@ before and ``--after-s`` seconds after it: the recording a safety engineer attac
 incident report. It runs alone or beside a continuous recording (one subscription feeds both).
 
 The recorder is a subscriber like any other, and with BLOCK congestion control a subscriber that
-falls behind stalls the publishers (docs/protocol.md, "Congestion"), so it never does work in
-Zenoh's callback: the callback copies the payload into a queue and returns; a writer thread
-peeks each message's schema and stamps (the first three entries of its msgpack map, not a full
-decode), compresses and writes. If the writer ever fell so far behind that the queue held
-``--max-queue-mb``, messages would be dropped and counted, never the bus held up; the counts,
-the deepest queue and the longest lag are logged every 10 s and stored in each file's
-``recorder`` metadata record.
+falls behind stalls the publishers (docs/protocol.md, "Congestion"), so nothing of it runs in
+the receive path: the samples wait in the subscriber's ring on Zenoh's side (no Python callback,
+so no wait for the interpreter lock), and a writer thread takes them, peeks each message's
+schema and stamps (the first three entries of its msgpack map, not a full decode), compresses
+and writes. When the writer falls more than ``--queue-samples`` messages behind, the oldest are
+dropped and counted (from the messages' seq numbers), never the bus held up. Under
+``--realtime-priority`` the receiving threads run under SCHED_FIFO and the writer thread at
+normal scheduling. The messages, losses and the longest lag are logged every 10 s and stored
+in each file's ``recorder`` metadata record.
 
 Playing. ``plcsafe play FILE...`` republishes the messages of one or more recordings (rotated
 files, incident files) in log-time order at their recorded pace (``--rate`` scales it, 0 = as
@@ -37,7 +39,7 @@ import argparse
 import heapq
 import json
 import logging
-import queue
+import os
 import re
 import threading
 import time
@@ -108,7 +110,7 @@ class Entry:
 class McapFile:
     """One MCAP file being written: schemas and channels registered on first use."""
 
-    def __init__(self, path: Path, *, compression: str = "zstd", metadata: dict[str, str] | None = None):
+    def __init__(self, path: Path, *, compression: str = "lz4", metadata: dict[str, str] | None = None):
         from mcap.writer import CompressionType, Writer
 
         self.path = path
@@ -156,7 +158,7 @@ class McapFile:
 
     def close(self, stats: dict[str, Any] | None = None) -> None:
         if stats:
-            self._w.add_metadata("recorder", {k: str(v) for k, v in stats.items()})
+            self._w.add_metadata("recorder", {k: v if isinstance(v, str) else json.dumps(v) for k, v in stats.items()})
         self._w.finish()
         self._f.close()
 
@@ -165,7 +167,7 @@ class RotatingRecording:
     """The continuous recording: one file, or a series rotated by size or duration."""
 
     def __init__(self, path: Path, *, max_bytes: int | None = None, max_s: float | None = None,
-                 compression: str = "zstd", metadata: dict[str, str] | None = None,
+                 compression: str = "lz4", metadata: dict[str, str] | None = None,
                  stats: Callable[[], dict[str, Any]] | None = None):
         self.base, self.max_bytes, self.max_s = path, max_bytes, max_s
         self.compression, self.metadata, self.stats = compression, dict(metadata or {}), stats
@@ -220,7 +222,7 @@ class IncidentRecordings:
     withdrawal (its stamp when that is not known)."""
 
     def __init__(self, out_dir: Path, *, before_s: float = 10.0, after_s: float = 5.0, max_ring_bytes: int = 512 << 20,
-                 compression: str = "zstd", metadata: dict[str, str] | None = None,
+                 compression: str = "lz4", metadata: dict[str, str] | None = None,
                  stats: Callable[[], dict[str, Any]] | None = None):
         self.out_dir, self.before_ns, self.after_ns = out_dir, int(before_s * 1e9), int(after_s * 1e9)
         self.max_ring_bytes, self.compression, self.metadata, self.stats = max_ring_bytes, compression, dict(metadata or {}), stats
@@ -282,102 +284,104 @@ class IncidentRecordings:
 
 @dataclass
 class RecorderStats:
-    received: int = 0
+    received: int = 0  # messages taken from the subscriber's queue (all written unless the writer failed)
     written: int = 0
-    dropped: int = 0
+    seq_gaps: int = 0  # messages missing between two of one key's seq numbers: lost to a full ring, dropped on a
+    # bulk (DROP) key, or skipped by the publisher's own numbering (a restart)
+    gaps_by_key: dict[str, int] = field(default_factory=dict)
     not_plcsafe: int = 0
     bytes_received: int = 0
-    max_queue_bytes: int = 0
-    max_lag_ms: float = 0.0
+    max_lag_ms: float = 0.0  # longest time from the router's receipt of a message to its write
 
     def as_dict(self) -> dict[str, Any]:
-        return dict(self.__dict__)
-
-
-_STOP = object()
+        return {**self.__dict__, "gaps_by_key": dict(self.gaps_by_key)}
 
 
 class Recorder:
-    """Subscribes to ``key`` on an open Zenoh session and feeds the sinks from a writer thread."""
+    """Subscribes to ``key`` on an open Zenoh session and feeds the sinks from a writer thread.
 
-    def __init__(self, session: Any, key: str, sinks: list[Any], *, max_queue_bytes: int = 256 << 20):
-        self.session, self.key, self.sinks, self.max_queue_bytes = session, key, sinks, max_queue_bytes
+    The samples wait in the subscriber's own queue on Zenoh's side (a ring of ``queue_samples``):
+    receiving takes no Python callback and so never waits for the interpreter lock the writer
+    holds; the link to the router is drained however busy the writer is, and when the ring is
+    full the oldest sample goes (counted from the seq numbers as ``seq_gaps``). The log time is
+    the router's timestamp of the message's arrival (Zenoh stamps what a router forwards), else
+    the time the writer took it. A process under SCHED_FIFO (``--realtime-priority``) keeps its
+    Zenoh threads there and runs the writer thread at normal scheduling: receiving is never
+    starved by the cell, writing never starves it."""
+
+    def __init__(self, session: Any, key: str, sinks: list[Any], *, queue_samples: int = 1 << 16):
+        self.session, self.key, self.sinks, self.queue_samples = session, key, sinks, queue_samples
         self.stats = RecorderStats()
-        self._q: queue.SimpleQueue = queue.SimpleQueue()
-        self._lock = threading.Lock()
-        self._queued = 0
         self._sub: Any = None
+        self._stop = threading.Event()
+        self._last_seq: dict[str, int] = {}
         self._thread = threading.Thread(target=self._run, name="recorder-writer", daemon=True)
         self.error: BaseException | None = None
 
     def start(self) -> "Recorder":
+        import zenoh
+
+        self._sub = self.session.declare_subscriber(self.key, zenoh.handlers.RingChannel(self.queue_samples))
         self._thread.start()
-        self._sub = self.session.declare_subscriber(self.key, self._on_sample)
         return self
 
-    def _on_sample(self, sample: Any) -> None:
-        """Zenoh's thread: copy the payload into the queue and return (never block here)."""
-        recv_ns = time.time_ns()
+    def _take(self, sample: Any) -> None:
+        ts = sample.timestamp
+        recv_ns = ts.get_time_as_ntp64().as_nanos() if ts is not None else time.time_ns()  # ns since 1970
         data = sample.payload.to_bytes()
-        n = len(data)
-        with self._lock:
-            self.stats.received += 1
-            self.stats.bytes_received += n
-            if self._queued + n > self.max_queue_bytes:
-                self.stats.dropped += 1
-                return
-            self._queued += n
-            if self._queued > self.stats.max_queue_bytes:
-                self.stats.max_queue_bytes = self._queued
-        self._q.put((str(sample.key_expr), recv_ns, data))
+        key = str(sample.key_expr)
+        st = self.stats
+        st.received += 1
+        st.bytes_received += len(data)
+        schema, stamp, seq = peek(data)
+        if schema is None:
+            st.not_plcsafe += 1
+        else:
+            last = self._last_seq.get(key)
+            if last is not None and seq > last + 1:
+                st.seq_gaps += seq - last - 1
+                st.gaps_by_key[key] = st.gaps_by_key.get(key, 0) + seq - last - 1
+            self._last_seq[key] = seq
+        e = Entry(key, recv_ns, data, schema, stamp, seq)
+        for s in self.sinks:
+            s.write(e)
+        st.written += 1
+        lag_ms = (time.time_ns() - recv_ns) / 1e6
+        if lag_ms > st.max_lag_ms:
+            st.max_lag_ms = round(lag_ms, 2)
 
     def _run(self) -> None:
+        if hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) == os.SCHED_FIFO:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # this thread only (Linux)
         last_log, last_count = time.monotonic(), 0
         try:
             while True:
-                try:
-                    item = self._q.get(timeout=0.2)
-                except queue.Empty:
-                    item = None
-                if item is _STOP:
-                    break
-                now = time.time_ns()
-                if item is not None:
-                    key, recv_ns, data = item
-                    with self._lock:
-                        self._queued -= len(data)
-                    schema, stamp, seq = peek(data)
-                    if schema is None:
-                        self.stats.not_plcsafe += 1
-                    e = Entry(key, recv_ns, data, schema, stamp, seq)
-                    for s in self.sinks:
-                        s.write(e)
-                    self.stats.written += 1
-                    lag_ms = (time.time_ns() - recv_ns) / 1e6
-                    if lag_ms > self.stats.max_lag_ms:
-                        self.stats.max_lag_ms = round(lag_ms, 2)
+                sample = self._sub.try_recv()
+                if sample is not None:
+                    self._take(sample)
+                    continue
                 for s in self.sinks:
-                    s.tick(now)
+                    s.tick(time.time_ns())
+                if self._stop.is_set():
+                    break  # stopping, and the queue is empty
                 t = time.monotonic()
                 if t - last_log >= STATS_PERIOD_S:
                     st = self.stats
-                    log.info("recorder: %.0f msg/s, %d written, %d dropped, queue max %.1f MB, lag max %.1f ms",
-                             (st.written - last_count) / (t - last_log), st.written, st.dropped, st.max_queue_bytes / 1e6, st.max_lag_ms)
+                    log.info("recorder: %.0f msg/s, %d written, %d lost (seq gaps), lag max %.1f ms",
+                             (st.written - last_count) / (t - last_log), st.written, st.seq_gaps, st.max_lag_ms)
                     last_log, last_count = t, st.written
-        except BaseException as exc:  # a full disk: say so, keep the bus free (the callback only queues)
+                self._stop.wait(0.005)
+        except BaseException as exc:  # a full disk: say so; the bus is not held up (the ring drops)
             self.error = exc
             log.exception("recorder: the writer failed; nothing more is written")
-            while True:  # keep draining so the queue cannot grow without bound
-                if self._q.get() is _STOP:
-                    break
 
     def stop(self) -> RecorderStats:
-        """Undeclare the subscriber, write what is queued, close every file."""
+        """Write what is queued, undeclare the subscriber, close every file."""
+        self._stop.set()
+        self._thread.join()
         if self._sub is not None:
             self._sub.undeclare()
             self._sub = None
-        self._q.put(_STOP)
-        self._thread.join()
         for s in self.sinks:
             try:
                 s.close()
@@ -391,6 +395,7 @@ def record_main(argv: list[str]) -> int:
     from common.bus import Bus, Shutdown
     from common.cli import UsageError, add_common_args, service_main, setup_logging, zenoh_options
     from common.config import load_cell
+    from common.realtime import apply_realtime
 
     @service_main
     def main(argv: list[str]) -> int:
@@ -403,16 +408,19 @@ def record_main(argv: list[str]) -> int:
         ap.add_argument("--incidents", default=None, metavar="DIR", help="write one file per incident into DIR")
         ap.add_argument("--before-s", type=float, default=10.0, help="--incidents: seconds before the stop (default 10)")
         ap.add_argument("--after-s", type=float, default=5.0, help="--incidents: seconds after the stop (default 5)")
-        ap.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
-        ap.add_argument("--max-queue-mb", type=float, default=256.0, help="drop (and count) rather than queue more than this")
+        ap.add_argument("--compression", choices=("lz4", "zstd", "none"), default="lz4",
+                        help="chunk compression (default lz4: about half zstd's CPU for 1.5x its size, measured on a demo run)")
+        ap.add_argument("--queue-samples", type=int, default=1 << 16, help="messages waiting to be written before the oldest are dropped (and counted) rather than hold up the bus (default 65536)")
         ap.add_argument("--id", default="main", help="instance id (liveliness alive/recorder/<id>)")
         ap.add_argument("--duration-s", type=float, default=None, help="stop after this long (default: until SIGINT/SIGTERM)")
-        add_common_args(ap, realtime=False)
+        add_common_args(ap)
         args = ap.parse_args(argv)
         setup_logging(args.log_level)
         if not args.out and not args.incidents:
             raise UsageError("give --out FILE, --incidents DIR or both")
-        for name in ("max_size_mb", "max_duration_s", "before_s", "after_s", "max_queue_mb", "duration_s"):
+        if args.queue_samples < 1:
+            raise UsageError(f"--queue-samples {args.queue_samples}: must be >= 1")
+        for name in ("max_size_mb", "max_duration_s", "before_s", "after_s", "duration_s"):
             v = getattr(args, name)
             if v is not None and not v > 0 and not (name in ("before_s", "after_s") and v == 0):
                 raise UsageError(f"--{name.replace('_', '-')} {v}: must be > 0")
@@ -420,12 +428,13 @@ def record_main(argv: list[str]) -> int:
         key = args.key or cell.keys.everything
         opts = zenoh_options(args)
         shutdown = Shutdown()
+        apply_realtime(args.realtime_priority, "recorder")  # before the session: its threads inherit it
         with Bus(opts, cell.keys, "recorder", args.id, shutdown=shutdown) as bus:
             recorder = start_recorder(bus.session, key, out=Path(args.out) if args.out else None,
                                       incidents=Path(args.incidents) if args.incidents else None,
                                       max_bytes=int(args.max_size_mb * 1e6) if args.max_size_mb else None,
                                       max_s=args.max_duration_s, before_s=args.before_s, after_s=args.after_s,
-                                      compression=args.compression, max_queue_bytes=int(args.max_queue_mb * 1e6),
+                                      compression=args.compression, queue_samples=args.queue_samples,
                                       metadata={"cell": cell.name, "prefix": cell.keys.prefix})
             log.info("recording %s to %s", key, " and ".join(str(p) for p in (args.out, args.incidents) if p))
             deadline = time.monotonic() + args.duration_s if args.duration_s else None
@@ -443,11 +452,11 @@ def record_main(argv: list[str]) -> int:
 
 def start_recorder(session: Any, key: str, *, out: Path | None = None, incidents: Path | None = None,
                    max_bytes: int | None = None, max_s: float | None = None, before_s: float = 10.0, after_s: float = 5.0,
-                   compression: str = "zstd", max_queue_bytes: int = 256 << 20, metadata: dict[str, str] | None = None) -> Recorder:
+                   compression: str = "lz4", queue_samples: int = 1 << 16, metadata: dict[str, str] | None = None) -> Recorder:
     """A started Recorder on session writing a continuous recording (out) and/or incident files."""
     sinks: list[Any] = []
     meta = {"key_expr": key, "started_ns": str(time.time_ns()), **(metadata or {})}
-    rec = Recorder(session, key, sinks, max_queue_bytes=max_queue_bytes)
+    rec = Recorder(session, key, sinks, queue_samples=queue_samples)
     stats = rec.stats.as_dict
     if out is not None:
         sinks.append(RotatingRecording(out, max_bytes=max_bytes, max_s=max_s, compression=compression, metadata=meta, stats=stats))

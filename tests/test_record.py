@@ -97,7 +97,7 @@ def test_the_recording_holds_a_channel_per_key_with_its_schema_and_every_message
         summary = reader.get_summary()
         channels = {c.topic: c for c in summary.channels.values()}
         schema_of = {c.topic: summary.schemas[c.schema_id] for c in channels.values()}
-        assert summary.chunk_indexes and all(ci.compression == "zstd" for ci in summary.chunk_indexes)  # chunked, compressed, indexed
+        assert summary.chunk_indexes and all(ci.compression == "lz4" for ci in summary.chunk_indexes)  # chunked, compressed, indexed
         n_messages = 0
         per_topic: dict[str, int] = {}
         for schema, channel, message in reader.iter_messages(log_time_order=True):
@@ -124,7 +124,12 @@ def test_the_recording_holds_a_channel_per_key_with_its_schema_and_every_message
     assert sum(1 for n in counts.values() if n > 0) >= len(counts) - 1  # (no zone entry need happen: sim/intrusion)
     with open(path, "rb") as f:
         meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
-    assert meta["plcsafe"]["key_expr"] == k.everything and int(meta["recorder"]["dropped"]) == 0
+    assert meta["plcsafe"]["key_expr"] == k.everything and int(meta["recorder"]["received"]) == n_messages
+    # the Detections (safety QoS: never dropped) are all there, seq after seq
+    for s in SENSORS:
+        seqs = [decode(m.data).seq for m in read_recording([path], keys=[k.detections(s)])]
+        assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    assert k.detections(SENSORS[0]) not in json.loads(meta["recorder"]["gaps_by_key"])
 
 
 def channel_schema(channel, summary) -> str:

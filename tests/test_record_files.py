@@ -114,9 +114,11 @@ def test_the_recorder_keeps_every_message_and_play_sends_them_back(router_port, 
         while rec.stats.written < 301 and time.monotonic() < deadline:
             time.sleep(0.01)
         stats = rec.stop()
-    assert stats.received == stats.written == 301 and stats.dropped == 0
+    assert stats.received == stats.written == 301 and stats.seq_gaps == 0
     got = list(read_recording([out]))
     assert [p.data for p in got if p.topic == K.health("plc-blue")] == sent
+    # log time: the router's receipt, on the wall clock of the stamps (ns since 1970)
+    assert all(0 <= p.log_ns - p.publish_ns < 5_000_000_000 for p in got)
 
     # play: only the health key, from 0 s, as fast as it goes, to a subscriber on a fresh session
     with zenoh.open(zenoh_config(router_port.client())) as ss, zenoh.open(zenoh_config(router_port.client())) as ps:
@@ -137,15 +139,41 @@ def test_the_recorder_keeps_every_message_and_play_sends_them_back(router_port, 
     assert [d for _k, d in seen] == sent
 
 
-def test_a_full_queue_drops_and_counts_rather_than_block(router_port, tmp_path):
+class _Stuck:
+    """A sink whose writes wait until released (a writer that cannot keep up)."""
+
+    def __init__(self):
+        self.release = threading.Event()
+        self.seqs: list[int] = []
+
+    def write(self, e: Entry) -> None:
+        self.release.wait(30)
+        self.seqs.append(e.seq)
+
+    def tick(self, now_ns: int) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def test_a_stuck_writer_never_holds_up_a_publisher_and_the_losses_are_counted(router_port):
+    from lab.record import Recorder
+
+    stuck = _Stuck()
     with zenoh.open(zenoh_config(router_port.client())) as rs, zenoh.open(zenoh_config(router_port.client())) as ps:
-        rec = start_recorder(rs, K.everything, out=tmp_path / "small.mcap", max_queue_bytes=1)  # nothing fits
-        pub = ps.declare_publisher(K.health("plc-blue"), **STATE)
+        rec = Recorder(rs, K.everything, [stuck], queue_samples=8).start()
+        pub = ps.declare_publisher(K.health("plc-blue"), **STATE)  # congestion control BLOCK
         _wait_matching(pub)
-        for i in range(50):
-            pub.put(health(i, time.time_ns()))
+        t = threading.Thread(target=lambda: [pub.put(health(i, time.time_ns())) for i in range(3000)], daemon=True)
+        t.start()
+        t.join(30)
+        assert not t.is_alive(), "a publisher was held up by the recorder"
+        # the last messages reach the recorder's ring (and the older ones are pushed out of it)
+        stuck.release.set()
         deadline = time.monotonic() + 10
-        while rec.stats.received < 50 and time.monotonic() < deadline:
+        while not (stuck.seqs and stuck.seqs[-1] == 2999) and time.monotonic() < deadline:
             time.sleep(0.01)
         stats = rec.stop()
-    assert stats.received == 50 and stats.dropped == 50 and stats.written == 0
+    assert stuck.seqs[-1] == 2999 and len(stuck.seqs) < 100  # the ring kept about its size (8, as Zenoh rounds it)
+    assert stats.seq_gaps == 2999 - stuck.seqs[0] - (len(stuck.seqs) - 1) > 0
