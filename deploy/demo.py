@@ -49,8 +49,8 @@ def demo_stack_text(*, cell: str, router: str, scenario: str, sim_args: list[str
                     realtime: bool = True, record: str | None = None) -> str:
     """A stack file running the whole cell on this machine (written into the run directory, so
     the run can be repeated with ``plcsafe up RUN/stack.toml --host all``). ``record``: an MCAP
-    file the recorder (``plcsafe record``, at normal scheduling) writes the whole run to; it
-    starts before the drivers, which publish their raw frames for it (docs/recording.md)."""
+    file the recorder (``plcsafe record``) writes the whole run to; it starts before the
+    drivers, which publish their raw frames for it (docs/recording.md)."""
 
     def rt(role: str) -> list[str]:
         return ["--realtime-priority", str(REALTIME[role])] if realtime else []

@@ -91,6 +91,21 @@ def test_router_override_changes_every_client():
     assert exc.value.field == "--router" and exc.value.value == "udp/1.2.3.4"
 
 
+def test_up_record_adds_a_recorder_after_the_router(tmp_path):
+    stack = load_stack("testbed").with_recorder("pi-blue", out=str(tmp_path / "cell.mcap"), incidents=str(tmp_path / "inc"))
+    names = [s.name for s in stack.services]
+    assert names.index("recorder") == names.index("router") + 1
+    rec = stack.service("recorder")
+    assert rec.host == stack.service("router").host and rec.depends_on == ["router"]
+    argv = stack.argv(rec)
+    assert argv[:4] == [sys.executable, "-m", "plcsafe", "record"] and "tcp/127.0.0.1:7447" in argv
+    assert argv[argv.index("--out") + 1] == str(tmp_path / "cell.mcap") and argv[argv.index("--incidents") + 1] == str(tmp_path / "inc")
+    assert stack.ready_target(rec) == ("alive", "plcsafe/testbed/alive/recorder/main")
+    with pytest.raises(ConfigError) as exc:
+        stack.with_recorder("all", out="again.mcap")
+    assert exc.value.value == "recorder"
+
+
 def test_every_shipped_stack_loads():
     files = sorted(STACKS_DIR.glob("*.toml"))
     assert files

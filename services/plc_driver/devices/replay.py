@@ -84,7 +84,6 @@ class ReplayDevice:
             raise ReplayError(f"{self.path}: frames of {self._next.rows} x {self._next.cols} are no decimation of sensor {sensor_id!r} "
                               f"({full.intrinsics.height} x {full.intrinsics.width})")
         self._laser_on = True
-        self._power = 1.0
         self._ended_logged = False
 
     def _frames(self) -> Iterator[RawFrame]:
@@ -125,9 +124,10 @@ class ReplayDevice:
         return self._next is None
 
     def set_laser(self, on: bool, power: float = 1.0) -> None:
+        """Off: dark frames from now on. The power cannot change what was recorded."""
         if not 0.0 <= power <= 1.0:
             raise ValueError(f"laser power must be within 0..1, got {power}")
-        self._laser_on, self._power = bool(on), float(power)
+        self._laser_on = bool(on)
 
     def image(self, ranges_m: np.ndarray, start_ns: int) -> DeviceFrame:
         """The next recorded frame, its times shifted to start at start_ns. ranges_m is the
