@@ -47,7 +47,7 @@ SENSOR_ROLES = ("planner", "driver")
 ROBOT_ROLES = ("bridge",)
 # liveliness tokens the tools declare (common.inspect, deploy.observe, the reset command):
 # nothing watches them for safety
-TOOL_TOKENS = ("**/alive/echo/*", "**/alive/observer/*", "**/alive/plcsafe_reset/*")
+TOOL_TOKENS = ("**/alive/echo/*", "**/alive/observer/*", "**/alive/plcsafe_reset/*", "**/alive/recorder/*")
 
 ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
@@ -105,7 +105,7 @@ ROLE_PUTS: dict[str, Callable[[Keys, CellIds, str], list[str]]] = {
     "router": lambda k, cell, name: ["**"],
     "arbiter": _arbiter,
     "planner": lambda k, cell, sensor: [k.curtain(sensor)],
-    "driver": lambda k, cell, sensor: [k.detections(sensor), k.health(sensor), k.frame(sensor)],
+    "driver": lambda k, cell, sensor: [k.detections(sensor), k.health(sensor), k.frame(sensor), k.raw_frame(sensor)],
     "sim": _sim,
     "bridge": lambda k, cell, robot: [k.joints(robot), k.status(robot)],
     "reconstructor": _reconstructor,

@@ -29,6 +29,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "certs": ("deploy.certs:main", "the cell CA, service certificates and the router's access control"),
     "demo": ("deploy.demo:main", "run the simulated testbed end to end and write a report"),
     "check-config": ("common.config:check_main", "validate a cell configuration file"),
+    "record": ("lab.record:record_main", "record a cell's traffic to MCAP (continuous, rotated, or per incident)"),
+    "play": ("lab.record:play_main", "republish MCAP recordings at their recorded pace"),
 }
 
 # plcsafe bench <name> -> (target, one-line help); every benchmark prints JSON with --json
@@ -43,6 +45,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "latency": ("deploy.experiments:latency_main", "the paper's latency table, in simulation"),
     "accuracy": ("deploy.experiments:accuracy_main", "the paper's detection table, in simulation"),
     "tls": ("lab.tls_bench:main", "permit latency over plain TCP vs mTLS + access control"),
+    "record": ("lab.record_bench:main", "safety-path latency at demo traffic with and without the recorder"),
 }
 
 
