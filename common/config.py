@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 import sys
 from functools import cached_property
 from pathlib import Path
@@ -96,6 +97,51 @@ class SafetySection(_Strict):
     incident_log: str = Field("run/incidents.jsonl", description="JSON-lines incident log, relative to the working directory")
 
 
+_ROS_NAME = re.compile(r"^(/[A-Za-z_][A-Za-z0-9_]*)+$")
+
+
+def _ros_name(field: str, v: str) -> str:
+    if not _ROS_NAME.match(v):
+        raise ValueError(f"{field} must be an absolute ROS 2 name like /gp4_a1/joint_states (letters, digits, '_'; each part starting with a letter or '_'), got {v!r}")
+    return v
+
+
+class Ros2Config(_Strict):
+    """How a robot on ROS 2 (rmw_zenoh) joins: its JointState topic, the names its controller
+    uses, and its stop path (docs/ros2_bridge.md). ROS names are absolute ('/gp4_a1/...')."""
+
+    topic: str = Field(description="the robot's sensor_msgs/msg/JointState topic")
+    domain_id: int = Field(0, ge=0, le=232, description="ROS_DOMAIN_ID")
+    namespace: Optional[str] = Field(None, description="where the bridge puts the permit and state topics (default: the topic's parent)")
+    joint_names: dict[str, str] = Field(default_factory=dict, description="ROS joint name -> URDF joint name (names not listed are taken as the URDF's)")
+    stop_service: str = Field("", description="std_srvs/srv/Trigger service called when the permit is withdrawn ('' = none)")
+    enable_service: str = Field("", description="std_srvs/srv/Trigger service called when the permit is granted again ('' = none)")
+    service_timeout_s: float = Field(0.5, gt=0, le=10.0)
+
+    @field_validator("topic")
+    @classmethod
+    def _topic(cls, v: str) -> str:
+        return _ros_name("topic", v)
+
+    @field_validator("namespace", "stop_service", "enable_service")
+    @classmethod
+    def _names(cls, v: Optional[str], info) -> Optional[str]:
+        return v if not v else _ros_name(info.field_name, v)
+
+    @field_validator("joint_names")
+    @classmethod
+    def _mapping(cls, v: dict[str, str]) -> dict[str, str]:
+        targets = list(v.values())
+        if len(set(targets)) != len(targets):
+            raise ValueError(f"two ROS joints map to one URDF joint: {v}")
+        return v
+
+    @property
+    def ros_namespace(self) -> str:
+        """The namespace of the bridge's topics for this robot."""
+        return self.namespace or (self.topic.rsplit("/", 1)[0] or "/")
+
+
 class RobotConfig(_Strict):
     id: str
     urdf: str = Field("gp4", description="a built-in model name (gp4) or a path relative to the cell file")
@@ -108,6 +154,16 @@ class RobotConfig(_Strict):
     strict: Optional[bool] = None
     resume: Optional[Literal["auto", "manual"]] = None
     home_deg: Optional[list[float]] = None
+    source: Literal["plcsafe", "ros2"] = Field("plcsafe", description="who publishes the joints: a plcsafe controller (or the simulator), or a ROS 2 node through plcsafe ros2-bridge")
+    ros2: Optional[Ros2Config] = None
+
+    @model_validator(mode="after")
+    def _source(self) -> "RobotConfig":
+        if self.source == "ros2" and self.ros2 is None:
+            raise _RefError("ros2", None, 'source = "ros2" needs a [robots.ros2] table with at least topic')
+        if self.source != "ros2" and self.ros2 is not None:
+            raise _RefError("source", self.source, 'a robot with a ros2 table says source = "ros2"')
+        return self
 
     @field_validator("id")
     @classmethod
@@ -309,6 +365,10 @@ class Cell:
             model = cache[path]
             if r.joint_names is not None and tuple(r.joint_names) != tuple(model.joint_names):
                 raise ConfigError(self.path, f"robots[{r.id}].joint_names", r.joint_names, f"the URDF's actuated joints {list(model.joint_names)}")
+            if r.ros2 is not None:
+                for ros_name, urdf_name in r.ros2.joint_names.items():
+                    if urdf_name not in model.joint_names:
+                        raise ConfigError(self.path, f"robots[{r.id}].ros2.joint_names.{ros_name}", urdf_name, f"one of the URDF's actuated joints {list(model.joint_names)}")
             models[r.id] = model.renamed(r.id)
         return models
 
@@ -338,9 +398,11 @@ def load_cell(path: str | Path) -> Cell:
     try:
         doc = CellFile.model_validate(data)
     except ValidationError as exc:
-        original = (exc.errors(include_url=False)[0].get("ctx") or {}).get("error")
-        if isinstance(original, _RefError):
-            field, _ = field_path(tuple(int(x) if x.isdigit() else x for x in original.field.split(".")), data)
+        first = exc.errors(include_url=False)[0]
+        original = (first.get("ctx") or {}).get("error")
+        if isinstance(original, _RefError):  # its field is relative to the model that raised it
+            loc = tuple(first.get("loc", ())) + tuple(int(x) if x.isdigit() else x for x in original.field.split("."))
+            field, _ = field_path(loc, data)
             raise ConfigError(path, field, original.value, original.expected) from None
         raise config_error(path, exc, data) from None
     return Cell(path, doc)

@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "arbiter": ("services.stop_arbiter.__main__:main", "run the stop arbiter"),
     "reconstructor": ("services.reconstructor.__main__:main", "run the reconstructor"),
     "sim": ("services.testbed_sim.__main__:main", "run the simulated testbed"),
+    "ros2-bridge": ("services.ros2_bridge.__main__:main", "bridge a ROS 2 robot (rmw_zenoh wire format, no ROS install)"),
     "reset": ("services.stop_arbiter.reset:main", "request a manual reset of a stopped robot"),
     "instrument": ("deploy.instrument.cli:main", "find where to mount the PLCs of a layout"),
     "up": ("deploy.stack:up_main", "start a stack's services on this host"),
