@@ -39,7 +39,7 @@ __all__ = [
     "RosWireError", "Attachment", "DEFAULT_QOS", "JOINT_STATE", "BOOL", "STRING", "DIAGNOSTIC_STATUS",
     "DIAGNOSTIC_ARRAY", "TRIGGER", "dds_type_name", "type_hash", "topic_key", "mangle", "liveliness_key",
     "entity_gid", "serialize", "deserialize", "typestore", "trigger_request", "trigger_response",
-    "EntityKind",
+    "EntityKind", "BRIDGE_NODE", "message", "stamp",
 ]
 
 JOINT_STATE = "sensor_msgs/msg/JointState"
@@ -54,6 +54,9 @@ TRIGGER = "std_srvs/srv/Trigger"
 DEFAULT_QOS = "::,10:,:,:,,"
 
 EntityKind = Literal["NN", "MP", "MS", "SS", "SC"]
+
+# The ROS node name of plcsafe's bridge (in each robot's namespace); deploy/acl.py allows its tokens.
+BRIDGE_NODE = "plcsafe_bridge"
 
 _ATTACHMENT = struct.Struct("<qqB16s")
 _GID_BYTES = 16

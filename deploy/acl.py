@@ -12,6 +12,10 @@ Everything is denied unless a rule below allows it (``default_permission = deny`
   only an ``operator`` reset requests;
 - each may declare only its own liveliness token (``alive/<service>/<name>``), so that no one
   else can stand in for a driver or a planner the arbiter watches;
+- the bridge of a robot on ROS 2 (``source = "ros2"``) may also put its ROS topics
+  (``<domain>/<ns>/plcsafe/**``), declare its node's rmw_zenoh tokens
+  (``@ros2_lv/<domain>/*/*/*/*/*/<ns>/plcsafe_bridge/**``) and query its stop/enable services;
+  the ROS nodes themselves are outside this table (docs/ros2_bridge.md);
 - a ``router`` (a host's own router relaying its clients to the central one) may do anything:
   the host router enforces the same rules on its own clients.
 
@@ -27,6 +31,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable
 
+from common import rmw_zenoh as rz
 from common.keys import Keys, check_id
 
 # role -> the service name in its liveliness token (None: a tool, not a watched service)
@@ -54,12 +59,39 @@ ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryab
 
 
 @dataclass(frozen=True)
+class Ros2Ids:
+    """What the ACL needs of a robot bridged from ROS 2: where its bridge speaks rmw_zenoh."""
+
+    robot: str
+    domain_id: int
+    namespace: str  # the bridge's ROS namespace ('/gp4_b2')
+    services: tuple[str, ...] = ()  # the stop/enable services it calls
+
+    def puts(self) -> list[str]:
+        """The bridge's ROS topics: everything under ``<domain>/<ns>/plcsafe``."""
+        return [f"{self.domain_id}/{self.namespace.strip('/')}/plcsafe/**"]
+
+    def tokens(self) -> list[str]:
+        """The bridge node's rmw_zenoh tokens (its node and each of its entities)."""
+        return [f"@ros2_lv/{self.domain_id}/*/*/*/*/*/{rz.mangle(self.namespace)}/{rz.BRIDGE_NODE}/**"]
+
+    def queries(self) -> list[str]:
+        """The service keys it may query (any type hash, so a hash mismatch shows as no reply)."""
+        return [f"{self.domain_id}/{s.strip('/')}/**" for s in self.services]
+
+
+@dataclass(frozen=True)
 class CellIds:
-    """What the ACL needs of a cell: its key prefix, robot ids and sensor ids."""
+    """What the ACL needs of a cell: its key prefix, robot ids and sensor ids (and, per robot
+    bridged from ROS 2, its ROS side)."""
 
     prefix: str
     robots: tuple[str, ...]
     sensors: tuple[str, ...]
+    ros2: tuple[Ros2Ids, ...] = ()
+
+    def ros2_of(self, robot: str) -> Ros2Ids | None:
+        return next((r for r in self.ros2 if r.robot == robot), None)
 
     @property
     def keys(self) -> Keys:
@@ -107,7 +139,7 @@ ROLE_PUTS: dict[str, Callable[[Keys, CellIds, str], list[str]]] = {
     "planner": lambda k, cell, sensor: [k.curtain(sensor)],
     "driver": lambda k, cell, sensor: [k.detections(sensor), k.health(sensor), k.frame(sensor), k.raw_frame(sensor)],
     "sim": _sim,
-    "bridge": lambda k, cell, robot: [k.joints(robot), k.status(robot)],
+    "bridge": lambda k, cell, robot: [k.joints(robot), k.status(robot)] + (r.puts() if (r := cell.ros2_of(robot)) else []),
     "reconstructor": _reconstructor,
     "operator": lambda k, cell, name: [k.arbiter_reset],
     "observer": lambda k, cell, name: [],
@@ -117,18 +149,21 @@ ROLE_PUTS: dict[str, Callable[[Keys, CellIds, str], list[str]]] = {
 def tokens_of(cell: CellIds, role: str, name: str) -> list[str]:
     """The liveliness tokens an identity of a role other than router may declare."""
     service = ROLE_SERVICE[role]
-    return [cell.keys.alive(service, name)] if service else list(TOOL_TOKENS)
+    ros = cell.ros2_of(name) if role in ROBOT_ROLES else None
+    return ([cell.keys.alive(service, name)] + (ros.tokens() if ros else [])) if service else list(TOOL_TOKENS)
 
 
 def render_acl(cell: CellIds, identities: Iterable[str]) -> dict[str, Any]:
     """The ``access_control`` section for a router of the cell, allowing the given common
     names (every other one is denied everything)."""
     cns = sorted(set(identities))
+    # '**' matches no chunk starting with '@': rmw_zenoh's graph tokens need their own line
+    everywhere = ["**", "@ros2_lv/**"] if cell.ros2 else ["**"]
     rules: list[dict[str, Any]] = [
         {"id": "subscribe", "permission": "allow", "flows": ["ingress", "egress"],
-         "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"], "key_exprs": ["**"]},
+         "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"], "key_exprs": everywhere},
         {"id": "deliver", "permission": "allow", "flows": ["egress"],
-         "messages": ["put", "delete", "liveliness_token", "reply"], "key_exprs": ["**"]},
+         "messages": ["put", "delete", "liveliness_token", "reply"], "key_exprs": everywhere},
     ]
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
@@ -150,6 +185,10 @@ def render_acl(cell: CellIds, identities: Iterable[str]) -> dict[str, Any]:
             rules.append({"id": f"token {cn}", "permission": "allow", "flows": ["ingress"], "messages": ["liveliness_token"],
                           "key_exprs": tokens_of(cell, role, name)})
             own.append(f"token {cn}")
+            ros = cell.ros2_of(name) if role in ROBOT_ROLES else None
+            if ros and ros.queries():  # a ROS 2 bridge calls its robot's stop/enable services
+                rules.append({"id": f"query {cn}", "permission": "allow", "flows": ["ingress"], "messages": ["query"], "key_exprs": ros.queries()})
+                own.append(f"query {cn}")
         subjects.append({"id": cn, "cert_common_names": [cn]})
         policies.append({"id": cn, "rules": own, "subjects": [cn]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}

@@ -35,7 +35,7 @@ from typing import Any
 
 from common.errors import ConfigError
 from common.tls import ACL_FILE, CA_FILE, CERT_FILE, KEY_FILE
-from deploy.acl import ROLES, CellIds, check_identity, render_acl, split_cn
+from deploy.acl import ROLES, CellIds, Ros2Ids, check_identity, render_acl, split_cn
 from deploy.stackfile import SUPERVISOR_IDENTITY, load_stack, parse_endpoint
 
 INVENTORY = "inventory.json"
@@ -89,7 +89,11 @@ def cell_ids(cell_ref: str) -> CellIds:
     from common.config import load_cell
 
     cell = load_cell(cell_ref)
-    return CellIds(cell.keys.prefix, tuple(r.id for r in cell.robots), tuple(s.id for s in cell.sensors))
+    ros2 = tuple(
+        Ros2Ids(r.id, r.ros2.domain_id, r.ros2.ros_namespace, tuple(s for s in (r.ros2.stop_service, r.ros2.enable_service) if s))
+        for r in cell.robots if r.ros2 is not None
+    )
+    return CellIds(cell.keys.prefix, tuple(r.id for r in cell.robots), tuple(s.id for s in cell.sensors), ros2)
 
 
 @dataclass

@@ -369,6 +369,21 @@ def test_watchdog_stop_resumes_after_n_clear_frames_once_the_cause_cleared():
     assert all(clock.permitted().values())
 
 
+def test_a_fault_status_holds_the_robot_stopped_until_a_status_without_it():
+    # what a ROS 2 bridge reports when the robot's stop service call failed
+    clock = running(Clock())
+    arb = clock.arbiter
+    arb.on_status(status("gp4-b2", clock.now, mode="fault"), clock.now)
+    clock.frames(30)
+    assert only_stopped(clock, ["gp4-b2"])
+    assert "stop path failed" in arb.blocking("gp4-b2", clock.now)
+    assert arb.state_of("gp4-b2") == STOPPING  # a fault is not a report of standing still
+    arb.on_status(status("gp4-b2", clock.now, mode="stopped"), clock.now)
+    assert arb.state_of("gp4-b2") == STOPPED
+    clock.frames(clock.cell.safety.resume_clear_frames)
+    assert all(clock.permitted().values())
+
+
 def test_manual_reset_is_refused_while_the_cause_persists_and_accepted_after():
     cell = cell_variant(resume="manual")
     clock = running(Clock(cell))

@@ -385,3 +385,47 @@ def test_the_stop_path_calls_trigger_services_and_a_failed_stop_is_a_fault(route
         bus.put(cell.keys.permit(ROBOT), permit(False, now_ns()), {})
         n = len(statuses)
         assert wait_until(lambda: any(s.mode == "fault" for s in statuses[n:]), 5.0)
+
+
+# --------------------------------------------------------------------------- access control
+
+
+def test_the_access_control_lets_only_the_robots_bridge_speak_for_it_on_the_ros_side(tmp_path, cell):
+    """A TLS router with the cell's access control: gp4-b2's bridge may put its ROS topics,
+    declare its node's tokens and call its services; an operator may do none of it, and the
+    bridge nothing for another robot's namespace."""
+    from common.bus import free_loopback_port, loopback, zenoh_config
+    from deploy.certs import Pki
+
+    pki = Pki(tmp_path / "pki")
+    pki.init(str(cell.path))
+    pki.issue("router", "main", hosts=["127.0.0.1"])
+    for role, name in (("bridge", ROBOT), ("operator", "alice"), ("observer", "viewer")):
+        pki.issue(role, name)
+    port = free_loopback_port()
+    mine = "0/gp4_b2/plcsafe/permit/std_msgs::msg::dds_::Bool_/" + rz.type_hash(rz.BOOL)
+    other = "0/gp4_a1/plcsafe/permit/std_msgs::msg::dds_::Bool_/" + rz.type_hash(rz.BOOL)
+    node_token = rz.liveliness_key(0, "abc", 0, 0, "NN", "/gp4_b2", rz.BRIDGE_NODE)
+    open_as = lambda cn: zenoh.open(zenoh_config(loopback(port, tls_dir=str(pki.identity_dir(cn)))))
+    # the robot's service stands on the router's own session: ROS nodes join a TLS cell through
+    # their host's router, which holds a router identity (docs/ros2_bridge.md)
+    with zenoh.open(zenoh_config(loopback(port, mode="router", tls_dir=str(pki.identity_dir("router.main"))))) as robot:
+        with open_as("observer.viewer") as obs, open_as(f"bridge.{ROBOT}") as br, open_as("operator.alice") as op:
+            got: list[tuple[str, bytes]] = []
+            tokens: list[str] = []
+            obs.declare_subscriber("0/**", lambda s: got.append((str(s.key_expr), s.payload.to_bytes())))
+            obs.liveliness().declare_subscriber("@ros2_lv/**", lambda s: tokens.append(str(s.key_expr)))
+            queries: list[str] = []
+            robot.declare_queryable(rz.topic_key(0, "/gp4_b2/stop", rz.TRIGGER), lambda q: (queries.append(str(q.selector)), q.reply(q.key_expr, rz.trigger_response(True, ""))), complete=True)
+            time.sleep(0.3)  # no readiness signal for a declaration reaching the router
+            op.put(mine, b"operator")
+            op.liveliness().declare_token(node_token.replace("/abc/", "/op/"))
+            list(op.get(rz.topic_key(0, "/gp4_b2/stop", rz.TRIGGER), timeout=1.0))
+            br.put(other, b"not its robot")
+            br.put(mine, b"bridge")
+            br.liveliness().declare_token(node_token)
+            replies = [r for r in br.get(rz.topic_key(0, "/gp4_b2/stop", rz.TRIGGER), payload=rz.trigger_request(), timeout=2.0) if r.ok is not None]
+            assert wait_until(lambda: (mine, b"bridge") in got and node_token in tokens, 5.0), (got, tokens)
+            time.sleep(0.3)  # what the operator sent had longer than the bridge's to arrive
+            assert got == [(mine, b"bridge")] and set(tokens) == {node_token}, (got, tokens)
+            assert len(replies) == 1 and len(queries) == 1

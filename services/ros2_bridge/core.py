@@ -43,7 +43,7 @@ if TYPE_CHECKING:
 
 __all__ = ["BridgeConfig", "BridgeCore", "Outputs", "RosSample", "ServiceCall", "NODE_NAME", "MOVING_MPS"]
 
-NODE_NAME = "plcsafe_bridge"
+NODE_NAME = rz.BRIDGE_NODE
 # Below this bound on the arm's fastest point the bridge reports the robot stopped.
 MOVING_MPS = 0.005
 STATUS_PERIOD_NS = 100_000_000  # RobotStatus at 10 Hz besides every change, as the simulator

@@ -507,10 +507,19 @@ class Arbiter:
         return self._evaluate([robot], now_ns)
 
     def on_status(self, status: RobotStatus, now_ns: int) -> Actions:
-        """A robot's RobotStatus: 'stopped' completes STOPPING -> STOPPED and the open incident."""
+        """A robot's RobotStatus: 'stopped' completes STOPPING -> STOPPED and the open incident;
+        'fault' (a ROS 2 bridge whose stop service call failed: the robot may not stop) holds the
+        robot stopped with a health fault until a status without it arrives."""
         robot = self.robots.get(status.robot)
-        if robot is None or status.mode != "stopped" or robot.state != STOPPING:
+        if robot is None:
             return Actions()
+        if status.mode == "fault":
+            self._set(robot, StopCause.HEALTH_FAULT, "", "the robot reports a fault: its stop path failed, it may not stop", now_ns, source="robot_status")
+            return self._evaluate([robot], now_ns)
+        faulted = CauseKey(StopCause.HEALTH_FAULT, "", "robot_status") in robot.causes
+        self._clear(robot, StopCause.HEALTH_FAULT, "", "robot_status")
+        if status.mode != "stopped" or robot.state != STOPPING:
+            return self._evaluate([robot], now_ns) if faulted else Actions()
         acts = Actions(state_changed=True)
         robot.state = STOPPED
         if robot.incident is not None:
