@@ -39,7 +39,7 @@ __all__ = [
     "RosWireError", "Attachment", "DEFAULT_QOS", "JOINT_STATE", "BOOL", "STRING", "DIAGNOSTIC_STATUS",
     "DIAGNOSTIC_ARRAY", "TRIGGER", "dds_type_name", "type_hash", "topic_key", "mangle", "liveliness_key",
     "entity_gid", "serialize", "deserialize", "typestore", "trigger_request", "trigger_response",
-    "EntityKind", "BRIDGE_NODE", "message", "stamp",
+    "EntityKind", "BRIDGE_NODE", "bridge_topic", "message", "stamp",
 ]
 
 JOINT_STATE = "sensor_msgs/msg/JointState"
@@ -141,6 +141,12 @@ def type_hash(ros_type: str) -> str:
 
 
 # --------------------------------------------------------------------------- keys
+
+
+def bridge_topic(namespace: str, leaf: str) -> str:
+    """A topic plcsafe's bridge publishes for a robot: ``<namespace>/plcsafe/<leaf>``
+    (leaf: permit, permit_reason, state, incident; docs/ros2_bridge.md)."""
+    return f"{namespace.rstrip('/')}/plcsafe/{leaf}"
 
 
 def _check_name(what: str, name: str) -> str:

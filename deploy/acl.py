@@ -15,7 +15,9 @@ Everything is denied unless a rule below allows it (``default_permission = deny`
 - the bridge of a robot on ROS 2 (``source = "ros2"``) may also put its ROS topics
   (``<domain>/<ns>/plcsafe/**``), declare its node's rmw_zenoh tokens
   (``@ros2_lv/<domain>/*/*/*/*/*/<ns>/plcsafe_bridge/**``) and query its stop/enable services;
-  the ROS nodes themselves are outside this table (docs/ros2_bridge.md);
+  the simulator, when it plays such a robot, its JointState topic, its controller node's tokens
+  and its services; real ROS nodes are outside this table: they join through their host's
+  router, which holds a router identity (docs/ros2_bridge.md);
 - a ``router`` (a host's own router relaying its clients to the central one) may do anything:
   the host router enforces the same rules on its own clients.
 
@@ -54,6 +56,9 @@ ROBOT_ROLES = ("bridge",)
 # nothing watches them for safety
 TOOL_TOKENS = ("**/alive/echo/*", "**/alive/observer/*", "**/alive/plcsafe_reset/*", "**/alive/recorder/*")
 
+# the ROS node name of the simulator's ROS 2 robots (services/testbed_sim/ros2.py)
+SIM_ROS_NODE = "testbed_sim_controller"
+
 ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
 
@@ -66,6 +71,7 @@ class Ros2Ids:
     domain_id: int
     namespace: str  # the bridge's ROS namespace ('/gp4_b2')
     services: tuple[str, ...] = ()  # the stop/enable services it calls
+    topic: str = ""  # the robot's JointState topic (put by the simulator when it plays the robot)
 
     def puts(self) -> list[str]:
         """The bridge's ROS topics: everything under ``<domain>/<ns>/plcsafe``."""
@@ -78,6 +84,13 @@ class Ros2Ids:
     def queries(self) -> list[str]:
         """The service keys it may query (any type hash, so a hash mismatch shows as no reply)."""
         return [f"{self.domain_id}/{s.strip('/')}/**" for s in self.services]
+
+    def sim_puts(self) -> list[str]:
+        """What the simulator puts playing this robot's ROS driver: its JointState topic."""
+        return [f"{self.domain_id}/{self.topic.strip('/')}/**"] if self.topic else []
+
+    def sim_tokens(self) -> list[str]:
+        return [f"@ros2_lv/{self.domain_id}/*/*/*/*/*/{rz.mangle(self.namespace)}/{SIM_ROS_NODE}/**"]
 
 
 @dataclass(frozen=True)
@@ -125,7 +138,8 @@ def _arbiter(k: Keys, cell: CellIds, _name: str) -> list[str]:
 
 
 def _sim(k: Keys, cell: CellIds, _name: str) -> list[str]:
-    return [key for r in cell.robots for key in (k.joints(r), k.status(r))] + [k.sim_world, k.sim_intrusion]
+    return ([key for r in cell.robots for key in (k.joints(r), k.status(r))] + [k.sim_world, k.sim_intrusion]
+            + [key for ros in cell.ros2 for key in ros.sim_puts()])
 
 
 def _reconstructor(k: Keys, cell: CellIds, _name: str) -> list[str]:
@@ -149,8 +163,11 @@ ROLE_PUTS: dict[str, Callable[[Keys, CellIds, str], list[str]]] = {
 def tokens_of(cell: CellIds, role: str, name: str) -> list[str]:
     """The liveliness tokens an identity of a role other than router may declare."""
     service = ROLE_SERVICE[role]
+    if not service:
+        return list(TOOL_TOKENS)
     ros = cell.ros2_of(name) if role in ROBOT_ROLES else None
-    return ([cell.keys.alive(service, name)] + (ros.tokens() if ros else [])) if service else list(TOOL_TOKENS)
+    extra = ros.tokens() if ros else [key for r in cell.ros2 for key in r.sim_tokens()] if role == "sim" else []
+    return [cell.keys.alive(service, name)] + extra
 
 
 def render_acl(cell: CellIds, identities: Iterable[str]) -> dict[str, Any]:
@@ -189,6 +206,10 @@ def render_acl(cell: CellIds, identities: Iterable[str]) -> dict[str, Any]:
             if ros and ros.queries():  # a ROS 2 bridge calls its robot's stop/enable services
                 rules.append({"id": f"query {cn}", "permission": "allow", "flows": ["ingress"], "messages": ["query"], "key_exprs": ros.queries()})
                 own.append(f"query {cn}")
+            served = [key for r in cell.ros2 for key in r.queries()] if role == "sim" else []
+            if served:  # ... which the simulator serves when it plays the robot
+                rules.append({"id": f"serve {cn}", "permission": "allow", "flows": ["ingress"], "messages": ["declare_queryable", "reply"], "key_exprs": served})
+                own.append(f"serve {cn}")
         subjects.append({"id": cn, "cert_common_names": [cn]})
         policies.append({"id": cn, "rules": own, "subjects": [cn]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}

@@ -90,7 +90,7 @@ def cell_ids(cell_ref: str) -> CellIds:
 
     cell = load_cell(cell_ref)
     ros2 = tuple(
-        Ros2Ids(r.id, r.ros2.domain_id, r.ros2.ros_namespace, tuple(s for s in (r.ros2.stop_service, r.ros2.enable_service) if s))
+        Ros2Ids(r.id, r.ros2.domain_id, r.ros2.ros_namespace, tuple(s for s in (r.ros2.stop_service, r.ros2.enable_service) if s), r.ros2.topic)
         for r in cell.robots if r.ros2 is not None
     )
     return CellIds(cell.keys.prefix, tuple(r.id for r in cell.robots), tuple(s.id for s in cell.sensors), ros2)

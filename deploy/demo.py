@@ -42,11 +42,12 @@ REALTIME = {"router": 30, "arbiter": 30, "planner": 28, "driver": 25, "sim": 20}
 # The recorder's receiving threads (its writer thread drops to normal scheduling): a recorder
 # starved of the CPU would stall the router's BLOCK traffic like any slow subscriber.
 REALTIME["recorder"] = 20
+REALTIME["bridge"] = REALTIME["planner"]  # a ROS 2 robot's joints feed the planners through it
 
 
 def demo_stack_text(*, cell: str, router: str, scenario: str, sim_args: list[str], planner_args: dict[str, list[str]],
                     driver_args: dict[str, list[str]], arbiter_args: list[str], sensors: list[str], with_reconstructor: bool = True,
-                    realtime: bool = True, tls_dir: str | None = None, record: str | None = None) -> str:
+                    realtime: bool = True, tls_dir: str | None = None, record: str | None = None, bridges: tuple[str, ...] = ()) -> str:
     """A stack file running the whole cell on this machine (written into the run directory, so
     the run can be repeated with ``plcsafe up RUN/stack.toml --host all``). With ``tls_dir``
     the router is tls/ and every service has its identity there (see ``Run``). ``record``: an
@@ -86,6 +87,13 @@ def demo_stack_text(*, cell: str, router: str, scenario: str, sim_args: list[str
             "ready_timeout_s = 60", f'identity = "driver.{s}"', "",
         ]
         deps += [f"planner-{s}", f"driver-{s}"]
+    for robot in bridges:  # a robot on ROS 2: its joints come through plcsafe ros2-bridge
+        lines += [
+            "[[services]]", f'name = "bridge-{robot}"', 'host = "local"',
+            "command = " + json.dumps(["python", "-m", "services.ros2_bridge", "--cell", "{cell}", "--robot", robot, *rt("bridge")]),
+            f'ready = "alive/robot_bridge/{robot}"', 'depends_on = ["router"]', "ready_timeout_s = 60", f'identity = "bridge.{robot}"', "",
+        ]
+        deps.append(f"bridge-{robot}")
     if with_reconstructor:
         lines += [
             "[[services]]", 'name = "reconstructor"', 'host = "local"',
@@ -211,6 +219,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--no-record", dest="record", action="store_false", help="no recording (default: the run is recorded to OUT/<time>/recording.mcap)")
     ap.add_argument("--cell-budgets", action="store_true", help="keep the cell's own watchdog budgets (default: widened for one machine, see ONE_MACHINE_SAFETY)")
     ap.add_argument("--insecure", action="store_true", help="plain TCP, no certificates or access control (default: mTLS with a CA made for the run)")
+    ap.add_argument("--ros2", action="append", default=[], metavar="ROBOT", help="play ROBOT as a ROS 2 robot on rmw_zenoh, through plcsafe ros2-bridge, with the stop/enable Trigger services (repeatable)")
     args = ap.parse_args(argv)
 
     from rich.console import Console
@@ -233,12 +242,21 @@ def main(argv: list[str]) -> int:
     port = free_loopback_port()
     router = f"tcp/127.0.0.1:{port}"
     cell_path = cell.path if args.cell_budgets else derive_cell(cell.path, out_dir, **ONE_MACHINE_SAFETY)
+    if args.ros2:
+        from deploy.ros2cell import write_ros2_cell
+
+        out_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            cell_path = write_ros2_cell(cell_path, args.ros2, out_dir / f"{cell.path.stem}-ros2.toml", services=True).path
+        except (ConfigError, ValueError) as exc:
+            console.print(f"[red]error:[/] --ros2: {exc}")
+            return 2
     text = demo_stack_text(cell=str(cell_path), router=router, scenario=str(scenario),
                            sim_args=["--duration-s", f"{duration_s + 30:.0f}"], planner_args=planner_args,
                            driver_args=driver_args, arbiter_args=["--incident-log", str(out_dir / "incidents.jsonl")],
                            sensors=sensors, with_reconstructor=not args.no_reconstructor, realtime=not args.no_realtime,
                            tls_dir=None if args.insecure else str(out_dir / "pki"),
-                           record=str(out_dir / "recording.mcap") if args.record else None)
+                           record=str(out_dir / "recording.mcap") if args.record else None, bridges=tuple(args.ros2))
     from deploy.observe import Observer, scenario_actor_kinds
     from deploy.report import render_markdown, write_report
 
@@ -281,7 +299,8 @@ def main(argv: list[str]) -> int:
         obs.rec.notes.append("the run is recorded in recording.mcap (docs/recording.md: plcsafe play, the driver's --device replay:FILE)")
     obs.rec.notes.append(f"cell {cell_path.name}" + ("" if args.cell_budgets else f", watchdog budgets for one machine: {ONE_MACHINE_SAFETY}")
                          + f"; simulated images decimated by {args.decimate}; SCHED_FIFO: {not args.no_realtime}"
-                         + f"; bus: {'plain TCP (--insecure)' if args.insecure else 'mTLS + access control, CA made for the run'}")
+                         + f"; bus: {'plain TCP (--insecure)' if args.insecure else 'mTLS + access control, CA made for the run'}"
+                         + (f"; on ROS 2 through plcsafe ros2-bridge: {', '.join(args.ros2)}" if args.ros2 else ""))
     report = write_report(obs.rec, out_dir)
     console.print(render_markdown(report))
     console.print(f"report: {out_dir / 'report.md'} (json: report.json{', timeline: timeline.png' if 'timeline_png' in report else ''})")

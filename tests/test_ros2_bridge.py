@@ -200,6 +200,12 @@ def test_core_permits_become_bools_and_stop_enable_calls(cell):
     # ... and the stop service says no: a fault, reported in the robot's status
     out = core.on_service_reply(out.calls[0].call_id, rz.trigger_response(False, "controller busy"), None, t + 3)
     assert out.faults and out.status[-1].mode == "fault" and "controller busy" in core.stop_fault
+    # the stop is tried again; once it succeeds the fault clears
+    assert not core.on_tick(t + 4).calls
+    (retry,) = core.on_tick(t + 3 + 1_000_000_000).calls
+    assert retry.kind == "stop" and not core.on_tick(t + 3 + 1_000_000_001).calls  # one at a time
+    out = core.on_service_reply(retry.call_id, rz.trigger_response(True, ""), None, t + 3 + 1_000_000_002)
+    assert core.stop_fault is None and out.status[-1].mode != "fault"
     # a permit for another robot on this robot's key withdraws it
     out = core.on_permit(permit(True, t + 4, robot="gp4-b1"), t + 4)
     assert out.ros[0].msg.data is False and core.errors["bad_permit"] == 1

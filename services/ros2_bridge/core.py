@@ -14,9 +14,9 @@
   ``on_tick`` withdraws on the ROS side a permit whose ``valid_until_ns`` passed unrenewed.
 - ``on_service_reply`` / ``on_tick``: a stop call that fails, times out or answers
   ``success: false`` is a fault: logged loudly by the node, counted, and the robot's
-  :class:`RobotStatus` says ``fault`` until a stop call succeeds — the arbiter stops (and keeps
-  stopped) a robot whose status is a fault, and its incident says the robot could not be
-  stopped through its service.
+  :class:`RobotStatus` says ``fault`` until a stop call succeeds (the stop is called again every
+  0.5 s or service timeout, whichever is longer) — the arbiter stops (and keeps stopped) a robot
+  whose status is a fault, and its state says the robot's stop path failed.
 - ``on_arbiter_state`` / ``on_incident``: this robot's arbiter state and incidents become
   ``diagnostic_msgs/msg/DiagnosticStatus`` (docs/ros2_bridge.md lists the fields).
 
@@ -47,6 +47,7 @@ NODE_NAME = rz.BRIDGE_NODE
 # Below this bound on the arm's fastest point the bridge reports the robot stopped.
 MOVING_MPS = 0.005
 STATUS_PERIOD_NS = 100_000_000  # RobotStatus at 10 Hz besides every change, as the simulator
+STOP_RETRY_NS = 500_000_000  # a failed stop call is repeated at most this often
 LEVEL_OK, LEVEL_WARN, LEVEL_ERROR = 0, 1, 2  # diagnostic_msgs/msg/DiagnosticStatus levels
 
 
@@ -81,7 +82,7 @@ class BridgeConfig:
 
     def topic(self, leaf: str) -> str:
         """A topic of the bridge under the robot's namespace: ``<ns>/plcsafe/<leaf>``."""
-        return f"{self.namespace.rstrip('/')}/plcsafe/{leaf}"
+        return rz.bridge_topic(self.namespace, leaf)
 
     @property
     def permit_topic(self) -> str:
@@ -169,6 +170,7 @@ class BridgeCore:
         self._status_due_ns = 0
         self.calls_failed = 0
         self.calls_ok = 0
+        self._retry_ns = 0  # when to call a stop that failed again
 
     # ------------------------------------------------------------------ ROS -> plcsafe
 
@@ -312,13 +314,15 @@ class BridgeCore:
 
     def _call_failed(self, call: _Call, error: str, now_ns: int) -> Outputs:
         self.calls_failed += 1
-        self.errors[f"{call.kind}_call"] = self.errors.get(f"{call.kind}_call", 0) + 1
         out = Outputs()
         text = f"robot {self.config.robot}: {call.kind} service {call.service} failed: {error}"
         if call.kind == "stop":
+            first = self.stop_fault is None
             self.stop_fault = text
-            out.faults.append(f"{text}; the robot may NOT have stopped and is reported as faulted")
-            self._status(now_ns, out, force=True)
+            self._retry_ns = now_ns + max(self.config.service_timeout_ns, STOP_RETRY_NS)
+            if first:
+                out.faults.append(f"{text}; the robot may NOT have stopped and is reported as faulted until a stop call succeeds (retrying)")
+                self._status(now_ns, out, force=True)
         else:
             out.faults.append(text)
         return out
@@ -334,12 +338,17 @@ class BridgeCore:
                 got = self._call_failed(call, f"no reply within {self.config.service_timeout_ns / 1e9:.1f} s", now_ns)
                 out.faults += got.faults
                 out.status += got.status
+        # a stop that failed is tried again until one succeeds (and clears the fault)
+        if self.stop_fault is not None and not self._allowed and now_ns >= self._retry_ns and not any(c.kind == "stop" for c in self._calls.values()):
+            out.calls.append(self._call("stop", self.config.stop_service, now_ns))
         self._status(now_ns, out)
         return out
 
     def next_deadline_ns(self) -> Optional[int]:
         """When ``on_tick`` has something to do next (None: nothing pending)."""
         times = [c.sent_ns + self.config.service_timeout_ns for c in self._calls.values()]
+        if self.stop_fault is not None:
+            times.append(self._retry_ns)
         if self._allowed:
             times.append(self._valid_until_ns)
         if self.model is not None or self.stop_fault is not None:

@@ -4,7 +4,8 @@ Subscribes to every robot's permit (FIFO: no permit is skipped) and publishes, p
 ``JointState`` at the joint rate (SAFETY QoS: joints feed the safety curtain) and
 ``RobotStatus`` on every mode change and at the status rate (STATE), plus the ground truth:
 ``WorldState`` on ``sim/world`` at the world rate and each ``IntrusionEvent`` on
-``sim/intrusion`` (STATE, BLOCK). Simulated time is the wall clock in ns, so ``sim_time_ns``
+``sim/intrusion`` (STATE, BLOCK). A robot the cell says is on ROS 2 (``source = "ros2"``) is
+played the rmw_zenoh way instead (services/testbed_sim/ros2.py). Simulated time is the wall clock in ns, so ``sim_time_ns``
 and every stamp compare directly with the other services' stamps.
 
 A permit that fails to decode, is not a Permit, or names another robot is counted, logged
@@ -92,7 +93,8 @@ def run(cell: Cell, scenario: Scenario, zopts: ZenohOptions, options: SimOptions
     warn = _RateLimitedLog()
     rejected = 0
     with Bus(zopts, keys, SERVICE, node_id, shutdown=shutdown) as bus:
-        permit_subs = {rid: bus.subscribe(keys.permit(rid), name=rid) for rid in (r.id for r in cell.robots)}
+        ros_ids = {r.id for r in cell.robots if r.source == "ros2"}  # played the rmw_zenoh way (ros2.py)
+        permit_subs = {rid: bus.subscribe(keys.permit(rid), name=rid) for rid in (r.id for r in cell.robots) if rid not in ros_ids}
         robot_of = {id(sub): rid for rid, sub in permit_subs.items()}
         joint_pubs = {rid: bus.publisher(keys.joints(rid), SAFETY) for rid in permit_subs}
         status_pubs = {rid: bus.publisher(keys.status(rid), STATE) for rid in permit_subs}
@@ -104,6 +106,12 @@ def run(cell: Cell, scenario: Scenario, zopts: ZenohOptions, options: SimOptions
             cell, scenario, options.seed, start_ns=start_ns, speed_scale=options.speed_scale,
             permit_timeout_s=options.permit_timeout_s, repeat=options.repeat,
         )
+        ros = None
+        if ros_ids:
+            from services.testbed_sim.ros2 import Ros2Robots
+
+            ros = Ros2Robots(bus.session, cell, bus.inbox.wake, core.robots[next(iter(ros_ids))].permit_timeout_ns)
+            log.info("robots %s speak ROS 2 (rmw_zenoh): joints on their ros2 topics, permits from their bridges", sorted(ros_ids))
         settle_heap()
         log.info(
             "simulating cell %r, scenario %r (seed %d, %d actors), %d robots; joints %.0f Hz, world %.0f Hz; permit timeout %.3f s",
@@ -144,12 +152,16 @@ def run(cell: Cell, scenario: Scenario, zopts: ZenohOptions, options: SimOptions
                         f"wrong:{rid}", "robot %s: rejected a message on its permit key (%d rejected so far): %s; stopping",
                         rid, rejected, type(item.message).__name__ if not isinstance(item.message, Permit) else f"permit for {item.message.robot!r}",
                     )
+            if ros is not None:
+                ros.drain(core.on_permit)
             t = now_ns()
             for ev in core.step(t):
                 intrusion_pub.put(ev)
                 log.info("intrusion: actor %s entered the protective zone of %s at %+.3f s", ev.actor, ev.robot, (ev.intrusion_ns - start_ns) / 1e9)
             status_due = status_tick.due(t)
             for rid, rc in core.robots.items():
+                if rid in ros_ids:
+                    continue
                 if status_due or rc.mode != published_mode[rid]:
                     if rc.mode != published_mode[rid]:
                         log.info("robot %s: %s", rid, rc.mode)
@@ -158,11 +170,16 @@ def run(cell: Cell, scenario: Scenario, zopts: ZenohOptions, options: SimOptions
                     published_mode[rid] = rc.mode
             if joints_tick.due(t):
                 for rid in core.robot_ids:
-                    joint_pubs[rid].put(core.joint_state(rid, seq_joints[rid]))
+                    if rid in ros_ids:
+                        ros.publish(core.joint_state(rid, seq_joints[rid]))
+                    else:
+                        joint_pubs[rid].put(core.joint_state(rid, seq_joints[rid]))
                     seq_joints[rid] += 1
             if world_tick.due(t):
                 world_pub.put(core.world_state(seq_world))
                 seq_world += 1
+        if ros is not None:
+            ros.close()
         log.info(
             "stopped after %.1f s: %d world states, %d intrusion events, %d permit messages rejected",
             (now_ns() - start_ns) / 1e9, seq_world, len(core.intrusions), rejected,
