@@ -204,12 +204,14 @@ def render_acl(cell: CellIds, identities: Iterable[str]) -> dict[str, Any]:
             own.append(f"token {cn}")
             ros = cell.ros2_of(name) if role in ROBOT_ROLES else None
             if ros and ros.queries():  # a ROS 2 bridge calls its robot's stop/enable services
-                rules.append({"id": f"query {cn}", "permission": "allow", "flows": ["ingress"], "messages": ["query"], "key_exprs": ros.queries()})
-                own.append(f"query {cn}")
+                rules += [{"id": f"query {cn}", "permission": "allow", "flows": ["ingress"], "messages": ["query"], "key_exprs": ros.queries()},
+                          {"id": f"see services {cn}", "permission": "allow", "flows": ["egress"], "messages": ["declare_queryable"], "key_exprs": ros.queries()}]
+                own += [f"query {cn}", f"see services {cn}"]
             served = [key for r in cell.ros2 for key in r.queries()] if role == "sim" else []
             if served:  # ... which the simulator serves when it plays the robot
-                rules.append({"id": f"serve {cn}", "permission": "allow", "flows": ["ingress"], "messages": ["declare_queryable", "reply"], "key_exprs": served})
-                own.append(f"serve {cn}")
+                rules += [{"id": f"serve {cn}", "permission": "allow", "flows": ["ingress"], "messages": ["declare_queryable", "reply"], "key_exprs": served},
+                          {"id": f"answer {cn}", "permission": "allow", "flows": ["egress"], "messages": ["query"], "key_exprs": served}]
+                own += [f"serve {cn}", f"answer {cn}"]
         subjects.append({"id": cn, "cert_common_names": [cn]})
         policies.append({"id": cn, "rules": own, "subjects": [cn]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}

@@ -406,17 +406,16 @@ def test_the_access_control_lets_only_the_robots_bridge_speak_for_it_on_the_ros_
     pki = Pki(tmp_path / "pki")
     pki.init(str(cell.path))
     pki.issue("router", "main", hosts=["127.0.0.1"])
-    for role, name in (("bridge", ROBOT), ("operator", "alice"), ("observer", "viewer")):
+    for role, name in (("bridge", ROBOT), ("operator", "alice"), ("observer", "viewer"), ("sim", "main")):
         pki.issue(role, name)
     port = free_loopback_port()
     mine = "0/gp4_b2/plcsafe/permit/std_msgs::msg::dds_::Bool_/" + rz.type_hash(rz.BOOL)
     other = "0/gp4_a1/plcsafe/permit/std_msgs::msg::dds_::Bool_/" + rz.type_hash(rz.BOOL)
     node_token = rz.liveliness_key(0, "abc", 0, 0, "NN", "/gp4_b2", rz.BRIDGE_NODE)
     open_as = lambda cn: zenoh.open(zenoh_config(loopback(port, tls_dir=str(pki.identity_dir(cn)))))
-    # the robot's service stands on the router's own session: ROS nodes join a TLS cell through
-    # their host's router, which holds a router identity (docs/ros2_bridge.md)
-    with zenoh.open(zenoh_config(loopback(port, mode="router", tls_dir=str(pki.identity_dir("router.main"))))) as robot:
-        with open_as("observer.viewer") as obs, open_as(f"bridge.{ROBOT}") as br, open_as("operator.alice") as op:
+    # the robot's service is the simulator's (it plays the ROS driver, as in the demo)
+    with zenoh.open(zenoh_config(loopback(port, mode="router", tls_dir=str(pki.identity_dir("router.main"))))):
+        with open_as("observer.viewer") as obs, open_as(f"bridge.{ROBOT}") as br, open_as("operator.alice") as op, open_as("sim.main") as robot:
             got: list[tuple[str, bytes]] = []
             tokens: list[str] = []
             obs.declare_subscriber("0/**", lambda s: got.append((str(s.key_expr), s.payload.to_bytes())))
