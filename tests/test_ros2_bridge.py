@@ -434,3 +434,50 @@ def test_the_access_control_lets_only_the_robots_bridge_speak_for_it_on_the_ros_
             time.sleep(0.3)  # what the operator sent had longer than the bridge's to arrive
             assert got == [(mine, b"bridge")] and set(tokens) == {node_token}, (got, tokens)
             assert len(replies) == 1 and len(queries) == 1
+
+
+# --------------------------------------------------------------------------- the simulator's ROS robot
+
+
+def test_the_simulators_ros_robot_moves_only_on_the_bridges_permit_and_stops_on_its_service(router, cell, bridge):
+    """testbed_sim plays gp4-b2 the rmw_zenoh way: its joints reach plcsafe only through the
+    bridge, it moves only on the bridge's permit Bool, and the stop service holds it."""
+    from common.messages import encode
+    from services.testbed_sim.node import SimOptions, run as run_sim
+    from services.testbed_sim.scenario import parse_scenario
+
+    scenario = parse_scenario({"seed": 1, "duration_s": 30.0, "actors": []})
+    shutdown = Shutdown(install=False)
+    sim = threading.Thread(target=lambda: run_sim(cell, scenario, router.client(), SimOptions(), shutdown=shutdown), daemon=True)
+    joints: list[JointState] = []
+    ros_keys: list[str] = []
+    try:
+        with Bus(router.client(), cell.keys, "test", "arbiter") as bus:
+            bus.session.declare_subscriber(cell.keys.joints(ROBOT), lambda s: joints.append(decode(s.payload.to_bytes())))
+            bus.session.declare_subscriber("0/gp4_b2/joint_states/**", lambda s: ros_keys.append(str(s.key_expr)))
+            assert wait_for_liveliness(bus.session, BRIDGE_READY, 10.0)
+            sim.start()
+            assert wait_for_liveliness(bus.session, "@ros2_lv/0/*/0/*/SS/%/%gp4_b2/testbed_sim_controller/**", 20.0)
+            assert wait_until(lambda: len(joints) >= 5, 10.0)
+            assert set(ros_keys) == {rz.topic_key(0, "/gp4_b2/joint_states", rz.JOINT_STATE)}
+            assert all((j.position == joints[0].position).all() for j in joints)  # no permit yet: at rest
+            pub = bus.session.declare_publisher(cell.keys.permit(ROBOT))
+            moved = lambda: len(joints) > 2 and not (joints[-1].position == joints[-2].position).all()
+
+            def grant() -> bool:
+                t = now_ns()
+                pub.put(encode(permit(True, t)))
+                time.sleep(0.02)
+                return moved()
+
+            assert wait_until(grant, 10.0, 0.0)  # the bridge's Bool moves it (and its enable call)
+            pub.put(encode(permit(False, now_ns())))  # withdrawn: Bool false and a stop call
+            t_stop = now_ns()
+            assert wait_until(lambda: joints[-1].stamp_ns > t_stop and not moved(), 5.0)  # at rest again
+            # permits again, but the controller was stopped through its service: it waits for an
+            # enable, which the bridge sends on the withdrawn -> granted edge
+            assert wait_until(grant, 10.0, 0.0)
+            assert any(j.stamp_ns > t_stop for j in joints)
+    finally:
+        shutdown.set()
+        sim.join(timeout=10)
