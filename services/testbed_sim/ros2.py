@@ -18,6 +18,7 @@ Zenoh callbacks append to deques and wake the loop (never block in a callback); 
 
 from __future__ import annotations
 
+import logging
 from collections import deque
 from typing import Any, Callable
 
@@ -28,6 +29,8 @@ from common.bus import SAFETY
 from common.config import Cell
 from common.messages import JointState, Permit
 from common.rmw_node import RmwNode, reply
+
+log = logging.getLogger("plcsafe.testbed_sim")
 
 NODE = "testbed_sim_controller"  # deploy/acl.py SIM_ROS_NODE allows its tokens
 
@@ -99,5 +102,7 @@ class Ros2Robots:
         self.pubs[js.robot].put(msg, stamp_ns=js.stamp_ns)
 
     def close(self) -> None:
+        if self.bad_permits:
+            log.warning("ROS robots: %d permit Bools failed to decode (each taken as a stop)", self.bad_permits)
         for node in self.nodes:
             node.close()
