@@ -90,6 +90,7 @@ class Ros2Ids:
         return [f"{self.domain_id}/{self.topic.strip('/')}/**"] if self.topic else []
 
     def sim_tokens(self) -> list[str]:
+        """The tokens of the simulator's controller node for this robot."""
         return [f"@ros2_lv/{self.domain_id}/*/*/*/*/*/{rz.mangle(self.namespace)}/{SIM_ROS_NODE}/**"]
 
 
