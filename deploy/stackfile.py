@@ -252,7 +252,7 @@ class Stack:
         command += ["--out", str(Path(out).resolve())] if out else []
         command += ["--incidents", str(Path(incidents).resolve())] if incidents else []
         svc = ServiceSpec(name="recorder", host=where, command=command, ready="alive/recorder/main",
-                          depends_on=["router"] if routers else [], ready_timeout_s=60,
+                          depends_on=["router"] if routers else [], ready_timeout_s=60, identity="observer.recorder",
                           stop_timeout_s=30)  # SIGTERM: it writes what is queued and the file's index
         i = self.services.index(routers[0]) + 1 if routers else 0
         return replace(self, services=(*self.services[:i], svc, *self.services[i:]))

@@ -124,7 +124,8 @@ def test_up_record_adds_a_recorder_after_the_router(tmp_path):
     rec = stack.service("recorder")
     assert rec.host == stack.service("router").host and rec.depends_on == ["router"]
     argv = stack.argv(rec)
-    assert argv[:4] == [sys.executable, "-m", "plcsafe", "record"] and "tcp/127.0.0.1:7447" in argv
+    assert argv[:4] == [sys.executable, "-m", "plcsafe", "record"] and stack.router in argv
+    assert rec.identity == "observer.recorder" and argv[argv.index("--tls") + 1] == stack.identity_dir("observer.recorder")
     assert argv[argv.index("--out") + 1] == str(tmp_path / "cell.mcap") and argv[argv.index("--incidents") + 1] == str(tmp_path / "inc")
     assert stack.ready_target(rec) == ("alive", "plcsafe/testbed/alive/recorder/main")
     with pytest.raises(ConfigError) as exc:

@@ -23,7 +23,8 @@ import pytest
 
 from common.bus import loopback
 from common.config import load_cell
-from common.messages import REGISTRY, Detection, RawFrame, decode
+from common.messages import (REGISTRY, ArbiterState, Detection, Health, Incident, JointState, Permit, RawFrame,
+                             SafetyCurtain, WorldState, decode)
 from conftest import Router, free_port
 from deploy.demo import ONE_MACHINE_SAFETY, REPO, SCENARIOS, Run, demo_stack_text, derive_cell
 from deploy.observe import Observer, scenario_actor_kinds
@@ -109,9 +110,9 @@ def test_the_recording_holds_a_channel_per_key_with_its_schema_and_every_message
     assert n_messages == summary.statistics.message_count
     k = CELL.keys
     expected = {k.detections(s): Detection.SCHEMA for s in SENSORS} | {k.raw_frame(s): RawFrame.SCHEMA for s in SENSORS}
-    expected |= {k.curtain(s): "plcsafe/SafetyCurtain@1" for s in SENSORS} | {k.health(s): "plcsafe/Health@1" for s in SENSORS}
-    expected |= {k.joints(r.id): "plcsafe/JointState@1" for r in CELL.robots} | {k.permit(r.id): "plcsafe/Permit@1" for r in CELL.robots}
-    expected |= {k.sim_world: "plcsafe/WorldState@1", k.arbiter_state: "plcsafe/ArbiterState@1", k.arbiter_incident: "plcsafe/Incident@1"}
+    expected |= {k.curtain(s): SafetyCurtain.SCHEMA for s in SENSORS} | {k.health(s): Health.SCHEMA for s in SENSORS}
+    expected |= {k.joints(r.id): JointState.SCHEMA for r in CELL.robots} | {k.permit(r.id): Permit.SCHEMA for r in CELL.robots}
+    expected |= {k.sim_world: WorldState.SCHEMA, k.arbiter_state: ArbiterState.SCHEMA, k.arbiter_incident: Incident.SCHEMA}
     for topic, schema in expected.items():
         assert topic in channels, (topic, sorted(channels))
         assert schema_of[topic].name == schema and schema_of[topic].encoding == "jsonschema"
