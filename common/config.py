@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, Literal, Optional
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError, field_validator, model_validator
 
 from common.errors import ConfigError
 from common.keys import Keys, check_id, default_prefix
@@ -55,6 +55,7 @@ class CellSection(_Strict):
     name: str
     prefix: Optional[str] = None
     size_m: tuple[float, float] = Field(description="cell extent in world x and y, m")
+    simulated: StrictBool = Field(False, description="true only for a cell whose robots and sensors are simulated (the testbed)")
 
     @field_validator("name")
     @classmethod
@@ -91,6 +92,13 @@ class SafetySection(_Strict):
     resume: Literal["auto", "manual"] = "auto"
     resume_clear_frames: int = Field(10, ge=1, le=600)
     incident_log: str = Field("run/incidents.jsonl", description="JSON-lines incident log, relative to the working directory")
+
+
+class SigningSection(_Strict):
+    """Where the cell's signing keys live (docs/security.md)."""
+
+    keys_dir: Optional[str] = Field(None, min_length=1, description="keys directory, relative to the cell file; "
+                                    "unset: development keys in run/keys (simulated cells only)")
 
 
 class RobotConfig(_Strict):
@@ -212,6 +220,7 @@ class CellFile(_Strict):
 
     cell: CellSection
     safety: SafetySection = SafetySection()
+    signing: SigningSection = SigningSection()
     robots: list[RobotConfig] = Field(min_length=1)
     sensors: list[SensorConfig] = Field(min_length=1)
     static: StaticSection = StaticSection()
@@ -255,6 +264,11 @@ class Cell:
     @property
     def safety(self) -> SafetySection:
         return self.doc.safety
+
+    @property
+    def simulated(self) -> bool:
+        """The cell declares itself simulated ([cell] simulated = true): its sensors may be simulated devices."""
+        return self.doc.cell.simulated
 
     @property
     def robots(self) -> list[RobotConfig]:

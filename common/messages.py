@@ -171,6 +171,7 @@ class Message(BaseModel):
 RobotMode = Literal["moving", "stopping", "stopped", "fault"]
 FrameKind = Literal["safety", "random", "sweep", "reference"]
 ArbiterRobotState = Literal["RUNNING", "STOPPING", "STOPPED"]
+DeviceKind = Literal["sim", "replay", "hardware"]
 
 
 class JointState(Message):
@@ -205,11 +206,13 @@ class Permit(Message):
     """Permission to move. The robot side moves only while it holds one with allowed=true
     and valid_until_ns in the future: loss of signal is a stop."""
 
-    SCHEMA: ClassVar[str] = "plcsafe/Permit@1"
+    SCHEMA: ClassVar[str] = "plcsafe/Permit@2"
     robot: str
     allowed: bool
-    reason: str
+    reason: str = Field(description="why (not) running, for people; not signed: never act on it")
     valid_until_ns: int = Field(ge=0, description="wall clock after which this permit is void, ns")
+    key_id: str = Field(pattern=r"^[0-9a-f]{16}$", description="id of the arbiter key that signed it (common.signing)")
+    signature: bytes = Field(min_length=64, max_length=64, description="Ed25519 over cell, robot, allowed, valid_until_ns, seq, key_id (docs/security.md)")
 
 
 class SafetyCurtain(Message):
@@ -243,8 +246,9 @@ class Detection(Message):
     """The result of one imaged frame: hits in world with their column owners. Published on
     every safety frame, empty or not: it is also the sensor's heartbeat."""
 
-    SCHEMA: ClassVar[str] = "plcsafe/Detection@1"
+    SCHEMA: ClassVar[str] = "plcsafe/Detection@2"
     sensor: str
+    device: DeviceKind = Field(description="kind of device that imaged the frame")
     frame_seq: int = Field(ge=0)
     curtain_seq: int = Field(ge=-1, description="seq of the SafetyCurtain imaged, -1 = none")
     capture_ns: int = Field(ge=0, description="mid-exposure time of the frame, ns")
@@ -271,8 +275,9 @@ class Detection(Message):
 class Health(Message):
     """A sensor's self-check: laser, galvo, the last reference-sheet check."""
 
-    SCHEMA: ClassVar[str] = "plcsafe/Health@1"
+    SCHEMA: ClassVar[str] = "plcsafe/Health@2"
     sensor: str
+    device: DeviceKind = Field(description="kind of device that checked itself")
     laser_on: bool
     laser_ok: bool
     galvo_ok: bool
@@ -364,7 +369,7 @@ class Incident(Message):
     SCHEMA: ClassVar[str] = "plcsafe/Incident@1"
     incident_id: str
     robot: str
-    cause: str = Field(description="intrusion | stale_detections | health_fault | liveliness | curtain_stale | decode_error | joints | ...")
+    cause: str = Field(description="intrusion | stale_detections | health_fault | liveliness | curtain_stale | decode_error | joints | simulated_device | ...")
     sensor: str
     first_hit_capture_ns: int = Field(ge=0)
     detection_ns: int = Field(ge=0)
@@ -377,9 +382,11 @@ class Incident(Message):
 class ResetRequest(Message):
     """An operator's request to resume a robot under manual-reset policy."""
 
-    SCHEMA: ClassVar[str] = "plcsafe/ResetRequest@1"
+    SCHEMA: ClassVar[str] = "plcsafe/ResetRequest@2"
     robot: str
     operator: str = Field(min_length=1)
+    key_id: str = Field(pattern=r"^[0-9a-f]{16}$", description="id of the operator's key that signed it")
+    signature: bytes = Field(min_length=64, max_length=64, description="Ed25519 over cell, robot, operator, stamp_ns, seq, key_id (docs/security.md)")
 
 
 class ResetReply(Message):
@@ -529,6 +536,8 @@ def to_jsonable(msg: Message, *, max_array: int = 64) -> dict[str, Any]:
             return [conv(v) for v in value]
         if isinstance(value, float) and not math.isfinite(value):
             return None
+        if isinstance(value, bytes):
+            return value.hex()
         return value
 
     out: dict[str, Any] = {"schema": msg.SCHEMA}

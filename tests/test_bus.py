@@ -19,6 +19,11 @@ from test_messages import messages, same
 KEYS = Keys("plcsafe/test")
 
 
+def _permit(**kw) -> m.Permit:
+    """A well-formed Permit as a bus payload (the bus neither signs nor verifies; zero signature)."""
+    return m.Permit(key_id="0" * 16, signature=bytes(64), **kw)
+
+
 def _collect(bus: Bus, n: int, timeout_s: float = 5.0) -> list:
     got: list = []
     deadline = time.monotonic() + timeout_s
@@ -62,7 +67,7 @@ def test_latest_only_subscription_keeps_the_newest(router):
         pub = a.publisher(KEYS.curtain("s1"), BULK)
         time.sleep(0.3)
         for i in range(50):
-            pub.put(m.Permit(stamp_ns=i, seq=i, robot="r", allowed=True, reason="", valid_until_ns=i))
+            pub.put(_permit(stamp_ns=i, seq=i, robot="r", allowed=True, reason="", valid_until_ns=i))
         time.sleep(0.5)
         got = list(b.poll(0.0))
     assert len(got) == 1 and got[0].message.seq == 49
@@ -79,7 +84,7 @@ def test_poll_hands_out_the_urgent_subscriptions_first(router):
         time.sleep(0.3)
         for i in range(3):
             pub_j.put(m.JointState(stamp_ns=i, seq=i, robot="r1", names=["j"], position=[0.0], velocity=[0.0]))
-            pub_d.put(m.Permit(stamp_ns=i, seq=10 + i, robot="r", allowed=True, reason="", valid_until_ns=i))
+            pub_d.put(_permit(stamp_ns=i, seq=10 + i, robot="r", allowed=True, reason="", valid_until_ns=i))
         assert wait_until(lambda: len(joints.queue) == 3 and len(dets.queue) == 3, 5.0)
         got = [(r.sub is dets, r.message.seq) for r in b.poll(0.0, first=[dets])]
     assert got == [(True, 10), (True, 11), (True, 12), (False, 0), (False, 1), (False, 2)]
@@ -90,7 +95,7 @@ def test_malformed_payload_is_counted_and_reported_not_raised(router):
         sub = b.subscribe(KEYS.detections("s1"))
         time.sleep(0.3)
         a.session.put(KEYS.detections("s1"), b"\x93\x01\x02")
-        a.put(KEYS.detections("s1"), m.Permit(stamp_ns=1, seq=1, robot="r", allowed=False, reason="", valid_until_ns=0), SAFETY)
+        a.put(KEYS.detections("s1"), _permit(stamp_ns=1, seq=1, robot="r", allowed=False, reason="", valid_until_ns=0), SAFETY)
         got = _collect(b, 2)
     # different priorities may overtake each other: compare as a set
     bad = [r for r in got if r.message is None]

@@ -27,6 +27,8 @@ ids = st.text(alphabet="abcdefghijklmnopqrstuvwxyz0123456789-_", min_size=1, max
 ns = st.integers(0, 2**62)
 finite = st.floats(-1e6, 1e6, allow_nan=False, allow_infinity=False)
 pos = st.floats(0, 1e6, allow_nan=False, allow_infinity=False)
+key_ids = st.text(alphabet="0123456789abcdef", min_size=16, max_size=16)
+devices = st.sampled_from(["sim", "replay", "hardware"])
 
 
 def arr(draw, dtype, shape, *, nan=False):
@@ -59,20 +61,21 @@ def messages(draw, cls):
     elif cls is m.RobotStatus:
         kw = dict(robot=draw(ids), mode=draw(st.sampled_from(["moving", "stopping", "stopped", "fault"])), speed_mps=draw(pos))
     elif cls is m.Permit:
-        kw = dict(robot=draw(ids), allowed=draw(st.booleans()), reason=draw(st.text(max_size=20)), valid_until_ns=draw(ns))
+        kw = dict(robot=draw(ids), allowed=draw(st.booleans()), reason=draw(st.text(max_size=20)), valid_until_ns=draw(ns),
+                  key_id=draw(key_ids), signature=draw(st.binary(min_size=64, max_size=64)))
     elif cls is m.SafetyCurtain:
         kw = dict(sensor=draw(ids), ranges_m=arr(draw, "<f4", (w,), nan=True), owners=owners(draw, w, len(robots)),
                   robots=robots, joint_stamps_ns=[draw(ns) for _ in robots], margin_m=draw(pos),
                   plan_ns=draw(ns), feasible=draw(st.booleans()), target_capture_ns=draw(ns),
                   flagged_robots=draw(st.lists(st.sampled_from(robots), max_size=2)))
     elif cls is m.Detection:
-        kw = dict(sensor=draw(ids), frame_seq=draw(ns), curtain_seq=draw(st.integers(-1, 2**40)), capture_ns=draw(ns),
+        kw = dict(sensor=draw(ids), device=draw(devices), frame_seq=draw(ns), curtain_seq=draw(st.integers(-1, 2**40)), capture_ns=draw(ns),
                   kind=draw(st.sampled_from(["safety", "random", "sweep", "reference"])),
                   points_world=arr(draw, "<f4", (k, 3)), intensities=arr(draw, "<f4", (k,)),
                   owners=owners(draw, k, len(robots)), robots=robots, curtain_age_ns=draw(ns),
                   healthy=draw(st.booleans()), galvo_clamped=draw(st.booleans()))
     elif cls is m.Health:
-        kw = dict(sensor=draw(ids), laser_on=draw(st.booleans()), laser_ok=draw(st.booleans()), galvo_ok=draw(st.booleans()),
+        kw = dict(sensor=draw(ids), device=draw(devices), laser_on=draw(st.booleans()), laser_ok=draw(st.booleans()), galvo_ok=draw(st.booleans()),
                   last_reference_ns=draw(ns), fault=draw(st.one_of(st.none(), st.text(max_size=30))), reference_intensity=draw(pos))
     elif cls is m.Frame:
         kw = dict(sensor=draw(ids), frame_seq=draw(ns), capture_ns=draw(ns), kind="sweep", rows=draw(st.integers(1, 9)), cols=w,
@@ -91,7 +94,7 @@ def messages(draw, cls):
         kw = dict(incident_id=draw(ids), robot=draw(ids), cause="intrusion", sensor=draw(ids), first_hit_capture_ns=draw(ns),
                   detection_ns=draw(ns), permit_withdrawn_ns=draw(ns), robot_stopped_ns=draw(ns), hit_points_world=arr(draw, "<f4", (k, 3)))
     elif cls is m.ResetRequest:
-        kw = dict(robot=draw(ids), operator=draw(ids))
+        kw = dict(robot=draw(ids), operator=draw(ids), key_id=draw(key_ids), signature=draw(st.binary(min_size=64, max_size=64)))
     elif cls is m.ResetReply:
         kw = dict(robot=draw(ids), operator=draw(ids), accepted=draw(st.booleans()), reason=draw(st.text(max_size=20)))
     elif cls is m.WorldState:
@@ -146,7 +149,7 @@ def _joints() -> m.JointState:
 
 
 def _detection() -> m.Detection:
-    return m.Detection(stamp_ns=1, seq=1, sensor="plc-blue", frame_seq=3, curtain_seq=2, capture_ns=1, kind="safety",
+    return m.Detection(stamp_ns=1, seq=1, sensor="plc-blue", device="sim", frame_seq=3, curtain_seq=2, capture_ns=1, kind="safety",
                        points_world=np.zeros((2, 3)), intensities=[0.5, 0.6], owners=[0, -1], robots=["gp4-a1"],
                        curtain_age_ns=5, healthy=True)
 
@@ -241,7 +244,7 @@ def test_oversized_payload_rejected_before_parsing():
 
 
 def test_oversized_for_its_type():
-    big = m.Detection(stamp_ns=1, seq=1, sensor="s", frame_seq=0, curtain_seq=0, capture_ns=0, kind="safety",
+    big = m.Detection(stamp_ns=1, seq=1, sensor="s", device="sim", frame_seq=0, curtain_seq=0, capture_ns=0, kind="safety",
                       points_world=np.zeros((200_000, 3)), intensities=np.zeros(200_000), owners=np.zeros(200_000, "<i2"),
                       robots=["r"], curtain_age_ns=0, healthy=True)
     with pytest.raises(PayloadTooLarge):
@@ -290,7 +293,7 @@ def test_every_registered_type_has_a_versioned_schema():
 
 
 def test_json_view_summarises_large_arrays():
-    det = m.Detection(stamp_ns=1, seq=1, sensor="s", frame_seq=0, curtain_seq=0, capture_ns=0, kind="safety",
+    det = m.Detection(stamp_ns=1, seq=1, sensor="s", device="sim", frame_seq=0, curtain_seq=0, capture_ns=0, kind="safety",
                       points_world=np.arange(300, dtype="<f4").reshape(100, 3), intensities=np.ones(100),
                       owners=np.zeros(100, "<i2"), robots=["r"], curtain_age_ns=0, healthy=True)
     view = m.to_jsonable(det)
