@@ -12,10 +12,11 @@ import time
 import numpy as np
 
 from conftest import wait_until
-from services.stop_arbiter.incidents import read_incidents, read_lines
+from common.signing import SigningKey
+from services.stop_arbiter.incidents import read_incidents, read_lines, read_resets
 from services.stop_arbiter.reset import main as reset_main
 from services.stop_arbiter.reset import request_reset
-from test_arbiter_support import NEAR_A1_ONLY, Feeder, arbiter_thread, cell_file, cell_variant, detection
+from test_arbiter_support import NEAR_A1_ONLY, Feeder, arbiter_thread, cell_file, cell_variant, detection, make_keys
 
 A = ("gp4-a1", "gp4-a2")
 B = ("gp4-b1", "gp4-b2")
@@ -123,16 +124,24 @@ def test_a_detection_of_another_sensor_on_a_key_counts_as_undecodable(router, tm
 
 
 def test_manual_reset_over_the_bus(router, tmp_path):
-    path = cell_file(tmp_path, resume="manual")  # for the CLI, which needs only the keys
+    keydir = make_keys(tmp_path)
+    path = cell_file(tmp_path, resume="manual", keys_dir=keydir.path)  # for the CLI, which needs only the keys
     cell = cell_variant(resume="manual", detection_deadline_frames=15, joint_timeout_s=0.5)
     opts = router.client()
     zflags = ["--connect", router.endpoint, "--no-multicast-scouting"]
-    with Feeder(cell, opts) as feeder, arbiter_thread(cell, opts, tmp_path / "inc.jsonl"):
+    alice, _ = keydir.issue_operator_key("alice")
+    keydir.issue_operator_key("bob")
+    mallory = SigningKey.generate()  # nobody installed her key
+    with Feeder(cell, opts) as feeder, arbiter_thread(cell, opts, tmp_path / "inc.jsonl", signing_keys=keydir):
         assert wait_until(lambda: len(feeder.permits) == 4, 5)
         # restart interlock: inputs are all good, yet nothing runs before a reset
         assert wait_until(lambda: "awaiting manual reset" in feeder.permits["gp4-a1"].reason, 5)
         assert not any(feeder.allowed(r) for r in ALL)
-        reply = request_reset(cell, opts, "gp4-a1", "alice", 3.0)
+        reply = request_reset(cell, opts, "gp4-a1", "alice", 3.0, mallory)  # forged: refused, nothing moves
+        assert reply is not None and not reply.accepted and "not authenticated" in reply.reason
+        assert reset_main(["gp4-a1", "--operator", "carol", "--cell", path, *zflags]) == 2  # no key of hers: refused locally
+        assert not any(feeder.allowed(r) for r in ALL)
+        reply = request_reset(cell, opts, "gp4-a1", "alice", 3.0, alice)
         assert reply is not None and reply.accepted
         assert wait_until(lambda: feeder.allowed("gp4-a1"), 3)
         assert stopped_set(feeder) == {"gp4-a2", *B}
@@ -143,8 +152,12 @@ def test_manual_reset_over_the_bus(router, tmp_path):
         feeder.hits.clear()
         assert wait_until(lambda: "awaiting manual reset" in feeder.permits["gp4-a1"].reason, 5)
         assert not feeder.allowed("gp4-a1")
+        keydir.issue_operator_key("Bob O'Neil")  # installed while the arbiter runs
         assert reset_main(["gp4-a1", "--operator", "Bob O'Neil", "--cell", path, *zflags]) == 0
         assert wait_until(lambda: feeder.allowed("gp4-a1"), 3)
+    resets = read_resets(tmp_path / "inc.jsonl")  # who reset what, with which key
+    assert [(r["operator"], r["accepted"]) for r in resets] == [("alice", False), ("alice", True), ("bob", False), ("Bob O'Neil", True)]
+    assert resets[1]["key_id"] == alice.key_id and resets[0]["key_id"] == mallory.key_id
 
 
 def test_reset_without_an_arbiter_times_out(router, tmp_path):

@@ -23,7 +23,7 @@ from common.config import load_cell
 from conftest import wait_until
 from services.stop_arbiter.incidents import read_incidents
 from services.stop_arbiter.reset import request_reset
-from test_arbiter_support import NEAR_A1_ONLY, Feeder, base_cell, cell_file
+from test_arbiter_support import NEAR_A1_ONLY, Feeder, base_cell, cell_file, make_keys
 
 ROOT = Path(__file__).resolve().parents[1]
 ALL = ("gp4-a1", "gp4-a2", "gp4-b1", "gp4-b2")
@@ -55,14 +55,14 @@ def _wait_alive(router, key: str, timeout_s: float = 20.0) -> bool:
         session.close()
 
 
-def _reset_all(cell, opts, robots, deadline_s: float = 15.0) -> None:
+def _reset_all(cell, opts, robots, key, deadline_s: float = 15.0) -> None:
     """Reset every robot, retrying while the arbiter still refuses (clear frames, stopping)."""
     pending = set(robots)
     deadline = time.monotonic() + deadline_s
     last = {}
     while pending and time.monotonic() < deadline:
         for robot in sorted(pending):
-            reply = request_reset(cell, opts, robot, "pytest", 2.0)
+            reply = request_reset(cell, opts, robot, "pytest", 2.0, key)
             last[robot] = reply
             if reply is not None and reply.accepted:
                 pending.discard(robot)
@@ -72,7 +72,9 @@ def _reset_all(cell, opts, robots, deadline_s: float = 15.0) -> None:
 
 
 def test_sigkill_stops_every_robot_and_a_restart_under_manual_reset_resumes_none(router, tmp_path):
-    path = cell_file(tmp_path, resume="manual", wide=True)
+    keydir = make_keys(tmp_path)
+    operator, _ = keydir.issue_operator_key("pytest")
+    path = cell_file(tmp_path, resume="manual", wide=True, keys_dir=keydir.path)
     cell = load_cell(path)
     cell.__dict__["robot_models"] = base_cell().robot_models
     opts = router.client()
@@ -85,7 +87,7 @@ def test_sigkill_stops_every_robot_and_a_restart_under_manual_reset_resumes_none
             arbiter = _start("services.stop_arbiter", arbiter_args, tmp_path / "arbiter.log")
             assert _wait_alive(router, cell.keys.alive("testbed_sim", "main")), (tmp_path / "sim.log").read_text()
             assert _wait_alive(router, cell.keys.alive("stop_arbiter", "main")), (tmp_path / "arbiter.log").read_text()
-            _reset_all(cell, opts, ALL)
+            _reset_all(cell, opts, ALL, operator)
             assert wait_until(lambda: all(feeder.mode(r) == "moving" for r in ALL), 10), [feeder.mode(r) for r in ALL]
 
             arbiter.send_signal(signal.SIGKILL)
@@ -110,7 +112,7 @@ def test_sigkill_stops_every_robot_and_a_restart_under_manual_reset_resumes_none
             assert after and not any(p.allowed for p in after)
             assert all(feeder.mode(r) == "stopped" for r in ALL)
 
-            _reset_all(cell, opts, ["gp4-b2"])
+            _reset_all(cell, opts, ["gp4-b2"], operator)
             assert wait_until(lambda: feeder.mode("gp4-b2") == "moving", 5)
             assert all(feeder.mode(r) == "stopped" for r in ALL[:3])
         finally:

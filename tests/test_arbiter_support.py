@@ -13,6 +13,7 @@ import numpy as np
 
 from common.config import Cell, load_cell
 from common.messages import Detection, Health, JointState, ResetRequest, RobotStatus, SafetyCurtain
+from common.signing import KeyDir, Keyring, SigningKey, next_seq, sign_reset
 from services.stop_arbiter.core import WATCHED_SERVICES, Actions, Arbiter, default_margin_m
 
 T0 = 1_800_000_000_000_000_000
@@ -108,13 +109,14 @@ FAR_ALONG_Y = far_along_y("plc-blue", NEAR_A1_ONLY)  # on gp4-a1's curtain colum
 
 
 def detection(sensor: str, seq: int, now_ns: int, points=(), owners=None, *, kind="safety", healthy=True,
-              curtain_age_ns=0, curtain_seq: Optional[int] = None, uncovered: Iterable[str] = (), stamp_ns=None) -> Detection:
+              curtain_age_ns=0, curtain_seq: Optional[int] = None, uncovered: Iterable[str] = (), stamp_ns=None,
+              device: str = "sim") -> Detection:
     cell = base_cell()
     robots = list(cell.sensor(sensor).guards)
     pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
     own = np.zeros(len(pts), dtype=np.int16) if owners is None else np.asarray(owners, dtype=np.int16)
     return Detection(
-        stamp_ns=stamp_ns or now_ns, seq=seq, sensor=sensor, frame_seq=seq,
+        stamp_ns=stamp_ns or now_ns, seq=seq, sensor=sensor, device=device, frame_seq=seq,
         curtain_seq=seq if curtain_seq is None else curtain_seq, capture_ns=now_ns - 1_000_000, kind=kind,
         points_world=pts, intensities=np.full(len(pts), 0.8, dtype=np.float32), owners=own, robots=robots,
         curtain_age_ns=curtain_age_ns, healthy=healthy, uncovered_robots=list(uncovered),
@@ -128,9 +130,9 @@ def joints(robot: str, now_ns: int, q=HOME, seq: int = 0, names=None) -> JointSt
     return JointState(stamp_ns=now_ns, seq=seq, robot=robot, names=list(names or model.joint_names), position=q, velocity=np.zeros(len(q)))
 
 
-def health(sensor: str, now_ns: int, fault: Optional[str] = None, **flags) -> Health:
+def health(sensor: str, now_ns: int, fault: Optional[str] = None, device: str = "sim", **flags) -> Health:
     values = {"laser_on": True, "laser_ok": True, "galvo_ok": True, **flags}
-    return Health(stamp_ns=now_ns, seq=0, sensor=sensor, last_reference_ns=now_ns, fault=fault, **values)
+    return Health(stamp_ns=now_ns, seq=0, sensor=sensor, device=device, last_reference_ns=now_ns, fault=fault, **values)
 
 
 def curtain(sensor: str, now_ns: int, margin_m: float = 0.6, flagged: Iterable[str] = ()) -> SafetyCurtain:
@@ -147,8 +149,23 @@ def status(robot: str, now_ns: int, mode: str = "stopped") -> RobotStatus:
     return RobotStatus(stamp_ns=now_ns, seq=0, robot=robot, mode=mode, speed_mps=0.0)
 
 
+@lru_cache(maxsize=None)
+def operator_key(operator: str) -> SigningKey:
+    """A test operator's key (trusted by OPERATORS once made)."""
+    key = SigningKey.generate()
+    _OPERATOR_KEYS[key.key_id] = (operator, key.public_key)
+    return key
+
+
+_OPERATOR_KEYS: dict = {}
+OPERATORS = Keyring(_OPERATOR_KEYS)  # the trust set the Clock's arbiter is given: every operator_key()
+_reset_seq = [0]
+
+
 def reset(robot: str, now_ns: int, operator: str = "alice") -> ResetRequest:
-    return ResetRequest(stamp_ns=now_ns, seq=0, robot=robot, operator=operator)
+    """A reset request signed by the operator's test key, with a sequence never used before."""
+    _reset_seq[0] = next_seq(_reset_seq[0], now_ns)
+    return sign_reset(operator_key(operator), base_cell().name, robot=robot, operator=operator, stamp_ns=now_ns, seq=_reset_seq[0])
 
 
 class Clock:
@@ -158,7 +175,7 @@ class Clock:
     def __init__(self, cell: Optional[Cell] = None, *, live: bool = True):
         self.cell = cell or base_cell()
         self.now = T0
-        self.arbiter = Arbiter(self.cell, self.now)
+        self.arbiter = Arbiter(self.cell, self.now, operators=OPERATORS)
         self.seq = 0
         self.period_ns = int(1e9 / self.cell.sensors[0].fps)
         self.log: list[Actions] = []
@@ -386,9 +403,10 @@ def arbiter_thread(cell: Cell, opts: ZenohOptions, incident_log, **kw):
         assert not errors, errors
 
 
-def cell_file(tmp_path, *, resume: str = "auto", strict: bool = False, wide: bool = False) -> str:
+def cell_file(tmp_path, *, resume: str = "auto", strict: bool = False, wide: bool = False, keys_dir=None) -> str:
     """A copy of the testbed cell file with its resume policy / strict mode replaced; ``wide``
-    widens the detection and joint deadlines (fake sensors in a test process jitter)."""
+    widens the detection and joint deadlines (fake sensors in a test process jitter);
+    ``keys_dir`` sets signing.keys_dir."""
     text = base_cell().path.read_text()
     for old, new in [
         ('resume = "auto"', f'resume = "{resume}"'),
@@ -397,6 +415,15 @@ def cell_file(tmp_path, *, resume: str = "auto", strict: bool = False, wide: boo
     ]:
         assert old in text, old
         text = text.replace(old, new)
+    if keys_dir is not None:
+        text += f'\n[signing]\nkeys_dir = "{keys_dir}"\n'
     path = tmp_path / f"cell-{resume}-{strict}.toml"
     path.write_text(text)
     return str(path)
+
+
+def make_keys(tmp_path) -> "KeyDir":
+    """A keys directory with one active permit key, as 'plcsafe keys init' makes it."""
+    keydir = KeyDir(tmp_path / "keys")
+    keydir.activate(keydir.issue_permit_key().key_id)
+    return keydir

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 
 from common.bus import Shutdown
@@ -25,6 +26,10 @@ def main(argv: list[str]) -> int:
     cell = load_service_cell(args.cell)
     if args.mapping_tolerance_m is not None and not args.mapping_tolerance_m >= 0:
         raise UsageError(f"--mapping-tolerance-m {args.mapping_tolerance_m}: must be >= 0")
+    from common.signing import open_cell_keys
+
+    keys = open_cell_keys(cell, logging.getLogger("plcsafe.stop_arbiter").warning)
+    keys.current()  # no usable signing key: a ConfigError now, not a crash on the first permit
     apply_realtime(args.realtime_priority, "stop arbiter")
     from services.stop_arbiter.node import run_arbiter  # zenoh only once the arguments are good
 
@@ -34,7 +39,7 @@ def main(argv: list[str]) -> int:
     except ValueError as exc:
         raise UsageError(f"--id: {exc}") from None
     try:
-        return run_arbiter(cell, opts, node_id=args.id, incident_log=args.incident_log, shutdown=Shutdown(), mapping_tolerance_m=args.mapping_tolerance_m)
+        return run_arbiter(cell, opts, node_id=args.id, incident_log=args.incident_log, shutdown=Shutdown(), mapping_tolerance_m=args.mapping_tolerance_m, signing_keys=keys)
     except OSError as exc:  # the incident log cannot be opened: refuse to run without it
         raise UsageError(f"incident log {args.incident_log or cell.safety.incident_log}: {exc}") from None
 

@@ -104,7 +104,7 @@ class _Player:
         for s in self.cell.sensors:
             pts = self.hit_points if hits and s.id == self.sensor.id else np.zeros((0, 3), dtype=np.float32)
             det = Detection(
-                stamp_ns=t_wall, seq=self.seq, sensor=s.id, frame_seq=self.seq, curtain_seq=self.seq, capture_ns=t_wall,
+                stamp_ns=t_wall, seq=self.seq, sensor=s.id, device="sim", frame_seq=self.seq, curtain_seq=self.seq, capture_ns=t_wall,
                 kind="safety", points_world=pts, intensities=np.full(len(pts), 0.8, dtype=np.float32),
                 owners=np.zeros(len(pts), dtype=np.int16), robots=list(s.guards), curtain_age_ns=0, healthy=True,
             )

@@ -11,6 +11,8 @@ Fail closed. A robot is permitted only while the arbiter can vouch for it: every
 guarding it sends fresh, healthy safety frames imaged on a fresh curtain that covers the
 robot, the sensor's driver and planner are alive, the robot's joints are fresh and valid,
 no message on one of its safety keys failed to decode, and no debounced intrusion is active.
+In a cell that does not declare itself simulated, only a hardware device vouches: a sensor
+whose Detection or Health names a simulated (or replayed) device holds its robots stopped.
 Each failed condition is a *cause*; a robot with any cause is stopped. At start-up every
 input is missing, so every robot starts stopped; under manual-reset policy a (re)started
 arbiter additionally waits for an accepted reset (restart interlock).
@@ -50,6 +52,8 @@ from common.messages import (
 )
 from common.kinematics import Chain
 from common.sensor import SensorModel
+from common.signing import Keyring, ResetVerifier, SigningKey, Trusted, next_seq, sign_permit
+from services.stop_arbiter.incidents import reset_record
 from services.stop_arbiter.kernels import hit_threats
 
 log = logging.getLogger("plcsafe.stop_arbiter")
@@ -130,22 +134,25 @@ class Cause:
 @dataclass
 class Actions:
     """What an event asks the adapter to do, in this order: publish ``permits`` at once, then
-    log and publish ``incidents``, publish ``replies``, and publish the state if ``state_changed``."""
+    log and publish ``incidents``, write ``records`` (reset lines) to the incident log,
+    publish ``replies``, and publish the state if ``state_changed``."""
 
     permits: list[Permit] = field(default_factory=list)
     incidents: list[Incident] = field(default_factory=list)
     replies: list[ResetReply] = field(default_factory=list)
     state_changed: bool = False
+    records: list[dict] = field(default_factory=list)
 
     def extend(self, other: "Actions") -> "Actions":
         self.permits += other.permits
         self.incidents += other.incidents
         self.replies += other.replies
+        self.records += other.records
         self.state_changed |= other.state_changed
         return self
 
     def __bool__(self) -> bool:
-        return bool(self.permits or self.incidents or self.replies or self.state_changed)
+        return bool(self.permits or self.incidents or self.replies or self.records or self.state_changed)
 
 
 @dataclass
@@ -243,10 +250,17 @@ class Arbiter:
         now_ns: the start time (wall clock, ns); every robot starts STOPPING from it.
         arbiter_id: instance id, part of every incident id.
         mapping_tolerance_m: slack added to the protective distance when mapping hits.
+        signer: signs every permit: anything with ``current() -> SigningKey`` (a SigningKey, or
+            a common.signing.KeyDir that follows key rotation). Default: a fresh in-memory key,
+            which no robot trusts (tests read it back as ``arbiter.signer``).
+        operators: the trusted operator keys for resets (default: none, every reset is refused).
     """
 
-    def __init__(self, cell: Cell, now_ns: int, *, arbiter_id: str = "main", mapping_tolerance_m: float = DEFAULT_MAPPING_TOLERANCE_M):
+    def __init__(self, cell: Cell, now_ns: int, *, arbiter_id: str = "main", mapping_tolerance_m: float = DEFAULT_MAPPING_TOLERANCE_M,
+                 signer: Optional[object] = None, operators: Optional[Trusted] = None):
         self.cell = cell
+        self.signer = signer if signer is not None else SigningKey.generate()
+        self.resets = ResetVerifier(cell.name, operators if operators is not None else Keyring())
         self.safety = cell.safety
         self.keys = cell.keys
         self.arbiter_id = arbiter_id
@@ -347,16 +361,20 @@ class Arbiter:
             return "awaiting manual reset"
         return ""
 
-    def permit(self, robot_id: str, now_ns: int) -> Permit:
-        """The robot's current permit, stamped now (the heartbeat calls this at permit_rate_hz)."""
+    def permit(self, robot_id: str, now_ns: int, *, withdraw: str = "") -> Permit:
+        """The robot's current permit, stamped now and signed (the heartbeat calls this at
+        permit_rate_hz). ``withdraw``: a stop permit with that reason whatever the state (shutdown).
+        Its seq grows across restarts (common.signing.next_seq)."""
         robot = self.robots[robot_id]
-        robot.seq += 1
-        reason = "running" if robot.allowed else (self.blocking(robot_id, now_ns) or "stopping")
-        return Permit(
+        robot.seq = next_seq(robot.seq, now_ns)
+        allowed = robot.allowed and not withdraw
+        reason = withdraw or ("running" if allowed else (self.blocking(robot_id, now_ns) or "stopping"))
+        return sign_permit(
+            self.signer.current(), self.cell.name,
             stamp_ns=now_ns,
             seq=robot.seq,
             robot=robot.id,
-            allowed=robot.allowed,
+            allowed=allowed,
             reason=reason,
             valid_until_ns=now_ns + int(self.safety.permit_validity_s * 1e9),
         )
@@ -405,6 +423,7 @@ class Arbiter:
         sensor.last_capture_ns = det.capture_ns
         sensor.last_detection_ns = now_ns
         robots = [self.robots[r] for r in sensor.guards]
+        self._check_device(sensor, robots, det.device, "Detection", now_ns)
         for robot in robots:
             self._clear(robot, f"stale_detections:{sensor.id}")
             self._clear(robot, f"decode_error:{sensor.keys['detections']}")
@@ -441,6 +460,7 @@ class Arbiter:
             log.warning("health of unknown sensor %r ignored", health.sensor)
             return Actions()
         robots = [self.robots[r] for r in sensor.guards]
+        self._check_device(sensor, robots, health.device, "Health", now_ns)
         problems = []
         if health.fault:
             problems.append(health.fault)
@@ -534,9 +554,21 @@ class Arbiter:
         return self._evaluate(robots, now_ns)
 
     def on_reset(self, req: ResetRequest, now_ns: int) -> Actions:
-        """An operator's reset: accepted only when nothing blocks the robot but the interlock."""
+        """An operator's reset: accepted only when it is signed by that operator's trusted key
+        (fresh, not replayed) and nothing blocks the robot but the interlock. Every answer is
+        also a record for the incident log (who reset what, with which key)."""
+        acts = self._on_reset(req, now_ns)
+        acts.records += [reset_record(reply, req.key_id) for reply in acts.replies]
+        return acts
+
+    def _on_reset(self, req: ResetRequest, now_ns: int) -> Actions:
         robot = self.robots.get(req.robot)
         acts = Actions()
+        forged = self.resets.check(req, now_ns)
+        if forged:
+            log.warning("reset of %s claiming operator %r refused: %s", req.robot, req.operator, forged)
+            acts.replies.append(self._reply(req, now_ns, False, f"not authenticated: {forged}"))
+            return acts
         if robot is None:
             acts.replies.append(self._reply(req, now_ns, False, f"unknown robot {req.robot!r}; robots are {list(self.robots)}"))
             return acts
@@ -552,7 +584,7 @@ class Arbiter:
             robot.needs_reset = True
             acts.replies.append(self._reply(req, now_ns, False, why))
             return acts
-        log.info("reset of %s accepted from operator %s", robot.id, req.operator)
+        log.info("reset of %s accepted from operator %s (key %s)", robot.id, req.operator, req.key_id)
         acts.extend(self._evaluate([robot], now_ns))
         acts.replies.append(self._reply(req, now_ns, True, "reset accepted"))
         return acts
@@ -576,6 +608,18 @@ class Arbiter:
         return self._evaluate(self.robots.values(), now_ns)
 
     # ------------------------------------------------------------------ internals
+
+    def _check_device(self, sensor: _Sensor, robots: list[_Robot], device: str, what: str, now_ns: int) -> None:
+        """In a cell not declared simulated, only a hardware device vouches for its robots."""
+        key = f"simulated_device:{sensor.id}"
+        if self.cell.simulated or device == "hardware":
+            for robot in robots:
+                self._clear(robot, key)
+            return
+        detail = (f"{what} of {sensor.id} comes from a {device!r} device, and the cell is not simulated "
+                  f"([cell] simulated = false in {self.cell.path.name}): only a hardware device vouches for a real cell")
+        for robot in robots:
+            self._set(robot, "simulated_device", sensor.id, detail, now_ns, key=key)
 
     @staticmethod
     def _late(last_ns: Optional[int], deadline_ns: int, now_ns: int) -> Optional[str]:

@@ -7,6 +7,9 @@ Semantics (documented in docs/stop_arbiter.md):
   points); ``robot_stopped_ns`` is 0.
 - When the robot reports ``stopped``, a ``"event": "stopped"`` line repeats the record with
   the same ``incident_id`` and ``robot_stopped_ns`` filled in. It supersedes the first line.
+- Every reset request answered, authenticated or not, is a ``"event": "reset"`` line: robot,
+  operator, the key id that signed it, accepted and the reason (who reset what). Readers of
+  incidents skip these lines (they carry no ``incident_id``); :func:`read_resets` reads them.
 
 Every line is written with one ``write`` call and ``fsync``-ed before the Incident is
 published on the bus (by :class:`IncidentWriter`, on its own thread so that a slow disk never
@@ -25,11 +28,11 @@ import threading
 from pathlib import Path
 from typing import Any, Callable
 
-from common.messages import Incident, to_jsonable
+from common.messages import Incident, ResetReply, to_jsonable
 
 log = logging.getLogger("plcsafe.stop_arbiter.incidents")
 
-__all__ = ["IncidentLog", "IncidentWriter", "incident_record", "read_incidents", "read_lines"]
+__all__ = ["IncidentLog", "IncidentWriter", "incident_record", "read_incidents", "read_lines", "read_resets", "reset_record"]
 
 
 def incident_record(incident: Incident, event: str) -> dict[str, Any]:
@@ -61,8 +64,12 @@ class IncidentLog:
                 log.warning("%s: the last line was torn (a crash mid-write?); it is skipped when read", self.path)
 
     def append(self, incident: Incident, event: str) -> None:
-        """Write one line and make it durable (one write, then fsync)."""
-        line = (json.dumps(incident_record(incident, event), separators=(",", ":")) + "\n").encode()
+        """Write one incident line and make it durable (one write, then fsync)."""
+        self.append_record(incident_record(incident, event))
+
+    def append_record(self, record: dict[str, Any]) -> None:
+        """Write one JSON line and make it durable (one write, then fsync)."""
+        line = (json.dumps(record, separators=(",", ":")) + "\n").encode()
         view = memoryview(line)
         while view:
             n = os.write(self._fd, view)
@@ -101,12 +108,22 @@ class IncidentWriter:
         """Queue one line (never blocks the caller)."""
         self._queue.put((incident, event))
 
+    def submit_record(self, record: dict[str, Any]) -> None:
+        """Queue one non-incident line (a reset record), written in order, published by nobody."""
+        self._queue.put((None, record))
+
     def _run(self) -> None:
         while True:
             item = self._queue.get()
             if item is None:
                 return
             incident, event = item
+            if incident is None:
+                try:
+                    self.log.append_record(event)
+                except OSError as exc:
+                    log.error("incident log %s: write failed: %s", self.log.path, exc)
+                continue
             try:
                 self.log.append(incident, event)
             except OSError as exc:  # the stop already happened; never lose the bus record
@@ -138,6 +155,29 @@ def read_lines(path: str | Path) -> list[dict[str, Any]]:
             log.warning("%s line %d: not JSON (torn write?), skipped", path, n)
             continue
         if isinstance(record, dict) and "incident_id" in record:
+            out.append(record)
+    return out
+
+
+def reset_record(reply: ResetReply, key_id: str) -> dict[str, Any]:
+    """The JSON object of a reset line: who asked to reset what, with which key, and the answer."""
+    return {"event": "reset", "stamp_ns": reply.stamp_ns, "robot": reply.robot, "operator": reply.operator,
+            "key_id": key_id, "accepted": reply.accepted, "reason": reply.reason}
+
+
+def read_resets(path: str | Path) -> list[dict[str, Any]]:
+    """Every reset line of a log, in order."""
+    out = []
+    try:
+        text = Path(path).read_text(errors="replace")
+    except FileNotFoundError:
+        return out
+    for line in text.splitlines():
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(record, dict) and record.get("event") == "reset":
             out.append(record)
     return out
 

@@ -25,6 +25,7 @@ from common.realtime import settle_heap
 from common.bus import SAFETY, STATE, Bus, Received, Shutdown, ZenohOptions, now_ns
 from common.config import Cell
 from common.messages import Detection, Health, JointState, Message, ResetRequest, RobotStatus, SafetyCurtain
+from common.signing import KeyDir, open_cell_keys
 from services.stop_arbiter.core import WATCHED_SERVICES, Actions, Arbiter
 from services.stop_arbiter.incidents import IncidentLog, IncidentWriter
 
@@ -53,8 +54,10 @@ def run_arbiter(
     shutdown: Optional[Shutdown] = None,
     mapping_tolerance_m: Optional[float] = None,
     ready: Optional[threading.Event] = None,
+    signing_keys: Optional[KeyDir] = None,
 ) -> int:
-    """Run the arbiter until shutdown; returns the exit code."""
+    """Run the arbiter until shutdown; returns the exit code. ``signing_keys``: the cell's signing keys
+    (default: opened from the cell, development keys for a simulated cell without any)."""
     shutdown = shutdown or Shutdown(install=False)
     # Zenoh's callback threads need the GIL to enqueue a sample; with the default 5 ms switch
     # interval a sample arriving while the loop computes waits up to 5 ms for it.
@@ -62,6 +65,8 @@ def run_arbiter(
     keys = cell.keys
     path = Path(incident_log or cell.safety.incident_log)
     extra = {} if mapping_tolerance_m is None else {"mapping_tolerance_m": mapping_tolerance_m}
+    signing_keys = signing_keys or open_cell_keys(cell, log.warning)
+    extra.update(signer=signing_keys, operators=signing_keys.operator_keys())
     with IncidentLog(path) as ilog, Bus(opts, keys, SERVICE, node_id, shutdown=shutdown) as bus:
         arbiter = Arbiter(cell, now_ns(), arbiter_id=node_id, **extra)
         permit_pubs = {r.id: bus.publisher(keys.permit(r.id), SAFETY) for r in cell.robots}
@@ -135,6 +140,8 @@ def run_arbiter(
                 else:
                     event = "stopped"
                 writer.submit(incident, event)  # on disk first, then on the bus (writer thread)
+            for record in acts.records:
+                writer.submit_record(record)  # who reset what, on disk
             for reply in acts.replies:
                 reply_pub.put(reply)
                 log.info("reset %s by %s: %s (%s)", reply.robot, reply.operator, "accepted" if reply.accepted else "refused", reply.reason)
@@ -175,10 +182,7 @@ def run_arbiter(
             # writer. The robots would stop on their permit timeout anyway.
             stamp = now_ns()
             for robot_id, pub in permit_pubs.items():
-                permit = arbiter.permit(robot_id, stamp)
-                if permit.allowed:
-                    permit = permit.model_copy(update={"allowed": False, "reason": "arbiter shutting down"})
-                pub.put(permit)
+                pub.put(arbiter.permit(robot_id, stamp, withdraw="arbiter shutting down"))
             writer.close()
         if internal_ms:
             lat = sorted(internal_ms)
