@@ -37,6 +37,7 @@ this replays detection, not stopping.
 
 from __future__ import annotations
 
+import itertools
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -44,8 +45,8 @@ from typing import Any
 import numpy as np
 
 from common.config import load_cell
-from common.messages import Permit
 from common.sensor import SensorModel, pixels_above
+from common.signing import SigningKey, sign_permit
 from deploy.observe import actor_kinds, attributed
 from services.curtain_planner.core import CurtainPlanner, JointSample
 from services.curtain_planner.node import curtain_message
@@ -88,7 +89,9 @@ def replay(cell_path: str | Path, scenario_text: str, sensor: str, *, decimate: 
     clean = SimDevice(full, cell, seed=seed, decimate=decimate, noise_sigma=0.0, ambient=0.0)
     driver = DriverCore(cell, sensor, device, seed=seed, start_ns=0)
     planner = CurtainPlanner.from_cell(cell, sensor)
-    core = SimCore(cell, scenario, start_ns=0)
+    key = SigningKey.generate()  # the replay's own arbiter key: its robots trust only it
+    core = SimCore(cell, scenario, start_ns=0, trusted=key.keyring())
+    permit_seq = itertools.count(1)
     stats = {a: {"kind": k, "frames_lit": 0, "safety_frames_lit": 0, "peak_return": 0.0, "hit_frames": 0, "sides": ""} for a, k in actor_kinds(data).items()}
     period_ns = int(round(1e9 / cfg.fps))
     half_ns = period_ns // 2
@@ -98,7 +101,8 @@ def replay(cell_path: str | Path, scenario_text: str, sensor: str, *, decimate: 
 
     def world_at(t_ns: int):
         for rid in core.robot_ids:  # the robots keep moving: this replays detection, not stopping
-            core.on_permit(rid, Permit(stamp_ns=t_ns, seq=seq, robot=rid, allowed=True, reason="", valid_until_ns=t_ns + int(PERMIT_S * 1e9)), t_ns)
+            permit = sign_permit(key, cell.name, stamp_ns=t_ns, seq=next(permit_seq), robot=rid, allowed=True, reason="", valid_until_ns=t_ns + int(PERMIT_S * 1e9))
+            core.on_permit(rid, permit, t_ns)
         core.step(t_ns)
         return core.world_state(seq)
 

@@ -15,6 +15,7 @@ from scipy.spatial.distance import cdist
 
 from common.config import load_cell
 from common.messages import Permit, encode
+from common.signing import SigningKey, next_seq, sign_permit
 from services.testbed_sim import actors as act
 from services.testbed_sim.core import SimCore, build_trajectory, protective_distance_m
 from services.testbed_sim.scenario import parse_scenario
@@ -33,8 +34,21 @@ def empty():
     return parse_scenario({"seed": 0, "duration_s": 10.0})
 
 
-def permit(robot: str, t_ns: int, *, allowed: bool = True, validity_ns: int = 60 * MS) -> Permit:
-    return Permit(stamp_ns=t_ns, seq=0, robot=robot, allowed=allowed, reason="" if allowed else "test", valid_until_ns=t_ns + validity_ns)
+ARBITER_KEY = SigningKey.generate()  # the test arbiter's key: the cores below trust it
+_seq = [0]
+
+
+def make_core(cell, scenario, *args, **kw) -> SimCore:
+    """A SimCore whose robots trust ARBITER_KEY."""
+    return SimCore(cell, scenario, *args, trusted=ARBITER_KEY.keyring(), **kw)
+
+
+def permit(robot: str, t_ns: int, *, allowed: bool = True, validity_ns: int = 60 * MS, stamp_ns: int | None = None) -> Permit:
+    """A permit signed by ARBITER_KEY with a sequence never used before."""
+    _seq[0] = next_seq(_seq[0], t_ns)
+    stamp = t_ns if stamp_ns is None else stamp_ns
+    return sign_permit(ARBITER_KEY, "testbed", stamp_ns=stamp, seq=_seq[0], robot=robot, allowed=allowed,
+                       reason="" if allowed else "test", valid_until_ns=stamp + validity_ns)
 
 
 def feed(core: SimCore, until_ns: int, *, period_ns: int = 20 * MS, step_ns: int = 5 * MS, robots=None) -> int:
@@ -58,7 +72,7 @@ def feed(core: SimCore, until_ns: int, *, period_ns: int = 20 * MS, step_ns: int
 
 
 def test_never_moves_at_start_up_without_a_permit(cell, empty):
-    core = SimCore(cell, empty)
+    core = make_core(cell, empty)
     q0 = {rid: rc.joints()[0].copy() for rid, rc in core.robots.items()}
     for k in range(1, 201):
         core.step(k * 10 * MS)
@@ -69,7 +83,7 @@ def test_never_moves_at_start_up_without_a_permit(cell, empty):
 
 
 def test_stops_within_stopping_time_after_permits_stop(cell, empty):
-    core = SimCore(cell, empty)
+    core = make_core(cell, empty)
     last = feed(core, 2 * S)
     rc = core.robots["gp4-a1"]
     assert rc.mode == "moving" and rc.rate == pytest.approx(1.0)
@@ -93,7 +107,7 @@ def test_stops_within_stopping_time_after_permits_stop(cell, empty):
 
 
 def test_timeout_applies_even_to_a_long_validity(cell, empty):
-    core = SimCore(cell, empty, permit_timeout_s=0.1)
+    core = make_core(cell, empty, permit_timeout_s=0.1)
     core.on_permit("gp4-b1", permit("gp4-b1", 0, validity_ns=10 * S), 0)
     core.step(99 * MS)
     assert core.robots["gp4-b1"].mode == "moving"
@@ -103,7 +117,7 @@ def test_timeout_applies_even_to_a_long_validity(cell, empty):
 
 
 def test_stop_permit_and_malformed_permit_stop_at_once(cell, empty):
-    core = SimCore(cell, empty)
+    core = make_core(cell, empty)
     feed(core, 1 * S)
     t = core.t_ns
     core.on_permit("gp4-a1", permit("gp4-a1", t, allowed=False), t)
@@ -116,16 +130,16 @@ def test_stop_permit_and_malformed_permit_stop_at_once(cell, empty):
 
 
 def test_already_void_permit_does_not_start(cell, empty):
-    core = SimCore(cell, empty)
+    core = make_core(cell, empty)
     core.step(1 * S)
     s0 = core.robots["gp4-a1"].s
-    core.on_permit("gp4-a1", Permit(stamp_ns=0, seq=0, robot="gp4-a1", allowed=True, reason="", valid_until_ns=S - 1), S)
+    assert not core.on_permit("gp4-a1", permit("gp4-a1", S, stamp_ns=0, validity_ns=S - 1), S)
     core.step(2 * S)
     assert core.robots["gp4-a1"].mode == "stopped" and core.robots["gp4-a1"].s == s0
 
 
 def test_resumes_when_permitted_again(cell, empty):
-    core = SimCore(cell, empty)
+    core = make_core(cell, empty)
     last = feed(core, 1 * S)
     core.step(last + 600 * MS)
     rc = core.robots["gp4-a1"]
@@ -151,7 +165,7 @@ events = st.lists(
 def test_property_moves_only_while_or_just_after_a_valid_permit(cell, empty, events):
     """Between any two steps, the path advances only if the robot held a valid permit no longer
     than the stopping time before: it never moves without one, and stops within the stopping time."""
-    core = SimCore(cell, empty, permit_timeout_s=0.1)
+    core = make_core(cell, empty, permit_timeout_s=0.1)
     rc = core.robots["gp4-a1"]
     stop_ns = int(cell.stopping_time_s("gp4-a1") * S)
     t = 0
@@ -205,7 +219,7 @@ def test_trajectory_within_joint_and_velocity_limits(cell):
 
 
 def test_status_speed_matches_the_motion(cell, empty):
-    core = SimCore(cell, empty)
+    core = make_core(cell, empty)
     feed(core, 1 * S)
     rc = core.robots["gp4-b2"]
     p0 = rc.model.collision_points_in_world(rc.joints()[0], rc.world_from_base)
@@ -218,7 +232,7 @@ def test_status_speed_matches_the_motion(cell, empty):
 
 @pytest.mark.parametrize("pair", [("gp4-a1", "gp4-a2"), ("gp4-b1", "gp4-b2")])
 def test_workstation_arms_keep_clear_of_each_other(cell, empty, pair):
-    core = SimCore(cell, empty)
+    core = make_core(cell, empty)
     a, b = (core.robots[r] for r in pair)
     assert a.s != b.s  # phase-shifted
     period = a.trajectory.period_s
@@ -242,7 +256,7 @@ def demo_run(cell, seed, steps=250):
             {"id": "c", "kind": "throw", "object": "cap", "start_s": 0.2, "origin_m": [5.0, 1.4, 1.4], "target_m": [5.95, 2.7, 1.05], "flight_s": 0.5},
             {"id": "l", "kind": "throw", "object": "lego_4x2", "start_s": 0.4, "origin_m": [6.3, 1.2, 1.3], "target_m": [6.25, 2.7, 1.0], "flight_s": 0.45},
         ]})
-    core = SimCore(cell, sc)
+    core = make_core(cell, sc)
     out = []
     for k in range(1, steps):
         t = k * 10 * MS
@@ -270,7 +284,7 @@ def test_throw_follows_the_ballistic_path(cell):
     sc = parse_scenario({"seed": 3, "duration_s": 3.0, "actors": [
         {"id": "b", "kind": "throw", "object": "paper_ball", "start_s": 0.5, "origin_m": [1.0, 1.0, 1.5], "velocity_mps": [3.0, 1.0, 2.0]},
     ]})
-    core = SimCore(cell, sc)
+    core = make_core(cell, sc)
     p0, v0, g = np.array([1.0, 1.0, 1.5]), np.array([3.0, 1.0, 2.0]), np.array([0, 0, -9.81])
     assert core.world_state(0).shapes == []  # not thrown yet
     seen = 0
@@ -301,7 +315,7 @@ def test_aimed_throw_passes_through_its_target_and_lands_on_the_table(cell):
     sc = parse_scenario({"seed": 0, "duration_s": 3.0, "actors": [
         {"id": "l", "kind": "throw", "object": "lego_4x2", "origin_m": [6.3, 1.2, 1.3], "target_m": [6.25, 2.7, 1.0], "flight_s": 0.45, "spin_rad_s": [0, 0, 10.0]},
     ]})
-    core = SimCore(cell, sc)
+    core = make_core(cell, sc)
     throw = core.actors[0].actor
     np.testing.assert_allclose(throw.position_at_flight(0.45), [6.25, 2.7, 1.0], atol=1e-9)
     # Landed on table-b (top at 0.7 m) rather than falling to the floor.
@@ -325,7 +339,7 @@ def test_person_walks_the_path_at_its_speed(cell):
     sc = parse_scenario({"seed": 0, "duration_s": 10.0, "actors": [
         {"id": "p", "kind": "person", "start_s": 1.0, "path_m": [[1.0, 1.0], [4.0, 1.0], [4.0, 3.0]], "dwell_s": [0, 1.0, 0], "speed_mps": 1.5},
     ]})
-    core = SimCore(cell, sc)
+    core = make_core(cell, sc)
     person = core.actors[0].actor
     assert person.bodies_at(0.5) == []
     np.testing.assert_allclose(person.state_at(2.0)[0], [2.5, 1.0])
@@ -347,7 +361,7 @@ def test_hand_reaches_toward_the_robot_tool_and_retracts(cell):
     sc = parse_scenario({"seed": 0, "duration_s": 10.0, "actors": [
         {"id": "h", "kind": "reach", "start_s": 1.0, "robot": "gp4-a1", "from_m": [2.85, 2.0, 1.1], "speed_mps": 0.5, "stop_short_m": 0.1, "hold_s": 1.0},
     ]})
-    core = SimCore(cell, sc)
+    core = make_core(cell, sc)
     reach = core.actors[0].actor
     target = core.home_tool_world["gp4-a1"]
     travel = np.linalg.norm(target - np.array([2.85, 2.0, 1.1])) - 0.1
@@ -378,14 +392,14 @@ def test_intrusion_time_of_a_person_walking_at_a_robot(cell):
     sc = parse_scenario({"seed": 2, "duration_s": 5.0, "actors": [
         {"id": "p", "kind": "person", "start_s": 0.3, "path_m": [[1.0, 2.95], [2.0, 2.95]], "speed_mps": 1.4},
     ]})
-    core = SimCore(cell, sc)  # no permits: the robots stand still
+    core = make_core(cell, sc)  # no permits: the robots stand still
     rc = core.robots["gp4-a1"]
     q = rc.joints()[0]
     limit = protective_distance_m(cell, "gp4-a1")
     assert core.protective_m["gp4-a1"] == pytest.approx(limit)
     # The expected entry: the first millisecond at which a shape on the wire is within the limit.
     expected = None
-    probe = SimCore(cell, sc)
+    probe = make_core(cell, sc)
     for k in range(0, 1500):
         probe.step(k * MS)
         d = min(_capsule_or_sphere_distance(s, rc.model, q, rc.world_from_base) for s in probe.world_state(0).shapes) if probe.world_state(0).shapes else math.inf
@@ -407,7 +421,7 @@ def test_no_event_far_away_and_one_per_entry(cell):
         {"id": "far", "kind": "person", "path_m": [[0.5, 0.5], [8.5, 0.5]], "speed_mps": 1.5},
         {"id": "twice", "kind": "person", "path_m": [[2.6, 1.0], [2.6, 2.2], [2.6, 1.0], [2.6, 2.2]], "speed_mps": 1.5},
     ]})
-    core = SimCore(cell, sc)
+    core = make_core(cell, sc)
     events = []
     for k in range(1, 800):
         events += core.step(k * 10 * MS)
@@ -421,14 +435,14 @@ def test_protective_distance_mirrors_the_margin_formula(cell):
     expected = s.human_speed_mps * (5 / 60 + s.planning_s + s.transport_s + 0.28) + s.position_uncertainty_m
     assert protective_distance_m(cell, "gp4-b1") == pytest.approx(expected)
     sc = parse_scenario({"seed": 0, "duration_s": 1.0, "intrusion": {"protective_distance_m": 0.3}})
-    assert SimCore(cell, sc).protective_m["gp4-b1"] == 0.3
+    assert make_core(cell, sc).protective_m["gp4-b1"] == 0.3
 
 
 def test_repeat_replays_the_actors(cell):
     sc = parse_scenario({"seed": 2, "duration_s": 3.0, "actors": [
         {"id": "p", "kind": "person", "path_m": [[2.6, 0.8], [2.6, 2.2]], "speed_mps": 1.5},
     ]})
-    once, again = SimCore(cell, sc), SimCore(cell, sc, repeat=True)
+    once, again = make_core(cell, sc), make_core(cell, sc, repeat=True)
     e_once, e_again = [], []
     for k in range(1, 800):
         e_once += once.step(k * 10 * MS)

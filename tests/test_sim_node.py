@@ -13,7 +13,8 @@ import zenoh
 
 from common.bus import SAFETY, Shutdown, now_ns, wait_for_liveliness, zenoh_config
 from common.config import load_cell
-from common.messages import IntrusionEvent, JointState, Permit, RobotStatus, WorldState, decode
+from common.messages import IntrusionEvent, JointState, RobotStatus, WorldState, decode
+from common.signing import SigningKey, sign_permit
 from conftest import wait_until
 from services.testbed_sim.node import SimOptions, run
 from services.testbed_sim.scenario import parse_scenario
@@ -42,7 +43,8 @@ class Collector:
 class PermitPump:
     """Publishes an allowed permit for every robot at 50 Hz from its own thread until stopped."""
 
-    def __init__(self, session, keys, robots, validity_s=0.06):
+    def __init__(self, session, keys, robots, key: SigningKey, validity_s=0.06):
+        self.key = key
         self.pubs = {r: session.declare_publisher(keys.permit(r), **SAFETY) for r in robots}
         self.validity_ns = int(validity_s * 1e9)
         self.running = threading.Event()
@@ -59,7 +61,7 @@ class PermitPump:
             if self.running.is_set():
                 t = now_ns()
                 for r, pub in self.pubs.items():
-                    pub.put(encode(Permit(stamp_ns=t, seq=seq, robot=r, allowed=True, reason="", valid_until_ns=t + self.validity_ns)))
+                    pub.put(encode(sign_permit(self.key, "testbed", stamp_ns=t, seq=seq, robot=r, allowed=True, reason="", valid_until_ns=t + self.validity_ns)))
                 self.last_sent_ns = now_ns()
                 seq += 1
             time.sleep(0.02)
@@ -77,16 +79,17 @@ def test_node_publishes_obeys_permits_and_stops_when_they_end(router):
     shutdown = Shutdown(install=False)
     options = SimOptions(joint_rate_hz=40.0, world_rate_hz=100.0)
     errors: list[BaseException] = []
+    key = SigningKey.generate()
 
     def target() -> None:
         try:
-            run(cell, scenario, router.client(), options, shutdown=shutdown)
+            run(cell, scenario, router.client(), options, shutdown=shutdown, trusted=key.keyring())
         except BaseException as exc:  # surfaced by the assertions below
             errors.append(exc)
 
     session = zenoh.open(zenoh_config(router.client()))
     collector = Collector(session, cell.keys)
-    pump = PermitPump(session, cell.keys, [r.id for r in cell.robots])
+    pump = PermitPump(session, cell.keys, [r.id for r in cell.robots], key)
     node = threading.Thread(target=target, daemon=True)
     node.start()
     try:

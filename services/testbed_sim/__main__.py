@@ -37,6 +37,9 @@ def main(argv: list[str]) -> int:
     from services.testbed_sim.scenario import check_against_cell, load_scenario
 
     cell = load_service_cell(args.cell)
+    if not cell.simulated:
+        raise UsageError(f"--cell {args.cell}: the cell {cell.name!r} is not simulated ([cell] simulated = false): "
+                         "the simulator never publishes joints for a real cell")
     scenario = load_scenario(args.scenario)
     check_against_cell(scenario, cell, args.scenario)
     try:

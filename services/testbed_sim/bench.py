@@ -18,7 +18,8 @@ import time
 import numpy as np
 
 from common.config import load_cell
-from common.messages import Permit, encode
+from common.messages import encode
+from common.signing import SigningKey, sign_permit
 from services.testbed_sim.core import SimCore
 from services.testbed_sim.scenario import load_scenario
 
@@ -28,14 +29,15 @@ _MS = 1_000_000
 def measure(cell_name: str, scenario_name: str, seconds: float, step_ms: float) -> dict:
     cell = load_cell(cell_name)
     sc = load_scenario(scenario_name)
-    core = SimCore(cell, sc)
+    key = SigningKey.generate()
+    core = SimCore(cell, sc, trusted=key.keyring())
     step_ns = int(step_ms * _MS)
     step_us, world_us, joints_us, world_bytes = [], [], [], []
     t = 0
     while t < seconds * 1e9:
         t += step_ns
         for rid in core.robot_ids:
-            core.on_permit(rid, Permit(stamp_ns=t, seq=0, robot=rid, allowed=True, reason="", valid_until_ns=t + 60 * _MS), t)
+            core.on_permit(rid, sign_permit(key, cell.name, stamp_ns=t, seq=t, robot=rid, allowed=True, reason="", valid_until_ns=t + 60 * _MS), t)
         a = time.perf_counter()
         core.step(t)
         b = time.perf_counter()

@@ -11,8 +11,10 @@ Robots. Each arm follows a looping pick-and-place program in joint space (minimu
 segments between waypoints solved once by inverse kinematics), parameterised by a path
 parameter s (seconds of nominal motion) with rate ds/dt in [0, speed_scale]. A robot behaves
 like one wired to a safety input: it moves only while it holds a permit with ``allowed`` and
-``valid_until_ns`` in the future, received no longer than ``permit_timeout_s`` ago. Without
-one (stop permit, expiry, timeout, malformed permit, or start-up) ds/dt falls to 0 at a
+``valid_until_ns`` in the future, received no longer than ``permit_timeout_s`` ago, and that
+permit passed the robot's :class:`common.signing.PermitVerifier` (signed by a trusted arbiter
+key, for this robot, newer than the last one accepted, not expired). Without one (stop permit,
+expiry, timeout, a refused or malformed permit, or start-up) ds/dt falls to 0 at a
 constant rate, reaching rest along its path within the stopping time (exactly the stopping
 time from full speed); with one again it accelerates back over ``resume_s``. Expiries are
 resolved at their exact instant, not at the next step.
@@ -27,7 +29,8 @@ scenario's override. The entry instant is
 refined by bisection between steps. One event per entry; after the actor has left by
 ``rearm_m`` more it can enter (and be reported) again.
 
-This module never imports zenoh.
+This module never imports zenoh. (The trust set of permit keys it is given may read key files:
+the node passes the cell's KeyDir; lockstep runs and tests pass a fixed Keyring.)
 """
 
 from __future__ import annotations
@@ -43,6 +46,7 @@ from scipy.optimize import least_squares
 
 from common.config import Cell
 from common.messages import IntrusionEvent, JointState, Permit, RobotStatus, WorldState
+from common.signing import Keyring, PermitVerifier, Trusted
 from services.testbed_sim import actors as act
 from services.testbed_sim.scenario import PersonSpec, ReachSpec, Scenario, ThrowSpec
 
@@ -379,6 +383,8 @@ class SimCore:
         program: the pick-and-place program every robot runs.
         repeat: replay the scenario's actors every ``duration_s`` (robots carry on); an actor
             inside a zone at the wrap counts as entering again at the wrap instant.
+        trusted: the arbiter's public permit keys (default: none, so every permit is refused
+            and the robots stay at rest).
     """
 
     def __init__(
@@ -393,8 +399,10 @@ class SimCore:
         resume_s: float = 0.5,
         program: PickPlaceProgram = DEFAULT_PROGRAM,
         repeat: bool = False,
+        trusted: Trusted | None = None,
     ) -> None:
         self.cell = cell
+        trusted = trusted if trusted is not None else Keyring()
         self.repeat = bool(repeat)
         self._duration_ns = int(round(scenario.duration_s * _NS))
         self.scenario = scenario
@@ -418,6 +426,7 @@ class SimCore:
                 resume_s=resume_s, permit_timeout_s=timeout_s, speed_scale=speed_scale,
             )
         self.robot_ids = [r.id for r in cell.robots]
+        self.verifiers = {rid: PermitVerifier(cell.name, rid, trusted) for rid in self.robot_ids}
         override = scenario.intrusion.protective_distance_m
         self.protective_m = {rid: (override if override is not None else protective_distance_m(cell, rid)) for rid in self.robot_ids}
         self.rearm_m = scenario.intrusion.rearm_m
@@ -475,18 +484,30 @@ class SimCore:
 
     # -- inputs ----------------------------------------------------------------------------------
 
-    def on_permit(self, robot: str, permit: Permit, recv_ns: int) -> bool:
-        """Hand a decoded permit to a robot. A permit naming another robot is rejected (stop)."""
+    def on_permit(self, robot: str, permit: Permit | object, recv_ns: int) -> bool:
+        """Hand a decoded message from a robot's permit key to the robot. Only a permit its
+        verifier accepts counts; any other (forged, replayed, for another robot, expired, not
+        a Permit) is refused and counted, and the robot stops. Returns whether it was accepted."""
         rc = self.robots[robot]
-        if permit.robot != robot:
+        verdict = self.verifiers[robot].accept(permit, recv_ns)
+        if verdict.refused:
             rc.revoke(recv_ns)
             return False
-        rc.on_permit(permit.allowed, permit.valid_until_ns, recv_ns)
+        rc.on_permit(verdict.allowed, permit.valid_until_ns, recv_ns)
         return True
 
     def on_bad_permit(self, robot: str, recv_ns: int) -> None:
-        """A permit that failed to decode arrived for a robot: treated as no permit (stop)."""
+        """A permit that failed to decode arrived for a robot: refused (counted), the robot stops."""
+        self.verifiers[robot].refuse("undecodable")
         self.robots[robot].revoke(recv_ns)
+
+    def refused_permits(self) -> dict[str, int]:
+        """Refused permits of every robot, by reason (common.signing.REFUSALS)."""
+        total: dict[str, int] = {}
+        for v in self.verifiers.values():
+            for reason, n in v.refused.items():
+                total[reason] = total.get(reason, 0) + n
+        return total
 
     # -- time ------------------------------------------------------------------------------------
 

@@ -7,8 +7,10 @@ Subscribes to every robot's permit (FIFO: no permit is skipped) and publishes, p
 ``sim/intrusion`` (STATE, BLOCK). Simulated time is the wall clock in ns, so ``sim_time_ns``
 and every stamp compare directly with the other services' stamps.
 
-A permit that fails to decode, is not a Permit, or names another robot is counted, logged
-(rate-limited) and treated as no permit: the robot stops. Never blocks in a Zenoh callback
+Only permits the robot's verifier accepts count (signed by a key of the cell's keys directory,
+for this robot, newer than the last, not expired: common.signing). A permit that fails to
+decode, is not a Permit, or is refused is counted, logged (rate-limited) and treated as no
+permit: the robot stops. Never blocks in a Zenoh callback
 (the Bus inbox does the hand-over); exits within a second of SIGTERM.
 """
 
@@ -16,13 +18,12 @@ from __future__ import annotations
 
 import logging
 import math
-import time
 from dataclasses import dataclass
 
 from common.realtime import settle_heap
 from common.bus import SAFETY, STATE, Bus, Shutdown, ZenohOptions, now_ns
 from common.config import Cell
-from common.messages import Permit
+from common.signing import Trusted, open_cell_keys
 from services.testbed_sim.core import SimCore, build_trajectory
 from services.testbed_sim.scenario import Scenario
 
@@ -55,18 +56,6 @@ class SimOptions:
             raise ValueError(f"duration_s must be > 0, got {self.duration_s}")
 
 
-class _RateLimitedLog:
-    def __init__(self, period_s: float = 5.0):
-        self._last: dict[str, float] = {}
-        self._period_s = period_s
-
-    def warning(self, cause: str, msg: str, *args: object) -> None:
-        t = time.monotonic()
-        if t - self._last.get(cause, -1e9) >= self._period_s:
-            self._last[cause] = t
-            log.warning(msg, *args)
-
-
 class _Ticker:
     """Fixed-rate deadlines that never pile up: after a stall it resumes from now."""
 
@@ -83,13 +72,14 @@ class _Ticker:
         return True
 
 
-def run(cell: Cell, scenario: Scenario, zopts: ZenohOptions, options: SimOptions, *, node_id: str = "main", shutdown: Shutdown | None = None) -> int:
-    """Run the simulated cell until shutdown (or options.duration_s). Returns an exit code."""
+def run(cell: Cell, scenario: Scenario, zopts: ZenohOptions, options: SimOptions, *, node_id: str = "main", shutdown: Shutdown | None = None,
+        trusted: Trusted | None = None) -> int:
+    """Run the simulated cell until shutdown (or options.duration_s). Returns an exit code.
+    ``trusted``: the arbiter's permit keys (default: the cell's keys directory, followed live)."""
     shutdown = shutdown or Shutdown(install=False)
     keys = cell.keys
     for r in cell.robots:  # solve the programs' IK before going on the bus
         build_trajectory(cell.robot_models[r.id])
-    warn = _RateLimitedLog()
     rejected = 0
     with Bus(zopts, keys, SERVICE, node_id, shutdown=shutdown) as bus:
         permit_subs = {rid: bus.subscribe(keys.permit(rid), name=rid) for rid in (r.id for r in cell.robots)}
@@ -103,6 +93,7 @@ def run(cell: Cell, scenario: Scenario, zopts: ZenohOptions, options: SimOptions
         core = SimCore(
             cell, scenario, options.seed, start_ns=start_ns, speed_scale=options.speed_scale,
             permit_timeout_s=options.permit_timeout_s, repeat=options.repeat,
+            trusted=trusted if trusted is not None else open_cell_keys(cell, log.warning).permit_keys(),
         )
         settle_heap()
         log.info(
@@ -137,13 +128,8 @@ def run(cell: Cell, scenario: Scenario, zopts: ZenohOptions, options: SimOptions
                 if item.error is not None:  # already counted and logged by the bus
                     rejected += 1
                     core.on_bad_permit(rid, item.recv_ns)
-                elif not isinstance(item.message, Permit) or not core.on_permit(rid, item.message, item.recv_ns):
-                    rejected += 1
-                    core.on_bad_permit(rid, item.recv_ns)
-                    warn.warning(
-                        f"wrong:{rid}", "robot %s: rejected a message on its permit key (%d rejected so far): %s; stopping",
-                        rid, rejected, type(item.message).__name__ if not isinstance(item.message, Permit) else f"permit for {item.message.robot!r}",
-                    )
+                elif not core.on_permit(rid, item.message, item.recv_ns):
+                    rejected += 1  # the robot's verifier counted and logged why
             t = now_ns()
             for ev in core.step(t):
                 intrusion_pub.put(ev)
@@ -164,7 +150,7 @@ def run(cell: Cell, scenario: Scenario, zopts: ZenohOptions, options: SimOptions
                 world_pub.put(core.world_state(seq_world))
                 seq_world += 1
         log.info(
-            "stopped after %.1f s: %d world states, %d intrusion events, %d permit messages rejected",
-            (now_ns() - start_ns) / 1e9, seq_world, len(core.intrusions), rejected,
+            "stopped after %.1f s: %d world states, %d intrusion events, %d permit messages rejected %s",
+            (now_ns() - start_ns) / 1e9, seq_world, len(core.intrusions), rejected, core.refused_permits(),
         )
     return 0
