@@ -68,7 +68,7 @@ def demo_stack_text(*, cell: str, router: str, scenario: str, sim_args: list[str
             "command = " + json.dumps(["python", "-m", "services.curtain_planner", "--cell", "{cell}", "--sensor", s, *planner_args.get(s, []), *rt("planner")]),
             f'ready = "alive/curtain_planner/{s}"', 'depends_on = ["router"]', "ready_timeout_s = 60", "",
             "[[services]]", f'name = "driver-{s}"', 'host = "local"',
-            "command = " + json.dumps(["python", "-m", "services.plc_driver", "--cell", "{cell}", "--sensor", s, *driver_args.get(s, []), *rt("driver")]),
+            "command = " + json.dumps(["python", "-m", "services.plc_driver", "--cell", "{cell}", "--sensor", s, "--device", "sim", *driver_args.get(s, []), *rt("driver")]),
             f'ready = "alive/plc_driver/{s}"', f'depends_on = ["router", "planner-{s}"]', "ready_timeout_s = 60", "",
         ]
         deps += [f"planner-{s}", f"driver-{s}"]

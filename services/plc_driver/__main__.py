@@ -18,7 +18,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--cell", default="testbed", help="cell TOML file or the name of one in deploy/cells (default: testbed)")
     ap.add_argument("--sensor", required=True, help="sensor id of the cell")
     ap.add_argument("--id", default=None, help="instance id (liveliness alive/plc_driver/<id>); must be the sensor id (default)")
-    ap.add_argument("--device", default="sim", choices=("sim",), help="device backend (default: sim)")
+    ap.add_argument("--device", default=None, choices=("sim",),
+                    help="device backend; required unless the cell declares itself simulated ([cell] simulated = true), where it defaults to sim")
     ap.add_argument("--decimate", type=int, default=1, metavar="N", help="simulated device at 1/N resolution (default 1: full)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the simulated noise and random curtains")
     ap.add_argument("--inject-fault", action="append", default=[], metavar="KIND@S", help="simulated fault after S seconds: galvo_stuck@5.0, laser_power_drop:0.5@3 (repeatable)")
@@ -40,6 +41,11 @@ def main(argv: list[str]) -> int:
         if f.kind not in FAULTS:
             raise UsageError(f"--inject-fault {f.kind!r}: one of {', '.join(FAULTS)}")
     cell = load_service_cell(args.cell)
+    if args.device is None:
+        if not cell.simulated:
+            raise UsageError(f"--device: required, the cell {cell.name!r} ({cell.path}) is not simulated; a real cell never images a simulated world by default "
+                             "(pass the sensor's device backend; --device sim runs, but the arbiter holds the robots it guards stopped)")
+        args.device = "sim"
     cfg = cell.sensor(args.sensor) if args.sensor in [s.id for s in cell.sensors] else None
     if cfg is None:
         raise ConfigError(cell.path, "sensors", args.sensor, f"one of {[s.id for s in cell.sensors]}")

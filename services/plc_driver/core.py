@@ -260,7 +260,7 @@ class DriverCore:
             seq, age = c.seq, max(0, df.capture_ns - c.stamp_ns)
         self._det_seq += 1
         return Detection(
-            stamp_ns=df.capture_ns, seq=self._det_seq, sensor=self.sensor_id, frame_seq=self.frame_seq,
+            stamp_ns=df.capture_ns, seq=self._det_seq, sensor=self.sensor_id, device=self.device.kind, frame_seq=self.frame_seq,
             curtain_seq=seq, capture_ns=df.capture_ns, kind="safety",
             points_world=hits.points_world[keep].astype(np.float32), intensities=np.clip(hits.intensities[keep], 0, 1),
             owners=hits_owners, robots=robots, curtain_age_ns=int(age),
@@ -295,7 +295,7 @@ class DriverCore:
         self._health_seq += 1
         h = self.health
         return Health(
-            stamp_ns=int(now_ns), seq=self._health_seq, sensor=self.sensor_id, laser_on=h.laser_on,
+            stamp_ns=int(now_ns), seq=self._health_seq, sensor=self.sensor_id, device=self.device.kind, laser_on=h.laser_on,
             laser_ok=h.laser_ok, galvo_ok=h.galvo_ok, last_reference_ns=h.last_reference_ns,
             fault=h.fault if h.fault is not None else (None if h.learned else "reference check pending"),
             reference_intensity=h.reference_intensity,

@@ -54,6 +54,7 @@ class Device(Protocol):
     """A programmable light curtain: camera + laser on a galvo."""
 
     model: SensorModel  # geometry at the device's own resolution (rows x cols)
+    kind: str  # "sim" | "replay" | "hardware" (common.messages.DeviceKind), named in every Detection and Health
 
     @property
     def rows(self) -> int: ...

@@ -150,6 +150,8 @@ def _same_structure(a: list[Solid], b: list[Solid]) -> bool:
 class SimDevice:
     """A simulated PLC device (see the module docstring for the physics and the stable API)."""
 
+    kind = "sim"  # Detection.device / Health.device: never vouches for a cell that is not simulated
+
     def __init__(
         self,
         sensor_model: SensorModel,
