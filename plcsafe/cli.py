@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "deploy": ("deploy.systemd:main", "render deployment files (systemd units)"),
     "demo": ("deploy.demo:main", "run the simulated testbed end to end and write a report"),
     "check-config": ("common.config:check_main", "validate a cell configuration file"),
+    "keys": ("common.signing_cli:main", "make, rotate and revoke the cell's permit and operator signing keys"),
 }
 
 # plcsafe bench <name> -> (target, one-line help); every benchmark prints JSON with --json
@@ -39,6 +40,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "instrument": ("deploy.instrument.bench:main", "PLC placement search"),
     "latency": ("deploy.experiments:latency_main", "the paper's latency table, in simulation"),
     "accuracy": ("deploy.experiments:accuracy_main", "the paper's detection table, in simulation"),
+    "signing": ("lab.bench.signing:main", "sign and verify cost per permit (Ed25519)"),
 }
 
 

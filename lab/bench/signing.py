@@ -1,0 +1,92 @@
+"""``plcsafe bench signing [--json]``: what signing and verifying one permit costs.
+
+Times, per permit, the arbiter's side (:func:`common.signing.sign_permit`: canonical bytes,
+Ed25519 signature, the Permit model) and the robot's side (:meth:`PermitVerifier.accept` of the
+decoded message: key lookup, canonical bytes, Ed25519 verification, sequence and expiry checks),
+and the whole robot path from the wire (decode + accept). Median and p99 over ``--permits``
+single calls, in microseconds, beside the machine-speed probe. Target (issue 16): sign and
+verify <= 50 us each, so that 50 Hz per robot costs well under 1 % of a core per robot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+from common.messages import encode
+from common.signing import PermitVerifier, SigningKey, sign_permit
+from lab.probe import probe_record
+
+TARGET_US = 50.0
+
+
+def measure(permits: int) -> dict:
+    """Time sign, verify and decode+verify of ``permits`` distinct permits (one call each)."""
+    key = SigningKey.generate()
+    verifier = PermitVerifier("testbed", "gp4-a1", key.keyring())
+    now = time.time_ns()
+    signed, sign_us = [], []
+    for i in range(permits):
+        a = time.perf_counter_ns()
+        p = sign_permit(key, "testbed", stamp_ns=now, seq=now + i, robot="gp4-a1", allowed=True, reason="running", valid_until_ns=now + 10**12)
+        sign_us.append((time.perf_counter_ns() - a) / 1e3)
+        signed.append(p)
+    verify_us = []
+    for p in signed:
+        a = time.perf_counter_ns()
+        verdict = verifier.accept(p, now)
+        verify_us.append((time.perf_counter_ns() - a) / 1e3)
+        if verdict.refused:
+            raise RuntimeError(f"bench permit refused: {verdict.refused}")
+    wire_verifier = PermitVerifier("testbed", "gp4-a1", key.keyring())
+    payloads = [encode(p) for p in signed]
+    wire_us = []
+    for payload in payloads:
+        a = time.perf_counter_ns()
+        verdict = wire_verifier.accept(payload, now)
+        wire_us.append((time.perf_counter_ns() - a) / 1e3)
+        if verdict.refused:
+            raise RuntimeError(f"bench permit refused: {verdict.refused}")
+
+    def stats(xs: list[float]) -> dict:
+        return {"median": round(float(np.median(xs)), 1), "p99": round(float(np.percentile(xs, 99)), 1)}
+
+    s, v, w = stats(sign_us), stats(verify_us), stats(wire_us)
+    return {
+        "algorithm": "Ed25519 (cryptography, OpenSSL)",
+        "permits": permits,
+        "sign_us": s,
+        "verify_us": v,
+        "decode_verify_us": w,
+        "payload_bytes": len(payloads[0]),
+        "target_us": TARGET_US,
+        "within_target": s["p99"] <= TARGET_US and v["p99"] <= TARGET_US,
+        "probe": probe_record(),
+    }
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="plcsafe bench signing", description=__doc__.splitlines()[0])
+    ap.add_argument("--permits", type=int, default=5000, help="permits signed and verified (default 5000)")
+    ap.add_argument("--json", action="store_true", help="print JSON")
+    args = ap.parse_args(argv)
+    if args.permits < 100:
+        print("error: --permits must be >= 100", file=sys.stderr)
+        return 2
+    r = measure(args.permits)
+    if args.json:
+        print(json.dumps(r, indent=2))
+        return 0
+    print(f"{r['algorithm']}, {r['permits']} permits of {r['payload_bytes']} bytes (probe {r['probe']['loop_3m_s']} s):")
+    for name in ("sign_us", "verify_us", "decode_verify_us"):
+        print(f"  {name[:-3]:<14} median {r[name]['median']:6.1f} us   p99 {r[name]['p99']:6.1f} us")
+    print(f"  target <= {TARGET_US:g} us each: {'met' if r['within_target'] else 'MISSED'} (p99)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
