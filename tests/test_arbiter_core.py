@@ -605,3 +605,82 @@ def test_the_compiled_mapping_equals_the_numpy_formulation(seed, stale_a1, margi
     assert sorted(got) == sorted(want)
     for robot_id in want:
         assert (got[robot_id] == want[robot_id]).all()
+
+
+# ------------------------------------------------------------------ signed permits, authenticated resets
+
+
+def test_every_permit_is_signed_with_a_growing_seq_and_verifies_on_the_robot_side():
+    from common.signing import PermitVerifier
+
+    clock = running(Clock())
+    arb = clock.arbiter
+    robot_side = PermitVerifier(clock.cell.name, "gp4-a1", arb.signer.keyring())
+    permits = [arb.permit("gp4-a1", clock.now) for _ in range(3)]
+    assert [robot_side.accept(p, clock.now).allowed for p in permits] == [True, True, True]
+    assert permits[0].seq >= clock.now and permits[0].seq < permits[1].seq < permits[2].seq
+    withdrawn = arb.permit("gp4-a1", clock.now, withdraw="arbiter shutting down")
+    verdict = robot_side.accept(withdrawn, clock.now)
+    assert not verdict.refused and not verdict.allowed and withdrawn.reason == "arbiter shutting down"
+    assert arb.permitted("gp4-a1")  # withdrawing one permit message changes no state
+
+
+def test_a_reset_that_is_not_authenticated_is_refused_and_recorded():
+    from common.signing import SigningKey, sign_reset
+
+    cell = cell_variant(resume="manual")
+    clock = Clock(cell)
+    clock.frame()
+    clock.report_stopped()
+    clock.frames(60)
+    arb = clock.arbiter
+    forged = sign_reset(SigningKey.generate(), cell.name, robot="gp4-a1", operator="alice", stamp_ns=clock.now)
+    acts = arb.on_reset(forged, clock.now)
+    assert not acts.replies[0].accepted and "not authenticated" in acts.replies[0].reason and "unknown_key" in acts.replies[0].reason
+    assert acts.records == [{"event": "reset", "stamp_ns": clock.now, "robot": "gp4-a1", "operator": "alice",
+                             "key_id": forged.key_id, "accepted": False, "reason": acts.replies[0].reason}]
+    genuine = reset("gp4-a1", clock.now, operator="alice")
+    impostor = genuine.model_copy(update={"operator": "bob"})  # alice's signature, bob's name
+    assert "not authenticated" in arb.on_reset(impostor, clock.now).replies[0].reason
+    assert not arb.permitted("gp4-a1")
+    acts = arb.on_reset(genuine, clock.now)
+    assert acts.replies[0].accepted and arb.permitted("gp4-a1")
+    assert acts.records[0]["operator"] == "alice" and acts.records[0]["accepted"]
+    replayed = arb.on_reset(genuine, clock.now).replies[0]
+    assert not replayed.accepted and "not_newer" in replayed.reason
+
+
+# ------------------------------------------------------------------ simulated devices on a real cell
+
+
+def test_a_real_cell_runs_on_hardware_devices_only():
+    clock = Clock(cell_variant(simulated=False))
+    clock.frame()
+    clock.report_stopped()
+    clock.frames(clock.cell.safety.resume_clear_frames + 2)  # device "sim": never vouches here
+    assert not any(clock.permitted().values())
+    assert all("simulated_device" in clock.arbiter.blocking(r, clock.now) for r in ALL)
+    clock.frames(clock.cell.safety.resume_clear_frames + 2, device="hardware")
+    assert all(clock.permitted().values())
+
+
+def test_a_simulated_device_never_vouches_for_a_real_cell():
+    clock = Clock(cell_variant(simulated=False))
+    clock.frames(clock.cell.safety.resume_clear_frames + 2, device="hardware")
+    clock.report_stopped()
+    clock.frames(clock.cell.safety.resume_clear_frames + 2, device="hardware")
+    assert all(clock.permitted().values())
+    clock.frame(device="sim")  # e.g. a driver restarted on a simulated device
+    assert not any(clock.permitted().values())
+    incidents = [i for i in clock.incidents() if i.robot_stopped_ns == 0]
+    assert {i.cause for i in incidents[-4:]} == {"simulated_device"}
+    assert "not simulated" in incidents[-1].detail and "'sim'" in incidents[-1].detail
+    assert "simulated_device" in clock.arbiter.blocking("gp4-a1", clock.now)
+    # Health alone says so as well
+    clock.arbiter.on_health(health("plc-red", clock.now, device="replay"), clock.now)
+    assert "'replay' device" in clock.arbiter.blocking("gp4-b1", clock.now)
+
+
+def test_a_simulated_cell_accepts_simulated_devices():
+    clock = running(Clock())
+    assert clock.cell.simulated and all(clock.permitted().values())

@@ -27,12 +27,14 @@ def base_cell() -> Cell:
     return cell
 
 
-def cell_variant(robots: Optional[dict[str, dict]] = None, **safety) -> Cell:
-    """The testbed cell with some safety fields (and per-robot overrides) replaced."""
+def cell_variant(robots: Optional[dict[str, dict]] = None, *, simulated: bool = True, **safety) -> Cell:
+    """The testbed cell with some safety fields (and per-robot overrides) replaced; with
+    ``simulated=False`` a cell that does not declare itself simulated (a real cell)."""
     base = base_cell()
     doc = base.doc
     new_robots = [r.model_copy(update=(robots or {}).get(r.id, {})) for r in doc.robots]
-    doc = doc.model_copy(update={"safety": doc.safety.model_copy(update=safety), "robots": new_robots})
+    doc = doc.model_copy(update={"safety": doc.safety.model_copy(update=safety), "robots": new_robots,
+                                 "cell": doc.cell.model_copy(update={"simulated": simulated})})
     cell = Cell(base.path, doc)
     cell.__dict__["robot_models"] = base.robot_models
     return cell

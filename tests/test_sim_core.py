@@ -464,3 +464,34 @@ def test_protective_distance_follows_strict_and_fixed_modes(tmp_path):
     assert protective_distance_m(strict, "gp4-a1") == pytest.approx(s.human_speed_mps * (1 / 60 + s.planning_s + s.transport_s + 0.28) + s.position_uncertainty_m)
     path.write_text(text.replace('margin_mode = "computed"', 'margin_mode = "fixed"'))
     assert protective_distance_m(load_cell(path), "gp4-a1") == pytest.approx(0.30)
+
+
+# --------------------------------------------------------------------------- signed permits
+
+
+def test_only_verified_permits_move_a_robot_and_refusals_are_counted(cell, empty):
+    core = make_core(cell, empty)
+    rogue = SigningKey.generate()
+    genuine = permit("gp4-a1", 0)
+    assert core.on_permit("gp4-a1", genuine, 0)
+    t = S
+    core.step(t)  # the permit lapsed long ago: at rest
+    for _ in range(50):  # 1 s of a rogue at 50 Hz: forged, replayed, misdirected, tampered
+        t += 20 * MS
+        assert not core.on_permit("gp4-a1", sign_permit(rogue, "testbed", stamp_ns=t, seq=t, robot="gp4-a1", allowed=True, reason="", valid_until_ns=t + S), t)
+        assert not core.on_permit("gp4-a1", genuine, t)  # replayed
+        assert not core.on_permit("gp4-a1", permit("gp4-a2", t), t)
+        assert not core.on_permit("gp4-a1", permit("gp4-a1", t, allowed=False).model_copy(update={"allowed": True}), t)
+        core.step(t)
+        assert core.robots["gp4-a1"].mode == "stopped"
+    assert core.refused_permits() == {"unknown_key": 50, "not_newer": 50, "other_robot": 50, "bad_signature": 50}
+    assert core.on_permit("gp4-a1", permit("gp4-a1", t), t)
+    core.step(t + 10 * MS)
+    assert core.robots["gp4-a1"].mode == "moving"
+
+
+def test_a_core_given_no_keys_trusts_no_permit(cell, empty):
+    core = SimCore(cell, empty)
+    assert not core.on_permit("gp4-a1", permit("gp4-a1", 0), 0)
+    core.step(100 * MS)
+    assert core.robots["gp4-a1"].mode == "stopped" and core.refused_permits() == {"unknown_key": 1}
