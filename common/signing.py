@@ -54,10 +54,13 @@ __all__ = [
     "REFUSALS",
     "RESET_MAX_AGE_S",
     "SigningKey",
+    "Trusted",
     "Keyring",
     "KeyDir",
     "PermitVerifier",
+    "Verdict",
     "ResetVerifier",
+    "load_public_key",
     "key_id_of",
     "permit_bytes",
     "reset_bytes",
@@ -66,6 +69,7 @@ __all__ = [
     "next_seq",
     "cell_keys_dir",
     "ensure_dev_keys",
+    "open_cell_keys",
 ]
 
 # Domain separation: a signature over one kind of message never verifies as another.
@@ -298,6 +302,8 @@ class KeyDir:
                 log.info("keys %s: signing permits with key %s", self.path, signing.key_id)
             self._signing, self._signing_error = signing, None
         except ConfigError as exc:
+            if self._signing is not None:  # keep signing with the key that worked, and say why
+                log.error("keys %s: %s; still signing with key %s", self.path, exc, self._signing.key_id)
             self._signing_error = exc  # a robot side has no private key: fine until current()
         return True
 

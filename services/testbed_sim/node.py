@@ -81,6 +81,7 @@ def run(cell: Cell, scenario: Scenario, zopts: ZenohOptions, options: SimOptions
     for r in cell.robots:  # solve the programs' IK before going on the bus
         build_trajectory(cell.robot_models[r.id])
     rejected = 0
+    trusted = trusted if trusted is not None else open_cell_keys(cell, log.warning).permit_keys()
     with Bus(zopts, keys, SERVICE, node_id, shutdown=shutdown) as bus:
         permit_subs = {rid: bus.subscribe(keys.permit(rid), name=rid) for rid in (r.id for r in cell.robots)}
         robot_of = {id(sub): rid for rid, sub in permit_subs.items()}
@@ -93,7 +94,7 @@ def run(cell: Cell, scenario: Scenario, zopts: ZenohOptions, options: SimOptions
         core = SimCore(
             cell, scenario, options.seed, start_ns=start_ns, speed_scale=options.speed_scale,
             permit_timeout_s=options.permit_timeout_s, repeat=options.repeat,
-            trusted=trusted if trusted is not None else open_cell_keys(cell, log.warning).permit_keys(),
+            trusted=trusted,
         )
         settle_heap()
         log.info(
