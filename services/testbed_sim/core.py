@@ -493,7 +493,7 @@ class SimCore:
         if verdict.refused:
             rc.revoke(recv_ns)
             return False
-        rc.on_permit(verdict.allowed, permit.valid_until_ns, recv_ns)
+        rc.on_permit(verdict.allowed, verdict.valid_until_ns, recv_ns)
         return True
 
     def on_bad_permit(self, robot: str, recv_ns: int) -> None:
