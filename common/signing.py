@@ -1,7 +1,8 @@
 """Signed permits and resets: what is signed, how it is signed, and how a receiver checks it.
 
 Every Permit is signed by the stop arbiter and every ResetRequest by the operator who sends it
-(Ed25519). The signature covers fixed, length-prefixed bytes (:func:`permit_bytes`,
+(Ed25519: signed and verified by libsodium through PyNaCl, which verifies in about half the
+time OpenSSL takes; key files are read and written with ``cryptography``). The signature covers fixed, length-prefixed bytes (:func:`permit_bytes`,
 :func:`reset_bytes`), never the msgpack encoding, so a robot bridge in any language can rebuild
 them. A receiver accepts a permit only when it names its own robot, carries a trusted key id,
 verifies, has a sequence newer than the last one it accepted and has not expired:
@@ -39,9 +40,10 @@ from pathlib import Path
 from typing import Callable, Mapping, Optional, Protocol
 from urllib.parse import quote, unquote
 
-from cryptography.exceptions import InvalidSignature
+import nacl.signing
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+from nacl.exceptions import BadSignatureError
 
 from common.errors import ConfigError, DecodeError
 from common.messages import Permit, ResetRequest, decode
@@ -61,6 +63,7 @@ __all__ = [
     "Verdict",
     "ResetVerifier",
     "load_public_key",
+    "verify_key",
     "key_id_of",
     "permit_bytes",
     "reset_bytes",
@@ -130,8 +133,18 @@ def next_seq(last_seq: int, now_ns: int) -> int:
 
 def key_id_of(public_key: Ed25519PublicKey) -> str:
     """16 hex digits naming a public key: the start of SHA-256 over its raw 32 bytes."""
-    raw = public_key.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
-    return hashlib.sha256(raw).hexdigest()[:16]
+    return hashlib.sha256(_raw_public(public_key)).hexdigest()[:16]
+
+
+def _raw_public(public_key: Ed25519PublicKey) -> bytes:
+    return public_key.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
+
+
+def verify_key(public_key: Ed25519PublicKey | nacl.signing.VerifyKey) -> nacl.signing.VerifyKey:
+    """The libsodium verifier of a public key (trust sets hold these, made once per key)."""
+    if isinstance(public_key, nacl.signing.VerifyKey):
+        return public_key
+    return nacl.signing.VerifyKey(_raw_public(public_key))
 
 
 @dataclass(frozen=True)
@@ -140,6 +153,11 @@ class SigningKey:
 
     private_key: Ed25519PrivateKey
     key_id: str
+    _signer: nacl.signing.SigningKey = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        seed = self.private_key.private_bytes(serialization.Encoding.Raw, serialization.PrivateFormat.Raw, serialization.NoEncryption())
+        object.__setattr__(self, "_signer", nacl.signing.SigningKey(seed))
 
     @classmethod
     def generate(cls) -> "SigningKey":
@@ -164,7 +182,7 @@ class SigningKey:
 
     def sign(self, data: bytes) -> bytes:
         """The 64-byte Ed25519 signature of data."""
-        return self.private_key.sign(data)
+        return self._signer.sign(data).signature
 
     def current(self) -> "SigningKey":
         """The key to sign with now (a fixed key is always itself; see KeyDir.current)."""
@@ -172,7 +190,7 @@ class SigningKey:
 
     def keyring(self, owner: str = "") -> "Keyring":
         """A keyring trusting only this key (for lockstep runs and tests)."""
-        return Keyring({self.key_id: (owner, self.public_key)})
+        return Keyring({self.key_id: (owner, verify_key(self.public_key))})
 
     def write(self, directory: Path, stem: str) -> tuple[Path, Path]:
         """Write ``<stem>.key`` (0600) and ``<stem>.pub`` into directory; never overwrites."""
@@ -205,20 +223,24 @@ def load_public_key(path: Path) -> Ed25519PublicKey:
     return key
 
 
+PublicKey = Ed25519PublicKey | nacl.signing.VerifyKey
+
+
 class Trusted(Protocol):
     """What a verifier asks of its trust set: the owner and public key of a key id, or None."""
 
-    def get(self, key_id: str) -> Optional[tuple[str, Ed25519PublicKey]]: ...
+    def get(self, key_id: str) -> Optional[tuple[str, PublicKey]]: ...
 
 
 @dataclass(frozen=True)
 class Keyring:
-    """An immutable trust set: key id -> (owner name, public key). Owner is the operator's name
-    for operator keys and '' for permit keys."""
+    """An immutable trust set: key id -> (owner name, public key, best as a libsodium
+    VerifyKey: see :func:`verify_key`). Owner is the operator's name for operator keys and ''
+    for permit keys."""
 
-    keys: Mapping[str, tuple[str, Ed25519PublicKey]] = field(default_factory=dict)
+    keys: Mapping[str, tuple[str, PublicKey]] = field(default_factory=dict)
 
-    def get(self, key_id: str) -> Optional[tuple[str, Ed25519PublicKey]]:
+    def get(self, key_id: str) -> Optional[tuple[str, PublicKey]]:
         return self.keys.get(key_id)
 
     def __len__(self) -> int:
@@ -230,7 +252,7 @@ class Keyring:
         keys = {}
         for p in sorted(paths):
             pub = load_public_key(p)
-            keys[key_id_of(pub)] = (unquote(p.stem) if named else "", pub)
+            keys[key_id_of(pub)] = (unquote(p.stem) if named else "", verify_key(pub))
         return cls(keys)
 
 
@@ -338,7 +360,7 @@ class KeyDir:
             raise self._signing_error or ConfigError(self.permit_dir, "<dir>", "<empty>", "a private permit key; run 'plcsafe keys init'")
         return self._signing
 
-    def _lookup(self, ring: str, key_id: str) -> Optional[tuple[str, Ed25519PublicKey]]:
+    def _lookup(self, ring: str, key_id: str) -> Optional[tuple[str, PublicKey]]:
         self.refresh()
         entry = getattr(self, ring).get(key_id)
         if entry is None:  # a key just installed is seen at once (looked for at most 10 times a second)
@@ -349,7 +371,7 @@ class KeyDir:
                 entry = getattr(self, ring).get(key_id)
         return entry
 
-    def get(self, key_id: str) -> Optional[tuple[str, Ed25519PublicKey]]:
+    def get(self, key_id: str) -> Optional[tuple[str, PublicKey]]:
         """Trusted permit key (the robot side's trust set)."""
         return self._lookup("_permit", key_id)
 
@@ -434,7 +456,7 @@ class KeyDir:
 class _Operators:
     keydir: KeyDir
 
-    def get(self, key_id: str) -> Optional[tuple[str, Ed25519PublicKey]]:
+    def get(self, key_id: str) -> Optional[tuple[str, PublicKey]]:
         return self.keydir._lookup("_operators", key_id)
 
 
@@ -496,11 +518,11 @@ def sign_reset(key: SigningKey, cell: str, *, robot: str, operator: str, stamp_n
     return ResetRequest(stamp_ns=stamp_ns, seq=seq, robot=robot, operator=operator, key_id=key.key_id, signature=sig)
 
 
-def _verify(public_key: Ed25519PublicKey, signature: bytes, data: bytes) -> bool:
+def _verify(public_key: PublicKey, signature: bytes, data: bytes) -> bool:
     try:
-        public_key.verify(signature, data)
+        verify_key(public_key).verify(data, signature)
         return True
-    except InvalidSignature:
+    except BadSignatureError:
         return False
 
 
