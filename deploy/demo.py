@@ -80,7 +80,7 @@ def demo_stack_text(*, cell: str, router: str, scenario: str, sim_args: list[str
             "command = " + json.dumps(["python", "-m", "services.curtain_planner", "--cell", "{cell}", "--sensor", s, *planner_args.get(s, []), *rt("planner")]),
             f'ready = "alive/curtain_planner/{s}"', 'depends_on = ["router"]', "ready_timeout_s = 60", f'identity = "planner.{s}"', "",
             "[[services]]", f'name = "driver-{s}"', 'host = "local"',
-            "command = " + json.dumps(["python", "-m", "services.plc_driver", "--cell", "{cell}", "--sensor", s, *driver_args.get(s, []),
+            "command = " + json.dumps(["python", "-m", "services.plc_driver", "--cell", "{cell}", "--sensor", s, "--device", "sim", *driver_args.get(s, []),
                                        *(["--publish-raw"] if record else []), *rt("driver")]),
             f'ready = "alive/plc_driver/{s}"', "depends_on = " + json.dumps(["router", f"planner-{s}", *(["recorder"] if record else [])]),
             "ready_timeout_s = 60", f'identity = "driver.{s}"', "",

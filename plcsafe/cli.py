@@ -31,6 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "check-config": ("common.config:check_main", "validate a cell configuration file"),
     "record": ("lab.record:record_main", "record a cell's traffic to MCAP (continuous, rotated, or per incident)"),
     "play": ("lab.record:play_main", "republish MCAP recordings at their recorded pace"),
+    "keys": ("common.signing_cli:main", "make, rotate and revoke the cell's permit and operator signing keys"),
 }
 
 # plcsafe bench <name> -> (target, one-line help); every benchmark prints JSON with --json
@@ -46,6 +47,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "accuracy": ("deploy.experiments:accuracy_main", "the paper's detection table, in simulation"),
     "tls": ("lab.tls_bench:main", "permit latency over plain TCP vs mTLS + access control"),
     "record": ("lab.record_bench:main", "safety-path latency at demo traffic with and without the recorder"),
+    "signing": ("lab.bench.signing:main", "sign and verify cost per permit (Ed25519)"),
 }
 
 

@@ -18,7 +18,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--cell", default="testbed", help="cell TOML file or the name of one in deploy/cells (default: testbed)")
     ap.add_argument("--sensor", required=True, help="sensor id of the cell")
     ap.add_argument("--id", default=None, help="instance id (liveliness alive/plc_driver/<id>); must be the sensor id (default)")
-    ap.add_argument("--device", default="sim", metavar="sim|replay:FILE", help="device backend: the simulator (default), or replay:FILE to play back the frames of an MCAP recording made with --publish-raw (docs/recording.md)")
+    ap.add_argument("--device", default=None, metavar="sim|replay:FILE",
+                    help="device backend: the simulator, or replay:FILE to play back the frames of an MCAP recording made with --publish-raw "
+                         "(docs/recording.md); required unless the cell declares itself simulated ([cell] simulated = true), where it defaults to sim")
     ap.add_argument("--publish-raw", action="store_true", help="also publish every frame as imaged on sensor/<id>/raw (for recordings and the replay device)")
     ap.add_argument("--decimate", type=int, default=1, metavar="N", help="simulated device at 1/N resolution (default 1: full)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the simulated noise and random curtains")
@@ -30,11 +32,6 @@ def main(argv: list[str]) -> int:
         raise UsageError(f"--id {args.id!r}: a driver's instance id is its sensor id ({args.sensor!r})")
     if args.decimate < 1:
         raise UsageError(f"--decimate {args.decimate}: must be >= 1")
-    replay = args.device.partition(":")[2] if args.device.startswith("replay:") else None
-    if args.device != "sim" and not replay:
-        raise UsageError(f"--device {args.device!r}: 'sim' or 'replay:FILE'")
-    if replay and (args.decimate != 1 or args.inject_fault):
-        raise UsageError(f"--device {args.device}: --decimate and --inject-fault are for the simulator (a recording fixes the resolution and holds its faults)")
     from services.plc_driver.devices.sim import FAULTS
     from services.plc_driver.node import FaultPlan
 
@@ -46,6 +43,16 @@ def main(argv: list[str]) -> int:
         if f.kind not in FAULTS:
             raise UsageError(f"--inject-fault {f.kind!r}: one of {', '.join(FAULTS)}")
     cell = load_service_cell(args.cell)
+    if args.device is None:
+        if not cell.simulated:
+            raise UsageError(f"--device: required, the cell {cell.name!r} ({cell.path}) is not simulated; a real cell never images a simulated world by default "
+                             "(pass the sensor's device backend; --device sim runs, but the arbiter holds the robots it guards stopped)")
+        args.device = "sim"
+    replay = args.device.partition(":")[2] if args.device.startswith("replay:") else None
+    if args.device != "sim" and not replay:
+        raise UsageError(f"--device {args.device!r}: 'sim' or 'replay:FILE'")
+    if replay and (args.decimate != 1 or args.inject_fault):
+        raise UsageError(f"--device {args.device}: --decimate and --inject-fault are for the simulator (a recording fixes the resolution and holds its faults)")
     cfg = cell.sensor(args.sensor) if args.sensor in [s.id for s in cell.sensors] else None
     if cfg is None:
         raise ConfigError(cell.path, "sensors", args.sensor, f"one of {[s.id for s in cell.sensors]}")
