@@ -149,7 +149,7 @@ class _NoContext:
 
 
 def test_valid_detections_take_the_fast_path(monkeypatch):
-    det = m.Detection(stamp_ns=1, seq=1, sensor="plc-blue", frame_seq=3, curtain_seq=2, capture_ns=1, kind="safety",
+    det = m.Detection(stamp_ns=1, seq=1, sensor="plc-blue", device="sim", frame_seq=3, curtain_seq=2, capture_ns=1, kind="safety",
                       points_world=np.ones((4, 3)), intensities=np.full(4, 0.5), owners=[0, -1, 0, 0], robots=["gp4-a1"],
                       curtain_age_ns=5, healthy=True)
     calls, checked = [], []
@@ -167,7 +167,7 @@ def test_valid_detections_take_the_fast_path(monkeypatch):
 
 @pytest.mark.parametrize("name", sorted(ARRAYS))
 def test_a_python_side_array_never_skips_the_generic_validator(name):
-    raw = msgpack.unpackb(m.encode(m.Detection(stamp_ns=1, seq=1, sensor="s", frame_seq=0, curtain_seq=0, capture_ns=0, kind="safety",
+    raw = msgpack.unpackb(m.encode(m.Detection(stamp_ns=1, seq=1, sensor="s", device="sim", frame_seq=0, curtain_seq=0, capture_ns=0, kind="safety",
                                                points_world=np.zeros((1, 3)), intensities=[0.5], owners=[0], robots=["r"],
                                                curtain_age_ns=0, healthy=True)), raw=False)
     raw.pop("schema")

@@ -22,7 +22,7 @@ K = CELL.keys
 
 
 def health(seq: int, stamp_ns: int) -> bytes:
-    return encode(Health(stamp_ns=stamp_ns, seq=seq, sensor="plc-blue", laser_on=True, laser_ok=True, galvo_ok=True,
+    return encode(Health(stamp_ns=stamp_ns, seq=seq, sensor="plc-blue", device="sim", laser_on=True, laser_ok=True, galvo_ok=True,
                          last_reference_ns=0, fault=None))
 
 
@@ -37,7 +37,7 @@ def entry(key: str, t_ns: int, data: bytes) -> Entry:
 
 
 def test_peek_reads_schema_stamp_and_seq_without_decoding():
-    assert peek(health(7, 123)) == ("plcsafe/Health@1", 123, 7)
+    assert peek(health(7, 123)) == (Health.SCHEMA, 123, 7)
     assert peek(b"\x01\x02garbage") == (None, 0, 0)
 
 

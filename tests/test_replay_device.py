@@ -89,4 +89,4 @@ def test_a_recording_without_raw_frames_is_refused_with_the_reason(tmp_path):
 def _health():
     from common.messages import Health
 
-    return Health(stamp_ns=1, seq=1, sensor=SENSOR, laser_on=True, laser_ok=True, galvo_ok=True, last_reference_ns=0, fault=None)
+    return Health(stamp_ns=1, seq=1, sensor=SENSOR, device="sim", laser_on=True, laser_ok=True, galvo_ok=True, last_reference_ns=0, fault=None)

@@ -326,7 +326,8 @@ def test_rogue_permits_do_not_move_the_robot(pki, tls_router):
     gp4-a1 at 50 Hz. Without a certificate it is refused; with an operator's, gp4-a1 never
     moves; the same permits from the arbiter's identity do move it (the experiment can fail)."""
     from common.bus import wait_for_liveliness
-    from common.messages import Permit, decode, encode
+    from common.messages import decode, encode
+    from common.signing import ensure_dev_keys, sign_permit
 
     port, _ = tls_router
     sim = subprocess.Popen([sys.executable, "-m", "services.testbed_sim", "--cell", "testbed", "--id", "main",
@@ -339,14 +340,16 @@ def test_rogue_permits_do_not_move_the_robot(pki, tls_router):
             modes = lambda: {decode(p).mode for p in status.payloads()}  # noqa: E731
             assert wait_until(lambda: len(status.payloads()) >= 3, 10.0) and modes() == {"stopped"}
 
+            # genuinely signed permits (the simulator's development key, run/keys): the access
+            # control alone must keep the operator's from the robot
+            key = ensure_dev_keys(REPO / "run" / "keys", announce=lambda _: None).current()
+
             def flood(session, seconds: float) -> None:
                 end = time.monotonic() + seconds
-                seq = 0
                 while time.monotonic() < end:
                     now = time.time_ns()
-                    session.put(KEYS.permit("gp4-a1"), encode(Permit(stamp_ns=now, seq=seq, robot="gp4-a1", allowed=True,
-                                                                      reason="rogue", valid_until_ns=now + 60_000_000)))
-                    seq += 1
+                    session.put(KEYS.permit("gp4-a1"), encode(sign_permit(key, "testbed", stamp_ns=now, seq=now, robot="gp4-a1", allowed=True,
+                                                                          reason="rogue", valid_until_ns=now + 60_000_000)))
                     time.sleep(0.02)
 
             with pytest.raises(zenoh.ZError):

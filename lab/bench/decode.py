@@ -26,7 +26,7 @@ def sample_detection(hits: int, seed: int = 0) -> messages.Detection:
     """A safety-frame Detection of ``hits`` finite hits owned by two robots (or by none)."""
     rng = np.random.default_rng(seed)
     return messages.Detection(
-        stamp_ns=1, seq=1, sensor="plc-blue", frame_seq=1, curtain_seq=1, capture_ns=1, kind="safety",
+        stamp_ns=1, seq=1, sensor="plc-blue", device="sim", frame_seq=1, curtain_seq=1, capture_ns=1, kind="safety",
         points_world=rng.uniform(-2.0, 2.0, (hits, 3)).astype(np.float32), intensities=rng.uniform(0, 1, hits).astype(np.float32),
         owners=rng.integers(-1, 2, hits).astype(np.int16), robots=["gp4-a1", "gp4-a2"], curtain_age_ns=1, healthy=True,
     )

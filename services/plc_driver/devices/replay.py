@@ -48,6 +48,8 @@ class ReplayError(ValueError):
 class ReplayDevice:
     """Plays back one sensor's recorded RawFrames (see the module docstring)."""
 
+    kind = "replay"  # Detection.device / Health.device: a recording never vouches for a cell that is not simulated
+
     def __init__(self, path: str | Path, cell: Cell, sensor_id: str):
         from mcap.reader import make_reader
 
