@@ -181,6 +181,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--no-reconstructor", action="store_true")
     ap.add_argument("--no-realtime", action="store_true", help="normal scheduling for every service (default: SCHED_FIFO for the safety path)")
     ap.add_argument("--cell-budgets", action="store_true", help="keep the cell's own watchdog budgets (default: widened for one machine, see ONE_MACHINE_SAFETY)")
+    ap.add_argument("--view", action="store_true", help="also show the run live in a spawned Rerun viewer (every run saves view.rrd)")
     args = ap.parse_args(argv)
 
     from rich.console import Console
@@ -211,10 +212,18 @@ def main(argv: list[str]) -> int:
     from deploy.report import render_markdown, write_report
 
     run = Run(text, out_dir, port)
+    view = None  # the plcsafe view process writing view.rrd
     live_view = not args.no_live and console.is_terminal
     console.print(f"plcsafe demo: cell {cell.name}, scenario {scenario.name}, {duration_s:.0f} s, router {router}, run {out_dir}")
     run.start()
     try:
+        from deploy.view.cli import start_process, stop_process
+
+        # the view starts with the router, so that it is up (imports, robot models) before the scenario
+        t0 = time.monotonic()
+        while not any(c.name == "router" and getattr(c, "ready", False) for c in run.supervisor.children) and not run.failed() and time.monotonic() - t0 < 60:
+            time.sleep(0.1)
+        view = start_process(cell_path, router, out_dir / "view.rrd", out_dir / "run" / "logs" / "view.log", spawn=args.view)
         try:
             console.print(f"all services ready after {run.wait_ready():.1f} s")
         except RuntimeError as exc:
@@ -240,10 +249,14 @@ def main(argv: list[str]) -> int:
             obs.rec.notes.append("observer: " + (f"caught up {behind_s:.1f} s after the observation window" if behind_s is not None
                                                  else "did not catch up with the world snapshots: the end of the run may be missing"))
     finally:
+        view_rc = stop_process(view) if view is not None else 0
         run.stop()
+    if view_rc:
+        obs.rec.notes.append(f"view: plcsafe view exited with {view_rc} (log: run/logs/view.log)")
     obs.rec.notes.append(f"cell {cell_path.name}" + ("" if args.cell_budgets else f", watchdog budgets for one machine: {ONE_MACHINE_SAFETY}")
                          + f"; simulated images decimated by {args.decimate}; SCHED_FIFO: {not args.no_realtime}")
     report = write_report(obs.rec, out_dir)
     console.print(render_markdown(report))
     console.print(f"report: {out_dir / 'report.md'} (json: report.json{', timeline: timeline.png' if 'timeline_png' in report else ''})")
+    console.print(f"3D view: rerun {out_dir / 'view.rrd'}")
     return 0

@@ -32,7 +32,8 @@ from common.messages import (
 )
 from common.sensor import SensorModel
 from common.shapes import bounding_radius, nearest_owner, support
-from deploy.report import CurtainRecord, DetectionRecord, Recording
+from deploy.report import CurtainRecord, DetectionRecord, Recording, StopScene
+from deploy.view import geometry as geo
 
 # A hit lies on an actor when it is within this distance of the actor's surface: the curtain
 # is up to ~0.2 m thick at the far end of the sweep range, and the hit point is the sheet's
@@ -101,6 +102,11 @@ class Observer:
         self.state: dict[str, tuple[str, str]] = {}
         self.events: deque[str] = deque(maxlen=10)
         self.bus: Bus | None = None
+        # for the picture of the cell at each intrusion stop: the curtains of the last ~2 s, and
+        # the stops waiting for the world snapshot of their instant
+        self._recent_curtains: dict[str, deque[SafetyCurtain]] = {s.id: deque(maxlen=120) for s in cell.sensors}
+        self._stops_waiting: list[Incident] = []
+        self._sensor_models: dict[str, SensorModel] = {}
 
     def __enter__(self) -> "Observer":
         keys = self.cell.keys
@@ -121,6 +127,7 @@ class Observer:
 
     def __exit__(self, *exc: Any) -> None:
         self._attribute_pending(flush=True)
+        self._take_stop_scenes(flush=True)
         self.rec.ended_ns = self._window_end_ns or time.time_ns()
         if self.bus is not None:
             self.bus.close()
@@ -156,6 +163,7 @@ class Observer:
         if isinstance(msg, WorldState):
             self._worlds.append(msg)
             self._attribute_pending()
+            self._take_stop_scenes()
             for sh in msg.shapes:
                 self.rec.actor_kinds.setdefault(sh.owner, "other")
             for sensor_id, plane in self._planes.items():
@@ -168,11 +176,13 @@ class Observer:
             self._attribute_pending()
         elif isinstance(msg, SafetyCurtain):
             if self.rec.sensor_modes.get(msg.sensor) == "planar" and msg.sensor not in self._planes:
-                plane = _Plane.of(SensorModel.from_config(self.cell.sensor(msg.sensor)), msg.ranges_m)
+                plane = _Plane.of(self._sensor_model(msg.sensor), msg.ranges_m)
                 if plane is not None:
                     self._planes[msg.sensor] = plane
             self.rec.curtains.setdefault(msg.sensor, []).append(
                 CurtainRecord(msg.stamp_ns, msg.plan_ns, msg.feasible, msg.margin_m, list(msg.flagged_robots)))
+            if msg.sensor in self._recent_curtains:
+                self._recent_curtains[msg.sensor].append(msg)
         elif isinstance(msg, IntrusionEvent):
             self.rec.intrusions.append(msg)
             self.events.append(f"{_clock(msg.intrusion_ns)} {msg.actor} entered the zone of {msg.robot}")
@@ -181,6 +191,9 @@ class Observer:
             self.rec.incidents[msg.incident_id] = msg
             if first:
                 self.events.append(f"{_clock(msg.permit_withdrawn_ns)} STOP {msg.robot}: {msg.cause} ({msg.sensor})")
+                if msg.cause == "intrusion" and msg.permit_withdrawn_ns:
+                    self._stops_waiting.append(msg)
+                    self._take_stop_scenes()
         elif isinstance(msg, ArbiterState):
             new = dict(zip(msg.robots, msg.states))
             for r, s in new.items():
@@ -193,6 +206,60 @@ class Observer:
             self.rec.statuses.setdefault(msg.robot, []).append((msg.stamp_ns, msg.mode, msg.speed_mps))
         elif isinstance(msg, Health):
             self.health[msg.sensor] = msg
+
+    def _take_stop_scenes(self, flush: bool = False) -> None:
+        """Picture the waiting intrusion stops whose instant the world snapshots have reached
+        (all of them when flush, with the nearest snapshot there is)."""
+        if not self._stops_waiting or not self._worlds:
+            return
+        newest = self._worlds[-1].sim_time_ns
+        for inc in [i for i in self._stops_waiting if flush or i.permit_withdrawn_ns <= newest]:
+            self._stops_waiting.remove(inc)
+            try:
+                self.rec.stop_scenes[inc.incident_id] = self._stop_scene(inc)
+            except (KeyError, ValueError) as exc:  # a robot or sensor this cell does not have: no picture
+                self.events.append(f"no picture of the stop of {inc.robot}: {exc}")
+
+    def _stop_scene(self, inc: Incident) -> StopScene:
+        """The cell at an intrusion stop's permit withdrawal: the robots at the joints of the
+        nearest world snapshot, the curtains in force, the hits that tripped it, the actors."""
+        t = inc.permit_withdrawn_ns
+        world = min(self._worlds, key=lambda w: abs(w.sim_time_ns - t))
+        states = {}
+        for stamp, st in self.rec.states:
+            if stamp <= t:
+                states = st
+        states = {**states, inc.robot: "STOPPING" if states.get(inc.robot) != "STOPPED" else "STOPPED"}
+        index = {r.id: i for i, r in enumerate(self.cell.robots)}
+        robots = []
+        for rid, q in zip(world.robots, world.positions):
+            if rid in index:
+                rgb = geo.state_rgb(geo.robot_rgb(index[rid]), states.get(rid))
+                robots.append((rid, rgb, geo.robot_primitives(self.cell.robot_models[rid], np.asarray(q), self.cell.robot(rid).world_from_base)))
+        curtains, sensors = [], []
+        for sid, recent in self._recent_curtains.items():
+            model = self._sensor_model(sid)
+            origin = model.world_from_sensor[:3, 3].copy()
+            sensors.append((sid, origin, model.to_world(geo.frustum_corners_sensor(model, 1.0))))
+            before = [c for c in recent if c.stamp_ns <= t]
+            cur = before[-1] if before else (recent[0] if recent else None)
+            if cur is None:
+                continue
+            surf = geo.curtain_surface(model, cur.ranges_m, cur.owners, floor_z_m=self.cell.static.floor_z_m)
+            rgb = geo.curtain_vertex_colors(surf, list(cur.robots), index, states)
+            curtains.append((sid, model.to_world(surf.vertices_sensor), surf.triangles, rgb))
+        return StopScene(
+            incident_id=inc.incident_id, robot=inc.robot, sensor=inc.sensor, t_ns=t,
+            focus_world=self.cell.robot(inc.robot).world_from_base[:3, 3].copy(), robots=robots, curtains=curtains, sensors=sensors,
+            hits_world=np.asarray(inc.hit_points_world, dtype=np.float64), hit_rgb=geo.robot_rgb(index.get(inc.robot, 0)),
+            actors=self._shapes_at(t), boxes=[(np.asarray(b.center_xyz_m), np.asarray(b.size_m)) for b in self.cell.static.boxes],
+            floor_m=tuple(self.cell.doc.cell.size_m))
+
+    def _sensor_model(self, sensor_id: str) -> SensorModel:
+        model = self._sensor_models.get(sensor_id)
+        if model is None:
+            model = self._sensor_models[sensor_id] = SensorModel.from_config(self.cell.sensor(sensor_id))
+        return model
 
     def _shapes_at(self, t_ns: int) -> list[Shape]:
         """The actors' shapes at t_ns: moved linearly between the two world snapshots that bracket

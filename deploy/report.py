@@ -67,12 +67,33 @@ class Recording:
     states: list[tuple[int, dict[str, str]]] = field(default_factory=list)  # (stamp_ns: published, robot -> state)
     statuses: dict[str, list[tuple[int, str, float]]] = field(default_factory=dict)  # robot -> (stamp, mode, speed)
     notes: list[str] = field(default_factory=list)  # how the run was set up, printed in the report
+    stop_scenes: dict[str, "StopScene"] = field(default_factory=dict)  # intrusion incident id -> the cell at its stop
 
     def sensor_of(self, robot: str) -> str | None:
         for s, robots in self.guards.items():
             if robot in robots:
                 return s
         return None
+
+
+@dataclass
+class StopScene:
+    """The cell at the moment of an intrusion stop (the permit withdrawal), as arrays in world
+    (m) ready to draw: built by the observer with ``deploy.view.geometry``."""
+
+    incident_id: str
+    robot: str
+    sensor: str
+    t_ns: int
+    focus_world: np.ndarray  # (3,) where to centre the picture: the stopped robot's base
+    robots: list[tuple[str, tuple[int, int, int], Any]]  # (id, rgb as drawn: red once stopping, geometry.RobotPrimitives)
+    curtains: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]  # (sensor, vertices (V, 3), triangles (T, 3), rgb (V, 3) uint8)
+    sensors: list[tuple[str, np.ndarray, np.ndarray]]  # (id, origin (3,), frustum corners at 1 m (4, 3))
+    hits_world: np.ndarray  # (K, 3) the hits that tripped the stop
+    hit_rgb: tuple[int, int, int]
+    actors: list[Any] = field(default_factory=list)  # common.messages.Shape, ground truth (simulated cells)
+    boxes: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # static boxes: (centre (3,), size (3,))
+    floor_m: tuple[float, float] = (0.0, 0.0)  # the cell's size in x and y
 
 
 # --------------------------------------------------------------------------- latency
@@ -429,15 +450,176 @@ def plot_incident_timeline(rec: Recording, trial: Trial, path: Path) -> None:
     plt.close(fig)
 
 
+def _rgb(c: Any, alpha: float | None = None) -> tuple[float, ...]:
+    rgb = tuple(float(v) / 255.0 for v in c[:3])
+    return rgb if alpha is None else (*rgb, alpha)
+
+
+def _cylinder_mesh(world_from_prim: np.ndarray, radius_m: float, length_m: float, n: int = 14) -> tuple[np.ndarray, ...]:
+    """(X, Y, Z) grids of a cylinder's side along its local z, centred (for plot_surface)."""
+    a = np.linspace(0, 2 * np.pi, n)
+    z = np.array([-0.5, 0.5]) * length_m
+    aa, zz = np.meshgrid(a, z)
+    local = np.stack([radius_m * np.cos(aa), radius_m * np.sin(aa), zz], axis=-1)
+    world = local @ world_from_prim[:3, :3].T + world_from_prim[:3, 3]
+    return world[..., 0], world[..., 1], world[..., 2]
+
+
+def _sphere_mesh(center: np.ndarray, radius_m: float, n: int = 10) -> tuple[np.ndarray, ...]:
+    u, v = np.meshgrid(np.linspace(0, 2 * np.pi, n), np.linspace(0, np.pi, n))
+    return (center[0] + radius_m * np.cos(u) * np.sin(v), center[1] + radius_m * np.sin(u) * np.sin(v), center[2] + radius_m * np.cos(v))
+
+
+def _box_faces(center: np.ndarray, size: np.ndarray, world_from_box: np.ndarray | None = None) -> list[np.ndarray]:
+    h = np.asarray(size, dtype=np.float64) / 2.0
+    corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * h
+    if world_from_box is not None:
+        corners = corners @ world_from_box[:3, :3].T
+    corners = corners + center
+    faces = [(0, 1, 3, 2), (4, 5, 7, 6), (0, 1, 5, 4), (2, 3, 7, 6), (0, 2, 6, 4), (1, 3, 7, 5)]
+    return [corners[list(f)] for f in faces]
+
+
+def clip_polygon_to_box(poly: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """A convex polygon (N, 3) clipped to the axis-aligned box [lo, hi] (Sutherland-Hodgman);
+    (0, 3) when nothing is left. matplotlib's 3D axes do not clip what they draw."""
+    out = np.asarray(poly, dtype=np.float64)
+    for axis in range(3):
+        for bound, sign in ((lo[axis], 1.0), (hi[axis], -1.0)):
+            if not len(out):
+                return out.reshape(0, 3)
+            d = sign * (out[:, axis] - bound)  # >= 0 inside
+            nxt = np.roll(out, -1, axis=0)
+            dn = np.roll(d, -1)
+            pts = []
+            for p, q, dp, dq in zip(out, nxt, d, dn):
+                if dp >= 0:
+                    pts.append(p)
+                if (dp >= 0) != (dq >= 0):
+                    pts.append(p + (q - p) * (dp / (dp - dq)))
+            out = np.array(pts).reshape(-1, 3)
+    return out
+
+
+def _draw_scene(ax: Any, scene: StopScene) -> None:
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
+
+    c = scene.focus_world
+    span = 1.6
+    lo, hi = np.array([c[0] - span, c[1] - span, 0.0]), np.array([c[0] + span, c[1] + span, 2 * span * 0.75])
+    fx, fy = scene.floor_m
+    ax.plot([0, fx, fx, 0, 0], [0, 0, fy, fy, 0], [0, 0, 0, 0, 0], color="0.6", linewidth=0.8, axlim_clip=True)
+    for center, size in scene.boxes:
+        ax.add_collection3d(Poly3DCollection(_box_faces(center, size), facecolor=(0.75, 0.68, 0.55, 0.25), edgecolor=(0.5, 0.45, 0.35, 0.5), linewidth=0.4), axlim_clip=True)
+    for sensor, verts, tris, rgb in scene.curtains:
+        polys, colors = [], []
+        for t in tris:
+            clipped = clip_polygon_to_box(verts[t], lo, hi)
+            if len(clipped) >= 3:
+                polys.append(clipped)
+                colors.append(_rgb(rgb[t[0]], 0.28))
+        if polys:
+            ax.add_collection3d(Poly3DCollection(polys, facecolors=colors, edgecolor="none"))
+    for _rid, rgb, prims in scene.robots:
+        for T, r, length in zip(prims.cylinder_world_from_prim, prims.cylinder_radii_m, prims.cylinder_lengths_m):
+            ax.plot_surface(*_cylinder_mesh(T, r, length), color=_rgb(rgb), shade=True, linewidth=0, antialiased=False, axlim_clip=True)
+        for c, r in zip(prims.sphere_centers_world, prims.sphere_radii_m):
+            ax.plot_surface(*_sphere_mesh(c, r), color=_rgb(rgb), shade=True, linewidth=0, antialiased=False, axlim_clip=True)
+        for T, h in zip(prims.box_world_from_prim, prims.box_half_sizes_m):
+            ax.add_collection3d(Poly3DCollection(_box_faces(T[:3, 3], 2 * h, T), facecolor=_rgb(rgb), edgecolor="none"), axlim_clip=True)
+    for shape in scene.actors:
+        T = np.asarray(shape.world_from_shape)
+        if shape.kind == "sphere":
+            ax.plot_surface(*_sphere_mesh(T[:3, 3], shape.size_m[0]), color=(0.8, 0.25, 0.8), linewidth=0, antialiased=False, axlim_clip=True)
+        elif shape.kind in ("capsule", "cylinder"):
+            ax.plot_surface(*_cylinder_mesh(T, shape.size_m[0], shape.size_m[1]), color=(0.8, 0.25, 0.8), linewidth=0, antialiased=False, axlim_clip=True)
+        else:
+            ax.add_collection3d(Poly3DCollection(_box_faces(T[:3, 3], np.asarray(shape.size_m), T), facecolor=(0.8, 0.25, 0.8, 0.9), edgecolor="none"), axlim_clip=True)
+    for sid, origin, corners in scene.sensors:
+        segs = [clip_polygon_to_box(np.array(seg), lo, hi) for seg in
+                [[origin, c] for c in corners] + [[corners[i], corners[(i + 1) % 4]] for i in range(4)]]
+        segs = [seg[[0, -1]] for seg in segs if len(seg) >= 2]
+        if segs:
+            ax.add_collection3d(Line3DCollection(segs, colors="0.25", linewidths=0.6))
+    if len(scene.hits_world):
+        h = scene.hits_world
+        ax.scatter(h[:, 0], h[:, 1], h[:, 2], s=28, color=_rgb(scene.hit_rgb), edgecolors="black", linewidths=0.6, depthshade=False, zorder=10, axlim_clip=True)
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_zlim(lo[2], hi[2])
+    ax.set_box_aspect((1, 1, 0.75))
+    ax.set_xlabel("x, m", fontsize=7)
+    ax.set_ylabel("y, m", fontsize=7)
+    ax.set_zlabel("z, m", fontsize=7)
+    ax.tick_params(labelsize=6)
+
+
+def plot_stop_scene(scene: StopScene, path: Path, *, started_ns: int = 0) -> None:
+    """A PNG of the cell at an intrusion stop: every robot's collision geometry at its joints then
+    (in its colour, red once stopping), the curtains in force (by owner, red for the stopped
+    robot), the hits that tripped the stop, the actors (ground truth) and the sensors' frusta;
+    in perspective from the open side and from above."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(11, 5.2))
+    for k, (elev, azim, title) in enumerate(((24, -62, "from the open side"), (89, -90, "from above"))):
+        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
+        _draw_scene(ax, scene)
+        ax.view_init(elev=elev, azim=azim)
+        if elev > 80:
+            ax.set_proj_type("ortho")
+            ax.set_zticks([])
+            ax.set_zlabel("")
+        ax.set_title(title, fontsize=9)
+    at = f" at {(scene.t_ns - started_ns) / 1e9:.1f} s" if started_ns else ""
+    fig.suptitle(f"STOP {scene.robot}{at}: intrusion seen by {scene.sensor}, {len(scene.hits_world)} hits", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def stop_images(rec: Recording, out_dir: Path) -> list[dict[str, Any]]:
+    """Draw each intrusion stop's scene into out_dir/stop-<n>.png, in time order; one row per image."""
+    rows = []
+    scenes = sorted((s for s in rec.stop_scenes.values() if s.incident_id in rec.incidents), key=lambda s: s.t_ns)
+    for n, scene in enumerate(scenes, 1):
+        name = f"stop-{n}.png"
+        plot_stop_scene(scene, out_dir / name, started_ns=rec.started_ns)
+        rows.append({"incident_id": scene.incident_id, "robot": scene.robot, "sensor": scene.sensor,
+                     "at_s": (scene.t_ns - rec.started_ns) / 1e9, "hits": int(len(scene.hits_world)), "png": name})
+    return rows
+
+
+def render_images(report: dict[str, Any]) -> str:
+    """The report's figures as markdown: the incident timeline and the cell at each intrusion stop."""
+    lines = []
+    if report.get("timeline_png"):
+        lines += ["", "## Timeline of one incident", "", f"![timeline]({Path(report['timeline_png']).name})"]
+    if report.get("stop_images"):
+        lines += ["", "## The cell at each intrusion stop", "",
+                  "Collision geometry of every robot at its joints at the permit withdrawal (red: stopping or stopped), "
+                  "the curtains in force (by owning robot, red for a stopped one), the hits that tripped the stop "
+                  "(black-edged), the actors (magenta, ground truth) and the sensors' fields of view."]
+        for row in report["stop_images"]:
+            lines += ["", f"### {row['robot']} at {row['at_s']:.1f} s ({row['sensor']}, {row['hits']} hits, incident {row['incident_id']})",
+                      "", f"![stop of {row['robot']} at {row['at_s']:.1f} s]({row['png']})"]
+    return "\n".join(lines) + ("\n" if lines else "")
+
+
 def write_report(rec: Recording, out_dir: Path) -> dict[str, Any]:
-    """Write report.json, report.md and (when a trial exists) timeline.png into out_dir."""
+    """Write report.json, report.md, timeline.png (when a trial exists) and stop-<n>.png (one per
+    intrusion stop whose scene the observer caught) into out_dir; report.md embeds the images."""
     out_dir.mkdir(parents=True, exist_ok=True)
     report = build_report(rec)
-    (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=float))
-    (out_dir / "report.md").write_text(render_markdown(report))
     trials, _ = match_trials(rec)
     with_stop = [t for t in trials if t.stopped_ms is not None] or trials
     if with_stop:
         plot_incident_timeline(rec, with_stop[0], out_dir / "timeline.png")
         report["timeline_png"] = str(out_dir / "timeline.png")
+    report["stop_images"] = stop_images(rec, out_dir)
+    (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=float))
+    (out_dir / "report.md").write_text(render_markdown(report) + render_images(report))
     return report

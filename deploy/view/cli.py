@@ -136,6 +136,28 @@ def run(cell, opts, *, node_id: str, save: Path | None, spawn: bool = False, con
     finally:
         rec.flush(timeout_sec=10.0)
         rec.disconnect()
-    log.info("view of %s done: %d messages taken, %d drawn, %d undecodable%s", cell.name, received, view.logged, dropped,
-             f"; saved {save}" if save else "")
+    log.info("view of %s done: %d messages taken, %d drawn, %d undecodable, %.1f s of CPU%s", cell.name, received, view.logged, dropped,
+             time.process_time(), f"; saved {save}" if save else "")
     return 0
+
+
+def start_process(cell_path: Path, router: str, save: Path, log_path: Path, *, spawn: bool = False, node_id: str = "demo") -> subprocess.Popen:
+    """``plcsafe view`` as a child process on a local router, saving to save (and showing in a
+    spawned viewer when spawn): what ``plcsafe demo`` runs beside the cell."""
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    argv = [sys.executable, "-m", "plcsafe", "view", "--cell", str(cell_path), "--id", node_id, "--save", str(save),
+            "--connect", router, "--no-multicast-scouting", *(["--spawn"] if spawn else [])]
+    with open(log_path, "ab") as out:
+        return subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, cwd=Path(__file__).resolve().parents[2])
+
+
+def stop_process(proc: subprocess.Popen, timeout_s: float = 30.0) -> int:
+    """SIGTERM the view and wait for it to close its file; its exit code (killed after timeout_s)."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode

@@ -18,10 +18,10 @@ from scipy.spatial.transform import Rotation
 from common.robot import RobotModel
 from common.sensor import SensorModel
 
-# One colour per robot (in cell order), RGB 0-255; colour-blind-safe (Okabe-Ito, without red).
-ROBOT_RGB = ((0, 114, 178), (230, 159, 0), (0, 158, 115), (204, 121, 167), (86, 180, 233), (240, 228, 66), (120, 94, 240))
+# One colour per robot (in cell order), RGB 0-255: Okabe-Ito's colour-blind-safe set without its
+# red-like vermilion, orange and pink, so that nothing but a stopped robot looks red.
+ROBOT_RGB = ((0, 114, 178), (0, 158, 115), (86, 180, 233), (240, 228, 66), (120, 94, 240), (60, 60, 60))
 STOPPED_RGB = (220, 20, 20)
-STOPPING_RGB = (255, 110, 0)
 UNOWNED_RGB = (150, 150, 150)  # a curtain column no robot owns (fallback), a hit no robot is near
 
 # Arbiter states as a level for the time series (higher = more stopped).
@@ -34,8 +34,9 @@ def robot_rgb(index: int) -> tuple[int, int, int]:
 
 
 def state_rgb(base_rgb: tuple[int, int, int], state: str | None) -> tuple[int, int, int]:
-    """A robot's colour as drawn: red while STOPPED, orange while STOPPING, its own otherwise."""
-    return {"STOPPED": STOPPED_RGB, "STOPPING": STOPPING_RGB}.get(state or "", base_rgb)
+    """A robot's colour as drawn: red once the arbiter has withdrawn its permit (STOPPING or
+    STOPPED), its own otherwise."""
+    return STOPPED_RGB if state in ("STOPPING", "STOPPED") else base_rgb
 
 
 # --------------------------------------------------------------------------- robots
@@ -112,9 +113,12 @@ class CurtainSurface:
         return np.repeat(self.owners, 2)
 
 
-def curtain_surface(sensor: SensorModel, ranges_m: np.ndarray, owners: np.ndarray, *, column_step: int = 4) -> CurtainSurface:
+def curtain_surface(sensor: SensorModel, ranges_m: np.ndarray, owners: np.ndarray, *, column_step: int = 4,
+                    floor_z_m: float | None = None) -> CurtainSurface:
     """The lit surface of a curtain with per-column ranges_m (W,) (NaN = laser off) and owners
-    (W,) int, drawn every column_step columns (and the last one)."""
+    (W,) int, drawn every column_step columns (and the last one). With floor_z_m, each segment
+    ends where it meets the floor (world z = floor_z_m): below it the camera sees the floor, and
+    the sheet lights nothing (a column wholly below is not drawn)."""
     ranges = np.asarray(ranges_m, dtype=np.float64)
     own = np.asarray(owners)
     if ranges.shape != (sensor.width,) or own.shape != (sensor.width,):
@@ -123,9 +127,20 @@ def curtain_surface(sensor: SensorModel, ranges_m: np.ndarray, owners: np.ndarra
         raise ValueError(f"column_step must be >= 1, got {column_step}")
     cols = np.unique(np.r_[np.arange(0, sensor.width, column_step), sensor.width - 1])
     drawn = cols[np.isfinite(ranges[cols]) & (ranges[cols] > 0)]
-    m = len(drawn)
-    rows = np.tile([0, sensor.height - 1], m)
+    rows = np.tile([0, sensor.height - 1], len(drawn))
     vertices = sensor.pixel_points_sensor(rows, np.repeat(drawn, 2), ranges)
+    if floor_z_m is not None:
+        # height above the floor of each vertex: world z = row 2 of world_from_sensor applied
+        wfs = sensor.world_from_sensor
+        above = (vertices @ wfs[2, :3] + wfs[2, 3] - floor_z_m).reshape(-1, 2)
+        keep = (above > 0).any(axis=1)
+        drawn, vertices, above = drawn[keep], vertices.reshape(-1, 2, 3)[keep], above[keep]
+        for end in (0, 1):  # move an end below the floor to where the segment meets it
+            low = above[:, end] < 0
+            f = above[low, end] / (above[low, end] - above[low, 1 - end])
+            vertices[low, end] += f[:, None] * (vertices[low, 1 - end] - vertices[low, end])
+        vertices = vertices.reshape(-1, 3)
+    m = len(drawn)
     # neighbours are joined only when no lit column lies unlit between them and they share an owner:
     # an owner change is a jump from one robot's hull to another's (or to the fallback)
     k = np.arange(m - 1)
@@ -139,8 +154,8 @@ def curtain_surface(sensor: SensorModel, ranges_m: np.ndarray, owners: np.ndarra
 
 def curtain_vertex_colors(surface: CurtainSurface, curtain_robots: list[str], robot_index: dict[str, int],
                           states: dict[str, str]) -> np.ndarray:
-    """(2M, 3) uint8: each vertex in its owner's colour, red while that robot is stopped (or
-    stopping), grey where no robot owns the column."""
+    """(2M, 3) uint8: each vertex in its owner's colour, red while that robot is stopping or
+    stopped, grey where no robot owns the column."""
     palette = np.array([state_rgb(robot_rgb(robot_index.get(r, i)), states.get(r)) for i, r in enumerate(curtain_robots)]
                        + [UNOWNED_RGB], dtype=np.uint8).reshape(-1, 3)
     idx = np.where(surface.vertex_owners >= 0, surface.vertex_owners, len(curtain_robots))

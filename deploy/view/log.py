@@ -187,7 +187,7 @@ class CellView:
         return True
 
     def _log_curtain(self, msg: SafetyCurtain) -> None:
-        surface = geo.curtain_surface(self.sensors[msg.sensor], msg.ranges_m, msg.owners)
+        surface = geo.curtain_surface(self.sensors[msg.sensor], msg.ranges_m, msg.owners, floor_z_m=self.cell.static.floor_z_m)
         colors = geo.curtain_vertex_colors(surface, list(msg.robots), self.robot_index, self.states)
         alpha = np.full((len(colors), 1), 140, dtype=np.uint8)
         self.rec.log(f"world/sensors/{msg.sensor}/curtain", rr.Mesh3D(
