@@ -11,7 +11,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
 import pytest
 import zenoh
 
@@ -20,6 +19,7 @@ from common.config import load_cell
 from common.messages import ArbiterState, Detection, Incident, JointState, SafetyCurtain
 from common.sensor import SensorModel
 from deploy.view import geometry as geo
+from deploy.view.rrd import entity_stamps
 from services.curtain_planner.core import CurtainPlanner, JointSample
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -27,19 +27,6 @@ CELL = load_cell("testbed")
 T0 = 1_800_000_000_000_000_000
 STEP_NS = 25_000_000  # 40 Hz, the robots' joint rate
 ROBOTS = [r.id for r in CELL.robots]
-
-
-def entity_stamps(path: Path) -> dict[str, np.ndarray]:
-    """Entity path -> the ``stamp`` times (ns) of its rows in an .rrd file (empty: static only)."""
-    from rerun.chunk import RrdReader
-
-    out: dict[str, list[int]] = {}
-    for chunk in RrdReader(path).stream():
-        batch = chunk.to_record_batch()
-        stamps = out.setdefault(chunk.entity_path, [])
-        if "stamp" in batch.schema.names:
-            stamps.extend(batch.column("stamp").cast(pa.int64()).to_numpy().tolist())
-    return {k: np.sort(np.array(v, dtype=np.int64)) for k, v in out.items()}
 
 
 # --------------------------------------------------------------------------- a run's messages

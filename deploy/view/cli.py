@@ -34,11 +34,49 @@ def rerun_viewer() -> str:
     return str(exe) if exe.is_file() else "rerun"
 
 
+# The viewer listens for SDK connections; only ever on loopback (its default is every interface).
+VIEWER_BIND = ["--bind", "127.0.0.1"]
+
+
 def open_recording(path: Path) -> int:
     """Open a saved view in the native viewer (blocks until it is closed)."""
     if not path.is_file():
         raise UsageError(f"--open {path}: no such file")
-    return subprocess.call([rerun_viewer(), str(path)])
+    return subprocess.call([rerun_viewer(), *VIEWER_BIND, "--port", "auto", str(path)])
+
+
+def spawn_viewer(*, headless: bool = False, window_size: str | None = None, detach: bool = True):
+    """A native viewer on a free loopback port (``rerun.Viewer``; its ``url`` takes gRPC)."""
+    import rerun as rr
+
+    from common.bus import free_loopback_port
+
+    extra = [*VIEWER_BIND, *(["--window-size", window_size] if window_size else [])]
+    return rr.Viewer.spawn(headless=headless, port=free_loopback_port(), extra_args=extra, executable_path=rerun_viewer(),
+                           detach_process=detach, hide_welcome_screen=True)
+
+
+def screenshot(path: Path, out: Path, *, at_s: float | None = None, window_size: str = "1600x900", settle_s: float = 5.0) -> int:
+    """Render a saved view in a headless viewer (software rendering is enough) and write a PNG
+    of the whole window, at at_s seconds after the recording's first stamp (default: its end)."""
+    import numpy as np
+
+    from deploy.view.rrd import entity_stamps
+
+    if not path.is_file():
+        raise UsageError(f"--open {path}: no such file")
+    viewer = spawn_viewer(headless=True, window_size=window_size, detach=False)
+    try:
+        viewer.open(str(path))
+        if at_s is not None:
+            first = min(int(v[0]) for v in entity_stamps(path).values() if len(v))
+            viewer.set_time("stamp", timestamp=np.datetime64(first + int(at_s * 1e9), "ns"), play_state="paused")
+        time.sleep(settle_s)  # the viewer loads chunks on demand: let it draw the moment asked for
+        out.write_bytes(viewer.take_screenshot())
+    finally:
+        viewer.quit()
+    log.info("screenshot of %s%s: %s", path, "" if at_s is None else f" at {at_s:.1f} s", out)
+    return 0
 
 
 def make_recording(cell_name: str, *, save: Path | None, spawn: bool, connect_viewer: str | None, blueprint):
@@ -51,8 +89,7 @@ def make_recording(cell_name: str, *, save: Path | None, spawn: bool, connect_vi
         save.parent.mkdir(parents=True, exist_ok=True)
         sinks.append(rr.FileSink(str(save)))
     if spawn:
-        rr.spawn(connect=False, executable_path=rerun_viewer())  # the viewer listens on its default port
-        sinks.append(rr.GrpcSink())
+        sinks.append(rr.GrpcSink(spawn_viewer().url))
     elif connect_viewer is not None:
         sinks.append(rr.GrpcSink(connect_viewer) if connect_viewer else rr.GrpcSink())
     rec.set_sinks(*sinks, default_blueprint=blueprint)
@@ -89,13 +126,17 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--connect-viewer", nargs="?", const="", default=None, metavar="URL",
                     help="stream to a running viewer (default URL rerun+http://127.0.0.1:9876/proxy)")
     ap.add_argument("--open", type=Path, default=None, metavar="FILE.rrd", help="open a saved view in the viewer and exit")
+    ap.add_argument("--screenshot", type=Path, default=None, metavar="OUT.png", help="with --open: render it headless to a PNG instead")
+    ap.add_argument("--at-s", type=float, default=None, help="with --screenshot: the moment, s after the recording's first stamp")
     ap.add_argument("--max-rate-hz", type=float, default=15.0, help="log robots, curtains and rates at most this often per key (default 15)")
     ap.add_argument("--duration-s", type=float, default=0.0, help="stop after this long (default: until SIGINT/SIGTERM)")
     add_common_args(ap, realtime=False)
     args = ap.parse_args(argv)
     setup_logging(args.log_level)
+    if args.screenshot is not None and args.open is None:
+        raise UsageError("--screenshot needs --open FILE.rrd")
     if args.open is not None:
-        return open_recording(args.open)
+        return screenshot(args.open, args.screenshot, at_s=args.at_s) if args.screenshot else open_recording(args.open)
     if args.save is None and not args.spawn and args.connect_viewer is None:
         raise UsageError("nothing to show the view on: give --save FILE.rrd, --spawn or --connect-viewer (or --open FILE.rrd)")
     if args.max_rate_hz <= 0:

@@ -8,7 +8,8 @@ Entities (world frame z up, metres; the timeline ``stamp`` is the messages' own 
 - ``world/robots/<robot>/{cylinders,spheres,boxes}`` collision geometry at the joint states,
   in the robot's colour, red while the arbiter holds it stopped
 - ``world/sensors/<sensor>`` the PLC's pose; ``.../camera`` its pinhole (the frustum);
-  ``.../curtain`` the lit surface in the sensor frame, coloured by owner, red while stopped
+  ``.../curtain`` the lit surface of the robots' columns in the sensor frame, coloured by
+  owner, red while stopped; ``.../fallback`` where the fallback columns' sheet meets the floor
 - ``world/hits/<sensor>`` the hits of the latest Detection, coloured by the robot they map to;
   ``world/incidents/<robot>`` the hits that tripped the latest stop of a robot
 - ``world/actors`` the simulator's ground-truth actors (simulated cells only)
@@ -47,14 +48,17 @@ TIMELINE = "stamp"
 # the planner grows its hulls by are 0.3-0.6 m here, plus half a curtain thickness.
 HIT_REACH_M = 0.8
 CAMERA_PLANE_M = 0.4  # where the frustum's image plane is drawn, m from the sensor
+CURTAIN_ALPHA = 110  # of 255: the curtain surfaces are translucent, so the robots show through
 
 
 def blueprint(cell: Cell) -> rrb.Blueprint:
-    """The first screen: the cell in 3D beside the arbiter states, the planners' latency, the
-    curtain and frame rates and the event log."""
+    """The first screen: the cell in 3D (seen from its open long side) beside the arbiter states,
+    the planners' latency, the curtain and frame rates and the event log."""
+    sx, sy = cell.doc.cell.size_m
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(name="cell", origin="world"),
+            rrb.Spatial3DView(name="cell", origin="world", eye_controls=rrb.EyeControls3D(
+                position=[sx / 2, -0.45 * sy, 0.9 * max(sx, sy)], look_target=[sx / 2, 0.5 * sy, 0.5], eye_up=[0, 0, 1])),
             rrb.Vertical(
                 rrb.TimeSeriesView(name="arbiter state (0 running, 1 stopping, 2 stopped)", origin="state"),
                 rrb.TimeSeriesView(name="planner latency, ms", origin="metrics/plan_ms"),
@@ -183,16 +187,20 @@ class CellView:
         self._log_curtain(msg)
         self.rec.log(f"metrics/plan_ms/{msg.sensor}", rr.Scalars(msg.plan_ns / 1e6))
         if rate is not None:
-            self.rec.log(f"metrics/curtain_hz/{msg.sensor}", rr.Scalars(rate))
+            self.rec.log(f"metrics/curtain_hz/{msg.sensor}", rr.Scalars(round(rate, 1)))
         return True
 
     def _log_curtain(self, msg: SafetyCurtain) -> None:
         surface = geo.curtain_surface(self.sensors[msg.sensor], msg.ranges_m, msg.owners, floor_z_m=self.cell.static.floor_z_m)
         colors = geo.curtain_vertex_colors(surface, list(msg.robots), self.robot_index, self.states)
-        alpha = np.full((len(colors), 1), 140, dtype=np.uint8)
+        # the robots' columns as a translucent surface; the fallback's (no owner) only where its
+        # sheet meets the floor, or its tall planes would hide the cell
+        owned = surface.vertex_owners[surface.triangles[:, 0]] >= 0 if len(surface.triangles) else np.zeros(0, bool)
         self.rec.log(f"world/sensors/{msg.sensor}/curtain", rr.Mesh3D(
-            vertex_positions=surface.vertices_sensor, triangle_indices=surface.triangles,
-            vertex_colors=np.hstack([colors, alpha])))
+            vertex_positions=surface.vertices_sensor, triangle_indices=surface.triangles[owned].reshape(-1, 3),
+            vertex_colors=colors, albedo_factor=[255, 255, 255, CURTAIN_ALPHA]))
+        feet = surface.vertices_sensor[1::2][surface.owners < 0]
+        self.rec.log(f"world/sensors/{msg.sensor}/fallback", rr.Points3D(feet, colors=[geo.UNOWNED_RGB], radii=0.01))
 
     def _detection(self, msg: Detection) -> bool:
         if msg.sensor not in self.sensors:
@@ -209,7 +217,7 @@ class CellView:
         self._had_hits[msg.sensor] = hits
         if rate is not None and self.gate.open(f"frames/{msg.sensor}", msg.capture_ns):
             _stamp(self.rec, msg.capture_ns)
-            self.rec.log(f"metrics/frame_hz/{msg.sensor}", rr.Scalars(rate))
+            self.rec.log(f"metrics/frame_hz/{msg.sensor}", rr.Scalars(round(rate, 1)))
             logged = True
         return logged
 
