@@ -507,10 +507,20 @@ def _draw_scene(ax: Any, scene: StopScene) -> None:
     c = scene.focus_world
     span = 1.6
     lo, hi = np.array([c[0] - span, c[1] - span, 0.0]), np.array([c[0] + span, c[1] + span, 2 * span * 0.75])
+
+    def clipped_segments(segs: list[list[np.ndarray]]) -> list[np.ndarray]:
+        out = [clip_polygon_to_box(np.array(seg, dtype=np.float64), lo, hi) for seg in segs]
+        return [seg[[0, -1]] for seg in out if len(seg) >= 2]
+
     fx, fy = scene.floor_m
-    ax.plot([0, fx, fx, 0, 0], [0, 0, fy, fy, 0], [0, 0, 0, 0, 0], color="0.6", linewidth=0.8, axlim_clip=True)
+    floor = [np.array(p, dtype=np.float64) for p in ((0, 0, 0), (fx, 0, 0), (fx, fy, 0), (0, fy, 0))]
+    edges = clipped_segments([[floor[i], floor[(i + 1) % 4]] for i in range(4)])
+    if edges:
+        ax.add_collection3d(Line3DCollection(edges, colors="0.6", linewidths=0.8))
     for center, size in scene.boxes:
-        ax.add_collection3d(Poly3DCollection(_box_faces(center, size), facecolor=(0.75, 0.68, 0.55, 0.25), edgecolor=(0.5, 0.45, 0.35, 0.5), linewidth=0.4), axlim_clip=True)
+        if not (np.all(center >= lo) and np.all(center <= hi)):
+            continue  # another workstation's table (3D axes do not clip)
+        ax.add_collection3d(Poly3DCollection(_box_faces(center, size), facecolor=(0.75, 0.68, 0.55, 0.25), edgecolor=(0.5, 0.45, 0.35, 0.5), linewidth=0.4))
     for sensor, verts, tris, rgb in scene.curtains:
         polys, colors = [], []
         for t in tris:
@@ -520,30 +530,36 @@ def _draw_scene(ax: Any, scene: StopScene) -> None:
                 colors.append(_rgb(rgb[t[0]], 0.28))
         if polys:
             ax.add_collection3d(Poly3DCollection(polys, facecolors=colors, edgecolor="none"))
+
+    def inside(p: np.ndarray) -> bool:  # what lies outside the picture's box is left out (3D axes do not clip)
+        return bool(np.all(p >= lo) and np.all(p <= hi))
+
     for _rid, rgb, prims in scene.robots:
+        if not inside(np.concatenate([prims.cylinder_centers_world, prims.sphere_centers_world, prims.box_centers_world]).mean(axis=0)):
+            continue
         for T, r, length in zip(prims.cylinder_world_from_prim, prims.cylinder_radii_m, prims.cylinder_lengths_m):
-            ax.plot_surface(*_cylinder_mesh(T, r, length), color=_rgb(rgb), shade=True, linewidth=0, antialiased=False, axlim_clip=True)
-        for c, r in zip(prims.sphere_centers_world, prims.sphere_radii_m):
-            ax.plot_surface(*_sphere_mesh(c, r), color=_rgb(rgb), shade=True, linewidth=0, antialiased=False, axlim_clip=True)
+            ax.plot_surface(*_cylinder_mesh(T, r, length), color=_rgb(rgb), shade=True, linewidth=0, antialiased=False)
+        for centre, r in zip(prims.sphere_centers_world, prims.sphere_radii_m):
+            ax.plot_surface(*_sphere_mesh(centre, r), color=_rgb(rgb), shade=True, linewidth=0, antialiased=False)
         for T, h in zip(prims.box_world_from_prim, prims.box_half_sizes_m):
-            ax.add_collection3d(Poly3DCollection(_box_faces(T[:3, 3], 2 * h, T), facecolor=_rgb(rgb), edgecolor="none"), axlim_clip=True)
+            ax.add_collection3d(Poly3DCollection(_box_faces(T[:3, 3], 2 * h, T), facecolor=_rgb(rgb), edgecolor="none"))
     for shape in scene.actors:
         T = np.asarray(shape.world_from_shape)
+        if not inside(T[:3, 3]):
+            continue
         if shape.kind == "sphere":
-            ax.plot_surface(*_sphere_mesh(T[:3, 3], shape.size_m[0]), color=(0.8, 0.25, 0.8), linewidth=0, antialiased=False, axlim_clip=True)
+            ax.plot_surface(*_sphere_mesh(T[:3, 3], shape.size_m[0]), color=(0.8, 0.25, 0.8), linewidth=0, antialiased=False)
         elif shape.kind in ("capsule", "cylinder"):
-            ax.plot_surface(*_cylinder_mesh(T, shape.size_m[0], shape.size_m[1]), color=(0.8, 0.25, 0.8), linewidth=0, antialiased=False, axlim_clip=True)
+            ax.plot_surface(*_cylinder_mesh(T, shape.size_m[0], shape.size_m[1]), color=(0.8, 0.25, 0.8), linewidth=0, antialiased=False)
         else:
-            ax.add_collection3d(Poly3DCollection(_box_faces(T[:3, 3], np.asarray(shape.size_m), T), facecolor=(0.8, 0.25, 0.8, 0.9), edgecolor="none"), axlim_clip=True)
+            ax.add_collection3d(Poly3DCollection(_box_faces(T[:3, 3], np.asarray(shape.size_m), T), facecolor=(0.8, 0.25, 0.8, 0.9), edgecolor="none"))
     for sid, origin, corners in scene.sensors:
-        segs = [clip_polygon_to_box(np.array(seg), lo, hi) for seg in
-                [[origin, c] for c in corners] + [[corners[i], corners[(i + 1) % 4]] for i in range(4)]]
-        segs = [seg[[0, -1]] for seg in segs if len(seg) >= 2]
+        segs = clipped_segments([[origin, k] for k in corners] + [[corners[i], corners[(i + 1) % 4]] for i in range(4)])
         if segs:
             ax.add_collection3d(Line3DCollection(segs, colors="0.25", linewidths=0.6))
-    if len(scene.hits_world):
-        h = scene.hits_world
-        ax.scatter(h[:, 0], h[:, 1], h[:, 2], s=28, color=_rgb(scene.hit_rgb), edgecolors="black", linewidths=0.6, depthshade=False, zorder=10, axlim_clip=True)
+    h = np.array([p for p in scene.hits_world if inside(p)]).reshape(-1, 3)
+    if len(h):
+        ax.scatter(h[:, 0], h[:, 1], h[:, 2], s=28, color=_rgb(scene.hit_rgb), edgecolors="black", linewidths=0.6, depthshade=False, zorder=10)
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_zlim(lo[2], hi[2])

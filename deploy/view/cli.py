@@ -89,7 +89,12 @@ def make_recording(cell_name: str, *, save: Path | None, spawn: bool, connect_vi
         save.parent.mkdir(parents=True, exist_ok=True)
         sinks.append(rr.FileSink(str(save)))
     if spawn:
-        sinks.append(rr.GrpcSink(spawn_viewer().url))
+        try:
+            sinks.append(rr.GrpcSink(spawn_viewer().url))
+        except Exception as exc:  # no display, no graphics driver: the file is still worth having
+            if save is None:
+                raise UsageError(f"--spawn: the Rerun viewer did not start: {exc}") from None
+            log.error("the Rerun viewer did not start (%s); saving to %s only", exc, save)
     elif connect_viewer is not None:
         sinks.append(rr.GrpcSink(connect_viewer) if connect_viewer else rr.GrpcSink())
     rec.set_sinks(*sinks, default_blueprint=blueprint)

@@ -48,6 +48,7 @@ TIMELINE = "stamp"
 # the planner grows its hulls by are 0.3-0.6 m here, plus half a curtain thickness.
 HIT_REACH_M = 0.8
 CAMERA_PLANE_M = 0.4  # where the frustum's image plane is drawn, m from the sensor
+HIT_RADIUS_M = 0.05  # drawn larger than they are, so that a single hit shows from across the cell
 CURTAIN_ALPHA = 110  # of 255: the curtain surfaces are translucent, so the robots show through
 
 
@@ -68,8 +69,9 @@ def blueprint(cell: Cell) -> rrb.Blueprint:
             ),
             column_shares=[3, 2],
         ),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
         rrb.TimePanel(state="collapsed"),
-        collapse_panels=False,
     )
 
 
@@ -195,10 +197,13 @@ class CellView:
         colors = geo.curtain_vertex_colors(surface, list(msg.robots), self.robot_index, self.states)
         # the robots' columns as a translucent surface; the fallback's (no owner) only where its
         # sheet meets the floor, or its tall planes would hide the cell
-        owned = surface.vertex_owners[surface.triangles[:, 0]] >= 0 if len(surface.triangles) else np.zeros(0, bool)
-        self.rec.log(f"world/sensors/{msg.sensor}/curtain", rr.Mesh3D(
-            vertex_positions=surface.vertices_sensor, triangle_indices=surface.triangles[owned].reshape(-1, 3),
-            vertex_colors=colors, albedo_factor=[255, 255, 255, CURTAIN_ALPHA]))
+        owned = surface.triangles[surface.vertex_owners[surface.triangles[:, 0]] >= 0] if len(surface.triangles) else surface.triangles
+        path = f"world/sensors/{msg.sensor}/curtain"
+        if len(owned):
+            self.rec.log(path, rr.Mesh3D(vertex_positions=surface.vertices_sensor, triangle_indices=owned,
+                                         vertex_colors=colors, albedo_factor=[255, 255, 255, CURTAIN_ALPHA]))
+        else:  # no robot's columns (the planner has no joints yet, or flagged every robot)
+            self.rec.log(path, rr.Clear(recursive=False))
         feet = surface.vertices_sensor[1::2][surface.owners < 0]
         self.rec.log(f"world/sensors/{msg.sensor}/fallback", rr.Points3D(feet, colors=[geo.UNOWNED_RGB], radii=0.01))
 
@@ -227,7 +232,7 @@ class CellView:
         palette = np.array([geo.robot_rgb(self.robot_index[r]) for r in names] + [geo.UNOWNED_RGB], dtype=np.uint8)
         colors = palette[np.where(mapped >= 0, mapped, len(names))]
         labels = [names[m] if m >= 0 else "no robot near" for m in mapped]
-        self.rec.log(f"world/hits/{msg.sensor}", rr.Points3D(msg.points_world, colors=colors, radii=0.02, labels=labels,
+        self.rec.log(f"world/hits/{msg.sensor}", rr.Points3D(msg.points_world, colors=colors, radii=HIT_RADIUS_M, labels=labels,
                                                             show_labels=False))
 
     def _state(self, msg: ArbiterState) -> bool:
@@ -257,7 +262,7 @@ class CellView:
         self.rec.log("events", rr.TextLog(f"{event} {msg.robot}: {msg.cause} ({msg.sensor}) {msg.detail}".strip(), level="ERROR"))
         if msg.hit_points_world.shape[0]:
             rgb = geo.robot_rgb(self.robot_index.get(msg.robot, 0))
-            self.rec.log(f"world/incidents/{msg.robot}", rr.Points3D(msg.hit_points_world, colors=[rgb], radii=0.035))
+            self.rec.log(f"world/incidents/{msg.robot}", rr.Points3D(msg.hit_points_world, colors=[rgb], radii=1.5 * HIT_RADIUS_M))
         return True
 
     def _intrusion(self, msg: IntrusionEvent) -> bool:
