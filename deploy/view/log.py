@@ -44,9 +44,11 @@ from common.sensor import SensorModel
 from deploy.view import geometry as geo
 
 TIMELINE = "stamp"
-# How far a hit may lie from a robot's geometry and still be drawn as that robot's: the margins
-# the planner grows its hulls by are 0.3-0.6 m here, plus half a curtain thickness.
-HIT_REACH_M = 0.8
+# How far a hit may lie from a robot's geometry and still be drawn as that robot's: the margin
+# of the sensor's latest curtain (what the planner grew the hulls by) plus this slack for half
+# a curtain thickness and the hull filling the arm's concavities; HIT_REACH_M before any curtain.
+HIT_SLACK_M = 0.25
+HIT_REACH_M = 1.0
 CAMERA_PLANE_M = 0.4  # where the frustum's image plane is drawn, m from the sensor
 HIT_RADIUS_M = 0.05  # drawn larger than they are, so that a single hit shows from across the cell
 CURTAIN_ALPHA = 110  # of 255: the curtain surfaces are translucent, so the robots show through
@@ -227,8 +229,11 @@ class CellView:
         return logged
 
     def _log_hits(self, msg: Detection) -> None:
-        names = list(self.models)
-        mapped = geo.map_hits(msg.points_world, self.models, self.joints, self.bases, HIT_REACH_M)
+        # the robots this sensor guards, as the arbiter; as far out as the curtain they drew
+        names = [r for r in msg.robots if r in self.models]
+        curtain = self._curtains.get(msg.sensor)
+        reach = curtain.margin_m + HIT_SLACK_M if curtain is not None else HIT_REACH_M
+        mapped = geo.map_hits(msg.points_world, {r: self.models[r] for r in names}, self.joints, self.bases, reach)
         palette = np.array([geo.robot_rgb(self.robot_index[r]) for r in names] + [geo.UNOWNED_RGB], dtype=np.uint8)
         colors = palette[np.where(mapped >= 0, mapped, len(names))]
         labels = [names[m] if m >= 0 else "no robot near" for m in mapped]
