@@ -58,9 +58,11 @@ def spawn_viewer(*, headless: bool = False, window_size: str | None = None, deta
 
 def screenshot(path: Path, out: Path, *, at_s: float | None = None, window_size: str = "1600x900", settle_s: float = 5.0) -> int:
     """Render a saved view in a headless viewer (software rendering is enough) and write a PNG
-    of the whole window, at at_s seconds after the recording's first stamp (default: its end)."""
+    of the whole window, at at_s seconds after the recording's first stamp (default: wherever
+    the viewer puts the time cursor on opening)."""
     import numpy as np
 
+    from deploy.view.log import TIMELINE
     from deploy.view.rrd import entity_stamps
 
     if not path.is_file():
@@ -70,7 +72,7 @@ def screenshot(path: Path, out: Path, *, at_s: float | None = None, window_size:
         viewer.open(str(path))
         if at_s is not None:
             first = min(int(v[0]) for v in entity_stamps(path).values() if len(v))
-            viewer.set_time("stamp", timestamp=np.datetime64(first + int(at_s * 1e9), "ns"), play_state="paused")
+            viewer.set_time(TIMELINE, timestamp=np.datetime64(first + int(at_s * 1e9), "ns"), play_state="paused")
         time.sleep(settle_s)  # the viewer loads chunks on demand: let it draw the moment asked for
         out.write_bytes(viewer.take_screenshot())
     finally:
@@ -178,11 +180,11 @@ def run(cell, opts, *, node_id: str, save: Path | None, spawn: bool = False, con
                             view.on_message(item.message)
                         except Exception:  # a visualiser logs and carries on (STYLE 9)
                             log.exception("could not draw %s from %s", type(item.message).__name__, item.key)
-            dropped = sum(s.errors for s in bus.inbox.subs)
+            undecodable = sum(s.errors for s in bus.inbox.subs)
     finally:
         rec.flush(timeout_sec=10.0)
         rec.disconnect()
-    log.info("view of %s done: %d messages taken, %d drawn, %d undecodable, %.1f s of CPU%s", cell.name, received, view.logged, dropped,
+    log.info("view of %s done: %d messages taken, %d drawn, %d undecodable, %.1f s of CPU%s", cell.name, received, view.logged, undecodable,
              time.process_time(), f"; saved {save}" if save else "")
     return 0
 

@@ -63,7 +63,8 @@ class RobotPrimitives:
     box_world_from_prim: np.ndarray  # (B, 4, 4)
 
 
-def _quats_xyzw(rotations: np.ndarray) -> np.ndarray:
+def quats_xyzw(rotations: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotation matrices -> (N, 4) quaternions x, y, z, w (Rerun's order)."""
     return Rotation.from_matrix(rotations).as_quat() if len(rotations) else np.zeros((0, 4))
 
 
@@ -79,13 +80,13 @@ def robot_primitives(model: RobotModel, q_rad: np.ndarray, world_from_base: np.n
         cylinder_radii_m=np.array([p.radius_m for p, _ in cyl], dtype=np.float64),
         cylinder_lengths_m=np.array([p.length_m for p, _ in cyl], dtype=np.float64),
         cylinder_centers_world=cyl_T[:, :3, 3].copy(),
-        cylinder_quats_xyzw=_quats_xyzw(cyl_T[:, :3, :3]),
+        cylinder_quats_xyzw=quats_xyzw(cyl_T[:, :3, :3]),
         cylinder_world_from_prim=cyl_T,
         sphere_radii_m=np.array([p.radius_m for p, _ in sph], dtype=np.float64),
         sphere_centers_world=np.array([T[:3, 3] for _, T in sph]).reshape(-1, 3),
         box_half_sizes_m=np.array([np.asarray(p.size_m) / 2.0 for p, _ in box]).reshape(-1, 3),
         box_centers_world=box_T[:, :3, 3].copy(),
-        box_quats_xyzw=_quats_xyzw(box_T[:, :3, :3]),
+        box_quats_xyzw=quats_xyzw(box_T[:, :3, :3]),
         box_world_from_prim=box_T,
     )
 

@@ -131,7 +131,7 @@ class CellView:
         if boxes:
             rec.log("world/static/boxes", rr.Boxes3D(
                 centers=[b.center_xyz_m for b in boxes], sizes=[b.size_m for b in boxes],
-                quaternions=[rr.Quaternion(xyzw=q) for q in geo._quats_xyzw(np.array([b.world_from_box[:3, :3] for b in boxes]))],
+                quaternions=[rr.Quaternion(xyzw=q) for q in geo.quats_xyzw(np.array([b.world_from_box[:3, :3] for b in boxes]))],
                 colors=[(170, 150, 120, 90)], fill_mode="solid", labels=[b.id for b in boxes], show_labels=False), static=True)
         for sid, s in self.sensors.items():
             wfs = s.world_from_sensor
@@ -310,7 +310,7 @@ class CellView:
         color = (200, 60, 200)
 
         def quats(shapes):
-            return [rr.Quaternion(xyzw=q) for q in geo._quats_xyzw(np.array([np.asarray(s.world_from_shape)[:3, :3] for s in shapes]).reshape(-1, 3, 3))]
+            return [rr.Quaternion(xyzw=q) for q in geo.quats_xyzw(np.array([np.asarray(s.world_from_shape)[:3, :3] for s in shapes]).reshape(-1, 3, 3))]
 
         def centres(shapes):
             return np.array([np.asarray(s.world_from_shape)[:3, 3] for s in shapes]).reshape(-1, 3)
