@@ -16,7 +16,7 @@ import zenoh
 
 from common.bus import SAFETY, STATE, Bus, wait_for_liveliness, zenoh_config
 from common.config import load_cell
-from common.messages import ArbiterState, Detection, Incident, JointState, SafetyCurtain
+from common.messages import ArbiterState, Cloud, Detection, Health, Incident, JointState, SafetyCurtain, StaticMap
 from common.sensor import SensorModel
 from deploy.view import geometry as geo
 from deploy.view.rrd import entity_stamps
@@ -109,12 +109,21 @@ def test_a_runs_view_holds_robots_curtains_hits_and_states_over_its_span(tmp_pat
     view = CellView(CELL, rec, max_rate_hz=15.0)
     view.log_static()
     msgs = run_messages()
+    pts = np.array([[3.0, 2.95, 0.7], [3.1, 2.9, 0.7]], np.float32)
+    t_mid = T0 + 20 * STEP_NS
+    msgs += [("", Cloud(stamp_ns=t_mid, seq=0, source="plc-blue", points_world=pts, intensities=np.array([0.2, 0.9], np.float32))),
+             ("", Cloud(stamp_ns=t_mid, seq=0, source="map", points_world=pts, intensities=np.array([0.2, 0.9], np.float32))),
+             ("", StaticMap(stamp_ns=t_mid, seq=0, voxel_m=0.05, occupied_world=pts)),
+             ("", Health(stamp_ns=t_mid, seq=0, sensor="plc-red", laser_on=False, laser_ok=False, galvo_ok=True, last_reference_ns=t_mid,
+                         fault="reference sheet return 0.02, expected 0.6"))]
     for _, msg in msgs:
         view.on_message(msg)
     rec.flush(timeout_sec=10.0)
     rec.disconnect()
     hi = T0 + 39 * STEP_NS
     ents = _assert_view(path, T0, hi, slack_ns=5_000_000)  # states are stamped 3 ms after their step
+    for path in ("/world/clouds/plc-blue", "/world/map", "/world/static_map"):  # the reconstructor's, when it publishes
+        assert (ents[path] == t_mid).all() and len(ents[path]) == 1, path
     # decimated to 15 Hz: fewer robot poses than joint messages, but every frame with hits
     assert len(ents["/world/robots/gp4-a1/cylinders"]) < 40
     assert len(ents["/world/hits/plc-blue"]) == 30
