@@ -47,7 +47,7 @@ SENSOR_ROLES = ("planner", "driver")
 ROBOT_ROLES = ("bridge",)
 # liveliness tokens the tools declare (common.inspect, deploy.observe, the reset command):
 # nothing watches them for safety
-TOOL_TOKENS = ("**/alive/echo/*", "**/alive/observer/*", "**/alive/plcsafe_reset/*", "**/alive/recorder/*")
+TOOL_TOKENS = ("**/alive/echo/*", "**/alive/observer/*", "**/alive/plcsafe_reset/*", "**/alive/recorder/*", "**/alive/view/*")
 
 ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")

@@ -164,7 +164,9 @@ class Run:
         (run_dir / "stack.toml").write_text(stack_text)
         self.stack = load_stack(run_dir / "stack.toml")
         self.port = port
-        self.observer_tls = str(throwaway_pki(self.stack, "observer.demo")) if self.stack.tls else None
+        # the tools beside the cell (the view, the observer) connect as observers
+        self.observer_tls = str(throwaway_pki(self.stack, "observer.view", "observer.demo")) if self.stack.tls else None
+        self.view_tls = str(Path(self.stack.identity_dir("observer.view"))) if self.stack.tls else None
         self.supervisor = Supervisor(self.stack, "all", run_dir / "run", cwd=REPO)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self.supervisor.run, args=(self._stop,), name="supervisor", daemon=True)
@@ -211,6 +213,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--no-record", dest="record", action="store_false", help="no recording (default: the run is recorded to OUT/<time>/recording.mcap)")
     ap.add_argument("--cell-budgets", action="store_true", help="keep the cell's own watchdog budgets (default: widened for one machine, see ONE_MACHINE_SAFETY)")
     ap.add_argument("--insecure", action="store_true", help="plain TCP, no certificates or access control (default: mTLS with a CA made for the run)")
+    ap.add_argument("--view", action="store_true", help="also show the run live in a spawned Rerun viewer (every run saves view.rrd)")
     args = ap.parse_args(argv)
 
     from rich.console import Console
@@ -247,10 +250,19 @@ def main(argv: list[str]) -> int:
         from common.tls import INSECURE_WARNING
 
         console.print(f"[yellow]WARNING: {INSECURE_WARNING}[/]")
+    view = None  # the plcsafe view process writing view.rrd
     live_view = not args.no_live and console.is_terminal
     console.print(f"plcsafe demo: cell {cell.name}, scenario {scenario.name}, {duration_s:.0f} s, router {run.stack.router}, run {out_dir}")
     run.start()
     try:
+        from deploy.view.cli import start_process, stop_process
+
+        # the view starts with the router, so that it is up (imports, robot models) before the scenario
+        t0 = time.monotonic()
+        while not any(c.name == "router" and getattr(c, "ready", False) for c in run.supervisor.children) and not run.failed() and time.monotonic() - t0 < 60:
+            time.sleep(0.1)
+        view = start_process(cell_path, run.stack.router, out_dir / "view.rrd", out_dir / "run" / "logs" / "view.log", spawn=args.view,
+                             tls_dir=run.view_tls)
         try:
             console.print(f"all services ready after {run.wait_ready():.1f} s")
         except RuntimeError as exc:
@@ -276,9 +288,12 @@ def main(argv: list[str]) -> int:
             obs.rec.notes.append("observer: " + (f"caught up {behind_s:.1f} s after the observation window" if behind_s is not None
                                                  else "did not catch up with the world snapshots: the end of the run may be missing"))
     finally:
+        view_rc = stop_process(view) if view is not None else 0
         run.stop()
     if args.record:
         obs.rec.notes.append("the run is recorded in recording.mcap (docs/recording.md: plcsafe play, the driver's --device replay:FILE)")
+    if view_rc:
+        obs.rec.notes.append(f"view: plcsafe view exited with {view_rc} (log: run/logs/view.log)")
     obs.rec.notes.append(f"cell {cell_path.name}" + ("" if args.cell_budgets else f", watchdog budgets for one machine: {ONE_MACHINE_SAFETY}")
                          + f"; simulated images decimated by {args.decimate}; SCHED_FIFO: {not args.no_realtime}"
                          + f"; bus: {'plain TCP (--insecure)' if args.insecure else 'mTLS + access control, CA made for the run'}")
@@ -288,4 +303,5 @@ def main(argv: list[str]) -> int:
     if args.record:
         console.print(f"recording: {out_dir / 'recording.mcap'}; replay it with: plcsafe play {out_dir / 'recording.mcap'} --connect tcp/127.0.0.1:7447 "
                       "(into a router of its own: plcsafe router --listen tcp/127.0.0.1:7447)")
+    console.print(f"3D view: rerun {out_dir / 'view.rrd'}")
     return 0

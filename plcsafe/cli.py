@@ -32,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("lab.record:record_main", "record a cell's traffic to MCAP (continuous, rotated, or per incident)"),
     "play": ("lab.record:play_main", "republish MCAP recordings at their recorded pace"),
     "keys": ("common.signing_cli:main", "make, rotate and revoke the cell's permit and operator signing keys"),
+    "view": ("deploy.view.cli:main", "show a running cell in 3D with Rerun (live, or saved to an .rrd file)"),
 }
 
 # plcsafe bench <name> -> (target, one-line help); every benchmark prints JSON with --json
