@@ -592,6 +592,19 @@ class SimCore:
                 lo = mid
         return hi, p_hi
 
+    def clearance_m(self, robot: str, *, t_s: float | None = None, q: np.ndarray | None = None) -> dict[str, float]:
+        """Per actor present: the distance from its surface to the robot's collision geometry
+        (m; <= 0 in contact; inf when it is nowhere near), now, or with the actors at scenario
+        time t_s and the robot at joints q."""
+        q = self.robots[robot].joints()[0] if q is None else q
+        tau = self.scenario_time_s() if t_s is None else t_s
+        out = {}
+        for entry in self.actors:
+            bodies = entry.actor.bodies_at(tau)
+            if bodies:
+                out[entry.actor.id] = self._distance(bodies, robot, q)[0]
+        return out
+
     # -- outputs ---------------------------------------------------------------------------------
 
     def joint_state(self, robot: str, seq: int) -> JointState:
