@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "deploy": ("deploy.systemd:main", "render deployment files (systemd units)"),
     "demo": ("deploy.demo:main", "run the simulated testbed end to end and write a report"),
     "check-config": ("common.config:check_main", "validate a cell configuration file"),
+    "lockstep": ("lab.lockstep:main", "run a scenario in closed loop in virtual time and write the demo's report"),
 }
 
 # plcsafe bench <name> -> (target, one-line help); every benchmark prints JSON with --json
@@ -39,6 +40,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "instrument": ("deploy.instrument.bench:main", "PLC placement search"),
     "latency": ("deploy.experiments:latency_main", "the paper's latency table, in simulation"),
     "accuracy": ("deploy.experiments:accuracy_main", "the paper's detection table, in simulation"),
+    "coverage": ("lab.coverage:main", "approaches from every side in closed loop: in time, late, missed"),
 }
 
 
