@@ -1,0 +1,225 @@
+"""``plcsafe bench coverage``: a Monte Carlo of approaches to every robot, in closed loop.
+
+For every robot of the cell, ``--approaches`` seeded approaches from uniformly random azimuths
+(three reaches to one walk-in, ``lab.approaches``) at the ISO 13855 speeds, plus ``--stress``
+reaches at 2.0 m/s, each run in lockstep (``lab.lockstep``) and judged on the simulator's
+ground truth: ``in_time``, ``late``, ``missed``, and false stops. The same approaches run against
+the paper's setup (``paper_config``: its downward-facing mounts over each workstation and a
+fixed 0.30 m margin), in the same run. Prints the summary and writes a polar plot of in-time %
+by azimuth per robot, and every approach's record (``approaches.jsonl``).
+
+Only the sensors that guard the approached robot's workstation are simulated for an approach
+(an intruder at one workstation cannot reach another's robots; those are left unguarded,
+hence stopped); approaches are spread over ``--workers`` processes and come back in a fixed
+order, so the result depends on the seed only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.config import Cell, load_cell
+from lab.approaches import KINDS, Approach, make_approaches, run_approach
+from lab.lockstep import Delays
+
+SECTOR_DEG = 30
+COUNTED = ("in_time", "late", "missed")
+PAPER_MARGIN_M = 0.30
+# The paper's mounts (Ram et al., Section V-A; this cell's first version): 3.35 m above each
+# workstation, looking straight down.
+PAPER_MOUNTS = {"plc-blue": (2.9, 2.95, 3.35), "plc-red": (6.2, 2.95, 3.35)}
+
+
+def paper_cell(cell: Cell) -> Cell:
+    """The cell with the paper's setup: its sensors looking straight down over their pairs (the
+    workstation's centre when the cell's sensor is not one of the testbed's) and the fixed
+    0.30 m margin of the paper's code."""
+    sensors = []
+    for s in cell.doc.sensors:
+        robots = [cell.robot(r).base_xyz_m for r in s.guards]
+        xyz = PAPER_MOUNTS.get(s.id) or (float(np.mean([p[0] for p in robots])), float(np.mean([p[1] for p in robots])), 3.35)
+        sensors.append(s.model_copy(update=dict(xyz_m=xyz, rpy_deg=(180.0, 0.0, 0.0), sweep_min_m=2.0, sweep_max_m=3.5)))
+    safety = cell.doc.safety.model_copy(update=dict(margin_mode="fixed", fixed_margin_m=PAPER_MARGIN_M))
+    return Cell(cell.path, cell.doc.model_copy(update=dict(sensors=sensors, safety=safety)))
+
+
+def sensors_for(cell: Cell, robot: str) -> list[str]:
+    """The sensors simulated for an approach to robot: those guarding its workstation's robots."""
+    ws = cell.robot(robot).workstation
+    mates = {r.id for r in cell.robots if (ws is not None and r.workstation == ws) or r.id == robot}
+    return [s.id for s in cell.sensors if mates & set(s.guards)]
+
+
+_CELLS: dict[tuple[str, str, str], Cell] = {}  # per worker: (cell file, setup, robot) -> the cell simulated
+
+
+def _sub_cell(cell_path: str, variant: str, robot: str) -> Cell:
+    key = (cell_path, variant, robot)
+    if key not in _CELLS:
+        base = load_cell(cell_path)
+        full = paper_cell(base) if variant == "paper_config" else base
+        keep = set(sensors_for(base, robot))
+        _CELLS[key] = Cell(full.path, full.doc.model_copy(update=dict(sensors=[s for s in full.doc.sensors if s.id in keep])))
+    return _CELLS[key]
+
+
+def _run_one(job: tuple[str, str, Approach, int, Delays]) -> dict[str, Any]:
+    variant, cell_path, approach, decimate, delays = job
+    return {"variant": variant, **run_approach(_sub_cell(cell_path, variant, approach.robot), approach, delays=delays, decimate=decimate)}
+
+
+def approaches_for(cell: Cell, count: int, stress: int, seed: int) -> list[Approach]:
+    """Every robot's approaches: count // 4 walk-ins, the rest reaches, and stress reaches."""
+    out = []
+    for r in cell.robots:
+        walks = count // 4
+        out += make_approaches(cell, r.id, "reach", count - walks, seed)
+        out += make_approaches(cell, r.id, "walk_in", walks, seed)
+        out += make_approaches(cell, r.id, "stress", stress, seed)
+    return out
+
+
+# --------------------------------------------------------------------------- summary
+
+
+def sector_of(azimuth_deg: float) -> str:
+    lo = int(azimuth_deg // SECTOR_DEG) * SECTOR_DEG % 360
+    return f"{lo}-{lo + SECTOR_DEG}"
+
+
+def _pct(n: int, d: int) -> float | None:
+    return round(100.0 * n / d, 2) if d else None
+
+
+def tally(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """Counts and in-time % of a set of approach records."""
+    counts = {k: sum(1 for r in records if r["outcome"] == k) for k in (*COUNTED, "no_intrusion", "not_running")}
+    judged = sum(counts[k] for k in COUNTED)
+    return {"approaches": judged, **{k: counts[k] for k in COUNTED}, "in_time_pct": _pct(counts["in_time"], judged),
+            "false_stops": sum(len(r["false_stops"]) for r in records),
+            "false_stops_outside_speed_margin": sum(1 for r in records for f in r["false_stops"] if not f["within_speed_margin"]),
+            "excluded": {"no_intrusion": counts["no_intrusion"], "not_running": counts["not_running"]}}
+
+
+def by_sector(records: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    out = {}
+    for lo in range(0, 360, SECTOR_DEG):
+        key = f"{lo}-{lo + SECTOR_DEG}"
+        t = tally([r for r in records if sector_of(r["azimuth_deg"]) == key])
+        out[key] = {"in_time_pct": t["in_time_pct"], "approaches": t["approaches"], "missed": t["missed"], "late": t["late"]}
+    return out
+
+
+def summarise(records: list[dict[str, Any]], robots: list[str], sensors: list[str]) -> dict[str, Any]:
+    """The bench's figures for one setup: the main set (reaches and walk-ins) overall, by robot
+    and by 30 deg sector of azimuth, and the 2 m/s stress set apart."""
+    main = [r for r in records if r["kind"] != "stress"]
+    stress = [r for r in records if r["kind"] == "stress"]
+    return {
+        **tally(main),
+        "by_robot": {rid: {**tally([r for r in main if r["robot"] == rid]), "by_sector": by_sector([r for r in main if r["robot"] == rid])} for rid in robots},
+        "by_kind": {k: tally([r for r in main if r["kind"] == k]) for k in KINDS if k != "stress"},
+        "by_sector": by_sector(main),
+        "stress_2mps": {**tally(stress), "by_robot": {rid: tally([r for r in stress if r["robot"] == rid]) for rid in robots}},
+        "sensors": sensors,
+    }
+
+
+def polar_plot(results: dict[str, dict[str, Any]], robots: list[str], path: Path, title: str) -> None:
+    """In-time % by 30 deg sector of azimuth (world frame, from each robot's base), one polar
+    panel per robot, every setup in results as its own outline."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(robots)
+    cols = min(n, 4)
+    fig, axes = plt.subplots(math.ceil(n / cols), cols, subplot_kw={"projection": "polar"}, figsize=(3.6 * cols, 3.9 * math.ceil(n / cols)), squeeze=False)
+    centres = np.radians(np.arange(SECTOR_DEG / 2, 360, SECTOR_DEG))
+    styles = {"ours": ("tab:blue", "-"), "paper_config": ("tab:red", "--")}
+    for ax, rid in zip(axes.ravel(), robots):
+        for name, res in results.items():
+            sectors = res["by_robot"][rid]["by_sector"]
+            vals = [sectors[sector_of(math.degrees(c))]["in_time_pct"] for c in centres]
+            vals = np.array([np.nan if v is None else v for v in vals])
+            color, ls = styles.get(name, ("k", ":"))
+            label = f"{name}: {res['by_robot'][rid]['in_time_pct']}%"
+            ax.plot(np.append(centres, centres[0]), np.append(vals, vals[0]), color=color, linestyle=ls, marker="o", markersize=3, label=label)
+            ax.fill(np.append(centres, centres[0]), np.nan_to_num(np.append(vals, vals[0])), color=color, alpha=0.08)
+        ax.set_ylim(0, 100)
+        ax.set_yticks([25, 50, 75, 100])
+        ax.set_yticklabels(["25", "50", "75", "100%"], fontsize=6)
+        ax.tick_params(axis="x", labelsize=7)
+        ax.set_title(rid, fontsize=10)
+        ax.legend(loc="lower center", bbox_to_anchor=(0.5, -0.32), fontsize=7, frameon=False)
+    for ax in axes.ravel()[n:]:
+        ax.set_visible(False)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str]) -> int:
+    from lab.probe import probe_record
+
+    ap = argparse.ArgumentParser(prog="plcsafe bench coverage", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cell", default="testbed")
+    ap.add_argument("--approaches", type=int, default=200, help="per robot: reaches and walk-ins (3:1), default 200")
+    ap.add_argument("--stress", type=int, default=None, help="per robot: reaches at 2.0 m/s (default: a quarter of --approaches)")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--decimate", type=int, default=2, help="simulated image decimation (default 2, as the demo: 320 x 256; at 4 the hand is lost)")
+    ap.add_argument("--no-paper", action="store_true", help="skip the paper_config row")
+    ap.add_argument("--delay", action="append", default=[], metavar="NAME=MEDIAN/P99", help="override a modelled delay (see plcsafe lockstep --help)")
+    ap.add_argument("--out", default="runs/bench-coverage", help="directory for coverage_polar.png and approaches.jsonl")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    if args.approaches < 1 or (args.stress is not None and args.stress < 0):
+        ap.error("--approaches must be >= 1 and --stress >= 0")
+    stress = args.approaches // 4 if args.stress is None else args.stress
+    cell = load_cell(args.cell)
+    delays = Delays().with_overrides(args.delay)
+    probe = probe_record()
+    approaches = approaches_for(cell, args.approaches, stress, args.seed)
+    variants = ["ours"] + ([] if args.no_paper else ["paper_config"])
+    jobs = [(v, str(cell.path), a, args.decimate, delays) for v in variants for a in approaches]
+    t0 = time.monotonic()
+    if args.workers > 1:
+        with multiprocessing.get_context("fork").Pool(args.workers) as pool:
+            records = list(pool.imap(_run_one, jobs, chunksize=2))
+    else:
+        records = [_run_one(j) for j in jobs]
+    elapsed = time.monotonic() - t0
+    robots = [r.id for r in cell.robots]
+    results = {v: summarise([r for r in records if r["variant"] == v], robots, [s.id for s in (paper_cell(cell) if v == "paper_config" else cell).sensors]) for v in variants}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "approaches.jsonl", "w") as f:
+        for r in records:
+            f.write(json.dumps(r) + "\n")
+    plot = out / "coverage_polar.png"
+    polar_plot(results, robots, plot, f"in time % by azimuth, {args.approaches} approaches per robot, seed {args.seed}")
+    summary = {**results["ours"], "paper_config": results.get("paper_config"), "seed": args.seed, "approaches_per_robot": args.approaches,
+               "stress_per_robot": stress, "decimate": args.decimate, "delays_ms": delays.describe(), "plot": str(plot),
+               "wall_s": round(elapsed, 1), "workers": args.workers, "probe": probe}
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        for name, res in results.items():
+            print(f"{name}: {res['approaches']} approaches, in time {res['in_time_pct']}% ({res['in_time']}), late {res['late']}, missed {res['missed']}, "
+                  f"false stops {res['false_stops']}; stress 2 m/s: in time {res['stress_2mps']['in_time_pct']}%")
+            for rid, r in res["by_robot"].items():
+                worst = min(((k, v["in_time_pct"]) for k, v in r["by_sector"].items() if v["in_time_pct"] is not None), key=lambda kv: kv[1], default=None)
+                print(f"  {rid}: in time {r['in_time_pct']}% of {r['approaches']}, missed {r['missed']}, late {r['late']}; worst sector {worst}")
+        print(f"plot: {plot}; {elapsed:.0f} s on {args.workers} workers; probe {probe}")
+    return 0

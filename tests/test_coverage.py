@@ -1,0 +1,90 @@
+"""The coverage bench (lab/approaches.py, lab/coverage.py): seeded approaches, their judgement on
+the simulator's ground truth in closed loop, the summary, the paper's setup."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from common.config import load_cell
+from lab.approaches import REACH_HEIGHTS_M, REACH_START_M, Approach, iso13855_speed_mps, make_approaches, run_approach
+from lab.coverage import main, paper_cell, sector_of, sensors_for, summarise, tally, _sub_cell
+from services.testbed_sim.core import protective_distance_m
+from services.testbed_sim.scenario import _clear_of_boxes
+
+CELL = load_cell("testbed")
+
+
+def test_approaches_are_seeded_and_shaped_as_specified():
+    a = make_approaches(CELL, "gp4-a1", "reach", 20, 7)
+    assert a == make_approaches(CELL, "gp4-a1", "reach", 20, 7) and a != make_approaches(CELL, "gp4-a1", "reach", 20, 8)
+    base = np.array(CELL.robot("gp4-a1").base_xyz_m)
+    s = protective_distance_m(CELL, "gp4-a1")
+    assert s > 0.5 and iso13855_speed_mps(s) == 1.6 and iso13855_speed_mps(0.3) == 2.0
+    for x in a:
+        assert 0 <= x.azimuth_deg < 360 and x.speed_mps == 1.6 and x.separation_m == s
+        assert math.isclose(math.dist(x.start_m[:2], base[:2]), REACH_START_M, rel_tol=1e-9)
+        assert REACH_HEIGHTS_M[0] <= x.start_m[2] <= REACH_HEIGHTS_M[1]
+        assert math.dist(x.target_m, base) < 1.0  # a point of the arm's envelope
+    assert len({round(x.azimuth_deg) for x in a}) > 15
+    assert all(x.speed_mps == 2.0 for x in make_approaches(CELL, "gp4-b2", "stress", 5, 7))
+    for w in make_approaches(CELL, "gp4-b1", "walk_in", 10, 7):  # walkers never walk through a table
+        path = np.linspace(w.start_m[:2], w.target_m[:2], 30)
+        assert _clear_of_boxes(path, CELL, 0.18)
+
+
+def _reach(azimuth_deg: float, height_m: float = 1.1) -> Approach:
+    base = np.array(CELL.robot("gp4-a1").base_xyz_m)
+    u = np.array([math.cos(math.radians(azimuth_deg)), math.sin(math.radians(azimuth_deg))])
+    start = (*(base[:2] + REACH_START_M * u), height_m)
+    target = (base[0] + 0.25 * u[0], base[1] + 0.25 * u[1], base[2] + 0.35)
+    return Approach("gp4-a1", "reach", 0, azimuth_deg, 1.6, tuple(map(float, start)), tuple(map(float, target)), 0.0,
+                    protective_distance_m(CELL, "gp4-a1"), 3)
+
+
+def test_a_reach_from_the_sensors_side_is_stopped_in_time_and_one_from_the_far_side_is_missed():
+    cell = _sub_cell(str(CELL.path), "ours", "gp4-a1")
+    assert [s.id for s in cell.sensors] == sensors_for(CELL, "gp4-a1") == ["plc-blue"]
+    near = run_approach(cell, _reach(250.0), decimate=2)  # from the aisle plc-blue hangs over
+    assert near["outcome"] == "in_time", near
+    assert near["stop_cause"] == "intrusion" and near["rest_ms"] < (near["contact_ms"] or math.inf)
+    far = run_approach(cell, _reach(90.0), decimate=2)  # the long side away from every sensor
+    assert far["outcome"] == "missed", far
+    assert far["zone_ms"] is not None and far["stop_ms"] is None
+
+
+def test_the_summary_counts_judged_approaches_only():
+    rec = lambda outcome, az=10.0, kind="reach", robot="gp4-a1", fs=(): {  # noqa: E731
+        "outcome": outcome, "azimuth_deg": az, "kind": kind, "robot": robot, "false_stops": list(fs)}
+    records = [rec("in_time"), rec("in_time", 200.0), rec("missed", 95.0), rec("late", 95.0), rec("no_intrusion"),
+               rec("not_running"), rec("in_time", kind="stress"), rec("in_time", fs=[{"within_speed_margin": False}])]
+    t = tally([r for r in records if r["kind"] != "stress"])
+    assert (t["approaches"], t["in_time"], t["missed"], t["late"], t["in_time_pct"]) == (5, 3, 1, 1, 60.0)
+    assert t["excluded"] == {"no_intrusion": 1, "not_running": 1} and t["false_stops"] == 1
+    s = summarise(records, ["gp4-a1"], ["plc-blue"])
+    assert s["by_sector"]["90-120"] == {"in_time_pct": 0.0, "approaches": 2, "missed": 1, "late": 1}
+    assert s["by_sector"]["0-30"]["in_time_pct"] == 100.0 and s["by_sector"]["30-60"]["in_time_pct"] is None
+    assert s["stress_2mps"]["approaches"] == 1 and len(s["by_sector"]) == 12
+    assert sector_of(359.9) == "330-360" and sector_of(0.0) == "0-30"
+
+
+def test_the_paper_setup_looks_straight_down_with_its_fixed_margin():
+    paper = paper_cell(CELL)
+    assert paper.safety.margin_mode == "fixed" and paper.safety.fixed_margin_m == 0.30
+    for s in paper.sensors:
+        assert s.world_from_sensor[2, 2] == pytest.approx(-1.0) and s.xyz_m[2] == 3.35
+    assert protective_distance_m(paper, "gp4-a1") == 0.30
+
+
+def test_the_bench_prints_its_figures_and_writes_the_plot(tmp_path, capsys):
+    assert main(["--approaches", "1", "--stress", "0", "--no-paper", "--workers", "1", "--json", "--out", str(tmp_path)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    judged = out["approaches"] + sum(out["excluded"].values())
+    assert judged == 4 and out["in_time"] + out["late"] + out["missed"] == out["approaches"]
+    assert set(out["by_robot"]) == {"gp4-a1", "gp4-a2", "gp4-b1", "gp4-b2"} and out["paper_config"] is None
+    assert out["sensors"] == ["plc-blue", "plc-red"] and "loop_3m_s" in out["probe"]
+    assert (tmp_path / "coverage_polar.png").stat().st_size > 10_000
+    assert len((tmp_path / "approaches.jsonl").read_text().splitlines()) == 4
