@@ -209,6 +209,7 @@ class Lockstep:
         self._status_seq = {rid: 0 for rid in self.sim.robot_ids}
         self._published_mode: dict[str, str | None] = {rid: None for rid in self.sim.robot_ids}
         self._world_seq = 0
+        self.last_world_ns = 0
         self._rest_at: dict[str, int] = {}
         self._link_ns: dict[str, int] = {}  # per link, the last arrival
         self.messages = 0
@@ -305,6 +306,7 @@ class Lockstep:
             self._send(msg, f"joints/{rid}>arbiter", self._arbiter_in)
 
     def _publish_world(self) -> None:
+        self.last_world_ns = self.t_ns
         self._record(self.sim.world_state(self._world_seq), self.t_ns)
         self._world_seq += 1
 
@@ -427,7 +429,7 @@ def run_report(cell: Cell, scenario_path: str, out_dir, *, seed: int | None = No
     loop = Lockstep(cell, scenario, seed=seed, delays=delays, decimate=decimate, planar=planar, recorder=obs.record)
     end_ns = int(round((scenario.duration_s + 2.0 if duration_s is None else duration_s) * _NS))
     loop.run(end_ns)
-    obs.catch_up(end_ns)  # the recording ends at the run's end (every world snapshot is in)
+    obs.catch_up(loop.last_world_ns)  # the recording ends with the last world snapshot (all of them are in)
     obs.__exit__(None, None, None)  # attributes the last Detections; no bus to close
     obs.rec.notes.append(
         f"lockstep: cell {cell.name}, scenario {scenario.name}, seed {loop.seed}, {end_ns / _NS:.1f} s of virtual time, "

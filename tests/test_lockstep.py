@@ -8,7 +8,6 @@ import json
 import pytest
 
 from common.config import load_cell
-from deploy.observe import Observer
 from lab.lockstep import Delay, Delays, Lockstep, run_report
 from services.testbed_sim.scenario import parse_scenario
 
@@ -65,7 +64,7 @@ def test_the_walk_in_stops_workstation_a_for_the_walker_and_nothing_at_b(two_run
     assert "modelled delays" in report["notes"][-1]
 
 
-def test_another_seed_gives_another_run_and_delays_are_honoured(walk_file):
+def test_links_deliver_in_order_and_detections_leave_after_their_frame_work():
     scenario = parse_scenario(__import__("tomllib").loads(SHORT_WALK))
     msgs = []
     slow = Delays(transport=Delay(4.0, 30.0), frame_work=Delay(12.0, 60.0))  # jitter far above a frame period
@@ -93,7 +92,7 @@ def test_delays_parse_and_refuse_nonsense():
 def test_cli_writes_the_report(walk_file, tmp_path, capsys):
     from plcsafe.cli import main
 
-    assert main(["lockstep", str(walk_file), "--decimate", "4", "--duration-s", "1.0", "--json", "--out", str(tmp_path)]) == 0
+    assert main(["lockstep", str(walk_file), "--decimate", "4", "--duration-s", "1.005", "--json", "--out", str(tmp_path)]) == 0
     report = json.loads(capsys.readouterr().out)
-    assert report["lockstep"]["virtual_s"] == 1.0 and (tmp_path / "report.md").is_file()
+    assert report["lockstep"]["virtual_s"] == 1.005 and (tmp_path / "report.md").is_file()
     assert main(["lockstep", str(walk_file), "--delay", "bogus"]) == 2
