@@ -133,39 +133,50 @@ def summarise(records: list[dict[str, Any]], robots: list[str], sensors: list[st
     }
 
 
-def polar_plot(results: dict[str, dict[str, Any]], robots: list[str], path: Path, title: str) -> None:
-    """In-time % by 30 deg sector of azimuth (world frame, from each robot's base), one polar
-    panel per robot, every setup in results as its own outline."""
+def polar_plot(results: dict[str, dict[str, Any]], robots: list[str], path: Path, title: str, cell: Cell | None = None) -> None:
+    """In-time % by 30 deg sector of azimuth (world frame, from each robot's base; 0 deg = +x,
+    90 deg = +y), one polar panel per robot, each setup in results as its own bar in a sector;
+    a triangle on the rim points at each sensor of cell guarding the robot."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     n = len(robots)
-    cols = min(n, 4)
-    fig, axes = plt.subplots(math.ceil(n / cols), cols, subplot_kw={"projection": "polar"}, figsize=(3.6 * cols, 3.9 * math.ceil(n / cols)), squeeze=False)
-    centres = np.radians(np.arange(SECTOR_DEG / 2, 360, SECTOR_DEG))
-    styles = {"ours": ("tab:blue", "-"), "paper_config": ("tab:red", "--")}
+    cols = 2 if n > 1 else 1
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows, cols, subplot_kw={"projection": "polar"}, figsize=(5.2 * cols, 4.6 * rows + 0.6), squeeze=False)
+    lows = np.arange(0, 360, SECTOR_DEG)
+    colors = {"ours": "tab:blue", "paper_config": "tab:red"}
+    width = math.radians(SECTOR_DEG) / max(1, len(results))
     for ax, rid in zip(axes.ravel(), robots):
-        for name, res in results.items():
+        for k, (name, res) in enumerate(results.items()):
             sectors = res["by_robot"][rid]["by_sector"]
-            vals = [sectors[sector_of(math.degrees(c))]["in_time_pct"] for c in centres]
-            vals = np.array([np.nan if v is None else v for v in vals])
-            color, ls = styles.get(name, ("k", ":"))
-            label = f"{name}: {res['by_robot'][rid]['in_time_pct']}%"
-            ax.plot(np.append(centres, centres[0]), np.append(vals, vals[0]), color=color, linestyle=ls, marker="o", markersize=3, label=label)
-            ax.fill(np.append(centres, centres[0]), np.nan_to_num(np.append(vals, vals[0])), color=color, alpha=0.08)
+            vals = [sectors[f"{lo}-{lo + SECTOR_DEG}"]["in_time_pct"] for lo in lows]
+            theta = np.radians(lows) + (k + 0.5) * width
+            ax.bar(theta, [0.0 if v is None else v for v in vals], width=width * 0.9, color=colors.get(name, "tab:gray"), alpha=0.75,
+                   label=f"{name}: {res['by_robot'][rid]['in_time_pct']}% in time of {res['by_robot'][rid]['approaches']}")
+            for t, v in zip(theta, vals):
+                if v is None:  # no judged approach in this sector
+                    ax.plot([t], [4], marker="x", color=colors.get(name, "tab:gray"), markersize=4)
+        if cell is not None:
+            base = cell.robot(rid).base_xyz_m
+            for sid in cell.guards_of(rid):
+                x, y, _ = cell.sensor(sid).xyz_m
+                ax.plot([math.atan2(y - base[1], x - base[0])], [100], marker="v", color="k", markersize=8, clip_on=False)
+                ax.annotate(sid, (math.atan2(y - base[1], x - base[0]), 100), xytext=(4, 6), textcoords="offset points", fontsize=7)
         ax.set_ylim(0, 100)
         ax.set_yticks([25, 50, 75, 100])
-        ax.set_yticklabels(["25", "50", "75", "100%"], fontsize=6)
-        ax.tick_params(axis="x", labelsize=7)
-        ax.set_title(rid, fontsize=10)
-        ax.legend(loc="lower center", bbox_to_anchor=(0.5, -0.32), fontsize=7, frameon=False)
+        ax.set_yticklabels(["25", "50", "75", "100%"], fontsize=7)
+        ax.set_xticks(np.radians(np.arange(0, 360, 45)))
+        ax.tick_params(axis="x", labelsize=8)
+        ax.set_title(rid, fontsize=11, pad=12)
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.06), fontsize=8, frameon=False)
     for ax in axes.ravel()[n:]:
         ax.set_visible(False)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.suptitle(title, fontsize=11)
+    fig.tight_layout(rect=(0, 0, 1, 0.96))
+    fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
@@ -182,6 +193,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--no-paper", action="store_true", help="skip the paper_config row")
     ap.add_argument("--delay", action="append", default=[], metavar="NAME=MEDIAN/P99", help="override a modelled delay (see plcsafe lockstep --help)")
     ap.add_argument("--out", default="runs/bench-coverage", help="directory for coverage_polar.png and approaches.jsonl")
+    ap.add_argument("--from-records", default=None, metavar="JSONL", help="summarise and plot an earlier run's approaches.jsonl instead of running")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if args.approaches < 1 or (args.stress is not None and args.stress < 0):
@@ -189,12 +201,15 @@ def main(argv: list[str]) -> int:
     stress = args.approaches // 4 if args.stress is None else args.stress
     cell = load_cell(args.cell)
     delays = Delays().with_overrides(args.delay)
-    probe = probe_record()
+    probe = None if args.from_records else probe_record()  # (an earlier run's figures: its own probe is in its output)
     approaches = approaches_for(cell, args.approaches, stress, args.seed)
     variants = ["ours"] + ([] if args.no_paper else ["paper_config"])
     jobs = [(v, str(cell.path), a, args.decimate, delays) for v in variants for a in approaches]
     t0 = time.monotonic()
-    if args.workers > 1:
+    if args.from_records:
+        records = [json.loads(line) for line in Path(args.from_records).read_text().splitlines() if line.strip()]
+        variants = [v for v in variants if any(r["variant"] == v for r in records)]
+    elif args.workers > 1:
         with multiprocessing.get_context("fork").Pool(args.workers) as pool:
             records = list(pool.imap(_run_one, jobs, chunksize=2))
     else:
@@ -204,12 +219,13 @@ def main(argv: list[str]) -> int:
     results = {v: summarise([r for r in records if r["variant"] == v], robots, [s.id for s in (paper_cell(cell) if v == "paper_config" else cell).sensors]) for v in variants}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "approaches.jsonl", "w") as f:
-        for r in records:
-            f.write(json.dumps(r) + "\n")
+    if not args.from_records:
+        with open(out / "approaches.jsonl", "w") as f:
+            for r in records:
+                f.write(json.dumps(r) + "\n")
     plot = out / "coverage_polar.png"
-    polar_plot(results, robots, plot, f"in time % by azimuth, {args.approaches} approaches per robot, seed {args.seed}")
-    summary = {**results["ours"], "paper_config": results.get("paper_config"), "seed": args.seed, "approaches_per_robot": args.approaches,
+    polar_plot(results, robots, plot, f"in time % by azimuth from each robot (0° = +x, 90° = +y), {args.approaches} approaches per robot, seed {args.seed}", cell)
+    summary = {**results["ours"], "paper_config": results.get("paper_config"), "seed": args.seed, "from_records": args.from_records, "approaches_per_robot": args.approaches,
                "stress_per_robot": stress, "decimate": args.decimate, "delays_ms": delays.describe(), "plot": str(plot),
                "wall_s": round(elapsed, 1), "workers": args.workers, "probe": probe}
     if args.json:
