@@ -155,7 +155,7 @@ class Lockstep:
     """The closed loop of one cell and scenario in virtual time (see the module docstring).
 
     Args:
-        cell: the loaded cell; ``sensors`` (default: all of its sensors) are simulated.
+        cell: the loaded cell; every sensor of it is simulated (a cell of fewer sensors, fewer).
         scenario: the validated scenario (actors, intrusion settings).
         seed: overrides the scenario's seed; also seeds the devices' noise and the delays.
         delays: the modelled delays.
