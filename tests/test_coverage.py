@@ -54,6 +54,29 @@ def test_a_reach_from_the_sensors_side_is_stopped_in_time_and_one_from_the_far_s
     far = run_approach(cell, _reach(90.0), decimate=2)  # the long side away from every sensor
     assert far["outcome"] == "missed", far
     assert far["zone_ms"] is not None and far["stop_ms"] is None
+    assert run_approach(cell, _reach(250.0), decimate=2) == near  # deterministic
+
+
+def test_the_far_mounts_of_the_four_plc_cell_keep_the_program_in_view():
+    """testbed-4plc's far sensors are the near ones turned 180 deg about their workstation: over
+    the arms' program at speed nothing is flagged, cut off at the image edge or on the sheet."""
+    from services.curtain_planner.core import CurtainPlanner, JointSample
+    from services.testbed_sim.core import build_trajectory
+
+    cell = load_cell("testbed-4plc")
+    assert sensors_for(cell, "gp4-a1") == ["plc-blue", "plc-blue-far"]
+    for sid in ("plc-blue-far", "plc-red-far"):
+        planner = CurtainPlanner.from_cell(cell, sid)
+        a, b = cell.sensor(sid).reference.columns
+        trajs = {r: build_trajectory(cell.robot_models[r]) for r in planner.robot_ids}
+        for t in np.arange(0.0, trajs[planner.robot_ids[0]].period_s, 0.1):
+            joints = {}
+            for k, (rid, tr) in enumerate(trajs.items()):
+                q, dq = tr.sample(t + k * tr.period_s / len(trajs))  # the pair half a period apart, as the simulator runs it
+                joints[rid] = JointSample(cell.robot_models[rid].joint_names, q, dq, 0)
+            plan = planner.plan(joints, 0, target_capture_ns=0)
+            owned = plan.owners >= 0
+            assert not plan.flagged and not owned[0] and not owned[-1] and not owned[a:b].any(), (sid, t)
 
 
 def test_the_summary_counts_judged_approaches_only():
