@@ -146,9 +146,7 @@ def make_approaches(cell: Cell, robot: str, kind: str, count: int, seed: int, *,
 class _Track:
     """Ground truth per step for one approach."""
 
-    robot: str
-    separation: dict[str, float]
-    watched: list[str]
+    separation: dict[str, float]  # per robot, its protective distance (the zone of the ground truth)
     started_ns: int
     t_zone: int | None = None
     t_exit: int | None = None
@@ -167,10 +165,10 @@ def run_approach(cell: Cell, approach: Approach, *, delays: Delays = Delays(), d
     """Run one approach in lockstep on cell; returns its outcome record."""
     scenario = approach.scenario()
     watched = [r.id for r in cell.robots if cell.guards_of(r.id)]
-    track = _Track(approach.robot, {r: approach.separation_m if r == approach.robot else protective_distance_m(cell, r) for r in watched},
-                   watched, int(WARMUP_S * 1e9), min_d={r: math.inf for r in watched})
+    track = _Track({}, int(WARMUP_S * 1e9), min_d={r: math.inf for r in watched})
     loop = Lockstep(cell, scenario, seed=approach.seed, delays=delays, decimate=decimate, planar=planar,
                     recorder=track.record, path_offset_s=approach.path_offset_s)
+    track.separation = dict(loop.sim.protective_m)  # the approach's zone, for every robot alike (whatever the setup's margin)
     sim = loop.sim
     rc = sim.robots[approach.robot]
     rest: list[int] = []
