@@ -634,7 +634,7 @@ def write_report(rec: Recording, out_dir: Path) -> dict[str, Any]:
     with_stop = [t for t in trials if t.stopped_ms is not None] or trials
     if with_stop:
         plot_incident_timeline(rec, with_stop[0], out_dir / "timeline.png")
-        report["timeline_png"] = str(out_dir / "timeline.png")
+        report["timeline_png"] = "timeline.png"  # beside report.json: the run's files move together
     report["stop_images"] = stop_images(rec, out_dir)
     (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=float))
     (out_dir / "report.md").write_text(render_markdown(report) + render_images(report))

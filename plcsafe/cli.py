@@ -33,6 +33,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "play": ("lab.record:play_main", "republish MCAP recordings at their recorded pace"),
     "keys": ("common.signing_cli:main", "make, rotate and revoke the cell's permit and operator signing keys"),
     "view": ("deploy.view.cli:main", "show a running cell in 3D with Rerun (live, or saved to an .rrd file)"),
+    "lockstep": ("lab.lockstep:main", "run a scenario in closed loop in virtual time and write the demo's report"),
 }
 
 # plcsafe bench <name> -> (target, one-line help); every benchmark prints JSON with --json
@@ -49,6 +50,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "tls": ("lab.tls_bench:main", "permit latency over plain TCP vs mTLS + access control"),
     "record": ("lab.record_bench:main", "safety-path latency at demo traffic with and without the recorder"),
     "signing": ("lab.bench.signing:main", "sign and verify cost per permit (Ed25519)"),
+    "coverage": ("lab.coverage:main", "approaches from every side in closed loop: in time, late, missed"),
 }
 
 
