@@ -32,7 +32,7 @@ from common.bus import free_loopback_port, loopback
 from common.config import load_cell
 from deploy.demo import ONE_MACHINE_SAFETY, REPO, SCENARIOS, Run, demo_stack_text, derive_cell
 from deploy.observe import Observer, scenario_actor_kinds
-from deploy.report import PAPER_DETECTION, PAPER_LATENCY_MS, curtain_rates, detections_per_actor, ground_truth, latency_table, match_trials, missed_intrusions, stop_after_frame, stops_summary
+from deploy.report import PAPER_DETECTION, PAPER_LATENCY_MS, curtain_rates, curtain_trials, detections_per_actor, ground_truth, latency_from_curtain, latency_table, match_trials, missed_intrusions, stop_after_frame, stops_summary
 
 TESTBED = REPO / "deploy" / "cells" / "testbed.toml"
 
@@ -119,12 +119,18 @@ def latency_main(argv: list[str]) -> int:
         trials, unmatched = match_trials(obs.rec)
         hz = curtain_rates(obs.rec).get("plc-blue", {}).get("safety_frames_hz")
         table = latency_table(trials, mode, hz)
+        # median_ms / p95_ms: from the instant below (kept under their old names, see the docs)
+        table["timed_from"] = "plane_reached" if mode == "planar" else "zone_entry"
+        table["from_curtain"] = latency_from_curtain(obs.rec, trials, mode)
         table["intrusions"] = sum(e.mode == mode for e in ground_truth(obs.rec))
         table["unmatched"] = len(unmatched)
         missed = missed_intrusions(obs.rec, unmatched)
         table["missed"] = len(missed)  # into a running robot, and no stop followed: a safety failure
         table["missed_actors"] = [e.actor for e in missed]
-        table["per_trial"] = [{"actor": t.actor, "detected_ms": t.detected_ms, "stop_issued_ms": t.stop_issued_ms, "stopped_ms": t.stopped_ms} for t in trials if t.mode == mode]
+        from_curtain = {r["incident_id"]: r for r in curtain_trials(obs.rec, trials)}
+        table["per_trial"] = [{"actor": t.actor, "detected_ms": t.detected_ms, "stop_issued_ms": t.stop_issued_ms, "stopped_ms": t.stopped_ms,
+                               "from_curtain": {k: from_curtain[t.incident_id][f"{k}_ms"] for k in ("first_hit", "detected", "stop_issued", "stopped")}}
+                              for t in trials if t.mode == mode]
         table["stops_by_cause"] = stops_summary(obs.rec, trials)["by_cause"]
         table["stop_after_frame_ms"] = stop_after_frame(obs.rec)
         result[mode] = table
@@ -134,8 +140,11 @@ def latency_main(argv: list[str]) -> int:
         print(json.dumps(result, indent=2))
         for mode, r in result.items():
             paper = PAPER_LATENCY_MS.get("planar" if mode == "planar" else "dynamic")
-            print(f"{mode:15s} n={r['trials']:2d} {r['curtain_hz'] or 0:5.1f} Hz  median ms: " +
-                  "  ".join(f"{k} {_f(v)} (paper {paper[k]})" for k, v in r["median_ms"].items()))
+            fc = r["from_curtain"]
+            print(f"{mode:15s} n={fc['trials']:2d} {r['curtain_hz'] or 0:5.1f} Hz  median ms from the curtain: " +
+                  "  ".join(f"{k} {_f(fc['median_ms'][k])}" + (f" (paper {paper[k]})" if k in paper else "") for k in fc["median_ms"]))
+            print(f"{'':15s} n={r['trials']:2d}           median ms from the {r['timed_from'].replace('_', ' ')}: " +
+                  "  ".join(f"{k} {_f(v)}" for k, v in r["median_ms"].items()))
     return 0
 
 

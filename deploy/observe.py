@@ -9,6 +9,7 @@ curtain (the paper's "intrusion" for its planar latency column).
 
 from __future__ import annotations
 
+import bisect
 import math
 import time
 from collections import deque
@@ -96,6 +97,10 @@ class Observer:
         # the latest snapshot then shows a walker 10-20 cm from where the frame saw him.
         self._pending: deque[tuple[Detection, int]] = deque()
         self._planes: dict[str, _Plane] = {}  # planar sensors, once their curtain is seen
+        # for the instants actors entered the curtains in force (``curtain_entries``, at exit)
+        self._world_log: list[tuple[int, list[Shape]]] = []
+        self._frames: dict[str, list[tuple[int, int]]] = {}  # sensor -> (capture_ns, curtain_seq)
+        self._curtain_ranges: dict[str, dict[int, np.ndarray]] = {}  # sensor -> seq -> ranges
         self._window_end_ns = 0  # set by catch_up
         self.health: dict[str, Health] = {}
         self.state: dict[str, tuple[str, str]] = {}
@@ -121,6 +126,7 @@ class Observer:
 
     def __exit__(self, *exc: Any) -> None:
         self._attribute_pending(flush=True)
+        self.rec.curtain_entries = self.curtain_entries()
         self.rec.ended_ns = self._window_end_ns or time.time_ns()
         if self.bus is not None:
             self.bus.close()
@@ -155,6 +161,10 @@ class Observer:
         received after it would make a stopped robot look running)."""
         if isinstance(msg, WorldState):
             self._worlds.append(msg)
+            if self._world_log and msg.sim_time_ns <= self._world_log[-1][0]:
+                pass  # out of order or repeated: the log stays in time order
+            else:
+                self._world_log.append((msg.sim_time_ns, list(msg.shapes)))
             self._attribute_pending()
             for sh in msg.shapes:
                 self.rec.actor_kinds.setdefault(sh.owner, "other")
@@ -164,6 +174,7 @@ class Observer:
                     if sh.owner not in crossed and plane.touches(sh):
                         crossed[sh.owner] = msg.sim_time_ns
         elif isinstance(msg, Detection):
+            self._frames.setdefault(msg.sensor, []).append((msg.capture_ns, msg.curtain_seq))
             self._pending.append((msg, recv_ns))
             self._attribute_pending()
         elif isinstance(msg, SafetyCurtain):
@@ -171,6 +182,7 @@ class Observer:
                 plane = _Plane.of(SensorModel.from_config(self.cell.sensor(msg.sensor)), msg.ranges_m)
                 if plane is not None:
                     self._planes[msg.sensor] = plane
+            self._curtain_ranges.setdefault(msg.sensor, {})[msg.seq] = np.asarray(msg.ranges_m)
             self.rec.curtains.setdefault(msg.sensor, []).append(
                 CurtainRecord(msg.stamp_ns, msg.plan_ns, msg.feasible, msg.margin_m, list(msg.flagged_robots)))
         elif isinstance(msg, IntrusionEvent):
@@ -194,6 +206,28 @@ class Observer:
         elif isinstance(msg, Health):
             self.health[msg.sensor] = msg
 
+    def curtain_entries(self) -> dict[str, dict[str, list[int]]]:
+        """Per sensor and actor: the instants the actor's surface came into the lit slab of the
+        curtain that sensor was imaging (module function ``curtain_entries``), from everything
+        recorded so far. A frame's curtain is in force from its exposure's start (mid-exposure
+        ``capture_ns`` minus half a frame period) to the next frame's."""
+        out: dict[str, dict[str, list[int]]] = {}
+        for sensor, frames in self._frames.items():
+            model = SensorModel.from_config(self.cell.sensor(sensor))
+            half_ns = int(0.5 * model.frame_period_s * 1e9)
+            starts = sorted((c - half_ns, seq) for c, seq in frames)
+            ranges = self._curtain_ranges.get(sensor, {})
+            slabs: dict[int, CurtainSlab | None] = {}
+
+            def slab_of(seq: int, ranges=ranges, slabs=slabs, model=model) -> "CurtainSlab | None":
+                if seq not in slabs:
+                    r = ranges.get(seq)
+                    slabs[seq] = CurtainSlab.of(model, r) if r is not None and r.shape == (model.width,) else None
+                return slabs[seq]
+
+            out[sensor] = curtain_entries(self._world_log, starts, slab_of)
+        return out
+
     def _shapes_at(self, t_ns: int) -> list[Shape]:
         """The actors' shapes at t_ns: moved linearly between the two world snapshots that bracket
         it (the simulator publishes at up to 100 Hz and skips ticks under load: a thrown object
@@ -204,16 +238,7 @@ class Observer:
         after = min((w for w in self._worlds if w.sim_time_ns > t_ns), key=lambda w: w.sim_time_ns, default=None)
         if before is None or after is None:
             return list(min(self._worlds, key=lambda w: abs(w.sim_time_ns - t_ns)).shapes)
-        a, b = list(before.shapes), list(after.shapes)
-        if [(x.owner, x.kind) for x in a] != [(x.owner, x.kind) for x in b]:  # an actor came or went
-            return a if t_ns - before.sim_time_ns <= after.sim_time_ns - t_ns else b
-        f = (t_ns - before.sim_time_ns) / (after.sim_time_ns - before.sim_time_ns)
-        out = []
-        for x, y in zip(a, b):
-            pose = np.array(x.world_from_shape if f < 0.5 else y.world_from_shape, dtype=np.float64)  # the nearer attitude
-            pose[:3, 3] = (1.0 - f) * x.world_from_shape[:3, 3] + f * y.world_from_shape[:3, 3]
-            out.append(x.model_copy(update={"world_from_shape": pose}))
-        return out
+        return interpolated_shapes(before.sim_time_ns, before.shapes, after.sim_time_ns, after.shapes, t_ns)
 
     def _attribute_pending(self, flush: bool = False) -> None:
         """Record the waiting Detections whose capture time the world snapshots have reached;
@@ -306,6 +331,229 @@ def attributed(points_world: np.ndarray, shapes: list[Shape]) -> dict[str, np.nd
         mask = np.zeros(pts.shape[0], dtype=bool)
         mask[rows] = near & (owners == o)
         out[o] = mask
+    return out
+
+
+def interpolated_shapes(t0_ns: int, shapes0: list[Shape], t1_ns: int, shapes1: list[Shape], t_ns: int) -> list[Shape]:
+    """The shapes at t_ns between two snapshots (t0_ns <= t_ns <= t1_ns): positions moved
+    linearly, each attitude that of the nearer snapshot; the nearer snapshot's shapes as they are
+    when an actor came or went between them."""
+    a, b = list(shapes0), list(shapes1)
+    if [(x.owner, x.kind) for x in a] != [(x.owner, x.kind) for x in b] or t1_ns <= t0_ns:
+        return a if t_ns - t0_ns <= t1_ns - t_ns else b
+    f = (t_ns - t0_ns) / (t1_ns - t0_ns)
+    out = []
+    for x, y in zip(a, b):
+        pose = np.array(x.world_from_shape if f < 0.5 else y.world_from_shape, dtype=np.float64)  # the nearer attitude
+        pose[:3, 3] = (1.0 - f) * x.world_from_shape[:3, 3] + f * y.world_from_shape[:3, 3]
+        out.append(x.model_copy(update={"world_from_shape": pose}))
+    return out
+
+
+# --------------------------------------------------------------------------- the paper's instant
+#
+# The paper times its latency from the object entering the curtain. Ground truth for it: the
+# first instant an actor's surface is inside the lit slab of the curtain the sensor was imaging
+# then, one definition for planar and dynamic curtains (``CurtainSlab``). Geometry only: the
+# laser's shadows and the camera's occlusions, which decide whether the sensor *sees* the
+# object, are the latency's business, not the instant's.
+
+SURFACE_SPACING_M = 0.01  # surface samples this far apart (small shapes: hands, thrown objects)
+SURFACE_MAX_POINTS = 3000  # ... or fewer, further apart, on a large shape (a person's torso)
+ENTRY_REFINE_NS = 200_000  # an entry is bisected between two world snapshots down to this
+
+
+def _fibonacci_sphere(n: int) -> np.ndarray:
+    i = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * i / n
+    phi = math.pi * (3.0 - math.sqrt(5.0)) * i
+    rho = np.sqrt(1.0 - z * z)
+    return np.stack([rho * np.cos(phi), rho * np.sin(phi), z], axis=1)
+
+
+def _grid(lo: float, hi: float, step: float) -> np.ndarray:
+    return np.linspace(lo, hi, max(2, int(math.ceil((hi - lo) / step)) + 1))
+
+
+_SURFACE_CACHE: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def surface_samples_local(kind: str, size_m: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) points covering the surface of a shape in its own frame (the conventions of
+    ``common.shapes``) and their (N, 3) outward unit normals; SURFACE_SPACING_M apart or as far
+    as SURFACE_MAX_POINTS allows, edges and corners included. Cached per kind and size."""
+    key = (kind, tuple(float(v) for v in size_m))
+    got = _SURFACE_CACHE.get(key)
+    if got is not None:
+        return got
+    r, length, _ = key[1]
+    if kind == "sphere":
+        area = 4 * math.pi * r * r
+    elif kind in ("capsule", "cylinder"):
+        area = 2 * math.pi * r * length + (4 * math.pi * r * r if kind == "capsule" else 2 * math.pi * r * r)
+    else:
+        a, b, c = key[1]
+        area = 2 * (a * b + b * c + a * c)
+    step = max(SURFACE_SPACING_M, math.sqrt(area / SURFACE_MAX_POINTS))
+    if kind == "sphere":
+        normals = _fibonacci_sphere(max(32, int(area / step**2)))
+        pts = r * normals
+    elif kind in ("capsule", "cylinder"):
+        half = length / 2.0
+        ang = np.linspace(0.0, 2 * math.pi, max(8, int(math.ceil(2 * math.pi * r / step))), endpoint=False)
+        zz = _grid(-half, half, step)
+        ring = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], axis=1)
+        side_n = np.tile(ring, (zz.size, 1))
+        side = r * side_n + np.repeat(zz, ang.size)[:, None] * [0.0, 0.0, 1.0]
+        if kind == "capsule":
+            ball = _fibonacci_sphere(max(32, int(4 * math.pi * r * r / step**2)))
+            top, bottom = ball[ball[:, 2] >= 0], ball[ball[:, 2] < 0]
+            ends_n = np.concatenate([top, bottom])
+            ends = np.concatenate([r * top + [0, 0, half], r * bottom - [0, 0, half]])
+        else:
+            disk = np.concatenate([np.zeros((1, 2))] + [
+                rr * np.stack([np.cos(t), np.sin(t)], 1) for rr in _grid(0.0, r, step)[1:]
+                for t in [np.linspace(0, 2 * math.pi, max(8, int(2 * math.pi * rr / step)), endpoint=False)]])
+            ends = np.concatenate([np.c_[disk, np.full(len(disk), half)], np.c_[disk, np.full(len(disk), -half)]])
+            ends_n = np.concatenate([np.tile([0.0, 0.0, 1.0], (len(disk), 1)), np.tile([0.0, 0.0, -1.0], (len(disk), 1))])
+        pts, normals = np.concatenate([side, ends]), np.concatenate([side_n, ends_n])
+    else:  # box: a grid on each face
+        half_e = np.asarray(key[1]) / 2.0
+        faces, face_n = [], []
+        for axis in range(3):
+            u, v = [k for k in range(3) if k != axis]
+            gu, gv = np.meshgrid(_grid(-half_e[u], half_e[u], step), _grid(-half_e[v], half_e[v], step), indexing="ij")
+            for sign in (-1.0, 1.0):
+                f = np.zeros((gu.size, 3))
+                f[:, u], f[:, v], f[:, axis] = gu.ravel(), gv.ravel(), sign * half_e[axis]
+                faces.append(f)
+                n = np.zeros((gu.size, 3))
+                n[:, axis] = sign
+                face_n.append(n)
+        pts, normals = np.concatenate(faces), np.concatenate(face_n)
+    pts, normals = np.ascontiguousarray(pts, dtype=np.float64), np.ascontiguousarray(normals, dtype=np.float64)
+    pts.setflags(write=False)
+    normals.setflags(write=False)
+    _SURFACE_CACHE[key] = (pts, normals)
+    return pts, normals
+
+
+def surface_samples(shape: Shape) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) world points covering the shape's surface and their outward normals (world)."""
+    pose = np.asarray(shape.world_from_shape, dtype=np.float64)
+    pts, normals = surface_samples_local(shape.kind, tuple(shape.size_m))
+    return pts @ pose[:3, :3].T + pose[:3, 3], normals @ pose[:3, :3].T
+
+
+@dataclass(frozen=True, eq=False)
+class CurtainSlab:
+    """The lit slab of one curtain as a sensor images it: in each column c whose control point
+    the laser reaches, the depths ``z_c +- thickness(z_c)/2`` (``SensorModel.thickness_m``, as
+    the simulated device lights them) along every camera row. Between two columns the centre
+    depth is interpolated, as the galvo sweeps the sheet continuously."""
+
+    model: SensorModel
+    depth_m: np.ndarray  # (W,) centre depth per column, NaN where the laser is off
+    run: np.ndarray  # (W,) id of the contiguous run of lit columns each column belongs to
+    near_m: float  # the slab's depth extent over every lit column
+    far_m: float
+
+    @classmethod
+    def of(cls, model: SensorModel, ranges_m: np.ndarray) -> "CurtainSlab":
+        """The slab of a curtain of (W,) ranges (NaN = laser off) on a sensor of that width."""
+        ranges = np.asarray(ranges_m, dtype=np.float64)
+        if ranges.shape != (model.width,):
+            raise ValueError(f"ranges_m must have shape ({model.width},), got {ranges.shape}")
+        lit = np.isfinite(ranges) & model.in_laser_fov(np.nan_to_num(ranges, nan=1.0))
+        depth = np.where(lit, model.depth_m(np.nan_to_num(ranges, nan=1.0)), np.nan)
+        half = 0.5 * model.thickness_m(depth)
+        run = np.cumsum(~lit)
+        near = float(np.nanmin(depth - half)) if lit.any() else math.inf
+        far = float(np.nanmax(depth + half)) if lit.any() else -math.inf
+        return cls(model, depth, run, near, far)
+
+    def contains_points(self, points_world: np.ndarray, normals_world: np.ndarray | None = None) -> bool:
+        """Whether the surface of a convex body, sampled by the (N, 3) points, reaches into the
+        slab: a sample inside it, or samples on both sides of its centre sheet within one run of
+        lit columns (the surface, connected, then crosses the sheet there). With the samples'
+        outward normals (N, 3), only the part of the surface that faces both the laser and the
+        camera counts: the rest lies in the body's own shadow, or out of the camera's sight, and
+        no sensor could see it however far into the slab it reaches."""
+        m = self.model
+        p = m.to_sensor(np.asarray(points_world, dtype=np.float64).reshape(-1, 3))
+        if normals_world is not None:
+            n = np.asarray(normals_world, dtype=np.float64).reshape(-1, 3) @ m.world_from_sensor[:3, :3]
+            laser = np.array([m.baseline_m, 0.0, 0.0])
+            facing = (np.einsum("ij,ij->i", n, -p) > 0) & (np.einsum("ij,ij->i", n, laser - p) > 0)
+            p = p[facing]
+        p = p[p[:, 2] > 1e-6]
+        if not p.shape[0]:
+            return False
+        z = p[:, 2]
+        u = m.fx * p[:, 0] / z + m.cx
+        v = m.fy * p[:, 1] / z + m.cy
+        seen = (u >= -0.5) & (u <= m.width - 0.5) & (v >= -0.5) & (v <= m.height - 0.5)
+        if not seen.any():
+            return False
+        u, z = np.clip(u[seen], 0.0, m.width - 1.0), z[seen]
+        i0 = np.minimum(np.floor(u).astype(np.intp), m.width - 2)
+        f = u - i0
+        zc = (1.0 - f) * self.depth_m[i0] + f * self.depth_m[i0 + 1]
+        lit = np.isfinite(zc)
+        if not lit.any():
+            return False
+        d = z[lit] - zc[lit]
+        if np.any(np.abs(d) < 0.5 * m.thickness_m(zc[lit])):
+            return True
+        run = self.run[i0[lit]]
+        return bool(np.intersect1d(run[d < 0], run[d > 0]).size)
+
+    def contains(self, shape: Shape, *, hidden_too: bool = False) -> bool:
+        """Whether the shape's surface that faces the laser and the camera reaches into the slab
+        (any of its surface with hidden_too; see ``contains_points``)."""
+        centre = self.model.to_sensor(np.asarray(shape.world_from_shape, dtype=np.float64)[:3, 3][None])[0]
+        r = bounding_radius(shape)
+        if centre[2] + r < self.near_m or centre[2] - r > self.far_m:
+            return False
+        pts, normals = surface_samples(shape)
+        return self.contains_points(pts, None if hidden_too else normals)
+
+
+def curtain_entries(worlds: list[tuple[int, list[Shape]]], frames: list[tuple[int, int]], slab_of, *,
+                    hidden_too: bool = False) -> dict[str, list[int]]:
+    """Per actor: every instant (ns) its surface came into the lit slab of the curtain in force
+    (first one first), from world snapshots ``(t_ns, shapes)`` in time order.
+
+    The curtain in force at t is that of the latest frame started at or before t (``frames``:
+    ``(start_ns, curtain_seq)`` in time order); ``slab_of(curtain_seq)`` gives its CurtainSlab or
+    None (no curtain: nothing is lit). An entry between two snapshots is bisected on the shapes
+    moved between them, to ENTRY_REFINE_NS. Only the surface facing the laser and the camera
+    counts (``CurtainSlab.contains``) unless hidden_too."""
+    starts = [s for s, _ in frames]
+
+    def inside(t_ns: int, shapes: list[Shape]) -> set[str]:
+        k = bisect.bisect_right(starts, t_ns) - 1
+        slab = slab_of(frames[k][1]) if k >= 0 else None
+        if slab is None:
+            return set()
+        return {sh.owner for sh in shapes if slab.contains(sh, hidden_too=hidden_too)}
+
+    out: dict[str, list[int]] = {}
+    prev_t, prev_shapes, prev_in = None, [], set()
+    for t_ns, shapes in worlds:
+        now_in = inside(t_ns, shapes) if shapes else set()
+        for actor in now_in - prev_in:
+            lo, hi = prev_t, t_ns
+            if lo is not None and any(sh.owner == actor for sh in prev_shapes):
+                while hi - lo > ENTRY_REFINE_NS:
+                    mid = (lo + hi) // 2
+                    mid_shapes = [sh for sh in interpolated_shapes(prev_t, prev_shapes, t_ns, shapes, mid) if sh.owner == actor]
+                    if actor in inside(mid, mid_shapes):
+                        hi = mid
+                    else:
+                        lo = mid
+            out.setdefault(actor, []).append(hi)
+        prev_t, prev_shapes, prev_in = t_ns, shapes, now_in
     return out
 
 

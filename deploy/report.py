@@ -61,6 +61,8 @@ class Recording:
     actor_kinds: dict[str, str] = field(default_factory=dict)  # actor -> human | hand | cap | paper_ball | lego_4x2
     intrusions: list[IntrusionEvent] = field(default_factory=list)
     plane_crossings: dict[str, dict[str, int]] = field(default_factory=dict)  # planar sensor -> actor -> first reached its curtain (ns)
+    # sensor -> actor -> instants its surface came into the lit slab of the curtain in force (ns)
+    curtain_entries: dict[str, dict[str, list[int]]] = field(default_factory=dict)
     incidents: dict[str, Incident] = field(default_factory=dict)  # latest version per incident id
     detections: dict[str, list[DetectionRecord]] = field(default_factory=dict)
     curtains: dict[str, list[CurtainRecord]] = field(default_factory=dict)
@@ -222,6 +224,57 @@ def latency_table(trials: list[Trial], mode: str, curtain_hz: float | None) -> d
     }
 
 
+# An actor's entry into the curtain answers a stop when it comes at most this long before the
+# trial's own intrusion instant (a dynamic curtain lies outside the zone by the robot's speed
+# term: the hand crosses it up to ~0.5 s before it reaches the zone) and before the stop.
+CURTAIN_LEAD_S = 3.0
+
+
+def curtain_trials(rec: Recording, trials: list[Trial], *, lead_s: float = CURTAIN_LEAD_S) -> list[dict[str, Any]]:
+    """Per trial, timed from the paper's instant: the first time the actor's surface came into the
+    lit slab of the curtain in force on the stopping sensor (``Recording.curtain_entries``), from
+    lead_s before the trial's intrusion to the stop. ``first_hit_ms``: the first frame of that
+    sensor with hits on the actor (ground-truth attribution) from half a frame before the entry
+    (the frame exposing at the entry); ``detected_ms``, ``stop_issued_ms``, ``stopped_ms`` as in
+    :func:`match_trials`. ``entry_ns`` is None when no entry was found (the times then too)."""
+    out = []
+    for t in trials:
+        inc = rec.incidents.get(t.incident_id)
+        row: dict[str, Any] = {"actor": t.actor, "robot": t.robot, "mode": t.mode, "incident_id": t.incident_id,
+                               "entry_ns": None, "first_hit_ms": None, "detected_ms": None, "stop_issued_ms": None, "stopped_ms": None}
+        out.append(row)
+        if inc is None:
+            continue
+        entries = [e for e in rec.curtain_entries.get(inc.sensor, {}).get(t.actor, [])
+                   if t.intrusion_ns - lead_s * 1e9 <= e <= inc.permit_withdrawn_ns]
+        if not entries:
+            continue
+        t0 = entries[0]
+        dets = rec.detections.get(inc.sensor, [])
+        caps = np.array([d.capture_ns for d in dets], dtype=np.int64)
+        half_ns = 0.5 * float(np.median(np.diff(caps))) if caps.size > 1 else 0.0
+        first = next((d.capture_ns for d in dets if t.actor in d.actor_hits and t0 - half_ns <= d.capture_ns <= inc.permit_withdrawn_ns), None)
+        row.update(entry_ns=t0, first_hit_ms=None if first is None else (first - t0) / 1e6,
+                   detected_ms=(inc.first_hit_capture_ns - t0) / 1e6, stop_issued_ms=(inc.permit_withdrawn_ns - t0) / 1e6,
+                   stopped_ms=(inc.robot_stopped_ns - t0) / 1e6 if inc.robot_stopped_ns else None)
+    return out
+
+
+CURTAIN_EVENTS = ("first_hit", *EVENTS)
+
+
+def latency_from_curtain(rec: Recording, trials: list[Trial], mode: str) -> dict[str, Any]:
+    """``{"trials", "no_entry", "median_ms": {...}, "p95_ms": {...}}`` for one curtain mode, timed
+    from the actor's entry into the lit slab of the curtain in force (:func:`curtain_trials`):
+    ``first_hit``, ``detected``, ``stop_issued``, ``stopped``. ``no_entry`` counts the trials for
+    which no entry was found (left out of the figures)."""
+    rows = [r for r in curtain_trials(rec, trials) if r["mode"] == mode]
+    timed = [r for r in rows if r["entry_ns"] is not None]
+    col = {k: [r[f"{k}_ms"] for r in timed] for k in CURTAIN_EVENTS}
+    return {"trials": len(timed), "no_entry": len(rows) - len(timed),
+            "median_ms": {k: _stat(v, 50) for k, v in col.items()}, "p95_ms": {k: _stat(v, 95) for k, v in col.items()}}
+
+
 def stop_after_frame(rec: Recording) -> dict[str, Any]:
     """Over every intrusion stop: the time from the publication of the Detection that tripped it
     (the driver has processed the frame) to the permit withdrawal (the arbiter has published
@@ -330,7 +383,8 @@ def build_report(rec: Recording) -> dict[str, Any]:
     return {
         "duration_s": (rec.ended_ns - rec.started_ns) / 1e9,
         "notes": list(rec.notes),
-        "latency": {m: latency_table(trials, m, hz[m]) for m in ("planar", "dynamic")},
+        "latency": {m: latency_table(trials, m, hz[m]) for m in ("planar", "dynamic")},  # from the zone entry / plane reached
+        "latency_from_curtain": {m: latency_from_curtain(rec, trials, m) for m in ("planar", "dynamic")},
         "paper_latency_ms": PAPER_LATENCY_MS,
         "trials": [t.__dict__ for t in trials],
         "intrusions_missed": [_intrusion_row(rec, e) for e in missed],
@@ -349,11 +403,21 @@ def _fmt(v: Any) -> str:
 def render_markdown(report: dict[str, Any]) -> str:
     """The report as markdown, the paper's figures beside ours."""
     lat = report["latency"]
-    lines = [f"# plcsafe run report ({report['duration_s']:.0f} s)", ""] + [f"- {n}" for n in report.get("notes", [])] + ["",
-             "## Latency (median ms from the intrusion; simulator ground truth)", "",
-             "| event | planar (ours) | planar (paper) | dynamic (ours) | dynamic (paper) |", "|---|---|---|---|---|",
-             "| object intruded | 0 | 0 | 0 | 0 |"]
+    lines = [f"# plcsafe run report ({report['duration_s']:.0f} s)", ""] + [f"- {n}" for n in report.get("notes", [])]
     names = {"detected": "intrusion detected", "stop_issued": "STOP issued", "stopped": "robot stopped"}
+    fc = report.get("latency_from_curtain")
+    if fc:
+        lines += ["", "## Latency from the curtain (median ms; the paper's instant: the object's surface first inside the lit slab of the curtain in force, simulator ground truth)", "",
+                  "| event | planar (ours) | planar (paper) | dynamic (ours) | dynamic (paper) |", "|---|---|---|---|---|",
+                  "| object entered the curtain | 0 | 0 | 0 | 0 |",
+                  f"| first frame with hits on it | {_fmt(fc['planar']['median_ms']['first_hit'])} | - | {_fmt(fc['dynamic']['median_ms']['first_hit'])} | - |"]
+        for ev in EVENTS:
+            lines.append(f"| {names[ev]} | {_fmt(fc['planar']['median_ms'][ev])} | {PAPER_LATENCY_MS['planar'][ev]} | "
+                         f"{_fmt(fc['dynamic']['median_ms'][ev])} | {PAPER_LATENCY_MS['dynamic'][ev]} |")
+        lines.append(f"| trials | {fc['planar']['trials']} | - | {fc['dynamic']['trials']} | - |")
+    lines += ["", "## Latency from the zone entry (median ms; planar: from the object reaching the plane; dynamic: from it entering the robot's protective zone, negative = before)", "",
+              "| event | planar (ours) | planar (paper) | dynamic (ours) | dynamic (paper) |", "|---|---|---|---|---|",
+              "| object intruded | 0 | 0 | 0 | 0 |"]
     for ev in EVENTS:
         lines.append(f"| {names[ev]} | {_fmt(lat['planar']['median_ms'][ev])} | {PAPER_LATENCY_MS['planar'][ev]} | "
                      f"{_fmt(lat['dynamic']['median_ms'][ev])} | {PAPER_LATENCY_MS['dynamic'][ev]} |")

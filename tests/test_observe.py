@@ -9,9 +9,9 @@ import numpy as np
 from test_arbiter_support import detection
 
 from common.config import load_cell
-from common.messages import ArbiterState, IntrusionEvent, Shape, WorldState
+from common.messages import ArbiterState, IntrusionEvent, SafetyCurtain, Shape, WorldState
 from common.sensor import SensorModel
-from deploy.observe import ATTRIBUTION_M, WORLD_SILENCE_S, Observer, _Plane
+from deploy.observe import ATTRIBUTION_M, WORLD_SILENCE_S, CurtainSlab, Observer, _Plane, curtain_entries
 from deploy.report import match_trials, missed_intrusions
 
 CELL = load_cell("testbed")
@@ -126,3 +126,93 @@ def test_arbiter_states_are_recorded_at_their_publication_not_their_arrival():
     # had it been running at the intrusion, no stop answering it is a missed intrusion
     obs.rec.states = [(T0, dict.fromkeys(robots, "RUNNING")), (T0 + 600 * ms, dict.fromkeys(robots, "STOPPED"))]
     assert [e.actor for e in missed_intrusions(obs.rec, unmatched)] == ["hand"]
+
+
+# --------------------------------------------------------------------------- the paper's instant
+
+
+def _box_at(sensor: SensorModel, point_sensor, size=(0.08, 0.08, 0.2), owner="hand") -> Shape:
+    pose = np.eye(4)
+    pose[:3, :3] = sensor.world_from_sensor[:3, :3]  # axis-aligned in the sensor frame
+    pose[:3, 3] = sensor.to_world(np.asarray([point_sensor], dtype=np.float64))[0]
+    return Shape(owner=owner, kind="box", world_from_shape=pose, size_m=list(size), reflectance=0.5)
+
+
+def curtain_msg(sensor_id: str, seq: int, ranges_m: np.ndarray) -> SafetyCurtain:
+    robots = list(CELL.sensor(sensor_id).guards)
+    return SafetyCurtain(stamp_ns=T0, seq=seq, sensor=sensor_id, ranges_m=np.asarray(ranges_m, dtype=np.float32),
+                         owners=np.zeros(len(ranges_m), dtype=np.int16), robots=robots, joint_stamps_ns=[T0] * len(robots),
+                         margin_m=0.3, plan_ns=1000, feasible=True)
+
+
+def _bent_curtain(sensor: SensorModel) -> np.ndarray:
+    """A dynamic-looking curtain: depth 2.0 m on the left half of the columns, 2.6 m on the right."""
+    depth = np.where(np.arange(sensor.width) < sensor.width // 2, 2.0, 2.6)
+    return depth / sensor.column_dirs_xz[:, 1]
+
+
+def test_the_slab_holds_what_reaches_into_the_lit_thickness_of_each_column():
+    sensor = SensorModel.from_config(CELL.sensor("plc-blue"))
+    slab = CurtainSlab.of(sensor, _bent_curtain(sensor))
+    half_2 = 0.5 * float(sensor.thickness_m(2.0))
+    left_x = -0.3  # in the 2.0 m half of the columns (x < 0 at depth 2: left of the optical axis)
+    right_x = 0.25
+    assert abs(float(sensor.fx * left_x / 2.0 + sensor.cx) - sensor.width // 2) > 20  # well inside each half
+    r = 0.05
+    assert not slab.contains(_sphere_at(sensor, (left_x, 0.0, 2.0 - half_2 - r - 0.005), r), hidden_too=True)  # short of it
+    # its far side is in, but that faces away from the laser and the camera: no sensor sees it
+    assert slab.contains(_sphere_at(sensor, (left_x, 0.0, 2.0 - half_2 - r + 0.005), r), hidden_too=True)
+    assert not slab.contains(_sphere_at(sensor, (left_x, 0.0, 2.0 - half_2 - r + 0.005), r))
+    assert not slab.contains(_sphere_at(sensor, (left_x, 0.0, 2.0 - half_2 - 0.01), r))
+    assert slab.contains(_sphere_at(sensor, (left_x, 0.0, 2.0 - half_2 + 0.005), r))  # its rim, in sight, is in
+    assert slab.contains(_sphere_at(sensor, (left_x, 0.0, 2.0 + half_2 + r - 0.005), r))  # its near side still is
+    assert not slab.contains(_sphere_at(sensor, (left_x, 0.0, 2.0 + half_2 + r + 0.005), r))  # through it
+    # the same depth is in front of the curtain in the other half: the slab follows each column
+    assert not slab.contains(_sphere_at(sensor, (right_x * 2.0 / 2.6, 0.0, 2.0), r))
+    assert slab.contains(_sphere_at(sensor, (right_x, 0.0, 2.6), r))
+    # a box much thicker than the slab, straddling it with no sample inside: still in it
+    big = _box_at(sensor, (left_x, 0.0, 2.0), size=(0.2, 0.2, 1.0))
+    assert slab.contains(big)
+    # outside the camera's rows, or where the laser is off: nothing is lit
+    assert not slab.contains(_sphere_at(sensor, (left_x, 4.0, 2.0), r))
+    dark = _bent_curtain(sensor)
+    dark[: sensor.width // 2] = np.nan
+    assert not CurtainSlab.of(sensor, dark).contains(_sphere_at(sensor, (left_x, 0.0, 2.0), r))
+
+
+def test_an_entry_is_the_first_instant_in_the_curtain_in_force_bisected_between_snapshots():
+    """A hand moving along the optical axis at 1 m/s through a 2.0 m plane: it enters when its
+    front reaches the slab's near face, which lies between two 10 ms world snapshots; the curtain
+    in force is that of the frame exposing then (the frame before had none)."""
+    sensor = SensorModel.from_config(CELL.sensor("plc-blue"))
+    r, speed = 0.05, 1.0
+    half = 0.5 * float(sensor.thickness_m(2.0))
+    z0 = 1.5
+    t_entry_s = (2.0 - half - r - z0) / speed  # its hidden far side; its rim in sight ~r / speed later
+
+    def snapshot(t_s: float) -> tuple[int, list[Shape]]:
+        return T0 + int(t_s * 1e9), [_sphere_at(sensor, (0.0, 0.0, z0 + speed * t_s), r)]
+
+    worlds = [snapshot(k * 0.01) for k in range(80)]
+    plane = 2.0 / sensor.column_dirs_xz[:, 1]
+    slabs = {7: CurtainSlab.of(sensor, plane)}
+    frames = [(T0, -1), (T0 + int(0.1e9), 7)]  # no curtain for the first 100 ms
+    entries = curtain_entries(worlds, frames, slabs.get, hidden_too=True)
+    assert list(entries) == ["hand"]
+    (t_ns,) = entries["hand"]
+    assert abs((t_ns - T0) / 1e9 - t_entry_s) < 0.002
+    (t_seen,) = curtain_entries(worlds, frames, slabs.get)["hand"]
+    assert 0.8 * r / speed < (t_seen - t_ns) / 1e9 < 1.05 * r / speed
+    # the same hand while no curtain is in force enters when the first one is
+    late = [(T0, -1), (T0 + int(0.45e9), 7)]
+    (t_late,) = curtain_entries(worlds, late, slabs.get, hidden_too=True)["hand"]
+    assert abs((t_late - T0) / 1e9 - 0.45) < 0.001
+    # the observer builds the same from what it received
+    obs = Observer(CELL, None)
+    for t, shapes in worlds:
+        obs.record(WorldState(stamp_ns=t, seq=0, sim_time_ns=t, robots=[], positions=[], shapes=shapes), t)
+    half_frame = int(0.5 * sensor.frame_period_s * 1e9)
+    obs.record(curtain_msg("plc-blue", 7, plane), T0)
+    obs.record(detection("plc-blue", 1, T0 + 101_000_000 + half_frame, [], curtain_seq=7), T0)  # captured 1 ms before
+    entries = obs.curtain_entries()["plc-blue"]["hand"]
+    assert entries == [t_seen]
