@@ -30,7 +30,7 @@ import numpy as np
 
 from common.bus import free_loopback_port, loopback
 from common.config import load_cell
-from deploy.demo import ONE_MACHINE_SAFETY, REPO, SCENARIOS, Run, demo_stack_text, derive_cell
+from deploy.demo import ONE_MACHINE_SAFETY, REPO, SCENARIOS, Run, demo_stack_text, derive_cell, realtime_cpus
 from deploy.observe import Observer, scenario_actor_kinds
 from deploy.report import PAPER_DETECTION, PAPER_LATENCY_MS, curtain_rates, curtain_trials, detections_per_actor, ground_truth, latency_from_curtain, latency_table, match_trials, missed_intrusions, stop_after_frame, stops_summary
 
@@ -80,7 +80,7 @@ def run_scenario(*, cell_path: Path, sensor: str, scenario_text: str, run_dir: P
     text = demo_stack_text(
         cell=str(cell_path), router=f"tcp/127.0.0.1:{port}", scenario=str(scenario), sim_args=["--duration-s", f"{duration_s + 60:.0f}"],
         planner_args={sensor: planner_args}, driver_args={sensor: (["--decimate", str(decimate)] if decimate > 1 else [])},
-        arbiter_args=["--incident-log", str(run_dir / "incidents.jsonl")], sensors=[sensor], with_reconstructor=False)
+        arbiter_args=["--incident-log", str(run_dir / "incidents.jsonl")], sensors=[sensor], with_reconstructor=False, rt_cpus=realtime_cpus())
     run = Run(text, run_dir, port)
     run.start()
     try:

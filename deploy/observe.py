@@ -161,6 +161,7 @@ class Observer:
         received after it would make a stopped robot look running)."""
         if isinstance(msg, WorldState):
             self._worlds.append(msg)
+            self.rec.world_stamps_ns.append(msg.sim_time_ns)
             if self._world_log and msg.sim_time_ns <= self._world_log[-1][0]:
                 pass  # out of order or repeated: the log stays in time order
             else:
@@ -184,7 +185,8 @@ class Observer:
                     self._planes[msg.sensor] = plane
             self._curtain_ranges.setdefault(msg.sensor, {})[msg.seq] = np.asarray(msg.ranges_m)
             self.rec.curtains.setdefault(msg.sensor, []).append(
-                CurtainRecord(msg.stamp_ns, msg.plan_ns, msg.feasible, msg.margin_m, list(msg.flagged_robots)))
+                CurtainRecord(msg.stamp_ns, msg.plan_ns, msg.feasible, msg.margin_m, list(msg.flagged_robots),
+                              msg.stamp_ns - min(msg.joint_stamps_ns) if msg.joint_stamps_ns and min(msg.joint_stamps_ns) > 0 else 0))
         elif isinstance(msg, IntrusionEvent):
             self.rec.intrusions.append(msg)
             self.events.append(f"{_clock(msg.intrusion_ns)} {msg.actor} entered the zone of {msg.robot}")

@@ -48,6 +48,7 @@ class CurtainRecord:
     feasible: bool
     margin_m: float
     flagged: list[str]
+    joint_age_ns: int = 0  # the curtain's stamp minus the oldest joint stamp it was planned with (0 = none)
 
 
 @dataclass
@@ -69,6 +70,8 @@ class Recording:
     states: list[tuple[int, dict[str, str]]] = field(default_factory=list)  # (stamp_ns: published, robot -> state)
     statuses: dict[str, list[tuple[int, str, float]]] = field(default_factory=dict)  # robot -> (stamp, mode, speed)
     notes: list[str] = field(default_factory=list)  # how the run was set up, printed in the report
+    world_stamps_ns: list[int] = field(default_factory=list)  # sim_time_ns of every world snapshot received
+    adaptation: dict[str, Any] = field(default_factory=dict)  # the demo's warm-ups and what they lowered (deploy.adapt)
 
     def sensor_of(self, robot: str) -> str | None:
         for s, robots in self.guards.items():
