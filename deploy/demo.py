@@ -8,6 +8,10 @@ the stop arbiter and the reconstructor. A live terminal view shows per-robot sta
 curtain rate and planner latency, detections and stops. At the end a report — the paper's
 latency table beside ours, detections per object, false stops, curtain rates and a timeline
 of one incident — is printed and written to ``runs/<time>/``, every figure from the run.
+
+A 5 s warm-up comes before the scenario's first actor: when it finds a process that does not
+keep up on this machine, the stack restarts at a lower load (``deploy.adapt``), and the report
+says what was lowered.
 """
 
 from __future__ import annotations
@@ -73,7 +77,7 @@ def demo_stack_text(*, cell: str, router: str, scenario: str, sim_args: list[str
         return ["--realtime-priority", str(REALTIME[role])] if realtime else []
 
     # A wrapped command names this interpreter itself: the stack resolves only a leading "python".
-    def on_rt_cpus(role: str) -> list[str]:
+    def launcher(role: str) -> list[str]:
         return ["taskset", "-c", rt_cpus, sys.executable] if realtime and rt_cpus and role in REALTIME else ["python"]
 
     lines = [
@@ -81,20 +85,20 @@ def demo_stack_text(*, cell: str, router: str, scenario: str, sim_args: list[str
         "[stack]", 'name = "demo"', f"cell = {_q(cell)}", f"router = {_q(router)}", "",
         "[hosts.local]", 'address = "127.0.0.1"', "",
         "[[services]]", 'name = "router"', 'host = "local"',
-        "command = " + json.dumps([*on_rt_cpus("router"), "-m", "plcsafe", "router", "--listen", "{router}", "--no-multicast-scouting", *rt("router")]),
+        "command = " + json.dumps([*launcher("router"), "-m", "plcsafe", "router", "--listen", "{router}", "--no-multicast-scouting", *rt("router")]),
         "zenoh_client = false", 'ready = "{router}"', "ready_timeout_s = 30", "",
         "[[services]]", 'name = "arbiter"', 'host = "local"',
-        "command = " + json.dumps([*on_rt_cpus("arbiter"), "-m", "services.stop_arbiter", "--cell", "{cell}", "--id", "main", *arbiter_args, *rt("arbiter")]),
+        "command = " + json.dumps([*launcher("arbiter"), "-m", "services.stop_arbiter", "--cell", "{cell}", "--id", "main", *arbiter_args, *rt("arbiter")]),
         'ready = "alive/stop_arbiter/main"', 'depends_on = ["router"]', "ready_timeout_s = 60", "",
     ]
     deps = ["arbiter"]
     for s in sensors:
         lines += [
             "[[services]]", f'name = "planner-{s}"', 'host = "local"',
-            "command = " + json.dumps([*on_rt_cpus("planner"), "-m", "services.curtain_planner", "--cell", "{cell}", "--sensor", s, *planner_args.get(s, []), *rt("planner")]),
+            "command = " + json.dumps([*launcher("planner"), "-m", "services.curtain_planner", "--cell", "{cell}", "--sensor", s, *planner_args.get(s, []), *rt("planner")]),
             f'ready = "alive/curtain_planner/{s}"', 'depends_on = ["router"]', "ready_timeout_s = 60", "",
             "[[services]]", f'name = "driver-{s}"', 'host = "local"',
-            "command = " + json.dumps([*on_rt_cpus("driver"), "-m", "services.plc_driver", "--cell", "{cell}", "--sensor", s, *driver_args.get(s, []), *rt("driver")]),
+            "command = " + json.dumps([*launcher("driver"), "-m", "services.plc_driver", "--cell", "{cell}", "--sensor", s, *driver_args.get(s, []), *rt("driver")]),
             f'ready = "alive/plc_driver/{s}"', f'depends_on = ["router", "planner-{s}"]', "ready_timeout_s = 60", "",
         ]
         deps += [f"planner-{s}", f"driver-{s}"]

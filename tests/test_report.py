@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from common.messages import Incident, IntrusionEvent
-from deploy.report import CurtainRecord, DetectionRecord, Recording, build_report, match_trials, missed_intrusions, render_markdown, stop_after_frame, write_report
+from deploy.report import CurtainRecord, DetectionRecord, Recording, build_report, curtain_trials, latency_from_curtain, match_trials, missed_intrusions, render_markdown, stop_after_frame, write_report
 
 MS = 1_000_000
 T0 = 1_800_000_000_000_000_000
@@ -155,3 +155,25 @@ def test_stop_after_frame_is_timed_from_the_tripping_detections_publication():
     rec.detections["plc-blue"] = [d for d in rec.detections["plc-blue"] if d.capture_ns < T0 + 9000 * MS]
     out = stop_after_frame(rec)
     assert out["stops"] == 1 and out["unresolved"] == 1 and out["max_ms"] == pytest.approx(5.667, abs=1e-2)
+
+
+def test_latency_from_the_curtain_is_timed_from_the_actors_entry_into_the_stopping_sensors_curtain():
+    rec = _recording()
+    # the hand came into plc-blue's curtain 300 ms before its zone entry (and once long before,
+    # outside the trial's window: not this trial's), and into plc-red's 40 ms before its plane
+    rec.curtain_entries = {"plc-blue": {"hand": [T0 - 5000 * MS, T0 + 700 * MS, T0 + 1005 * MS]}, "plc-red": {"hand": [T0 + 4980 * MS]}}
+    trials, _ = match_trials(rec)
+    rows = {r["robot"]: r for r in curtain_trials(rec, trials)}
+    a1 = rows["a1"]
+    assert a1["entry_ns"] == T0 + 700 * MS
+    # plc-blue's frames with hits on the hand start at frame 60 (1000 ms): 300 ms after the entry
+    assert a1["first_hit_ms"] == pytest.approx(300) and a1["detected_ms"] == pytest.approx(320)
+    assert a1["stop_issued_ms"] == pytest.approx(390) and a1["stopped_ms"] == pytest.approx(670)
+    b1 = rows["b1"]
+    assert b1["stop_issued_ms"] == pytest.approx(60) and b1["first_hit_ms"] is None  # no plc-red frames recorded
+    assert rows["a2"]["entry_ns"] is None  # the cap never entered a curtain in this recording
+    dyn = latency_from_curtain(rec, trials, "dynamic")
+    assert dyn["trials"] == 1 and dyn["no_entry"] == 1 and dyn["median_ms"]["stop_issued"] == pytest.approx(390)
+    report = build_report(rec)
+    assert report["latency_from_curtain"]["planar"]["median_ms"]["stopped"] == pytest.approx(340)
+    assert "Latency from the curtain" in render_markdown(report)
