@@ -100,7 +100,7 @@ class Observer:
         # for the instants actors entered the curtains in force (``curtain_entries``, at exit)
         self._world_log: list[tuple[int, list[Shape]]] = []
         self._frames: dict[str, list[tuple[int, int]]] = {}  # sensor -> (capture_ns, curtain_seq)
-        self._curtain_ranges: dict[str, dict[int, np.ndarray]] = {}  # sensor -> seq -> ranges
+        self._curtain_ranges: dict[str, dict[int, tuple[np.ndarray, np.ndarray, list[str]]]] = {}  # sensor -> seq -> ranges, owners, robots
         self._window_end_ns = 0  # set by catch_up
         self.health: dict[str, Health] = {}
         self.state: dict[str, tuple[str, str]] = {}
@@ -183,7 +183,7 @@ class Observer:
                 plane = _Plane.of(SensorModel.from_config(self.cell.sensor(msg.sensor)), msg.ranges_m)
                 if plane is not None:
                     self._planes[msg.sensor] = plane
-            self._curtain_ranges.setdefault(msg.sensor, {})[msg.seq] = np.asarray(msg.ranges_m)
+            self._curtain_ranges.setdefault(msg.sensor, {})[msg.seq] = (np.asarray(msg.ranges_m), np.asarray(msg.owners), list(msg.robots))
             self.rec.curtains.setdefault(msg.sensor, []).append(
                 CurtainRecord(msg.stamp_ns, msg.plan_ns, msg.feasible, msg.margin_m, list(msg.flagged_robots),
                               msg.stamp_ns - min(msg.joint_stamps_ns) if msg.joint_stamps_ns and min(msg.joint_stamps_ns) > 0 else 0))
@@ -212,22 +212,30 @@ class Observer:
         """Per sensor and actor: the instants the actor's surface came into the lit slab of the
         curtain that sensor was imaging (module function ``curtain_entries``), from everything
         recorded so far. A frame's curtain is in force from its exposure's start (mid-exposure
-        ``capture_ns`` minus half a frame period) to the next frame's."""
+        ``capture_ns`` minus half a frame period) to the next frame's. Per robot, the same for
+        the columns the robot owns goes into ``rec.robot_curtain_entries``."""
         out: dict[str, dict[str, list[int]]] = {}
         for sensor, frames in self._frames.items():
             model = SensorModel.from_config(self.cell.sensor(sensor))
             half_ns = int(0.5 * model.frame_period_s * 1e9)
             starts = sorted((c - half_ns, seq) for c, seq in frames)
-            ranges = self._curtain_ranges.get(sensor, {})
-            slabs: dict[int, CurtainSlab | None] = {}
+            curtains = self._curtain_ranges.get(sensor, {})
+            slabs: dict[int, dict[str, CurtainSlab]] = {}
 
-            def slab_of(seq: int, ranges=ranges, slabs=slabs, model=model) -> "CurtainSlab | None":
+            def slabs_of(seq: int, curtains=curtains, slabs=slabs, model=model) -> dict[str, CurtainSlab]:
                 if seq not in slabs:
-                    r = ranges.get(seq)
-                    slabs[seq] = CurtainSlab.of(model, r) if r is not None and r.shape == (model.width,) else None
+                    got = curtains.get(seq)
+                    if got is None or got[0].shape != (model.width,) or got[1].shape != (model.width,):
+                        slabs[seq] = {}
+                    else:
+                        ranges, owners, robots = got
+                        slabs[seq] = {"": CurtainSlab.of(model, ranges)} | {
+                            "robot:" + r: CurtainSlab.of(model, ranges, owners == i) for i, r in enumerate(robots) if (owners == i).any()}
                 return slabs[seq]
 
-            out[sensor] = curtain_entries(self._world_log, starts, slab_of)
+            found = curtain_entries_by(self._world_log, starts, slabs_of)
+            out[sensor] = found.get("", {})
+            self.rec.robot_curtain_entries[sensor] = {k.removeprefix("robot:"): v for k, v in found.items() if k.startswith("robot:")}
         return out
 
     def _shapes_at(self, t_ns: int) -> list[Shape]:
@@ -262,10 +270,13 @@ class Observer:
             self._on_detection(det, recv_ns)
 
     def _on_detection(self, det: Detection, recv_ns: int) -> None:
-        actor_hits = ({o: int(m.sum()) for o, m in attributed(det.points_world, self._shapes_at(det.capture_ns)).items()}
-                      if det.points_world.shape[0] else {})
+        masks = attributed(det.points_world, self._shapes_at(det.capture_ns)) if det.points_world.shape[0] else {}
+        owners = np.asarray(det.owners)
+        robots = {o: sorted({det.robots[i] for i in np.unique(owners[m]) if 0 <= i < len(det.robots)}) for o, m in masks.items()
+                  } if owners.shape[0] == det.points_world.shape[0] else {}
         self.rec.detections.setdefault(det.sensor, []).append(DetectionRecord(
-            det.capture_ns, recv_ns, int(det.points_world.shape[0]), actor_hits, det.curtain_age_ns, det.healthy, det.stamp_ns))
+            det.capture_ns, recv_ns, int(det.points_world.shape[0]), {o: int(m.sum()) for o, m in masks.items()}, det.curtain_age_ns,
+            det.healthy, det.stamp_ns, robots))
 
     # ------------------------------------------------------------------ live view
 
@@ -461,12 +472,15 @@ class CurtainSlab:
     far_m: float
 
     @classmethod
-    def of(cls, model: SensorModel, ranges_m: np.ndarray) -> "CurtainSlab":
-        """The slab of a curtain of (W,) ranges (NaN = laser off) on a sensor of that width."""
+    def of(cls, model: SensorModel, ranges_m: np.ndarray, columns: np.ndarray | None = None) -> "CurtainSlab":
+        """The slab of a curtain of (W,) ranges (NaN = laser off) on a sensor of that width; of
+        its columns where the (W,) bool mask columns is set only, when given (a robot's own)."""
         ranges = np.asarray(ranges_m, dtype=np.float64)
         if ranges.shape != (model.width,):
             raise ValueError(f"ranges_m must have shape ({model.width},), got {ranges.shape}")
         lit = np.isfinite(ranges) & model.in_laser_fov(np.nan_to_num(ranges, nan=1.0))
+        if columns is not None:
+            lit &= np.asarray(columns, dtype=bool)
         depth = np.where(lit, model.depth_m(np.nan_to_num(ranges, nan=1.0)), np.nan)
         half = 0.5 * model.thickness_m(depth)
         run = np.cumsum(~lit)
@@ -481,23 +495,14 @@ class CurtainSlab:
         outward normals (N, 3), only the part of the surface that faces both the laser and the
         camera counts: the rest lies in the body's own shadow, or out of the camera's sight, and
         no sensor could see it however far into the slab it reaches."""
+        return self.holds(image_samples(self.model, points_world, normals_world))
+
+    def holds(self, samples: tuple[np.ndarray, np.ndarray]) -> bool:
+        """``contains_points`` on samples already projected by ``image_samples``."""
+        u, z = samples
+        if not u.size or self.near_m > self.far_m:
+            return False
         m = self.model
-        p = m.to_sensor(np.asarray(points_world, dtype=np.float64).reshape(-1, 3))
-        if normals_world is not None:
-            n = np.asarray(normals_world, dtype=np.float64).reshape(-1, 3) @ m.world_from_sensor[:3, :3]
-            laser = np.array([m.baseline_m, 0.0, 0.0])
-            facing = (np.einsum("ij,ij->i", n, -p) > 0) & (np.einsum("ij,ij->i", n, laser - p) > 0)
-            p = p[facing]
-        p = p[p[:, 2] > 1e-6]
-        if not p.shape[0]:
-            return False
-        z = p[:, 2]
-        u = m.fx * p[:, 0] / z + m.cx
-        v = m.fy * p[:, 1] / z + m.cy
-        seen = (u >= -0.5) & (u <= m.width - 0.5) & (v >= -0.5) & (v <= m.height - 0.5)
-        if not seen.any():
-            return False
-        u, z = np.clip(u[seen], 0.0, m.width - 1.0), z[seen]
         i0 = np.minimum(np.floor(u).astype(np.intp), m.width - 2)
         f = u - i0
         zc = (1.0 - f) * self.depth_m[i0] + f * self.depth_m[i0 + 1]
@@ -510,15 +515,37 @@ class CurtainSlab:
         run = self.run[i0[lit]]
         return bool(np.intersect1d(run[d < 0], run[d > 0]).size)
 
+    def reaches(self, shape: Shape) -> bool:
+        """Whether the shape's bounding sphere overlaps the slab's depth extent (a cheap test first)."""
+        centre = self.model.to_sensor(np.asarray(shape.world_from_shape, dtype=np.float64)[:3, 3][None])[0]
+        r = bounding_radius(shape)
+        return not (centre[2] + r < self.near_m or centre[2] - r > self.far_m)
+
     def contains(self, shape: Shape, *, hidden_too: bool = False) -> bool:
         """Whether the shape's surface that faces the laser and the camera reaches into the slab
         (any of its surface with hidden_too; see ``contains_points``)."""
-        centre = self.model.to_sensor(np.asarray(shape.world_from_shape, dtype=np.float64)[:3, 3][None])[0]
-        r = bounding_radius(shape)
-        if centre[2] + r < self.near_m or centre[2] - r > self.far_m:
+        if not self.reaches(shape):
             return False
         pts, normals = surface_samples(shape)
         return self.contains_points(pts, None if hidden_too else normals)
+
+
+def image_samples(model: SensorModel, points_world: np.ndarray, normals_world: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Surface samples (N, 3) in the camera's image: ``(u, z)``, the column coordinate (clipped
+    to 0..W-1) and depth of those inside the image (and, with normals, facing both the laser
+    and the camera; see ``CurtainSlab.contains_points``)."""
+    m = model
+    p = m.to_sensor(np.asarray(points_world, dtype=np.float64).reshape(-1, 3))
+    if normals_world is not None:
+        n = np.asarray(normals_world, dtype=np.float64).reshape(-1, 3) @ m.world_from_sensor[:3, :3]
+        laser = np.array([m.baseline_m, 0.0, 0.0])
+        p = p[(np.einsum("ij,ij->i", n, -p) > 0) & (np.einsum("ij,ij->i", n, laser - p) > 0)]
+    p = p[p[:, 2] > 1e-6]
+    z = p[:, 2]
+    u = m.fx * p[:, 0] / z + m.cx
+    v = m.fy * p[:, 1] / z + m.cy
+    seen = (u >= -0.5) & (u <= m.width - 0.5) & (v >= -0.5) & (v <= m.height - 0.5)
+    return np.clip(u[seen], 0.0, m.width - 1.0), z[seen]
 
 
 def curtain_entries(worlds: list[tuple[int, list[Shape]]], frames: list[tuple[int, int]], slab_of, *,
@@ -531,30 +558,49 @@ def curtain_entries(worlds: list[tuple[int, list[Shape]]], frames: list[tuple[in
     None (no curtain: nothing is lit). An entry between two snapshots is bisected on the shapes
     moved between them, to ENTRY_REFINE_NS. Only the surface facing the laser and the camera
     counts (``CurtainSlab.contains``) unless hidden_too."""
+    def slabs_of(seq: int) -> dict[str, CurtainSlab]:
+        slab = slab_of(seq)
+        return {} if slab is None else {"": slab}
+
+    return curtain_entries_by(worlds, frames, slabs_of, hidden_too=hidden_too).get("", {})
+
+
+def curtain_entries_by(worlds: list[tuple[int, list[Shape]]], frames: list[tuple[int, int]], slabs_of, *,
+                       hidden_too: bool = False) -> dict[str, dict[str, list[int]]]:
+    """``curtain_entries`` for several slabs of each curtain at once (its whole lit slab, each
+    robot's columns): ``slabs_of(curtain_seq)`` gives ``{key: CurtainSlab}``; returns
+    ``{key: {actor: [instants]}}``. Each shape is projected into the image once per instant."""
     starts = [s for s, _ in frames]
+    empty: dict[str, CurtainSlab] = {}
 
-    def inside(t_ns: int, shapes: list[Shape]) -> set[str]:
+    def inside(t_ns: int, shapes: list[Shape]) -> set[tuple[str, str]]:
         k = bisect.bisect_right(starts, t_ns) - 1
-        slab = slab_of(frames[k][1]) if k >= 0 else None
-        if slab is None:
-            return set()
-        return {sh.owner for sh in shapes if slab.contains(sh, hidden_too=hidden_too)}
+        slabs = slabs_of(frames[k][1]) if k >= 0 else empty
+        found = set()
+        for sh in shapes:
+            near = [(key, slab) for key, slab in slabs.items() if slab.reaches(sh)]
+            if not near:
+                continue
+            pts, normals = surface_samples(sh)
+            samples = image_samples(near[0][1].model, pts, None if hidden_too else normals)
+            found |= {(key, sh.owner) for key, slab in near if slab.holds(samples)}
+        return found
 
-    out: dict[str, list[int]] = {}
+    out: dict[str, dict[str, list[int]]] = {}
     prev_t, prev_shapes, prev_in = None, [], set()
     for t_ns, shapes in worlds:
         now_in = inside(t_ns, shapes) if shapes else set()
-        for actor in now_in - prev_in:
+        for key, actor in now_in - prev_in:
             lo, hi = prev_t, t_ns
             if lo is not None and any(sh.owner == actor for sh in prev_shapes):
                 while hi - lo > ENTRY_REFINE_NS:
                     mid = (lo + hi) // 2
                     mid_shapes = [sh for sh in interpolated_shapes(prev_t, prev_shapes, t_ns, shapes, mid) if sh.owner == actor]
-                    if actor in inside(mid, mid_shapes):
+                    if (key, actor) in inside(mid, mid_shapes):
                         hi = mid
                     else:
                         lo = mid
-            out.setdefault(actor, []).append(hi)
+            out.setdefault(key, {}).setdefault(actor, []).append(hi)
         prev_t, prev_shapes, prev_in = t_ns, shapes, now_in
     return out
 

@@ -39,6 +39,7 @@ class DetectionRecord:
     curtain_age_ns: int
     healthy: bool
     stamp_ns: int = 0  # publication: the driver has processed the frame (0 = not recorded)
+    actor_robots: dict[str, list[str]] = field(default_factory=dict)  # actor -> owners of the columns its hits lay in (empty = not recorded)
 
 
 @dataclass
@@ -64,6 +65,8 @@ class Recording:
     plane_crossings: dict[str, dict[str, int]] = field(default_factory=dict)  # planar sensor -> actor -> first reached its curtain (ns)
     # sensor -> actor -> instants its surface came into the lit slab of the curtain in force (ns)
     curtain_entries: dict[str, dict[str, list[int]]] = field(default_factory=dict)
+    # the same, per robot, for the curtain's columns that robot owns: sensor -> robot -> actor -> ns
+    robot_curtain_entries: dict[str, dict[str, dict[str, list[int]]]] = field(default_factory=dict)
     incidents: dict[str, Incident] = field(default_factory=dict)  # latest version per incident id
     detections: dict[str, list[DetectionRecord]] = field(default_factory=dict)
     curtains: dict[str, list[CurtainRecord]] = field(default_factory=dict)
@@ -235,9 +238,11 @@ CURTAIN_LEAD_S = 3.0
 
 def curtain_trials(rec: Recording, trials: list[Trial], *, lead_s: float = CURTAIN_LEAD_S) -> list[dict[str, Any]]:
     """Per trial, timed from the paper's instant: the first time the actor's surface came into the
-    lit slab of the curtain in force on the stopping sensor (``Recording.curtain_entries``), from
-    lead_s before the trial's intrusion to the stop. ``first_hit_ms``: the first frame of that
-    sensor with hits on the actor (ground-truth attribution) from half a frame before the entry
+    lit slab of the curtain in force on the stopping sensor (``Recording.curtain_entries``; for a
+    dynamic curtain, of the columns the stopped robot owns, ``robot_curtain_entries``, when
+    recorded), from lead_s before the trial's intrusion to the stop. ``first_hit_ms``: the first
+    frame of that sensor with hits on the actor (ground-truth attribution; for a dynamic curtain
+    in the robot's columns, when recorded) from half a frame before the entry
     (the frame exposing at the entry); ``detected_ms``, ``stop_issued_ms``, ``stopped_ms`` as in
     :func:`match_trials`. ``entry_ns`` is None when no entry was found (the times then too)."""
     out = []
@@ -248,15 +253,21 @@ def curtain_trials(rec: Recording, trials: list[Trial], *, lead_s: float = CURTA
         out.append(row)
         if inc is None:
             continue
-        entries = [e for e in rec.curtain_entries.get(inc.sensor, {}).get(t.actor, [])
-                   if t.intrusion_ns - lead_s * 1e9 <= e <= inc.permit_withdrawn_ns]
+        # a dynamic curtain guards each robot with its own columns: the robot's, when recorded
+        per_robot = t.mode != "planar" and inc.sensor in rec.robot_curtain_entries
+        pool = rec.robot_curtain_entries[inc.sensor].get(inc.robot, {}) if per_robot else rec.curtain_entries.get(inc.sensor, {})
+        entries = [e for e in pool.get(t.actor, []) if t.intrusion_ns - lead_s * 1e9 <= e <= inc.permit_withdrawn_ns]
         if not entries:
             continue
         t0 = entries[0]
         dets = rec.detections.get(inc.sensor, [])
         caps = np.array([d.capture_ns for d in dets], dtype=np.int64)
         half_ns = 0.5 * float(np.median(np.diff(caps))) if caps.size > 1 else 0.0
-        first = next((d.capture_ns for d in dets if t.actor in d.actor_hits and t0 - half_ns <= d.capture_ns <= inc.permit_withdrawn_ns), None)
+
+        def on_actor(d: DetectionRecord) -> bool:
+            return t.actor in d.actor_hits and (not per_robot or not d.actor_robots or inc.robot in d.actor_robots.get(t.actor, ()))
+
+        first = next((d.capture_ns for d in dets if on_actor(d) and t0 - half_ns <= d.capture_ns <= inc.permit_withdrawn_ns), None)
         row.update(entry_ns=t0, first_hit_ms=None if first is None else (first - t0) / 1e6,
                    detected_ms=(inc.first_hit_capture_ns - t0) / 1e6, stop_issued_ms=(inc.permit_withdrawn_ns - t0) / 1e6,
                    stopped_ms=(inc.robot_stopped_ns - t0) / 1e6 if inc.robot_stopped_ns else None)

@@ -138,10 +138,11 @@ def _box_at(sensor: SensorModel, point_sensor, size=(0.08, 0.08, 0.2), owner="ha
     return Shape(owner=owner, kind="box", world_from_shape=pose, size_m=list(size), reflectance=0.5)
 
 
-def curtain_msg(sensor_id: str, seq: int, ranges_m: np.ndarray) -> SafetyCurtain:
+def curtain_msg(sensor_id: str, seq: int, ranges_m: np.ndarray, owners: np.ndarray | None = None) -> SafetyCurtain:
     robots = list(CELL.sensor(sensor_id).guards)
     return SafetyCurtain(stamp_ns=T0, seq=seq, sensor=sensor_id, ranges_m=np.asarray(ranges_m, dtype=np.float32),
-                         owners=np.zeros(len(ranges_m), dtype=np.int16), robots=robots, joint_stamps_ns=[T0] * len(robots),
+                         owners=np.zeros(len(ranges_m), dtype=np.int16) if owners is None else np.asarray(owners, dtype=np.int16),
+                         robots=robots, joint_stamps_ns=[T0] * len(robots),
                          margin_m=0.3, plan_ns=1000, feasible=True)
 
 
@@ -212,7 +213,10 @@ def test_an_entry_is_the_first_instant_in_the_curtain_in_force_bisected_between_
     for t, shapes in worlds:
         obs.record(WorldState(stamp_ns=t, seq=0, sim_time_ns=t, robots=[], positions=[], shapes=shapes), t)
     half_frame = int(0.5 * sensor.frame_period_s * 1e9)
-    obs.record(curtain_msg("plc-blue", 7, plane), T0)
+    # the curtain's first 200 columns guard gp4-a1, the rest (the hand's, near the image centre) gp4-a2
+    owners = np.where(np.arange(sensor.width) < 200, 0, 1)
+    obs.record(curtain_msg("plc-blue", 7, plane, owners), T0)
     obs.record(detection("plc-blue", 1, T0 + 101_000_000 + half_frame, [], curtain_seq=7), T0)  # captured 1 ms before
     entries = obs.curtain_entries()["plc-blue"]["hand"]
     assert entries == [t_seen]
+    assert obs.rec.robot_curtain_entries["plc-blue"] == {"gp4-a2": {"hand": [t_seen]}}

@@ -172,6 +172,10 @@ def test_latency_from_the_curtain_is_timed_from_the_actors_entry_into_the_stoppi
     b1 = rows["b1"]
     assert b1["stop_issued_ms"] == pytest.approx(60) and b1["first_hit_ms"] is None  # no plc-red frames recorded
     assert rows["a2"]["entry_ns"] is None  # the cap never entered a curtain in this recording
+    # per robot, when recorded: the entry into a1's own columns (a later one) times a1's stop
+    rec.robot_curtain_entries = {"plc-blue": {"a1": {"hand": [T0 + 800 * MS]}}}
+    assert {r["robot"]: r for r in curtain_trials(rec, trials)}["a1"]["stop_issued_ms"] == pytest.approx(290)
+    rec.robot_curtain_entries = {}
     dyn = latency_from_curtain(rec, trials, "dynamic")
     assert dyn["trials"] == 1 and dyn["no_entry"] == 1 and dyn["median_ms"]["stop_issued"] == pytest.approx(390)
     report = build_report(rec)
