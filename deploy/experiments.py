@@ -129,7 +129,8 @@ def latency_main(argv: list[str]) -> int:
         table["missed_actors"] = [e.actor for e in missed]
         from_curtain = {r["incident_id"]: r for r in curtain_trials(obs.rec, trials)}
         table["per_trial"] = [{"actor": t.actor, "detected_ms": t.detected_ms, "stop_issued_ms": t.stop_issued_ms, "stopped_ms": t.stopped_ms,
-                               "from_curtain": {k: from_curtain[t.incident_id][f"{k}_ms"] for k in ("first_hit", "detected", "stop_issued", "stopped")}}
+                               "from_curtain": {"entry_of": from_curtain[t.incident_id]["entry_of"],
+                                                **{k: from_curtain[t.incident_id][f"{k}_ms"] for k in ("first_hit", "detected", "stop_issued", "stopped")}}}
                               for t in trials if t.mode == mode]
         table["stops_by_cause"] = stops_summary(obs.rec, trials)["by_cause"]
         table["stop_after_frame_ms"] = stop_after_frame(obs.rec)

@@ -240,7 +240,8 @@ def curtain_trials(rec: Recording, trials: list[Trial], *, lead_s: float = CURTA
     """Per trial, timed from the paper's instant: the first time the actor's surface came into the
     lit slab of the curtain in force on the stopping sensor (``Recording.curtain_entries``; for a
     dynamic curtain, of the columns the stopped robot owns, ``robot_curtain_entries``, when
-    recorded), from lead_s before the trial's intrusion to the stop. ``first_hit_ms``: the first
+    recorded, else the whole curtain: ``entry_of``), from lead_s before the trial's intrusion to
+    the stop. ``first_hit_ms``: the first
     frame of that sensor with hits on the actor (ground-truth attribution; for a dynamic curtain
     in the robot's columns, when recorded) from half a frame before the entry
     (the frame exposing at the entry); ``detected_ms``, ``stop_issued_ms``, ``stopped_ms`` as in
@@ -249,14 +250,21 @@ def curtain_trials(rec: Recording, trials: list[Trial], *, lead_s: float = CURTA
     for t in trials:
         inc = rec.incidents.get(t.incident_id)
         row: dict[str, Any] = {"actor": t.actor, "robot": t.robot, "mode": t.mode, "incident_id": t.incident_id,
-                               "entry_ns": None, "first_hit_ms": None, "detected_ms": None, "stop_issued_ms": None, "stopped_ms": None}
+                               "entry_ns": None, "entry_of": None, "first_hit_ms": None, "detected_ms": None, "stop_issued_ms": None, "stopped_ms": None}
         out.append(row)
         if inc is None:
             continue
-        # a dynamic curtain guards each robot with its own columns: the robot's, when recorded
+        def window(pool: dict[str, list[int]]) -> list[int]:
+            return [e for e in pool.get(t.actor, []) if t.intrusion_ns - lead_s * 1e9 <= e <= inc.permit_withdrawn_ns]
+
+        # a dynamic curtain guards each robot with its own columns: the robot's, when recorded;
+        # the whole curtain when the actor never came into them (the arbiter maps hits to robots
+        # by where they are, and hits in a neighbour's columns can stop this one)
         per_robot = t.mode != "planar" and inc.sensor in rec.robot_curtain_entries
-        pool = rec.robot_curtain_entries[inc.sensor].get(inc.robot, {}) if per_robot else rec.curtain_entries.get(inc.sensor, {})
-        entries = [e for e in pool.get(t.actor, []) if t.intrusion_ns - lead_s * 1e9 <= e <= inc.permit_withdrawn_ns]
+        entries = window(rec.robot_curtain_entries[inc.sensor].get(inc.robot, {})) if per_robot else []
+        if not entries:
+            per_robot = False
+            entries = window(rec.curtain_entries.get(inc.sensor, {}))
         if not entries:
             continue
         t0 = entries[0]
@@ -268,7 +276,7 @@ def curtain_trials(rec: Recording, trials: list[Trial], *, lead_s: float = CURTA
             return t.actor in d.actor_hits and (not per_robot or not d.actor_robots or inc.robot in d.actor_robots.get(t.actor, ()))
 
         first = next((d.capture_ns for d in dets if on_actor(d) and t0 - half_ns <= d.capture_ns <= inc.permit_withdrawn_ns), None)
-        row.update(entry_ns=t0, first_hit_ms=None if first is None else (first - t0) / 1e6,
+        row.update(entry_ns=t0, entry_of="robot_columns" if per_robot else "curtain", first_hit_ms=None if first is None else (first - t0) / 1e6,
                    detected_ms=(inc.first_hit_capture_ns - t0) / 1e6, stop_issued_ms=(inc.permit_withdrawn_ns - t0) / 1e6,
                    stopped_ms=(inc.robot_stopped_ns - t0) / 1e6 if inc.robot_stopped_ns else None)
     return out

@@ -174,7 +174,11 @@ def test_latency_from_the_curtain_is_timed_from_the_actors_entry_into_the_stoppi
     assert rows["a2"]["entry_ns"] is None  # the cap never entered a curtain in this recording
     # per robot, when recorded: the entry into a1's own columns (a later one) times a1's stop
     rec.robot_curtain_entries = {"plc-blue": {"a1": {"hand": [T0 + 800 * MS]}}}
-    assert {r["robot"]: r for r in curtain_trials(rec, trials)}["a1"]["stop_issued_ms"] == pytest.approx(290)
+    rows = {r["robot"]: r for r in curtain_trials(rec, trials)}
+    assert rows["a1"]["stop_issued_ms"] == pytest.approx(290) and rows["a1"]["entry_of"] == "robot_columns"
+    rec.robot_curtain_entries = {"plc-blue": {"a2": {"hand": [T0 + 800 * MS]}}}  # never in a1's own columns: the whole curtain
+    rows = {r["robot"]: r for r in curtain_trials(rec, trials)}
+    assert rows["a1"]["stop_issued_ms"] == pytest.approx(390) and rows["a1"]["entry_of"] == "curtain"
     rec.robot_curtain_entries = {}
     dyn = latency_from_curtain(rec, trials, "dynamic")
     assert dyn["trials"] == 1 and dyn["no_entry"] == 1 and dyn["median_ms"]["stop_issued"] == pytest.approx(390)
