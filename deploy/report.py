@@ -240,8 +240,8 @@ def curtain_trials(rec: Recording, trials: list[Trial], *, lead_s: float = CURTA
     """Per trial, timed from the paper's instant: the first time the actor's surface came into the
     lit slab of the curtain in force on the stopping sensor (``Recording.curtain_entries``; for a
     dynamic curtain, of the columns the stopped robot owns, ``robot_curtain_entries``, when
-    recorded, else the whole curtain: ``entry_of``), from lead_s before the trial's intrusion to
-    the stop. ``first_hit_ms``: the first
+    recorded: ``entry_of = "own"``; else the whole curtain: ``"other_columns"``), from lead_s
+    before the trial's intrusion to the stop. ``first_hit_ms``: the first
     frame of that sensor with hits on the actor (ground-truth attribution; for a dynamic curtain
     in the robot's columns, when recorded) from half a frame before the entry
     (the frame exposing at the entry); ``detected_ms``, ``stop_issued_ms``, ``stopped_ms`` as in
@@ -261,9 +261,10 @@ def curtain_trials(rec: Recording, trials: list[Trial], *, lead_s: float = CURTA
         # the whole curtain when the actor never came into them (the arbiter maps hits to robots
         # by where they are, and hits in a neighbour's columns can stop this one)
         per_robot = t.mode != "planar" and inc.sensor in rec.robot_curtain_entries
-        entries = window(rec.robot_curtain_entries[inc.sensor].get(inc.robot, {})) if per_robot else []
-        if not entries:
-            per_robot = False
+        entries = window(rec.robot_curtain_entries[inc.sensor].get(inc.robot, {})) if per_robot else window(rec.curtain_entries.get(inc.sensor, {}))
+        entry_of = "own"
+        if not entries and per_robot:
+            per_robot, entry_of = False, "other_columns"
             entries = window(rec.curtain_entries.get(inc.sensor, {}))
         if not entries:
             continue
@@ -276,7 +277,7 @@ def curtain_trials(rec: Recording, trials: list[Trial], *, lead_s: float = CURTA
             return t.actor in d.actor_hits and (not per_robot or not d.actor_robots or inc.robot in d.actor_robots.get(t.actor, ()))
 
         first = next((d.capture_ns for d in dets if on_actor(d) and t0 - half_ns <= d.capture_ns <= inc.permit_withdrawn_ns), None)
-        row.update(entry_ns=t0, entry_of="robot_columns" if per_robot else "curtain", first_hit_ms=None if first is None else (first - t0) / 1e6,
+        row.update(entry_ns=t0, entry_of=entry_of, first_hit_ms=None if first is None else (first - t0) / 1e6,
                    detected_ms=(inc.first_hit_capture_ns - t0) / 1e6, stop_issued_ms=(inc.permit_withdrawn_ns - t0) / 1e6,
                    stopped_ms=(inc.robot_stopped_ns - t0) / 1e6 if inc.robot_stopped_ns else None)
     return out
@@ -286,14 +287,18 @@ CURTAIN_EVENTS = ("first_hit", *EVENTS)
 
 
 def latency_from_curtain(rec: Recording, trials: list[Trial], mode: str) -> dict[str, Any]:
-    """``{"trials", "no_entry", "median_ms": {...}, "p95_ms": {...}}`` for one curtain mode, timed
-    from the actor's entry into the lit slab of the curtain in force (:func:`curtain_trials`):
-    ``first_hit``, ``detected``, ``stop_issued``, ``stopped``. ``no_entry`` counts the trials for
-    which no entry was found (left out of the figures)."""
+    """``{"trials", "other_columns", "no_entry", "median_ms": {...}, "p95_ms": {...}}`` for one
+    curtain mode, timed from the actor's entry into the lit slab of the curtain in force
+    (:func:`curtain_trials`): ``first_hit``, ``detected``, ``stop_issued``, ``stopped``. Left out of
+    the figures: ``other_columns``, the dynamic stops of a robot whose own columns the actor never
+    entered (hits elsewhere on the curtain, mapped to it by where they lay: a neighbour's stop, not
+    the curtain answering an entry; in ``curtain_trials`` with ``entry_of = "other_columns"``), and
+    ``no_entry``, the trials for which no entry was found at all."""
     rows = [r for r in curtain_trials(rec, trials) if r["mode"] == mode]
-    timed = [r for r in rows if r["entry_ns"] is not None]
+    timed = [r for r in rows if r["entry_of"] == "own"]
     col = {k: [r[f"{k}_ms"] for r in timed] for k in CURTAIN_EVENTS}
-    return {"trials": len(timed), "no_entry": len(rows) - len(timed),
+    return {"trials": len(timed), "other_columns": sum(1 for r in rows if r["entry_of"] == "other_columns"),
+            "no_entry": sum(1 for r in rows if r["entry_ns"] is None),
             "median_ms": {k: _stat(v, 50) for k, v in col.items()}, "p95_ms": {k: _stat(v, 95) for k, v in col.items()}}
 
 

@@ -175,12 +175,15 @@ def test_latency_from_the_curtain_is_timed_from_the_actors_entry_into_the_stoppi
     # per robot, when recorded: the entry into a1's own columns (a later one) times a1's stop
     rec.robot_curtain_entries = {"plc-blue": {"a1": {"hand": [T0 + 800 * MS]}}}
     rows = {r["robot"]: r for r in curtain_trials(rec, trials)}
-    assert rows["a1"]["stop_issued_ms"] == pytest.approx(290) and rows["a1"]["entry_of"] == "robot_columns"
+    assert rows["a1"]["stop_issued_ms"] == pytest.approx(290) and rows["a1"]["entry_of"] == "own"
     rec.robot_curtain_entries = {"plc-blue": {"a2": {"hand": [T0 + 800 * MS]}}}  # never in a1's own columns: the whole curtain
     rows = {r["robot"]: r for r in curtain_trials(rec, trials)}
-    assert rows["a1"]["stop_issued_ms"] == pytest.approx(390) and rows["a1"]["entry_of"] == "curtain"
+    assert rows["a1"]["stop_issued_ms"] == pytest.approx(390) and rows["a1"]["entry_of"] == "other_columns"
+    dyn = latency_from_curtain(rec, trials, "dynamic")  # ...left out of the figures: a neighbour's stop
+    assert dyn["trials"] == 0 and dyn["other_columns"] == 1 and dyn["no_entry"] == 1
     rec.robot_curtain_entries = {}
     dyn = latency_from_curtain(rec, trials, "dynamic")
+    # with no per-robot entries recorded (an older recording) the whole curtain is the robot's own
     assert dyn["trials"] == 1 and dyn["no_entry"] == 1 and dyn["median_ms"]["stop_issued"] == pytest.approx(390)
     report = build_report(rec)
     assert report["latency_from_curtain"]["planar"]["median_ms"]["stopped"] == pytest.approx(340)
