@@ -9,7 +9,10 @@ watchdog stop. ``decide`` turns those measurements into a verdict: keep the load
 to the first ``Load`` down the ladder whose estimated cost fits what the machine delivered
 (camera rate, then image decimation, then the number of simulated sensors). The demo restarts
 the stack at that load and measures again, so the figure that decides is always a measurement,
-never the estimate; the report lists every warm-up and what it lowered.
+never the estimate. The run itself is checked the same way at its end: when a person's or a
+hand's intrusion found its robot stopped by a watchdog (``intrusions_lost_to_watchdogs``), the
+machine did not keep up where it mattered, and the demo runs again lower. The report lists
+every check and what it lowered.
 
 Pure functions over a ``deploy.report.Recording`` and plain values: no Zenoh, no processes.
 """
@@ -24,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from common.errors import ConfigError
-from deploy.report import Recording
+from deploy.report import STAYING_KINDS, Recording, match_trials
 
 # A process keeps up when it delivers at least this share of its rate...
 KEEP_UP_SHARE = 0.9
@@ -36,7 +39,7 @@ JOINT_AGE_SHARE = 0.5
 # A lower load is chosen to cost at most this share of what the machine delivered at the last one.
 HEADROOM = 0.8
 # Causes of stops that say a process did not keep up (an intrusion is not one: no actor is out yet).
-WATCHDOG_CAUSES = ("stale_detections", "curtain_stale", "joints", "liveliness", "health_fault", "decode_error")
+WATCHDOG_CAUSES = ("stale_detections", "curtain_stale", "curtain_flagged", "joints", "liveliness", "health_fault", "decode_error")
 
 
 @dataclass(frozen=True)
@@ -172,6 +175,21 @@ def decide(load: Load, warmup: Warmup, loads: list[Load]) -> Decision:
     return Decision(load, nxt, f"did not keep up ({what}): lowering to {nxt.text()}")
 
 
+def intrusions_lost_to_watchdogs(rec: Recording) -> list[str]:
+    """The intrusions of people and hands (``report.STAYING_KINDS``) that found their robot
+    already stopped by a watchdog (a cause in WATCHDOG_CAUSES, withdrawn in the 5 s before):
+    the run did not keep up where it mattered, and its latency table lacks them. Actor ids."""
+    _, unmatched = match_trials(rec)
+    watchdog = [i for i in rec.incidents.values() if i.cause in WATCHDOG_CAUSES]
+    lost = []
+    for e in unmatched:
+        if rec.actor_kinds.get(e.actor, "human") not in STAYING_KINDS:
+            continue
+        if any(i.robot in e.robots and 0 <= e.intrusion_ns - i.permit_withdrawn_ns <= 5e9 for i in watchdog):
+            lost.append(e.actor)
+    return lost
+
+
 # --------------------------------------------------------------------------- run files
 
 
@@ -190,7 +208,8 @@ def shifted_scenario(text: str, delay_s: float) -> str:
     return re.sub(r"(?m)^(duration_s = )([0-9.]+)", lambda m: f"{m.group(1)}{float(m.group(2)) + delay_s:.1f}", text)
 
 
-def summary(attempts: list[tuple[Decision, Warmup]]) -> dict[str, Any]:
-    """The adaptation's record for the report: every warm-up's load, figures and verdict."""
-    return {"attempts": [{"load": {"fps": d.load.fps, "decimate": d.load.decimate, "sensors": list(d.load.sensors)},
-                          "warmup": w.__dict__, "shortfalls": w.shortfalls(), "verdict": d.why} for d, w in attempts]}
+def summary(attempts: list[tuple[str, Decision, Warmup]]) -> dict[str, Any]:
+    """The adaptation's record for the report: every check's phase ("warm-up", "run"), load,
+    figures and verdict."""
+    return {"attempts": [{"phase": phase, "load": {"fps": d.load.fps, "decimate": d.load.decimate, "sensors": list(d.load.sensors)},
+                          "measured": w.__dict__, "shortfalls": w.shortfalls(), "verdict": d.why} for phase, d, w in attempts]}

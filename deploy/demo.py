@@ -199,7 +199,7 @@ class Run:
 
 
 WARMUP_S = 5.0  # the warm-up: services and simulator running, no actor out yet (deploy.adapt)
-MAX_WARMUPS = 4  # warm-ups (restarts) before the demo runs at the last load tried, saying so
+MAX_WARMUPS = 4  # checks (each a restart when it fails) before the demo reports the last load tried, saying so
 WORLD_RATE_HZ = 100.0  # the simulator's world snapshots (its default)
 
 
@@ -240,7 +240,7 @@ def main(argv: list[str]) -> int:
 
     from rich.console import Console
 
-    from deploy.adapt import Load, decide, ladder, measure_warmup, shifted_scenario, summary
+    from deploy.adapt import Load, decide, intrusions_lost_to_watchdogs, ladder, measure_warmup, shifted_scenario, summary
     from lab.probe import machine_speed_s
 
     console = Console()
@@ -270,9 +270,10 @@ def main(argv: list[str]) -> int:
                   f"machine probe (3 M-iteration loop) {probe_s:.2f} s; SCHED_FIFO " + ("off" if args.no_realtime else f"on CPUs {rt_cpus or 'all'}"))
     schedule = cell.sensors[0].schedule
     safety_share = schedule.count("safety") / len(schedule)
+    joint_budget_s = cell.safety.joint_timeout_s if args.cell_budgets else ONE_MACHINE_SAFETY["joint_timeout_s"]
     while True:
         port = free_loopback_port()
-        run_dir = out_dir if not attempts else out_dir / f"after-warmup-{len(attempts)}"
+        run_dir = out_dir if not attempts else out_dir / f"after-check-{len(attempts)}"
         cell_path, modes, text = _stack_for(load, args=args, cell=cell, scenario_text=scenario_text, run_dir=run_dir,
                                             port=port, duration_s=duration_s, rt_cpus=rt_cpus)
         run = Run(text, run_dir, port)
@@ -291,15 +292,27 @@ def main(argv: list[str]) -> int:
                 _watch(obs, console, live_view, time.monotonic() + WARMUP_S, "warm-up")
                 obs.catch_up(time.time_ns())
                 warm = measure_warmup(obs.rec, t0_ns + int(1e9), time.time_ns(), world_wanted_hz=WORLD_RATE_HZ, safety_share=safety_share,
-                                      fps=load.fps, joint_budget_s=cell.safety.joint_timeout_s if args.cell_budgets else ONE_MACHINE_SAFETY["joint_timeout_s"])
+                                      fps=load.fps, joint_budget_s=joint_budget_s)
                 decision = decide(load, warm, loads)
-                attempts.append((decision, warm))
+                attempts.append(("warm-up", decision, warm))
                 console.print(f"warm-up at {load.text()}: {decision.why}")
                 if decision.next is not None and not args.no_adapt and len(attempts) < MAX_WARMUPS:
                     load = decision.next
                     continue
+                warm_end_ns = time.time_ns()
                 _watch(obs, console, live_view, t_end, "plcsafe demo")
                 behind_s = obs.catch_up(time.time_ns())
+                # the run kept up where it mattered unless an intrusion found its robot stopped by a watchdog
+                lost = intrusions_lost_to_watchdogs(obs.rec)
+                if lost:
+                    during = measure_warmup(obs.rec, warm_end_ns, time.time_ns(), world_wanted_hz=WORLD_RATE_HZ, safety_share=safety_share,
+                                            fps=load.fps, joint_budget_s=joint_budget_s)
+                    decision = decide(load, during, loads)
+                    attempts.append(("run", decision, during))
+                    console.print(f"the run at {load.text()}: intrusions of {', '.join(lost)} found their robots stopped by watchdogs; {decision.why}")
+                    if decision.next is not None and not args.no_adapt and len(attempts) < MAX_WARMUPS:
+                        load = decision.next
+                        continue
                 obs.rec.notes.append("observer: " + (f"caught up {behind_s:.1f} s after the observation window" if behind_s is not None
                                                      else "did not catch up with the world snapshots: the end of the run may be missing"))
         finally:
@@ -309,7 +322,7 @@ def main(argv: list[str]) -> int:
     obs.rec.adaptation = {"machine_probe_loop_3m_s": round(probe_s, 4), "base": base.text(), "final": load.text(), "lowered": lowered,
                           **summary(attempts)}
     obs.rec.notes.append(f"machine probe (3 M-iteration loop) {probe_s:.2f} s; load " + (f"LOWERED from {base.text()} to {load.text()}" if lowered else f"as asked: {load.text()}")
-                         + f" after {len(attempts)} warm-up(s) of {WARMUP_S:g} s; last: {attempts[-1][0].why}")
+                         + f" after {len(attempts)} check(s) ({', '.join(p for p, _, _ in attempts)}; warm-ups of {WARMUP_S:g} s); last: {attempts[-1][1].why}")
     obs.rec.notes.append(f"cell {cell_path.name}" + ("" if args.cell_budgets else f", watchdog budgets for one machine: {ONE_MACHINE_SAFETY}")
                          + f"; SCHED_FIFO: " + ("no" if args.no_realtime else f"yes, on CPUs {rt_cpus or 'all'} (the simulator at nice {SIM_NICE})"))
     report = write_report(obs.rec, out_dir)

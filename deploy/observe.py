@@ -3,13 +3,16 @@ publish (for ``deploy.report``) and keeps a live view of it (rich).
 
 It subscribes like any tool would (``plcsafe echo`` style) and never talks back to the
 services. Hits are attributed to actors with the simulator's ground truth (``sim/world``),
-which only a simulated cell has; so is the instant an actor first reaches a fixed planar
-curtain (the paper's "intrusion" for its planar latency column).
+which only a simulated cell has; so are the instant an actor first reaches a fixed planar
+curtain (the planar column's plane), and the instants its surface comes into the lit slab of
+the curtain a sensor is imaging (``CurtainSlab``, ``curtain_entries``: the paper's instant,
+the object entering the curtain, for planar and dynamic curtains alike).
 """
 
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import math
 import time
 from collections import deque
@@ -126,10 +129,10 @@ class Observer:
 
     def __exit__(self, *exc: Any) -> None:
         self._attribute_pending(flush=True)
-        self.rec.curtain_entries = self.curtain_entries()
         self.rec.ended_ns = self._window_end_ns or time.time_ns()
         if self.bus is not None:
-            self.bus.close()
+            self.bus.close()  # first: nothing queues up while the entries are found
+        self.rec.curtain_entries = self.curtain_entries()
 
     # ------------------------------------------------------------------ recording
 
@@ -162,9 +165,7 @@ class Observer:
         if isinstance(msg, WorldState):
             self._worlds.append(msg)
             self.rec.world_stamps_ns.append(msg.sim_time_ns)
-            if self._world_log and msg.sim_time_ns <= self._world_log[-1][0]:
-                pass  # out of order or repeated: the log stays in time order
-            else:
+            if not self._world_log or msg.sim_time_ns > self._world_log[-1][0]:  # in time order (a late or repeated one is left out)
                 self._world_log.append((msg.sim_time_ns, list(msg.shapes)))
             self._attribute_pending()
             for sh in msg.shapes:
@@ -372,7 +373,7 @@ def interpolated_shapes(t0_ns: int, shapes0: list[Shape], t1_ns: int, shapes1: l
 # object, are the latency's business, not the instant's.
 
 SURFACE_SPACING_M = 0.01  # surface samples this far apart (small shapes: hands, thrown objects)
-SURFACE_MAX_POINTS = 3000  # ... or fewer, further apart, on a large shape (a person's torso)
+SURFACE_MAX_POINTS = 1000  # ... or fewer, further apart, on a large shape (a person's torso: ~4 cm)
 ENTRY_REFINE_NS = 200_000  # an entry is bisected between two world snapshots down to this
 
 
@@ -470,6 +471,8 @@ class CurtainSlab:
     run: np.ndarray  # (W,) id of the contiguous run of lit columns each column belongs to
     near_m: float  # the slab's depth extent over every lit column
     far_m: float
+    near_col_m: np.ndarray = dataclasses.field(repr=False)  # (W,) the slab's near and far depth per column (NaN unlit)
+    far_col_m: np.ndarray = dataclasses.field(repr=False)
 
     @classmethod
     def of(cls, model: SensorModel, ranges_m: np.ndarray, columns: np.ndarray | None = None) -> "CurtainSlab":
@@ -486,7 +489,7 @@ class CurtainSlab:
         run = np.cumsum(~lit)
         near = float(np.nanmin(depth - half)) if lit.any() else math.inf
         far = float(np.nanmax(depth + half)) if lit.any() else -math.inf
-        return cls(model, depth, run, near, far)
+        return cls(model, depth, run, near, far, depth - half, depth + half)
 
     def contains_points(self, points_world: np.ndarray, normals_world: np.ndarray | None = None) -> bool:
         """Whether the surface of a convex body, sampled by the (N, 3) points, reaches into the
@@ -516,10 +519,23 @@ class CurtainSlab:
         return bool(np.intersect1d(run[d < 0], run[d > 0]).size)
 
     def reaches(self, shape: Shape) -> bool:
-        """Whether the shape's bounding sphere overlaps the slab's depth extent (a cheap test first)."""
-        centre = self.model.to_sensor(np.asarray(shape.world_from_shape, dtype=np.float64)[:3, 3][None])[0]
+        """Whether the shape's bounding sphere can reach the slab (a cheap test first): it overlaps
+        the slab's depth extent over the columns the sphere spans (over every column when the
+        sphere reaches the camera's plane)."""
+        x, _, z = self.model.to_sensor(np.asarray(shape.world_from_shape, dtype=np.float64)[:3, 3][None])[0]
         r = bounding_radius(shape)
-        return not (centre[2] + r < self.near_m or centre[2] - r > self.far_m)
+        if z + r < self.near_m or z - r > self.far_m:
+            return False
+        if z - r <= 1e-3:
+            return True
+        m = self.model
+        lo = int(max(0.0, math.floor(m.fx * min((x - r) / (z - r), (x - r) / (z + r)) + m.cx)))
+        hi = int(min(m.width - 1.0, math.ceil(m.fx * max((x + r) / (z - r), (x + r) / (z + r)) + m.cx)))
+        if lo > hi:
+            return False
+        near, far = self.near_col_m[lo:hi + 1], self.far_col_m[lo:hi + 1]
+        lit = np.isfinite(near)
+        return bool(lit.any() and np.min(near[lit]) <= z + r and np.max(far[lit]) >= z - r)
 
     def contains(self, shape: Shape, *, hidden_too: bool = False) -> bool:
         """Whether the shape's surface that faces the laser and the camera reaches into the slab

@@ -81,3 +81,23 @@ def test_run_files_lower_the_camera_rate_and_delay_the_actors(tmp_path):
     sc = 'duration_s = 27.0\n[[actors]]\nid = "x"\nstart_s = 1.0\n[[actors]]\nid = "y"\nstart_s = 8.5\n'
     out = shifted_scenario(sc, 5.0)
     assert "duration_s = 32.0" in out and "start_s = 6.00" in out and "start_s = 13.50" in out
+
+
+def test_an_intrusion_that_finds_its_robot_stopped_by_a_watchdog_means_the_run_did_not_keep_up():
+    from common.messages import IntrusionEvent
+    from deploy.adapt import intrusions_lost_to_watchdogs
+
+    t0 = 1_800_000_000_000_000_000
+    rec = Recording(sensor_modes={"plc-blue": "dynamic"}, guards={"plc-blue": ["gp4-a1"]}, actor_kinds={"hand": "hand", "cap": "cap"})
+    rec.intrusions = [IntrusionEvent(stamp_ns=t0, seq=0, actor="hand", robot="gp4-a1", intrusion_ns=t0 + 3_000_000_000, point_world=[0, 0, 0]),
+                      IntrusionEvent(stamp_ns=t0, seq=1, actor="cap", robot="gp4-a1", intrusion_ns=t0 + 3_100_000_000, point_world=[0, 0, 0])]
+    rec.states = [(t0, {"gp4-a1": "RUNNING"}), (t0 + 2_000_000_000, {"gp4-a1": "STOPPED"})]
+
+    def stop(cause: str) -> Incident:
+        return Incident(stamp_ns=t0, seq=0, incident_id=cause, robot="gp4-a1", cause=cause, sensor="plc-blue", first_hit_capture_ns=0,
+                        detection_ns=0, permit_withdrawn_ns=t0 + 2_000_000_000, robot_stopped_ns=0, hit_points_world=np.zeros((0, 3), dtype=np.float32))
+
+    rec.incidents = {"w": stop("curtain_flagged")}
+    assert intrusions_lost_to_watchdogs(rec) == ["hand"]  # the cap crosses a curtain in a frame: it owes no stop
+    rec.incidents = {"w": stop("intrusion")}  # stopped for a person before: the cell doing its job
+    assert intrusions_lost_to_watchdogs(rec) == []
