@@ -132,7 +132,9 @@ class Observer:
         self.rec.ended_ns = self._window_end_ns or time.time_ns()
         if self.bus is not None:
             self.bus.close()  # first: nothing queues up while the entries are found
+        start = time.monotonic()
         self.rec.curtain_entries = self.curtain_entries()
+        self.rec.notes.append(f"observer: the actors' entries into the curtains (ground truth) found in {time.monotonic() - start:.1f} s after the run")
 
     # ------------------------------------------------------------------ recording
 
@@ -220,6 +222,7 @@ class Observer:
             model = SensorModel.from_config(self.cell.sensor(sensor))
             half_ns = int(0.5 * model.frame_period_s * 1e9)
             starts = sorted((c - half_ns, seq) for c, seq in frames)
+            times = [t for t, _ in self._world_log]
             curtains = self._curtain_ranges.get(sensor, {})
             slabs: dict[int, dict[str, CurtainSlab]] = {}
 
@@ -234,9 +237,33 @@ class Observer:
                             "robot:" + r: CurtainSlab.of(model, ranges, owners == i) for i, r in enumerate(robots) if (owners == i).any()}
                 return slabs[seq]
 
-            found = curtain_entries_by(self._world_log, starts, slabs_of)
+            found: dict[str, dict[str, list[int]]] = {}
+            for actor, lo, hi in self._entry_windows():
+                i, j = bisect.bisect_left(times, lo), bisect.bisect_right(times, hi)
+                worlds = [(t, [sh for sh in shapes if sh.owner == actor]) for t, shapes in self._world_log[i:j]]
+                for key, per_actor in curtain_entries_by(worlds, starts, slabs_of, prime=True).items():
+                    for a, ts in per_actor.items():
+                        found.setdefault(key, {}).setdefault(a, []).extend(ts)
             out[sensor] = found.get("", {})
             self.rec.robot_curtain_entries[sensor] = {k.removeprefix("robot:"): v for k, v in found.items() if k.startswith("robot:")}
+        return out
+
+    def _entry_windows(self) -> list[tuple[str, int, int]]:
+        """``(actor, from_ns, to_ns)``: where an actor's entries into a curtain can time a trial
+        (``report.curtain_trials``): from CURTAIN_LEAD_S (+ 0.5 s) before each of its ground-truth
+        intrusions (zone entries, planar curtains reached) to MATCH_WINDOW_S after; overlapping
+        ones merged. Searching only there keeps the search to seconds of a run's minutes."""
+        from deploy.report import CURTAIN_LEAD_S, MATCH_WINDOW_S
+
+        events = [(ev.actor, ev.intrusion_ns) for ev in self.rec.intrusions]
+        events += [(a, t) for crossings in self.rec.plane_crossings.values() for a, t in crossings.items()]
+        out: list[tuple[str, int, int]] = []
+        for actor, t in sorted(events):
+            lo, hi = t - int((CURTAIN_LEAD_S + 0.5) * 1e9), t + int(MATCH_WINDOW_S * 1e9)
+            if out and out[-1][0] == actor and lo <= out[-1][2]:
+                out[-1] = (actor, out[-1][1], max(out[-1][2], hi))
+            else:
+                out.append((actor, lo, hi))
         return out
 
     def _shapes_at(self, t_ns: int) -> list[Shape]:
@@ -582,10 +609,12 @@ def curtain_entries(worlds: list[tuple[int, list[Shape]]], frames: list[tuple[in
 
 
 def curtain_entries_by(worlds: list[tuple[int, list[Shape]]], frames: list[tuple[int, int]], slabs_of, *,
-                       hidden_too: bool = False) -> dict[str, dict[str, list[int]]]:
+                       hidden_too: bool = False, prime: bool = False) -> dict[str, dict[str, list[int]]]:
     """``curtain_entries`` for several slabs of each curtain at once (its whole lit slab, each
     robot's columns): ``slabs_of(curtain_seq)`` gives ``{key: CurtainSlab}``; returns
-    ``{key: {actor: [instants]}}``. Each shape is projected into the image once per instant."""
+    ``{key: {actor: [instants]}}``. Each shape is projected into the image once per instant.
+    With prime, what is inside at the first snapshot is not an entry (it may have come in
+    before it: a window of a longer run)."""
     starts = [s for s, _ in frames]
     empty: dict[str, CurtainSlab] = {}
 
@@ -604,9 +633,9 @@ def curtain_entries_by(worlds: list[tuple[int, list[Shape]]], frames: list[tuple
 
     out: dict[str, dict[str, list[int]]] = {}
     prev_t, prev_shapes, prev_in = None, [], set()
-    for t_ns, shapes in worlds:
+    for n, (t_ns, shapes) in enumerate(worlds):
         now_in = inside(t_ns, shapes) if shapes else set()
-        for key, actor in now_in - prev_in:
+        for key, actor in (now_in - prev_in) if not (prime and n == 0) else ():
             lo, hi = prev_t, t_ns
             if lo is not None and any(sh.owner == actor for sh in prev_shapes):
                 while hi - lo > ENTRY_REFINE_NS:

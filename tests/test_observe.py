@@ -217,6 +217,9 @@ def test_an_entry_is_the_first_instant_in_the_curtain_in_force_bisected_between_
     owners = np.where(np.arange(sensor.width) < 200, 0, 1)
     obs.record(curtain_msg("plc-blue", 7, plane, owners), T0)
     obs.record(detection("plc-blue", 1, T0 + 101_000_000 + half_frame, [], curtain_seq=7), T0)  # captured 1 ms before
+    # entries are searched around the actor's ground-truth intrusions only
+    assert obs.curtain_entries() == {"plc-blue": {}}
+    obs.record(IntrusionEvent(stamp_ns=T0, seq=0, actor="hand", robot="gp4-a2", intrusion_ns=T0 + int(0.6e9), point_world=[0, 0, 0]), T0)
     entries = obs.curtain_entries()["plc-blue"]["hand"]
     assert entries == [t_seen]
     assert obs.rec.robot_curtain_entries["plc-blue"] == {"gp4-a2": {"hand": [t_seen]}}
