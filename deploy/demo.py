@@ -323,6 +323,8 @@ def main(argv: list[str]) -> int:
                           **summary(attempts)}
     obs.rec.notes.append(f"machine probe (3 M-iteration loop) {probe_s:.2f} s; load " + (f"LOWERED from {base.text()} to {load.text()}" if lowered else f"as asked: {load.text()}")
                          + f"; checks: {', '.join(p for p, _, _ in attempts)} (a warm-up lasts {WARMUP_S:g} s); the last one: {attempts[-1][1].why}")
+    if run_dir != out_dir:
+        obs.rec.notes.append(f"the run reported on: {run_dir.relative_to(out_dir)}/ (stack file, logs); those the checks dropped beside it")
     obs.rec.notes.append(f"cell {cell_path.name}" + ("" if args.cell_budgets else f", watchdog budgets for one machine: {ONE_MACHINE_SAFETY}")
                          + f"; SCHED_FIFO: " + ("no" if args.no_realtime else f"yes, on CPUs {rt_cpus or 'all'} (the simulator at nice {SIM_NICE})"))
     report = write_report(obs.rec, out_dir)
