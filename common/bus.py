@@ -2,7 +2,8 @@
 
 - ``add_zenoh_args`` / ``zenoh_config``: the standard flags (``--mode``, ``--connect``,
   ``--listen``, ``--config FILE`` (JSON5), ``--no-multicast-scouting``, ``--cfg KEY:VALUE``).
-- ``SAFETY``/``STATE``/``BULK``: QoS presets. Safety messages go REAL_TIME, express, BLOCK;
+- ``SAFETY``/``STATE``/``SNAPSHOT``/``BULK``: QoS presets. Safety messages go REAL_TIME,
+  express, BLOCK; snapshots (a state the next sample replaces) INTERACTIVE_HIGH with DROP;
   bulk images and clouds DATA with DROP, so a big payload never delays a stop.
 - ``Bus``: a context manager around one session. Subscriptions never run service logic in
   Zenoh's callback thread: the callback only appends the raw sample to the ``Inbox``, and the
@@ -46,6 +47,13 @@ STATE: dict[str, Any] = {
     "priority": zenoh.Priority.INTERACTIVE_HIGH,
     "express": False,
     "congestion_control": zenoh.CongestionControl.BLOCK,
+}
+# A state whose next sample replaces the last (world states, the arbiter's state, the static
+# map): DROP, so a stalled subscriber cannot push back through the router onto its publisher.
+SNAPSHOT: dict[str, Any] = {
+    "priority": zenoh.Priority.INTERACTIVE_HIGH,
+    "express": False,
+    "congestion_control": zenoh.CongestionControl.DROP,
 }
 BULK: dict[str, Any] = {
     "priority": zenoh.Priority.DATA,
