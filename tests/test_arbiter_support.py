@@ -360,7 +360,8 @@ class Feeder:
 @contextmanager
 def arbiter_thread(cell: Cell, opts: ZenohOptions, incident_log, **kw):
     """Run the arbiter node in a thread of this process; stop it on exit."""
-    from services.stop_arbiter.node import run_arbiter
+    from common.runtime import run
+    from services.stop_arbiter.node import ArbiterService
 
     shutdown = Shutdown(install=False)
     ready = threading.Event()
@@ -368,7 +369,7 @@ def arbiter_thread(cell: Cell, opts: ZenohOptions, incident_log, **kw):
 
     def target() -> None:
         try:
-            run_arbiter(cell, opts, incident_log=incident_log, shutdown=shutdown, ready=ready, **kw)
+            run(ArbiterService(cell, incident_log=incident_log, **kw), opts, shutdown=shutdown, ready=ready)
         except BaseException as exc:  # surfaced by the test, never swallowed
             errors.append(exc)
             ready.set()

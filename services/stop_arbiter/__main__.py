@@ -26,7 +26,8 @@ def main(argv: list[str]) -> int:
     if args.mapping_tolerance_m is not None and not args.mapping_tolerance_m >= 0:
         raise UsageError(f"--mapping-tolerance-m {args.mapping_tolerance_m}: must be >= 0")
     apply_realtime(args.realtime_priority, "stop arbiter")
-    from services.stop_arbiter.node import run_arbiter  # zenoh only once the arguments are good
+    from common.runtime import run  # zenoh only once the arguments are good
+    from services.stop_arbiter.node import ArbiterService
 
     opts = zenoh_options(args)
     try:
@@ -34,9 +35,10 @@ def main(argv: list[str]) -> int:
     except ValueError as exc:
         raise UsageError(f"--id: {exc}") from None
     try:
-        return run_arbiter(cell, opts, node_id=args.id, incident_log=args.incident_log, shutdown=Shutdown(), mapping_tolerance_m=args.mapping_tolerance_m)
+        service = ArbiterService(cell, node_id=args.id, incident_log=args.incident_log, mapping_tolerance_m=args.mapping_tolerance_m)
     except OSError as exc:  # the incident log cannot be opened: refuse to run without it
         raise UsageError(f"incident log {args.incident_log or cell.safety.incident_log}: {exc}") from None
+    return run(service, opts, shutdown=Shutdown())
 
 
 if __name__ == "__main__":
