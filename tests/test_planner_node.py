@@ -17,7 +17,8 @@ from common.config import load_cell
 from common.messages import JointState, SafetyCurtain, decode, encode
 from conftest import wait_until
 from services.curtain_planner.core import CurtainPlanner, JointSample
-from services.curtain_planner.node import NodeOptions, run
+from common.runtime import run
+from services.curtain_planner.node import NodeOptions, PlannerService
 
 ROOT = Path(__file__).resolve().parent.parent
 CELL = load_cell("testbed")
@@ -57,7 +58,7 @@ def planner_thread(router):
     shutdown = Shutdown(install=False)
     planner = CurtainPlanner.from_cell(CELL, SENSOR)
     result = {}
-    thread = threading.Thread(target=lambda: result.setdefault("rc", run(CELL, SENSOR, router.client(), shutdown, planner, NodeOptions(rate_hz=50))), daemon=True)
+    thread = threading.Thread(target=lambda: result.setdefault("rc", run(PlannerService(CELL, SENSOR, planner, NodeOptions(rate_hz=50)), router.client(), shutdown=shutdown)), daemon=True)
     thread.start()
     try:
         yield planner

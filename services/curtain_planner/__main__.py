@@ -38,7 +38,8 @@ def main(argv: list[str]) -> int:
     if sensor_id not in sensor_ids:
         raise ConfigError(cell.path, "sensors", sensor_id, f"--sensor must name a sensor of the cell, one of {sensor_ids}")
     from services.curtain_planner.core import CurtainPlanner
-    from services.curtain_planner.node import NodeOptions, run
+    from common.runtime import run
+    from services.curtain_planner.node import NodeOptions, PlannerService
 
     overrides: dict[str, object] = {"fallback": args.fallback, "fallback_range_m": args.fallback_range_m, "flag_unlit": args.flag_unlit}
     if args.capture_lead_ms is not None:
@@ -55,7 +56,7 @@ def main(argv: list[str]) -> int:
             from services.curtain_planner.planar import FixedPlanar
 
             planar = FixedPlanar(planner.sensor, args.planar_depth_m)
-        return run(cell, sensor_id, opts, shutdown, planner, NodeOptions(rate_hz=args.rate_hz, node_id=args.id, planar=planar))
+        return run(PlannerService(cell, sensor_id, planner, NodeOptions(rate_hz=args.rate_hz, node_id=args.id, planar=planar)), opts, shutdown=shutdown)
     except ValueError as exc:  # a planar depth the laser cannot reach, a --cfg zenoh refuses, and the like
         raise UsageError(str(exc)) from None
 

@@ -5,7 +5,8 @@ One process per sensor. It keeps the latest JointState of each robot the sensor 
 and publishes it on ``keys.curtain(sensor)`` with SAFETY QoS. A malformed joint message, or one
 for the wrong robot, replaces that robot's input with "invalid" until a good one arrives: the
 core flags the robot and the arbiter stops it (never a silently old curtain). Staleness is the
-core's decision, from the joint stamp and the wall clock.
+core's decision, from the joint stamp and the runtime's clock. :class:`PlannerService` is what
+:func:`common.runtime.run` runs.
 
 Liveliness: ``alive/curtain_planner/<id>`` (the id defaults to the sensor id).
 """
@@ -13,14 +14,13 @@ Liveliness: ``alive/curtain_planner/<id>`` (the id defaults to the sensor id).
 from __future__ import annotations
 
 import logging
-import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from common.realtime import settle_heap
-from common.bus import SAFETY, Bus, Shutdown, ZenohOptions, now_ns
 from common.config import Cell
+from common.runtime import Input, Liveliness, Outputs, QoS, RateLimitedLog, Service, Timer
 from common.messages import JointState, SafetyCurtain
 from services.curtain_planner.core import CurtainPlan, CurtainPlanner, JointSample, to_float32_conservative
 from services.curtain_planner.planar import FixedPlanar
@@ -57,62 +57,61 @@ def curtain_message(sensor_id: str, plan: CurtainPlan, seq: int, stamp_ns: int) 
     )
 
 
-class _FlagLog:
-    """Logs a robot's flag reason when it changes, not every frame."""
+class PlannerService(Service):
+    """The planner's declarations: the guarded robots' joints in, a curtain per frame out."""
 
-    def __init__(self) -> None:
-        self._last: dict[str, str | None] = {}
+    name = SERVICE
 
-    def update(self, robots: tuple[str, ...], flagged: dict[str, str]) -> None:
-        for rid in robots:
-            reason = flagged.get(rid)
-            # reasons carry numbers (ages); compare their leading words only
-            key = None if reason is None else reason.split(":")[0]
-            if key != self._last.get(rid, "<unset>"):
+    def __init__(self, cell: Cell, sensor_id: str, planner: CurtainPlanner, options: NodeOptions = NodeOptions()):
+        self.cell, self.keys, self.sensor_id, self.planner, self.options = cell, cell.keys, sensor_id, planner, options
+        self.node_id = options.node_id or sensor_id
+        self.period_s = 1.0 / (options.rate_hz or planner.sensor.fps)
+        self.latest: dict[str, JointSample | str | None] = {r: None for r in planner.robot_ids}
+        self.seq = 0
+        self._flags = RateLimitedLog(log)
+
+    def inputs(self) -> list[Input | Liveliness]:
+        return [Input(self.keys.joints(r), JointState, self._joints_of(r), depth=1, owner=("robot", r)) for r in self.planner.robot_ids]
+
+    def timers(self) -> list[Timer]:
+        return [Timer(self._plan, period_s=self.period_s, name="frame")]
+
+    def start(self, now_ns: int) -> Outputs:
+        settle_heap()
+        log.info("planning curtains of %s for %s at %.1f Hz on %s", self.sensor_id, ", ".join(self.planner.robot_ids), 1.0 / self.period_s, self.keys.curtain(self.sensor_id))
+        return []
+
+    def on_invalid(self, inp: Input, key: str, reason: str, now_ns: int) -> Outputs:
+        # "invalid" until a good one arrives: the core flags the robot, the arbiter stops it
+        self.latest[inp.owner[1]] = f"unusable joint message on {key}: {reason}"  # type: ignore[index]
+        return []
+
+    def summary(self) -> str:
+        return f"curtain planner of {self.sensor_id} stopped after {self.seq} curtains"
+
+    def _joints_of(self, robot: str):
+        def on(msg: JointState, now_ns: int) -> Outputs:
+            self.latest[robot] = JointSample(tuple(msg.names), msg.position, msg.velocity, msg.stamp_ns)
+            return []
+
+        return on
+
+    def _plan(self, now_ns: int) -> Outputs:
+        plan = self.planner.plan(self.latest, now_ns)
+        if self.options.planar is not None:
+            plan = self.options.planar.apply(plan)
+        msg = curtain_message(self.sensor_id, plan, self.seq, self.ctx.now_ns())
+        self.seq += 1
+        return [(self.keys.curtain(self.sensor_id), msg, QoS.SAFETY), lambda t: self._log_flags(plan)]
+
+    def _log_flags(self, plan: CurtainPlan) -> Outputs:
+        """A robot's flag reason when it changes, not every frame (reasons carry ages: compare
+        their leading words only)."""
+        for rid in plan.robots:
+            reason = plan.flagged.get(rid)
+            if self._flags.changed(rid, None if reason is None else reason.split(":")[0]):
                 if reason is None:
                     log.info("robot %s: curtain planned", rid)
                 else:
                     log.warning("robot %s flagged: %s", rid, reason)
-            self._last[rid] = key
-
-
-def run(cell: Cell, sensor_id: str, zenoh: ZenohOptions, shutdown: Shutdown, planner: CurtainPlanner, options: NodeOptions = NodeOptions()) -> int:
-    """Serve one sensor's curtains until shutdown. Returns the exit code."""
-    keys = cell.keys
-    period_s = 1.0 / (options.rate_hz or planner.sensor.fps)
-    latest: dict[str, JointSample | str | None] = {r: None for r in planner.robot_ids}
-    flag_log = _FlagLog()
-    with Bus(zenoh, keys, SERVICE, options.node_id or sensor_id, shutdown=shutdown) as bus:
-        subs = {bus.subscribe(keys.joints(r), name=r, depth=1).name: r for r in planner.robot_ids}
-        pub = bus.publisher(keys.curtain(sensor_id), SAFETY)
-        settle_heap()
-        log.info("planning curtains of %s for %s at %.1f Hz on %s", sensor_id, ", ".join(planner.robot_ids), 1.0 / period_s, keys.curtain(sensor_id))
-        seq = 0
-        next_tick = time.monotonic()
-        while not shutdown.is_set():
-            for item in bus.poll(max(0.0, next_tick - time.monotonic())):
-                robot = subs.get(item.sub.name)
-                if robot is None:
-                    continue
-                if item.error is not None:
-                    latest[robot] = f"malformed joint message: {item.error}"
-                    continue
-                msg = item.message
-                if not isinstance(msg, JointState) or msg.robot != robot:
-                    got = type(msg).__name__ if not isinstance(msg, JointState) else f"JointState of {msg.robot!r}"
-                    latest[robot] = f"unexpected message on {item.key}: {got}"
-                    continue
-                latest[robot] = JointSample(tuple(msg.names), msg.position, msg.velocity, msg.stamp_ns)
-            if time.monotonic() < next_tick:
-                continue
-            plan = planner.plan(latest, now_ns())
-            if options.planar is not None:
-                plan = options.planar.apply(plan)
-            pub.put(curtain_message(sensor_id, plan, seq, now_ns()))
-            flag_log.update(plan.robots, plan.flagged)
-            seq += 1
-            next_tick += period_s
-            if next_tick < time.monotonic() - period_s:  # fell behind (suspended?): don't burst
-                next_tick = time.monotonic()
-    log.info("curtain planner of %s stopped after %d curtains", sensor_id, seq)
-    return 0
+        return []
