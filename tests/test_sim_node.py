@@ -15,7 +15,8 @@ from common.bus import SAFETY, Shutdown, now_ns, wait_for_liveliness, zenoh_conf
 from common.config import load_cell
 from common.messages import IntrusionEvent, JointState, Permit, RobotStatus, WorldState, decode
 from conftest import wait_until
-from services.testbed_sim.node import SimOptions, run
+from common.runtime import run
+from services.testbed_sim.node import SimOptions, SimService
 from services.testbed_sim.scenario import parse_scenario
 
 REPO = Path(__file__).resolve().parent.parent
@@ -80,7 +81,7 @@ def test_node_publishes_obeys_permits_and_stops_when_they_end(router):
 
     def target() -> None:
         try:
-            run(cell, scenario, router.client(), options, shutdown=shutdown)
+            run(SimService(cell, scenario, options), router.client(), shutdown=shutdown)
         except BaseException as exc:  # surfaced by the assertions below
             errors.append(exc)
 

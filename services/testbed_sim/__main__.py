@@ -33,7 +33,8 @@ def main(argv: list[str]) -> int:
     setup_logging(args.log_level)
     shutdown = Shutdown()
 
-    from services.testbed_sim.node import SimOptions, run
+    from common.runtime import run
+    from services.testbed_sim.node import SimOptions, SimService
     from services.testbed_sim.scenario import check_against_cell, load_scenario
 
     cell = load_service_cell(args.cell)
@@ -50,7 +51,7 @@ def main(argv: list[str]) -> int:
     zopts = zenoh_options(args)
     apply_realtime(args.realtime_priority, "testbed_sim (robot controllers)")
     try:
-        return run(cell, scenario, zopts, options, node_id=args.id, shutdown=shutdown)
+        return run(SimService(cell, scenario, options, node_id=args.id), zopts, shutdown=shutdown)
     except ValueError as exc:  # e.g. a speed scale beyond the joints' velocity limits
         raise UsageError(str(exc)) from None
 

@@ -1,27 +1,26 @@
-"""The testbed_sim node: drives :class:`SimCore` from the wall clock and speaks Zenoh.
+"""The testbed_sim on the node runtime: drives :class:`SimCore` from the runtime's clock.
 
 Subscribes to every robot's permit (FIFO: no permit is skipped) and publishes, per robot,
 ``JointState`` at the joint rate (SAFETY QoS: joints feed the safety curtain) and
 ``RobotStatus`` on every mode change and at the status rate (STATE), plus the ground truth:
-``WorldState`` on ``sim/world`` at the world rate and each ``IntrusionEvent`` on
-``sim/intrusion`` (STATE, BLOCK). Simulated time is the wall clock in ns, so ``sim_time_ns``
+``WorldState`` on ``sim/world`` at the world rate (SNAPSHOT: the next one replaces a lost one)
+and each ``IntrusionEvent`` on ``sim/intrusion`` (STATE). Simulated time is the wall clock in ns, so ``sim_time_ns``
 and every stamp compare directly with the other services' stamps.
 
 A permit that fails to decode, is not a Permit, or names another robot is counted, logged
-(rate-limited) and treated as no permit: the robot stops. Never blocks in a Zenoh callback
-(the Bus inbox does the hand-over); exits within a second of SIGTERM.
+(rate-limited) and treated as no permit: the robot stops. :class:`SimService` is what
+:func:`common.runtime.run` runs; exits within a second of SIGTERM.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-import time
 from dataclasses import dataclass
 
 from common.realtime import settle_heap
-from common.bus import SAFETY, STATE, Bus, Shutdown, ZenohOptions, now_ns
 from common.config import Cell
+from common.runtime import Input, Liveliness, Outputs, QoS, RateLimitedLog, Service, Timer
 from common.messages import Permit
 from services.testbed_sim.core import SimCore, build_trajectory
 from services.testbed_sim.scenario import Scenario
@@ -55,116 +54,113 @@ class SimOptions:
             raise ValueError(f"duration_s must be > 0, got {self.duration_s}")
 
 
-class _RateLimitedLog:
-    def __init__(self, period_s: float = 5.0):
-        self._last: dict[str, float] = {}
-        self._period_s = period_s
+class SimService(Service):
+    """The simulated cell's declarations: permits in; joints, statuses, the world out."""
 
-    def warning(self, cause: str, msg: str, *args: object) -> None:
-        t = time.monotonic()
-        if t - self._last.get(cause, -1e9) >= self._period_s:
-            self._last[cause] = t
-            log.warning(msg, *args)
+    name = SERVICE
 
+    def __init__(self, cell: Cell, scenario: Scenario, options: SimOptions, *, node_id: str = "main"):
+        self.cell, self.keys, self.scenario, self.options, self.node_id = cell, cell.keys, scenario, options, node_id
+        for r in cell.robots:  # solve the programs' IK before going on the bus
+            build_trajectory(cell.robot_models[r.id])
+        self.core: SimCore | None = None
+        self.rejected = 0
+        self.seq_joints = {r.id: 0 for r in cell.robots}
+        self.seq_status = {r.id: 0 for r in cell.robots}
+        self.seq_world = 0
+        self.published_mode: dict[str, str | None] = {r.id: None for r in cell.robots}
+        self.start_ns = self.end_ns = 0
+        self.robot_of_key = {self.keys.permit(r.id): r.id for r in cell.robots}
+        self._warn = RateLimitedLog(log)
 
-class _Ticker:
-    """Fixed-rate deadlines that never pile up: after a stall it resumes from now."""
+    def inputs(self) -> list[Input | Liveliness]:
+        # FIFO: no permit is skipped
+        return [Input(self.keys.permit(r.id), Permit, self._permit_of(r.id)) for r in self.cell.robots]
 
-    def __init__(self, rate_hz: float, start_ns: int):
-        self.period_ns = int(round(1e9 / rate_hz))
-        self.next_ns = start_ns
+    def timers(self) -> list[Timer]:
+        o = self.options
+        timers = [
+            Timer(lambda t: self._statuses(all_robots=True), period_s=1.0 / o.status_rate_hz, name="status"),
+            Timer(self._joints, period_s=1.0 / o.joint_rate_hz, name="joints"),
+            Timer(self._world, period_s=1.0 / o.world_rate_hz, name="world"),
+            # wake when a held permit lapses, so the robot starts to stop on time (advance steps)
+            Timer(lambda t: [], next_ns=lambda: self.core.next_deadline_ns() if self.core else None, name="permit lapse"),
+        ]
+        if o.duration_s:
+            timers.append(Timer(self._end, next_ns=lambda: self.end_ns, name="end"))
+        return timers
 
-    def due(self, t_ns: int) -> bool:
-        if t_ns < self.next_ns:
-            return False
-        self.next_ns += self.period_ns
-        if self.next_ns <= t_ns:
-            self.next_ns = t_ns + self.period_ns
-        return True
-
-
-def run(cell: Cell, scenario: Scenario, zopts: ZenohOptions, options: SimOptions, *, node_id: str = "main", shutdown: Shutdown | None = None) -> int:
-    """Run the simulated cell until shutdown (or options.duration_s). Returns an exit code."""
-    shutdown = shutdown or Shutdown(install=False)
-    keys = cell.keys
-    for r in cell.robots:  # solve the programs' IK before going on the bus
-        build_trajectory(cell.robot_models[r.id])
-    warn = _RateLimitedLog()
-    rejected = 0
-    with Bus(zopts, keys, SERVICE, node_id, shutdown=shutdown) as bus:
-        permit_subs = {rid: bus.subscribe(keys.permit(rid), name=rid) for rid in (r.id for r in cell.robots)}
-        robot_of = {id(sub): rid for rid, sub in permit_subs.items()}
-        joint_pubs = {rid: bus.publisher(keys.joints(rid), SAFETY) for rid in permit_subs}
-        status_pubs = {rid: bus.publisher(keys.status(rid), STATE) for rid in permit_subs}
-        world_pub = bus.publisher(keys.sim_world, STATE)
-        intrusion_pub = bus.publisher(keys.sim_intrusion, STATE)
-
-        start_ns = now_ns()
-        core = SimCore(
-            cell, scenario, options.seed, start_ns=start_ns, speed_scale=options.speed_scale,
-            permit_timeout_s=options.permit_timeout_s, repeat=options.repeat,
+    def start(self, now_ns: int) -> Outputs:
+        o = self.options
+        self.start_ns = now_ns
+        self.end_ns = now_ns + int(o.duration_s * 1e9) if o.duration_s else 0
+        self.core = core = SimCore(
+            self.cell, self.scenario, o.seed, start_ns=now_ns, speed_scale=o.speed_scale,
+            permit_timeout_s=o.permit_timeout_s, repeat=o.repeat,
         )
         settle_heap()
         log.info(
             "simulating cell %r, scenario %r (seed %d, %d actors), %d robots; joints %.0f Hz, world %.0f Hz; permit timeout %.3f s",
-            cell.name, scenario.name, core.seed, len(scenario.actors), len(core.robots),
-            options.joint_rate_hz, options.world_rate_hz, core.robots[core.robot_ids[0]].permit_timeout_ns / 1e9,
+            self.cell.name, self.scenario.name, core.seed, len(self.scenario.actors), len(core.robots),
+            o.joint_rate_hz, o.world_rate_hz, core.robots[core.robot_ids[0]].permit_timeout_ns / 1e9,
         )
-        joints_tick = _Ticker(options.joint_rate_hz, start_ns)
-        world_tick = _Ticker(options.world_rate_hz, start_ns)
-        status_tick = _Ticker(options.status_rate_hz, start_ns)
-        seq_joints = {rid: 0 for rid in core.robot_ids}
-        seq_status = {rid: 0 for rid in core.robot_ids}
-        published_mode = {rid: None for rid in core.robot_ids}
-        seq_world = 0
-        end_ns = start_ns + int(options.duration_s * 1e9) if options.duration_s else None
+        return []
 
-        while not shutdown.is_set():
-            t = now_ns()
-            if end_ns is not None and t >= end_ns:
-                break
-            deadlines = [joints_tick.next_ns, world_tick.next_ns, status_tick.next_ns]
-            lapse = core.next_deadline_ns()
-            if lapse is not None:
-                deadlines.append(lapse)
-            if end_ns is not None:
-                deadlines.append(end_ns)
-            timeout_s = max(0.0, (min(deadlines) - t) / 1e9)
-            for item in bus.poll(timeout_s):
-                rid = robot_of.get(id(item.sub))
-                if rid is None:
-                    continue
-                if item.error is not None:  # already counted and logged by the bus
-                    rejected += 1
-                    core.on_bad_permit(rid, item.recv_ns)
-                elif not isinstance(item.message, Permit) or not core.on_permit(rid, item.message, item.recv_ns):
-                    rejected += 1
-                    core.on_bad_permit(rid, item.recv_ns)
-                    warn.warning(
-                        f"wrong:{rid}", "robot %s: rejected a message on its permit key (%d rejected so far): %s; stopping",
-                        rid, rejected, type(item.message).__name__ if not isinstance(item.message, Permit) else f"permit for {item.message.robot!r}",
-                    )
-            t = now_ns()
-            for ev in core.step(t):
-                intrusion_pub.put(ev)
-                log.info("intrusion: actor %s entered the protective zone of %s at %+.3f s", ev.actor, ev.robot, (ev.intrusion_ns - start_ns) / 1e9)
-            status_due = status_tick.due(t)
-            for rid, rc in core.robots.items():
-                if status_due or rc.mode != published_mode[rid]:
-                    if rc.mode != published_mode[rid]:
-                        log.info("robot %s: %s", rid, rc.mode)
-                    status_pubs[rid].put(core.robot_status(rid, seq_status[rid]))
-                    seq_status[rid] += 1
-                    published_mode[rid] = rc.mode
-            if joints_tick.due(t):
-                for rid in core.robot_ids:
-                    joint_pubs[rid].put(core.joint_state(rid, seq_joints[rid]))
-                    seq_joints[rid] += 1
-            if world_tick.due(t):
-                world_pub.put(core.world_state(seq_world))
-                seq_world += 1
-        log.info(
-            "stopped after %.1f s: %d world states, %d intrusion events, %d permit messages rejected",
-            (now_ns() - start_ns) / 1e9, seq_world, len(core.intrusions), rejected,
-        )
-    return 0
+    def on_invalid(self, inp: Input, key: str, reason: str, now_ns: int) -> Outputs:
+        self.rejected += 1  # counted and logged by the runtime; no permit: the robot stops
+        self.core.on_bad_permit(self.robot_of_key[inp.key], now_ns)  # type: ignore[union-attr]
+        return []
+
+    def advance(self, now_ns: int) -> Outputs:
+        outs: Outputs = []
+        for ev in self.core.step(now_ns):  # type: ignore[union-attr]
+            outs.append((self.keys.sim_intrusion, ev, QoS.STATE))
+            log.info("intrusion: actor %s entered the protective zone of %s at %+.3f s", ev.actor, ev.robot, (ev.intrusion_ns - self.start_ns) / 1e9)
+        return outs + self._statuses(all_robots=False)
+
+    def summary(self) -> str:
+        n = len(self.core.intrusions) if self.core else 0
+        return f"{self.seq_world} world states, {n} intrusion events, {self.rejected} permit messages rejected"
+
+    # ------------------------------------------------------------------ internals
+
+    def _permit_of(self, robot: str):
+        def on(msg: Permit, now_ns: int) -> Outputs:
+            if not self.core.on_permit(robot, msg, now_ns):  # type: ignore[union-attr]
+                self.rejected += 1
+                self._warn.warning(
+                    f"wrong:{robot}", now_ns, "robot %s: rejected a message on its permit key (%d rejected so far): permit for %r; stopping",
+                    robot, self.rejected, msg.robot,
+                )
+            return []
+
+        return on
+
+    def _statuses(self, *, all_robots: bool) -> Outputs:
+        outs: Outputs = []
+        for rid, rc in self.core.robots.items():  # type: ignore[union-attr]
+            changed = rc.mode != self.published_mode[rid]
+            if all_robots or changed:
+                if changed:
+                    log.info("robot %s: %s", rid, rc.mode)
+                outs.append((self.keys.status(rid), self.core.robot_status(rid, self.seq_status[rid]), QoS.STATE))  # type: ignore[union-attr]
+                self.seq_status[rid] += 1
+                self.published_mode[rid] = rc.mode
+        return outs
+
+    def _joints(self, now_ns: int) -> Outputs:
+        outs: Outputs = []
+        for rid in self.core.robot_ids:  # type: ignore[union-attr]
+            outs.append((self.keys.joints(rid), self.core.joint_state(rid, self.seq_joints[rid]), QoS.SAFETY))  # type: ignore[union-attr]
+            self.seq_joints[rid] += 1
+        return outs
+
+    def _world(self, now_ns: int) -> Outputs:
+        # SNAPSHOT: the next world state replaces a lost one (the device keeps their history)
+        msg = self.core.world_state(self.seq_world)  # type: ignore[union-attr]
+        self.seq_world += 1
+        return [(self.keys.sim_world, msg, QoS.SNAPSHOT)]
+
+    def _end(self, now_ns: int) -> Outputs:
+        self.ctx.request_stop()
+        return []
