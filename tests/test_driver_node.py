@@ -18,7 +18,8 @@ from common.config import load_cell
 from common.messages import Detection, Health, SafetyCurtain, Shape, WorldState
 from common.sensor import SensorModel
 from services.plc_driver.devices.sim import SimDevice
-from services.plc_driver.node import run_driver
+from common.runtime import run
+from services.plc_driver.node import DriverService
 from services.plc_driver.scheduler import planar_ranges
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -70,7 +71,7 @@ def test_curtain_in_detections_out_at_the_frame_rate(router, cell_path):
     dev = SimDevice(model, cell, seed=1, decimate=4)
     shutdown = Shutdown(install=False)
     ready = threading.Event()
-    th = threading.Thread(target=run_driver, args=(cell, SENSOR, dev, router.client()), kwargs=dict(shutdown=shutdown, ready=ready), daemon=True)
+    th = threading.Thread(target=run, args=(DriverService(cell, SENSOR, dev), router.client()), kwargs=dict(shutdown=shutdown, ready=ready), daemon=True)
     th.start()
     try:
         assert ready.wait(10)

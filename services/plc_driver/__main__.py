@@ -49,14 +49,15 @@ def main(argv: list[str]) -> int:
     opts = zenoh_options(args)
     from common.sensor import SensorModel
     from services.plc_driver.devices.sim import SimDevice
-    from services.plc_driver.node import run_driver
+    from common.runtime import run
+    from services.plc_driver.node import DriverService
 
     try:
         device = SimDevice(SensorModel.from_config(cfg), cell, seed=args.seed, decimate=args.decimate)
     except ValueError as exc:
         raise UsageError(f"--decimate {args.decimate}: {exc}")
     apply_realtime(args.realtime_priority, f"driver {args.sensor}")
-    return run_driver(cell, args.sensor, device, opts, seed=args.seed, faults=faults, shutdown=Shutdown())
+    return run(DriverService(cell, args.sensor, device, seed=args.seed, faults=faults), opts, shutdown=Shutdown())
 
 
 if __name__ == "__main__":

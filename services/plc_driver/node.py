@@ -1,51 +1,39 @@
-"""The driver's Zenoh adapter: a wall-clock paced frame loop around DriverCore.
+"""The PLC driver on the node runtime: a frame per slot of the camera's clock around DriverCore.
 
 Subscribes to the sensor's curtains (the last few: each slot images the one that had arrived
-when its exposure began), every snapshot of the simulated world (for the SimDevice) and the
-reconstructor's static map (latest only). Publishes per frame: the Detection of every
-safety frame on ``sensor/<id>/detections`` (SAFETY QoS), sparse sweep/random Frames and a
-decimated full image about once a second on ``sensor/<id>/frame`` (BULK), and Health on
-``sensor/<id>/health`` (STATE QoS) at 1 Hz and whenever it changes. Liveliness: service
-``plc_driver``, id = the sensor id.
+when its exposure began) and the reconstructor's static map (latest only); the device declares
+what it listens to itself (a :class:`SimDevice` the simulated world, hardware nothing).
+Publishes per frame: the Detection of every safety frame on ``sensor/<id>/detections`` (SAFETY
+QoS), sparse sweep/random Frames and a decimated full image about once a second on
+``sensor/<id>/frame`` (BULK), and Health on ``sensor/<id>/health`` (STATE QoS) at 1 Hz and
+whenever it changes. Liveliness: service ``plc_driver``, id = the sensor id.
 
-Frames follow the camera's clock: a fixed grid of slots one frame period long. Each slot is
-imaged once its exposure has ended, so its capture stamp (mid-exposure) lies in the past, as a
-camera's would; messages are stamped at publication. A curtain that fails to decode (or has the
-wrong type or sensor) is "no valid curtain": the previous one is kept and its age keeps growing,
-so the arbiter stops when it goes stale.
-
-When the loop falls behind (a frame took longer than a period, or the machine stalled), the
-slots that ended meanwhile wait as a camera's buffers hold them, up to ``BACKLOG_FRAMES``, and
-are imaged one after the other, each with the curtain that had arrived when its exposure began
-and the simulated world of its own exposure (the SimDevice keeps the world's recent history);
-older slots are dropped, the oldest first, as a camera overwrites its oldest buffer, and so is
-a buffered slot whose curtain was already older than the cell's ``curtain_max_age_s`` (the
-planner stalled too: imaged, it could only report the curtain stale). The newest slot is always
-imaged, stale or not, and a gap in Detections is the arbiter's detection deadline's to judge. A
-log line every 10 s reports the rate, late (imaged from the buffer) and dropped frames.
+The slot, backlog and stale-curtain rules are :class:`services.plc_driver.slots.SlotClock`'s
+(pure, tested on their own); messages are stamped at publication. A curtain that fails to
+decode (or has the wrong type or sensor) is "no valid curtain": the previous one is kept and
+its age keeps growing, so the arbiter stops when it goes stale. A log line every 10 s reports
+the rate, late (imaged from the buffer) and dropped frames.
 """
 
 from __future__ import annotations
 
 import logging
-import threading
 import time
-from collections import deque
 from dataclasses import dataclass
 
-from common.realtime import settle_heap
-from common.bus import BULK, SAFETY, STATE, Bus, Shutdown, ZenohOptions, now_ns
 from common.config import Cell
-from common.messages import SafetyCurtain, StaticMap, WorldState
+from common.messages import SafetyCurtain, StaticMap
+from common.realtime import settle_heap
+from common.runtime import Input, Liveliness, Outputs, QoS, Service, Timer, WallClock
 from services.plc_driver.core import DriverCore
-from services.plc_driver.devices.base import Device
+from services.plc_driver.devices.base import Device, FaultInjectable
+from services.plc_driver.slots import SlotClock
 
 log = logging.getLogger("plcsafe.plc_driver")
 
 SERVICE = "plc_driver"
 HEALTH_PERIOD_S = 1.0
 RATE_LOG_PERIOD_S = 10.0
-BACKLOG_FRAMES = 3  # ended slots held while the loop catches up (a camera's spare buffers)
 
 
 @dataclass(frozen=True)
@@ -66,101 +54,108 @@ class FaultPlan:
         return cls(kind, float(when) if sep else 0.0, factor)
 
 
-def run_driver(
-    cell: Cell,
-    sensor_id: str,
-    device: Device,
-    opts: ZenohOptions,
-    *,
-    seed: int = 0,
-    faults: tuple[FaultPlan, ...] = (),
-    shutdown: Shutdown | None = None,
-    ready: threading.Event | None = None,
-    max_frames: int | None = None,
-) -> int:
-    """Run the driver for one sensor until shutdown (or max_frames); returns the exit code."""
-    shutdown = shutdown or Shutdown(install=False)
-    keys = cell.keys
-    start_ns = now_ns()
-    core = DriverCore(cell, sensor_id, device, seed=seed, start_ns=start_ns)
-    with Bus(opts, keys, SERVICE, sensor_id, shutdown=shutdown) as bus:
-        det_pub = bus.publisher(keys.detections(sensor_id), SAFETY)
-        frame_pub = bus.publisher(keys.frame(sensor_id), BULK)
-        health_pub = bus.publisher(keys.health(sensor_id), STATE)
-        curtain_sub = bus.subscribe(keys.curtain(sensor_id), depth=4)
-        arrived: deque[tuple[int, SafetyCurtain]] = deque(maxlen=8)  # (receive time, curtain) not yet loaded
-        world_sub = bus.subscribe(keys.sim_world, depth=16)  # every snapshot: a late frame needs its own
-        map_sub = bus.subscribe(keys.static_map, depth=1)
-        can_world = hasattr(device, "set_world")
-        pending_faults = sorted(faults, key=lambda f: f.after_s)
-        period_ns = int(device.frame_period_s * 1e9)
-        next_ns = now_ns()  # end of the next slot to image
-        last_health_ns = 0
-        frames = 0
-        late = dropped = 0
-        window_start, window_frames, window_render_s = time.monotonic(), 0, 0.0
+class DriverService(Service):
+    """One sensor's driver on the runtime: curtains and the static map in; detections, frames
+    and health out, one frame per slot of the :class:`SlotClock`."""
+
+    name = SERVICE
+
+    def __init__(self, cell: Cell, sensor_id: str, device: Device, *, seed: int = 0, faults: tuple[FaultPlan, ...] = (),
+                 max_frames: int | None = None, start_ns: int | None = None):
+        if faults and not isinstance(device, FaultInjectable):
+            raise ValueError(f"fault injection needs a simulated device, not {type(device).__name__}")
+        self.cell, self.keys, self.sensor_id, self.node_id, self.device = cell, cell.keys, sensor_id, sensor_id, device
+        self.start_ns = WallClock().now_ns() if start_ns is None else start_ns
+        self.core = DriverCore(cell, sensor_id, device, seed=seed, start_ns=self.start_ns)
+        self.faults = sorted(faults, key=lambda f: f.after_s)
+        self.max_frames = max_frames
+        self.slots = SlotClock(int(device.frame_period_s * 1e9), self.start_ns)
+        self.frames = 0
+        self.last_health_ns = 0
+        self._window = (self.start_ns, 0, 0.0)  # (start, frames, frame work s) of the rate line
+
+    def inputs(self) -> list[Input | Liveliness]:
+        k = self.keys
+        return [
+            # the last few: each slot images the one that had arrived when its exposure began
+            Input(k.curtain(self.sensor_id), SafetyCurtain, self._curtain, depth=4),
+            Input(k.static_map, StaticMap, self._static_map, depth=1),
+            *self.device.inputs(k),  # what the device itself listens to (a simulated one: the world)
+        ]
+
+    def timers(self) -> list[Timer]:
+        timers = [Timer(self._frame, next_ns=lambda: self.slots.next_ns, name="frame"),
+                  Timer(self._rate_line, period_s=RATE_LOG_PERIOD_S, name="rate log")]
+        if self.faults:
+            timers.append(Timer(self._fault, next_ns=lambda: self.start_ns + int(self.faults[0].after_s * 1e9) if self.faults else None, name="fault"))
+        return timers
+
+    def start(self, now_ns: int) -> Outputs:
         settle_heap()
-        if ready is not None:
-            ready.set()
-        log.info("driver %s up: %dx%d at %.0f fps, schedule %s", sensor_id, device.cols, device.rows, 1e9 / period_ns, core.config.schedule)
-        while not shutdown.is_set():
-            wait_s = max(0.0, (next_ns - now_ns()) / 1e9)
-            for item in bus.poll(wait_s):
-                if item.sub is curtain_sub:
-                    if item.error is not None or not isinstance(item.message, SafetyCurtain):
-                        core.curtains_rejected += 1
-                        continue  # no valid curtain: the previous one ages and goes stale
-                    arrived.append((item.recv_ns, item.message))
-                elif item.sub is world_sub and can_world and isinstance(item.message, WorldState):
-                    device.set_world(item.message)  # type: ignore[attr-defined]
-                elif item.sub is map_sub and isinstance(item.message, StaticMap):
-                    core.on_static_map(item.message)
-                    log.info("static map: %d voxels of %.3f m", item.message.occupied_world.shape[0], item.message.voxel_m)
-            t = now_ns()
-            if t < next_ns:
-                continue
-            while pending_faults and (t - start_ns) / 1e9 >= pending_faults[0].after_s:
-                f = pending_faults.pop(0)
-                log.warning("injecting fault %s (factor %.2f) into %s", f.kind, f.factor, sensor_id)
-                device.inject_fault(f.kind, factor=f.factor)  # type: ignore[attr-defined]
-            behind = (t - next_ns) // period_ns  # slots that have also ended since
-            if behind > BACKLOG_FRAMES:  # more than the camera holds: the oldest are gone
-                dropped += behind - BACKLOG_FRAMES
-                next_ns += (behind - BACKLOG_FRAMES) * period_ns
-            if behind > 0:
-                late += 1
-            t0 = time.perf_counter()
-            # the slot whose exposure has ended; it images the curtain that had arrived when that
-            # exposure began
-            start = next_ns - period_ns
-            while arrived and arrived[0][0] <= start:
-                core.on_curtain(arrived.popleft()[1])
-            if behind > 0 and core.curtain_stale_at(start):
-                # a buffered slot whose curtain was already stale could only report it so; the
-                # live slot and the arbiter's detection deadline speak for that time
-                dropped += 1
-                next_ns += period_ns
-                continue
-            out = core.step(start)
-            window_render_s += time.perf_counter() - t0
-            t = now_ns()
-            if out.detection is not None:
-                det_pub.put(out.detection.model_copy(update={"stamp_ns": t}))
-            if out.frame is not None:
-                frame_pub.put(out.frame.model_copy(update={"stamp_ns": t}))
-            if out.health is not None or t - last_health_ns >= HEALTH_PERIOD_S * 1e9:
-                health_pub.put(out.health if out.health is not None else core.health_message(t))
-                last_health_ns = t
-            frames += 1
-            window_frames += 1
-            next_ns += period_ns
-            elapsed = time.monotonic() - window_start
-            if elapsed >= RATE_LOG_PERIOD_S:
-                log.info(
-                    "driver %s: %.1f fps (target %.0f), frame work %.1f ms mean, %d late and %d dropped frames, %d curtains rejected",
-                    sensor_id, window_frames / elapsed, 1e9 / period_ns, 1e3 * window_render_s / max(1, window_frames), late, dropped, core.curtains_rejected,
-                )
-                window_start, window_frames, window_render_s, late, dropped = time.monotonic(), 0, 0.0, 0, 0
-            if max_frames is not None and frames >= max_frames:
-                break
-    return 0
+        d = self.device
+        log.info("driver %s up: %dx%d at %.0f fps, schedule %s", self.sensor_id, d.cols, d.rows, 1e9 / self.slots.period_ns, self.core.config.schedule)
+        return []
+
+    def on_invalid(self, inp: Input, key: str, reason: str, now_ns: int) -> Outputs:
+        if inp.key == self.keys.curtain(self.sensor_id):
+            self.core.curtains_rejected += 1  # no valid curtain: the previous one ages and goes stale
+        return []
+
+    def summary(self) -> str:
+        return f"driver {self.sensor_id}: {self.frames} frames, {self.core.curtains_rejected} curtains rejected"
+
+    # ------------------------------------------------------------------ handlers
+
+    def _curtain(self, msg: SafetyCurtain, now_ns: int) -> Outputs:
+        self.slots.curtain_arrived(now_ns, msg)
+        return []
+
+    def _static_map(self, msg: StaticMap, now_ns: int) -> Outputs:
+        self.core.on_static_map(msg)
+        log.info("static map: %d voxels of %.3f m", msg.occupied_world.shape[0], msg.voxel_m)
+        return []
+
+    def _fault(self, now_ns: int) -> Outputs:
+        f = self.faults.pop(0)
+        log.warning("injecting fault %s (factor %.2f) into %s", f.kind, f.factor, self.sensor_id)
+        self.device.inject_fault(f.kind, factor=f.factor)  # type: ignore[attr-defined]
+        return []
+
+    def _frame(self, now_ns: int) -> Outputs:
+        slot = self.slots.due(now_ns)
+        if slot is None:
+            return []
+        t0 = time.perf_counter()
+        for curtain in self.slots.curtains_for(slot):
+            self.core.on_curtain(curtain)
+        if not self.slots.settle(slot, self.core.curtain_stale_at):
+            return []
+        out = self.core.step(slot.start_ns)
+        self.slots.imaged(slot)
+        start, n, work_s = self._window
+        self._window = (start, n + 1, work_s + time.perf_counter() - t0)
+        t = self.ctx.now_ns()  # stamped at publication, after the frame's work
+        k, outs = self.keys, []
+        if out.detection is not None:
+            outs.append((k.detections(self.sensor_id), out.detection.model_copy(update={"stamp_ns": t}), QoS.SAFETY))
+        if out.frame is not None:
+            outs.append((k.frame(self.sensor_id), out.frame.model_copy(update={"stamp_ns": t}), QoS.BULK))
+        if out.health is not None or t - self.last_health_ns >= HEALTH_PERIOD_S * 1e9:
+            outs.append((k.health(self.sensor_id), out.health if out.health is not None else self.core.health_message(t), QoS.STATE))
+            self.last_health_ns = t
+        self.frames += 1
+        if self.max_frames is not None and self.frames >= self.max_frames:
+            self.ctx.request_stop()
+        return outs
+
+    def _rate_line(self, now_ns: int) -> Outputs:
+        start, n, work_s = self._window
+        elapsed_s = (now_ns - start) / 1e9
+        if elapsed_s > 0:
+            late, dropped = self.slots.take_counts()
+            log.info(
+                "driver %s: %.1f fps (target %.0f), frame work %.1f ms mean, %d late and %d dropped frames, %d curtains rejected",
+                self.sensor_id, n / elapsed_s, 1e9 / self.slots.period_ns, 1e3 * work_s / max(1, n), late, dropped, self.core.curtains_rejected,
+            )
+        self._window = (now_ns, 0, 0.0)
+        return []

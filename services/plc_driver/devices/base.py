@@ -16,6 +16,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from common.keys import Keys
+from common.runtime.api import Input
 from common.sensor import SensorModel
 
 
@@ -74,3 +76,15 @@ class Device(Protocol):
     def image(self, ranges_m: np.ndarray, start_ns: int) -> DeviceFrame:
         """Image the curtain with range ranges_m (W,) per column, exposure starting at start_ns."""
         ...
+
+    def inputs(self, keys: Keys) -> list[Input]:
+        """What the device itself listens to on the bus, as runtime inputs (a simulated device:
+        the simulated world; real hardware: nothing). The driver declares them beside its own."""
+        ...
+
+
+@runtime_checkable
+class FaultInjectable(Protocol):
+    """A device that can be told to fail (the simulated one: ``--inject-fault``)."""
+
+    def inject_fault(self, kind: str, factor: float = 0.5) -> None: ...

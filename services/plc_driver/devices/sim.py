@@ -56,7 +56,9 @@ from collections import deque
 import numpy as np
 
 from common.config import Cell, SensorConfig
+from common.keys import Keys
 from common.messages import GRAVITY_MPS2, WorldState
+from common.runtime.api import Input
 from common.sensor import SensorModel
 from services.plc_driver.devices.base import DeviceFrame
 from services.plc_driver.geometry import Solid, View, cast_solid, cast_static, pixel_rects, solid_from_world
@@ -77,6 +79,7 @@ NOISE_BANK_FRAMES = 4  # frames of read noise drawn ahead
 NOISE_BANK_PAD = 64  # a frame reads its bank frame at a random offset of up to this many rows and columns
 NOISE_REFRESH_ROWS = 16  # bank rows redrawn per frame: the whole bank is new every ~180 frames
 WORLD_HISTORY = 24  # world snapshots kept (240 ms at the simulator's 100 Hz): the driver's backlog is shorter
+WORLD_INPUT_DEPTH = 16  # snapshots waiting between two turns of the driver's loop
 
 
 def decimated_config(cfg: SensorConfig, factor: int) -> SensorConfig:
@@ -251,6 +254,10 @@ class SimDevice:
             raise ValueError(f"unknown fault {kind!r}; one of {FAULTS}")
 
     # ------------------------------------------------------------------ world
+
+    def inputs(self, keys: Keys) -> list[Input]:
+        """Every snapshot of the simulated world (a late frame needs its own exposure's)."""
+        return [Input(keys.sim_world, WorldState, lambda world, now_ns: self.set_world(world) or [], depth=WORLD_INPUT_DEPTH)]
 
     def set_world(self, world: WorldState) -> None:
         """Queue a world snapshot: robots (by their joints, through the cell's robot models) and
