@@ -19,7 +19,9 @@ from common.messages import Cloud, JointState, StaticMap, encode
 from common.sensor import SensorModel
 from services.plc_driver.devices.sim import SimDevice
 from services.reconstructor.bench import sim_sweep, sweep_depths, world_state
-from services.reconstructor.node import NodeOptions, run
+from common.runtime import run
+from services.reconstructor.node import NodeOptions, ReconstructorService
+from services.reconstructor.pipeline import Reconstructor
 
 CELL = load_cell("testbed")
 KEYS = CELL.keys
@@ -78,8 +80,8 @@ def test_node_publishes_registered_cloud_map_and_static_map_and_skips_the_partia
     shutdown = Shutdown(install=False)
     worker = threading.Thread(
         target=run,
-        args=(CELL, router.client(), "t1", shutdown, NodeOptions(republish_s=0.5, map_republish_s=1.0)),
-        kwargs=dict(learn_sweeps=1, min_sweeps=1),
+        args=(ReconstructorService(CELL, Reconstructor(CELL, learn_sweeps=1, min_sweeps=1), NodeOptions(republish_s=0.5, map_republish_s=1.0), node_id="t1"), router.client()),
+        kwargs=dict(shutdown=shutdown),
         daemon=True,
     )
     worker.start()

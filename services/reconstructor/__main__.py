@@ -39,16 +39,19 @@ def main(argv: list[str]) -> int:
         raise UsageError(f"--min-sweeps {args.min_sweeps} must be between 1 and --learn-sweeps ({args.learn_sweeps})")
     cell = load_service_cell(args.cell)
     opts = zenoh_options(args)
-    from services.reconstructor.node import NodeOptions, run
+    from common.runtime import run
+    from services.reconstructor.node import NodeOptions, ReconstructorService
+    from services.reconstructor.pipeline import Reconstructor
 
     shutdown = Shutdown()
-    return run(
-        cell, opts, args.id, shutdown, NodeOptions(out_ply=args.out, republish_s=args.republish_s, map_republish_s=args.map_republish_s),
-        refine=args.refine, static_voxel_m=args.static_voxel_m, learn_sweeps=args.learn_sweeps,
+    rec = Reconstructor(
+        cell, refine=args.refine, static_voxel_m=args.static_voxel_m, learn_sweeps=args.learn_sweeps,
         min_sweeps=args.min_sweeps, robot_clearance_m=args.robot_clearance_m, static_frame=args.static_frame,
         sweep_timeout_s=args.sweep_timeout_s, max_missing=args.max_missing, register=args.registration != "off",
         method="auto" if args.registration == "off" else args.registration,
     )
+    options = NodeOptions(out_ply=args.out, republish_s=args.republish_s, map_republish_s=args.map_republish_s)
+    return run(ReconstructorService(cell, rec, options, node_id=args.id), opts, shutdown=shutdown)
 
 
 if __name__ == "__main__":
