@@ -253,9 +253,11 @@ def run(service: Service, opts: Any, *, shutdown: Any = None, ready: threading.E
     or the service asks to stop; returns the exit code. ``ready`` is set once the service is
     on the bus and has published its first outputs."""
     from common.bus import Shutdown
+    from common.realtime import settle_heap
     from common.runtime.zenoh import ZenohTransport
 
     shutdown = shutdown or Shutdown(install=False)
     transport = ZenohTransport(opts, service.keys, shutdown=shutdown)
     with Runtime(service, transport, WallClock()) as rt:
+        settle_heap()  # the service's long-lived state is built: out of the collector's reach
         return rt.run(shutdown, ready)

@@ -12,6 +12,7 @@ the lockstep loop adds its modelled delays on top of this).
 
 from __future__ import annotations
 
+import functools
 import threading
 from collections import deque
 from typing import Any, Iterable
@@ -24,6 +25,7 @@ from common.runtime.loop import Clock, Delivery, Runtime, VirtualClock
 __all__ = ["MemoryBus", "MemoryTransport", "key_matches", "lockstep"]
 
 
+@functools.lru_cache(maxsize=4096)
 def key_matches(pattern: str, key: str) -> bool:
     """Zenoh-style matching of a concrete key against an expression with ``*`` and ``**``."""
     p, k = pattern.split("/"), key.split("/")

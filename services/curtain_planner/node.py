@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.realtime import settle_heap
 from common.config import Cell
 from common.runtime import Input, Liveliness, Outputs, QoS, RateLimitedLog, Service, Timer
 from common.messages import JointState, SafetyCurtain
@@ -77,7 +76,6 @@ class PlannerService(Service):
         return [Timer(self._plan, period_s=self.period_s, name="frame")]
 
     def start(self, now_ns: int) -> Outputs:
-        settle_heap()
         log.info("planning curtains of %s for %s at %.1f Hz on %s", self.sensor_id, ", ".join(self.planner.robot_ids), 1.0 / self.period_s, self.keys.curtain(self.sensor_id))
         return []
 

@@ -23,7 +23,6 @@ from dataclasses import dataclass
 
 from common.config import Cell
 from common.messages import SafetyCurtain, StaticMap
-from common.realtime import settle_heap
 from common.runtime import Input, Liveliness, Outputs, QoS, Service, Timer, WallClock
 from services.plc_driver.core import DriverCore
 from services.plc_driver.devices.base import Device, FaultInjectable
@@ -91,7 +90,6 @@ class DriverService(Service):
         return timers
 
     def start(self, now_ns: int) -> Outputs:
-        settle_heap()
         d = self.device
         log.info("driver %s up: %dx%d at %.0f fps, schedule %s", self.sensor_id, d.cols, d.rows, 1e9 / self.slots.period_ns, self.core.config.schedule)
         return []

@@ -22,7 +22,6 @@ from typing import Optional
 
 from common.config import Cell
 from common.messages import Detection, Health, JointState, ResetRequest, RobotStatus, SafetyCurtain
-from common.realtime import settle_heap
 from common.runtime import Input, Liveliness, Outputs, QoS, Service, Timer, WallClock
 from services.stop_arbiter.core import WATCHED_SERVICES, Actions, Arbiter
 from services.stop_arbiter.incidents import IncidentLog, IncidentWriter
@@ -83,7 +82,6 @@ class ArbiterService(Service):
         # Zenoh's callback threads need the GIL to enqueue a sample; with the default 5 ms switch
         # interval a sample arriving while the loop computes waits up to 5 ms for it.
         sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
-        settle_heap()
         log.info("stop arbiter %s up: %d robots, %d sensors, incidents -> %s", self.node_id, len(self.cell.robots), len(self.cell.sensors), self.path)
         return []  # the heartbeat and state timers fire at start
 

@@ -18,7 +18,6 @@ import logging
 import math
 from dataclasses import dataclass
 
-from common.realtime import settle_heap
 from common.config import Cell
 from common.runtime import Input, Liveliness, Outputs, QoS, RateLimitedLog, Service, Timer
 from common.messages import Permit
@@ -98,7 +97,6 @@ class SimService(Service):
             self.cell, self.scenario, o.seed, start_ns=now_ns, speed_scale=o.speed_scale,
             permit_timeout_s=o.permit_timeout_s, repeat=o.repeat,
         )
-        settle_heap()
         log.info(
             "simulating cell %r, scenario %r (seed %d, %d actors), %d robots; joints %.0f Hz, world %.0f Hz; permit timeout %.3f s",
             self.cell.name, self.scenario.name, core.seed, len(self.scenario.actors), len(core.robots),
