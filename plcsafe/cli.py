@@ -39,6 +39,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "instrument": ("deploy.instrument.bench:main", "PLC placement search"),
     "latency": ("deploy.experiments:latency_main", "the paper's latency table, in simulation"),
     "accuracy": ("deploy.experiments:accuracy_main", "the paper's detection table, in simulation"),
+    "congestion": ("lab.bench.congestion:main", "safety latency beside a slow subscriber on a state key"),
 }
 
 

@@ -1,5 +1,11 @@
 """The runtime's Zenoh transport: a :class:`common.bus.Bus` plus one sender per QoS class.
 
+Two sessions: the Bus's (liveliness, every subscription, SAFETY publications) and one for
+everything else that is published. A router forwards what arrives on one link in order, and
+waits up to 50 ms (Zenoh's ``max_wait_before_drop_fragments``) for a stalled subscriber's queue
+before it drops a fragmented DROP message: on one shared link, the safety messages behind a big
+state would wait with it (measured by ``plcsafe bench congestion``).
+
 A ``put`` with BLOCK congestion control waits while the link or a subscriber behind the router
 cannot take more (measured: up to 259 ms with one slow subscriber on a 300 KB state key, see
 docs/protocol.md). So no class ever waits behind another:
@@ -23,7 +29,9 @@ import time
 from collections import deque
 from typing import Any
 
-from common.bus import BULK, SAFETY, SNAPSHOT, STATE, Bus, Publisher, Received, Shutdown, ZenohOptions
+import zenoh
+
+from common.bus import BULK, SAFETY, SNAPSHOT, STATE, Bus, Publisher, Received, Shutdown, ZenohOptions, zenoh_config
 from common.runtime.api import Input, Liveliness, QoS, RateLimitedLog
 from common.runtime.loop import Delivery
 
@@ -109,11 +117,17 @@ class ZenohTransport:
         self._lock = threading.Lock()
         self._senders: dict[QoS, _Sender] = {}
         self._droplog = RateLimitedLog(log)
+        self._data: Any = None  # the session of everything but SAFETY
 
     # ------------------------------------------------------------------ lifetime
 
     def open(self, service: str, node_id: str) -> None:
         self.bus = Bus(self.opts, self.keys, service, node_id, shutdown=self.shutdown).__enter__()
+        try:
+            self._data = zenoh.open(zenoh_config(self.opts))
+        except Exception:
+            self.bus.close()
+            raise
         self._senders = {q: _Sender(q, n, self._dropped) for q, n in QUEUE_LIMITS.items()}
 
     def close(self) -> None:
@@ -124,8 +138,15 @@ class ZenohTransport:
                 log.warning("%s sender: %s s were not enough to put what was queued", sender.qos.value, CLOSE_DRAIN_S)
             sender.close()
         self._senders.clear()
-        for pub in self._pubs.values():
-            self.sent[pub.key] = self.sent.get(pub.key, 0) + pub.sent
+        for (key, qos), pub in self._pubs.items():
+            self.sent[key] = self.sent.get(key, 0) + pub.sent
+            if qos is not QoS.SAFETY:
+                try:
+                    pub._pub.undeclare()
+                except Exception:  # gone with its session already
+                    pass
+        self._data.close()
+        self._data = None
         self.bus.close()
         self.bus = None
 
@@ -158,7 +179,11 @@ class ZenohTransport:
             with self._lock:
                 pub = self._pubs.get((key, qos))
                 if pub is None:
-                    pub = self._pubs[(key, qos)] = self.bus.publisher(key, PRESETS[qos])  # type: ignore[union-attr]
+                    if qos is QoS.SAFETY:
+                        pub = self.bus.publisher(key, SAFETY)  # type: ignore[union-attr]
+                    else:
+                        pub = Publisher(self._data.declare_publisher(key, **PRESETS[qos]), key)
+                    self._pubs[(key, qos)] = pub
         return pub
 
     def publish(self, key: str, msg: Any, qos: QoS) -> None:
