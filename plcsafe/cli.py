@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "logs": ("deploy.stack:logs_main", "print a service's log"),
     "deploy": ("deploy.systemd:main", "render deployment files (systemd units)"),
     "demo": ("deploy.demo:main", "run the simulated testbed end to end and write a report"),
+    "observe": ("deploy.observer_node:main", "watch a running cell and write a report on exit"),
     "check-config": ("common.config:check_main", "validate a cell configuration file"),
 }
 
