@@ -28,12 +28,12 @@ KEYS: list[tuple[str, str, str, str, str]] = [
     ("sensor/<sensor>/frame", "Frame", "plc_driver", "bulk", "every sweep/random frame; decimated images ~1 Hz"),
     ("sensor/<sensor>/cloud", "Cloud", "reconstructor", "bulk", "per sweep"),
     ("map", "Cloud", "reconstructor", "bulk", "per registration"),
-    ("map/static", "StaticMap", "reconstructor", "state", "per registration + periodic"),
-    ("arbiter/state", "ArbiterState", "stop_arbiter", "state", "on change + 2 Hz"),
+    ("map/static", "StaticMap", "reconstructor", "snapshot", "per registration + periodic"),
+    ("arbiter/state", "ArbiterState", "stop_arbiter", "snapshot", "on change + 2 Hz"),
     ("arbiter/incident", "Incident", "stop_arbiter", "state", "per stop (+ update when stopped)"),
     ("arbiter/reset", "ResetRequest", "plcsafe reset", "safety", "on operator request"),
     ("arbiter/reset/reply", "ResetReply", "stop_arbiter", "safety", "per request"),
-    ("sim/world", "WorldState", "testbed_sim", "state", ">= 100 Hz"),
+    ("sim/world", "WorldState", "testbed_sim", "snapshot", ">= 100 Hz"),
     ("sim/intrusion", "IntrusionEvent", "testbed_sim", "state", "per intrusion (ground truth)"),
     ("alive/<service>/<id>", "(liveliness token)", "every service", "-", "-"),
 ]
@@ -41,6 +41,7 @@ KEYS: list[tuple[str, str, str, str, str]] = [
 QOS = {
     "safety": "priority REAL_TIME, express, congestion BLOCK",
     "state": "priority INTERACTIVE_HIGH, congestion BLOCK",
+    "snapshot": "priority INTERACTIVE_HIGH, congestion DROP (the next sample replaces a lost one)",
     "bulk": "priority DATA, congestion DROP",
 }
 
