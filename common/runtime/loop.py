@@ -19,7 +19,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Iterable, Protocol
 
 from common.runtime.api import Input, Liveliness, Outputs, QoS, RateLimitedLog, Service, Timer, message_owner_mismatch
 
@@ -77,7 +77,7 @@ class Transport(Protocol):
     def open(self, service: str, node_id: str) -> None: ...
     def subscribe(self, inp: Input) -> None: ...
     def watch(self, liv: Liveliness) -> None: ...
-    def wait(self, timeout_s: float) -> list[Delivery]: ...
+    def wait(self, timeout_s: float) -> Iterable[Delivery]: ...
     def publish(self, key: str, msg: Any, qos: QoS) -> None: ...
     def close(self) -> None: ...
 
@@ -219,7 +219,7 @@ class Runtime:
                                  d.key, self.invalid[d.key], reason)
         self.emit(self.service.on_invalid(inp, d.key, reason, d.recv_ns))
 
-    def turn(self, deliveries: list[Delivery]) -> None:
+    def turn(self, deliveries: Iterable[Delivery]) -> None:
         """One turn: every sample, then ``advance``, then every timer that is due."""
         self.turns += 1
         for d in deliveries:

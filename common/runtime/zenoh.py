@@ -27,7 +27,7 @@ import logging
 import threading
 import time
 from collections import deque
-from typing import Any
+from typing import Any, Iterator
 
 import zenoh
 
@@ -162,13 +162,13 @@ class ZenohTransport:
         sub = self.bus.watch_liveliness(liv.key)  # type: ignore[union-attr]
         self._routes[id(sub)] = liv
 
-    def wait(self, timeout_s: float) -> list[Delivery]:
-        out = []
+    def wait(self, timeout_s: float) -> Iterator[Delivery]:
+        """What arrived within timeout_s, decoded one at a time as the loop takes it (a safety
+        sample is handled before the samples behind it are even decoded)."""
         for item in self.bus.poll(timeout_s, first=self._first):  # type: ignore[union-attr]
             inp = self._routes.get(id(item.sub))
             if inp is not None:
-                out.append(_delivery(inp, item))
-        return out
+                yield _delivery(inp, item)
 
     # ------------------------------------------------------------------ outputs
 

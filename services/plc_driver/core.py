@@ -23,6 +23,7 @@ import numpy as np
 from common.config import Cell
 from common.errors import ConfigError
 from common.messages import Detection, Frame, Health, SafetyCurtain, StaticMap
+from common.runtime.api import RateLimitedLog
 from common.sensor import SensorModel, pixels_above
 from services.plc_driver.detect import StaticMapIndex, find_hits, static_depth_m
 from services.plc_driver.devices.base import Device, DeviceFrame
@@ -142,7 +143,7 @@ class DriverCore:
         self._curtain_owners: np.ndarray | None = None
         self.curtains_rejected = 0
         self.last_hits = None
-        self._last_cap_log_ns = -(1 << 62)
+        self._ratelog = RateLimitedLog(log)
         self.static_map: StaticMapIndex | None = None
         self.frame_seq = 0
         self._det_seq = 0
@@ -236,9 +237,7 @@ class DriverCore:
         keep = slice(None)
         if hits.rows.size > MAX_HITS:  # stay far below the Detection size limit: every k-th hit
             keep = slice(None, None, -(-hits.rows.size // MAX_HITS))
-            if df.capture_ns - self._last_cap_log_ns >= 5_000_000_000:
-                self._last_cap_log_ns = df.capture_ns
-                log.warning("frame %d: %d hits, publishing every %d-th", self.frame_seq, hits.rows.size, keep.step)
+            self._ratelog.warning("hit_cap", df.capture_ns, "frame %d: %d hits, publishing every %d-th", self.frame_seq, hits.rows.size, keep.step)
         if c is None:
             robots: list[str] = []
             owners = np.zeros(0, dtype=np.int16)

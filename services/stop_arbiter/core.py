@@ -28,8 +28,6 @@ stopped by then, as its own permit timeout forces it to).
 from __future__ import annotations
 
 import logging
-import math
-import time
 from dataclasses import dataclass, field
 from typing import Iterable, Optional
 
@@ -49,6 +47,7 @@ from common.messages import (
     SafetyCurtain,
 )
 from common.kinematics import Chain
+from common.runtime.api import RateLimitedLog
 from common.sensor import SensorModel
 from services.stop_arbiter.kernels import hit_threats
 
@@ -255,10 +254,9 @@ class Arbiter:
         self._state_seq = 0
         self._reply_seq = 0
         self._incident_seq = 0
-        self._last_unmapped_log = -math.inf
+        self._ratelog = RateLimitedLog(log)  # the out-of-order and unmapped-hit lines, every 5 s at most
         self.unmapped_hits = 0  # hits that threatened no guarded robot (far from every robot)
         self.out_of_order = 0  # detections / joints not newer than their predecessor, ignored
-        self._last_order_log = -math.inf
 
         s = self.safety
         self.sensors: dict[str, _Sensor] = {}
@@ -397,10 +395,7 @@ class Arbiter:
             # A replayed, duplicated or reordered frame vouches for nothing: it neither
             # refreshes the deadline nor counts, so a sensor sending only those goes stale.
             self.out_of_order += 1
-            t = time.monotonic()
-            if t - self._last_order_log >= 5.0:
-                self._last_order_log = t
-                log.warning("%s: detection captured at %d, not after the previous one (%d); ignored (%d so far)", det.sensor, det.capture_ns, sensor.last_capture_ns, self.out_of_order)
+            self._ratelog.warning("out_of_order", now_ns, "%s: detection captured at %d, not after the previous one (%d); ignored (%d so far)", det.sensor, det.capture_ns, sensor.last_capture_ns, self.out_of_order)
             return Actions()
         sensor.last_capture_ns = det.capture_ns
         sensor.last_detection_ns = now_ns
@@ -659,10 +654,7 @@ class Arbiter:
         unmapped = int(k - any_mask.sum())
         if unmapped:
             self.unmapped_hits += unmapped
-            t = time.monotonic()
-            if t - self._last_unmapped_log >= 5.0:
-                self._last_unmapped_log = t
-                log.info("%s frame %d: %d hit(s) far from every guarded robot, not a threat (%d so far)", det.sensor, det.frame_seq, unmapped, self.unmapped_hits)
+            self._ratelog.info("unmapped", now_ns, "%s frame %d: %d hit(s) far from every guarded robot, not a threat (%d so far)", det.sensor, det.frame_seq, unmapped, self.unmapped_hits)
         return out
 
     def _footprint(self, robot: _Robot, sensor: _Sensor) -> tuple[float, float, np.ndarray]:
