@@ -203,3 +203,16 @@ def test_a_service_runs_over_zenoh_with_readiness_and_shutdown(router):
         shutdown.set()
         th.join(10.0)
     assert not th.is_alive() and rc["rc"] == 0
+
+
+def test_a_service_that_cannot_start_still_leaves_the_bus():
+    class Broken(Echo):
+        def start(self, now_ns):
+            raise ValueError("no such speed scale")
+
+    clock = VirtualClock(0)
+    mem = MemoryBus(clock)
+    with pytest.raises(ValueError, match="speed scale"):
+        with Runtime(Broken(), MemoryTransport(mem, KEYS), clock):
+            pass
+    assert not mem.tokens and not mem.transports  # its token retracted, its transport closed

@@ -159,16 +159,20 @@ class Runtime:
         svc = self.service
         self.transport.open(svc.name, svc.node_id)
         self._open = True
-        svc.attach(self)
-        for inp in svc.inputs():
-            if isinstance(inp, Liveliness):
-                self.transport.watch(inp)
-            else:
-                self.transport.subscribe(inp)
-        now = self.clock.now_ns()
-        for timer in svc.timers():
-            self._timers.append(_Periodic(timer, now) if timer.period_s is not None else _Deadline(timer))
-        self.emit(svc.start(now))
+        try:
+            svc.attach(self)
+            for inp in svc.inputs():
+                if isinstance(inp, Liveliness):
+                    self.transport.watch(inp)
+                else:
+                    self.transport.subscribe(inp)
+            now = self.clock.now_ns()
+            for timer in svc.timers():
+                self._timers.append(_Periodic(timer, now) if timer.period_s is not None else _Deadline(timer))
+            self.emit(svc.start(now))
+        except BaseException:  # a service that cannot start: still close the sessions (or exit hangs)
+            self.close()
+            raise
 
     def close(self) -> None:
         """Publish the service's last outputs, close the transport, log the counters (idempotent)."""
