@@ -29,7 +29,7 @@ def test_the_observer_records_the_simulated_cell_in_virtual_time():
     clock = VirtualClock(T0)
     mem = MemoryBus(clock)
     observer = Observer(cell, None)  # type: ignore[arg-type]  # never opens a bus of its own here
-    sim = SimService(cell, scenario, SimOptions(status_rate_hz=10.0, world_rate_hz=50.0, duration_s=2.0))
+    sim = SimService(cell, scenario, SimOptions(status_rate_hz=10.0, world_rate_hz=50.0, duration_s=2.0), start_ns=T0)
     with Runtime(ObserverService(cell, observer), MemoryTransport(mem, cell.keys), clock) as o, \
             Runtime(sim, MemoryTransport(mem, cell.keys), clock) as s:
         lockstep([o, s], clock, until_ns=T0 + 3_000_000_000)

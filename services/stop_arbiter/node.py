@@ -126,14 +126,17 @@ class ArbiterService(Service):
         return [(self.keys.arbiter_state, self.arbiter.state_message(now_ns), QoS.SNAPSHOT)]
 
     def _actions(self, acts: Actions, recv_ns: int = 0) -> Outputs:
-        """Permits first; then, once they went out, incidents (stamped with that time), replies, state."""
+        """Permits first; then, once they went out, incidents (stamped with the instant the
+        permits were handed to the transport), replies, state."""
         if not acts:
             return []
-        outs: Outputs = [(self.keys.permit(p.robot), p, QoS.SAFETY) for p in acts.permits]
-        outs.append(lambda sent_ns: self._after_permits(acts, recv_ns, sent_ns))
+        handed: list[int] = []
+        outs: Outputs = [lambda t: handed.append(t) or []]  # runs just before the first put
+        outs += [(self.keys.permit(p.robot), p, QoS.SAFETY) for p in acts.permits]
+        outs.append(lambda sent_ns: self._after_permits(acts, recv_ns, handed[0], sent_ns))
         return outs
 
-    def _after_permits(self, acts: Actions, recv_ns: int, sent_ns: int) -> Outputs:
+    def _after_permits(self, acts: Actions, recv_ns: int, handed_ns: int, sent_ns: int) -> Outputs:
         stopped = {p.robot for p in acts.permits}
         if recv_ns and any(i.robot_stopped_ns == 0 for i in acts.incidents) and len(self.internal_ms) < MAX_LATENCY_SAMPLES:
             self.internal_ms.append((sent_ns - recv_ns) / 1e6)
@@ -143,7 +146,7 @@ class ArbiterService(Service):
         for incident in acts.incidents:
             if incident.robot_stopped_ns == 0:
                 if incident.robot in stopped:
-                    incident = self.arbiter.set_withdrawn(incident.incident_id, sent_ns) or incident
+                    incident = self.arbiter.set_withdrawn(incident.incident_id, handed_ns) or incident
                 event = "stop"
                 log.warning("%s stopped: %s", incident.robot, incident.detail)
             else:

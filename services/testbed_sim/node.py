@@ -19,7 +19,7 @@ import math
 from dataclasses import dataclass
 
 from common.config import Cell
-from common.runtime import Input, Liveliness, Outputs, QoS, RateLimitedLog, Service, Timer
+from common.runtime import Input, Liveliness, Outputs, QoS, RateLimitedLog, Service, Timer, WallClock
 from common.messages import Permit
 from services.testbed_sim.core import SimCore, build_trajectory
 from services.testbed_sim.scenario import Scenario
@@ -58,17 +58,21 @@ class SimService(Service):
 
     name = SERVICE
 
-    def __init__(self, cell: Cell, scenario: Scenario, options: SimOptions, *, node_id: str = "main"):
+    def __init__(self, cell: Cell, scenario: Scenario, options: SimOptions, *, node_id: str = "main", start_ns: int | None = None):
         self.cell, self.keys, self.scenario, self.options, self.node_id = cell, cell.keys, scenario, options, node_id
         for r in cell.robots:  # solve the programs' IK before going on the bus
             build_trajectory(cell.robot_models[r.id])
-        self.core: SimCore | None = None
+        self.start_ns = WallClock().now_ns() if start_ns is None else start_ns
+        self.end_ns = self.start_ns + int(options.duration_s * 1e9) if options.duration_s else None
+        self.core = SimCore(
+            cell, scenario, options.seed, start_ns=self.start_ns, speed_scale=options.speed_scale,
+            permit_timeout_s=options.permit_timeout_s, repeat=options.repeat,
+        )
         self.rejected = 0
         self.seq_joints = {r.id: 0 for r in cell.robots}
         self.seq_status = {r.id: 0 for r in cell.robots}
         self.seq_world = 0
         self.published_mode: dict[str, str | None] = {r.id: None for r in cell.robots}
-        self.start_ns = self.end_ns = 0
         self.robot_of_key = {self.keys.permit(r.id): r.id for r in cell.robots}
         self._warn = RateLimitedLog(log)
 
@@ -83,20 +87,14 @@ class SimService(Service):
             Timer(self._joints, period_s=1.0 / o.joint_rate_hz, name="joints"),
             Timer(self._world, period_s=1.0 / o.world_rate_hz, name="world"),
             # wake when a held permit lapses, so the robot starts to stop on time (advance steps)
-            Timer(lambda t: [], next_ns=lambda: self.core.next_deadline_ns() if self.core else None, name="permit lapse"),
+            Timer(lambda t: [], next_ns=self.core.next_deadline_ns, name="permit lapse"),
         ]
-        if o.duration_s:
+        if self.end_ns is not None:
             timers.append(Timer(self._end, next_ns=lambda: self.end_ns, name="end"))
         return timers
 
     def start(self, now_ns: int) -> Outputs:
-        o = self.options
-        self.start_ns = now_ns
-        self.end_ns = now_ns + int(o.duration_s * 1e9) if o.duration_s else 0
-        self.core = core = SimCore(
-            self.cell, self.scenario, o.seed, start_ns=now_ns, speed_scale=o.speed_scale,
-            permit_timeout_s=o.permit_timeout_s, repeat=o.repeat,
-        )
+        o, core = self.options, self.core
         log.info(
             "simulating cell %r, scenario %r (seed %d, %d actors), %d robots; joints %.0f Hz, world %.0f Hz; permit timeout %.3f s",
             self.cell.name, self.scenario.name, core.seed, len(self.scenario.actors), len(core.robots),
@@ -106,25 +104,24 @@ class SimService(Service):
 
     def on_invalid(self, inp: Input, key: str, reason: str, now_ns: int) -> Outputs:
         self.rejected += 1  # counted and logged by the runtime; no permit: the robot stops
-        self.core.on_bad_permit(self.robot_of_key[inp.key], now_ns)  # type: ignore[union-attr]
+        self.core.on_bad_permit(self.robot_of_key[inp.key], now_ns)
         return []
 
     def advance(self, now_ns: int) -> Outputs:
         outs: Outputs = []
-        for ev in self.core.step(now_ns):  # type: ignore[union-attr]
+        for ev in self.core.step(now_ns):
             outs.append((self.keys.sim_intrusion, ev, QoS.STATE))
             log.info("intrusion: actor %s entered the protective zone of %s at %+.3f s", ev.actor, ev.robot, (ev.intrusion_ns - self.start_ns) / 1e9)
         return outs + self._statuses(all_robots=False)
 
     def summary(self) -> str:
-        n = len(self.core.intrusions) if self.core else 0
-        return f"{self.seq_world} world states, {n} intrusion events, {self.rejected} permit messages rejected"
+        return f"{self.seq_world} world states, {len(self.core.intrusions)} intrusion events, {self.rejected} permit messages rejected"
 
     # ------------------------------------------------------------------ internals
 
     def _permit_of(self, robot: str):
         def on(msg: Permit, now_ns: int) -> Outputs:
-            if not self.core.on_permit(robot, msg, now_ns):  # type: ignore[union-attr]
+            if not self.core.on_permit(robot, msg, now_ns):
                 self.rejected += 1
                 self._warn.warning(
                     f"wrong:{robot}", now_ns, "robot %s: rejected a message on its permit key (%d rejected so far): permit for %r; stopping",
@@ -136,26 +133,26 @@ class SimService(Service):
 
     def _statuses(self, *, all_robots: bool) -> Outputs:
         outs: Outputs = []
-        for rid, rc in self.core.robots.items():  # type: ignore[union-attr]
+        for rid, rc in self.core.robots.items():
             changed = rc.mode != self.published_mode[rid]
             if all_robots or changed:
                 if changed:
                     log.info("robot %s: %s", rid, rc.mode)
-                outs.append((self.keys.status(rid), self.core.robot_status(rid, self.seq_status[rid]), QoS.STATE))  # type: ignore[union-attr]
+                outs.append((self.keys.status(rid), self.core.robot_status(rid, self.seq_status[rid]), QoS.STATE))
                 self.seq_status[rid] += 1
                 self.published_mode[rid] = rc.mode
         return outs
 
     def _joints(self, now_ns: int) -> Outputs:
         outs: Outputs = []
-        for rid in self.core.robot_ids:  # type: ignore[union-attr]
-            outs.append((self.keys.joints(rid), self.core.joint_state(rid, self.seq_joints[rid]), QoS.SAFETY))  # type: ignore[union-attr]
+        for rid in self.core.robot_ids:
+            outs.append((self.keys.joints(rid), self.core.joint_state(rid, self.seq_joints[rid]), QoS.SAFETY))
             self.seq_joints[rid] += 1
         return outs
 
     def _world(self, now_ns: int) -> Outputs:
         # SNAPSHOT: the next world state replaces a lost one (the device keeps their history)
-        msg = self.core.world_state(self.seq_world)  # type: ignore[union-attr]
+        msg = self.core.world_state(self.seq_world)
         self.seq_world += 1
         return [(self.keys.sim_world, msg, QoS.SNAPSHOT)]
 
