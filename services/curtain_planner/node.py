@@ -67,6 +67,7 @@ class PlannerService(Service):
         self.period_s = 1.0 / (options.rate_hz or planner.sensor.fps)
         self.latest: dict[str, JointSample | str | None] = {r: None for r in planner.robot_ids}
         self.seq = 0
+        self.robot_of_key = {self.keys.joints(r): r for r in planner.robot_ids}
         self._flags = RateLimitedLog(log)
 
     def inputs(self) -> list[Input | Liveliness]:
@@ -81,7 +82,7 @@ class PlannerService(Service):
 
     def on_invalid(self, inp: Input, key: str, reason: str, now_ns: int) -> Outputs:
         # "invalid" until a good one arrives: the core flags the robot, the arbiter stops it
-        self.latest[inp.owner[1]] = f"unusable joint message on {key}: {reason}"  # type: ignore[index]
+        self.latest[self.robot_of_key[inp.key]] = f"unusable joint message on {key}: {reason}"
         return []
 
     def summary(self) -> str:

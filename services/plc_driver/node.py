@@ -61,7 +61,8 @@ class DriverService(Service):
 
     def __init__(self, cell: Cell, sensor_id: str, device: Device, *, seed: int = 0, faults: tuple[FaultPlan, ...] = (),
                  max_frames: int | None = None, start_ns: int | None = None):
-        if faults and not isinstance(device, FaultInjectable):
+        self._faulty = device if isinstance(device, FaultInjectable) else None
+        if faults and self._faulty is None:
             raise ValueError(f"fault injection needs a simulated device, not {type(device).__name__}")
         self.cell, self.keys, self.sensor_id, self.node_id, self.device = cell, cell.keys, sensor_id, sensor_id, device
         self.start_ns = WallClock().now_ns() if start_ns is None else start_ns
@@ -116,7 +117,8 @@ class DriverService(Service):
     def _fault(self, now_ns: int) -> Outputs:
         f = self.faults.pop(0)
         log.warning("injecting fault %s (factor %.2f) into %s", f.kind, f.factor, self.sensor_id)
-        self.device.inject_fault(f.kind, factor=f.factor)  # type: ignore[attr-defined]
+        assert self._faulty is not None  # checked when the faults were given
+        self._faulty.inject_fault(f.kind, factor=f.factor)
         return []
 
     def _frame(self, now_ns: int) -> Outputs:
