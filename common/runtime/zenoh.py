@@ -103,7 +103,7 @@ class _Sender:
 
 
 class ZenohTransport:
-    """The runtime's transport over one Zenoh session (see the module docstring)."""
+    """The runtime's transport over two Zenoh sessions (see the module docstring)."""
 
     def __init__(self, opts: ZenohOptions, keys: Any, *, shutdown: Shutdown | None = None):
         self.opts, self.keys = opts, keys
@@ -118,6 +118,7 @@ class ZenohTransport:
         self._senders: dict[QoS, _Sender] = {}
         self._droplog = RateLimitedLog(log)
         self._data: Any = None  # the session of everything but SAFETY
+        self._data_pubs: list[Any] = []  # its declared publishers (undeclared on close)
 
     # ------------------------------------------------------------------ lifetime
 
@@ -138,13 +139,14 @@ class ZenohTransport:
                 log.warning("%s sender: %s s were not enough to put what was queued", sender.qos.value, CLOSE_DRAIN_S)
             sender.close()
         self._senders.clear()
-        for (key, qos), pub in self._pubs.items():
+        for (key, _qos), pub in self._pubs.items():
             self.sent[key] = self.sent.get(key, 0) + pub.sent
-            if qos is not QoS.SAFETY:
-                try:
-                    pub._pub.undeclare()
-                except Exception:  # gone with its session already
-                    pass
+        for raw in self._data_pubs:
+            try:
+                raw.undeclare()
+            except Exception:  # gone with its session already
+                pass
+        self._data_pubs.clear()
         self._data.close()
         self._data = None
         self.bus.close()
@@ -182,7 +184,9 @@ class ZenohTransport:
                     if qos is QoS.SAFETY:
                         pub = self.bus.publisher(key, SAFETY)  # type: ignore[union-attr]
                     else:
-                        pub = Publisher(self._data.declare_publisher(key, **PRESETS[qos]), key)
+                        raw = self._data.declare_publisher(key, **PRESETS[qos])
+                        self._data_pubs.append(raw)
+                        pub = Publisher(raw, key)
                     self._pubs[(key, qos)] = pub
         return pub
 
