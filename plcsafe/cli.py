@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "deploy": ("deploy.systemd:main", "render deployment files (systemd units)"),
     "certs": ("deploy.certs:main", "the cell CA, service certificates and the router's access control"),
     "demo": ("deploy.demo:main", "run the simulated testbed end to end and write a report"),
+    "observe": ("deploy.observer_node:main", "watch a running cell and write a report on exit"),
     "check-config": ("common.config:check_main", "validate a cell configuration file"),
     "record": ("lab.record:record_main", "record a cell's traffic to MCAP (continuous, rotated, or per incident)"),
     "play": ("lab.record:play_main", "republish MCAP recordings at their recorded pace"),
@@ -51,6 +52,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "record": ("lab.record_bench:main", "safety-path latency at demo traffic with and without the recorder"),
     "signing": ("lab.bench.signing:main", "sign and verify cost per permit (Ed25519)"),
     "coverage": ("lab.coverage:main", "approaches from every side in closed loop: in time, late, missed"),
+    "congestion": ("lab.bench.congestion:main", "safety latency beside a slow subscriber on a state key"),
 }
 
 

@@ -16,7 +16,8 @@ from common.config import load_cell
 from common.messages import IntrusionEvent, JointState, RobotStatus, WorldState, decode
 from common.signing import SigningKey, sign_permit
 from conftest import wait_until
-from services.testbed_sim.node import SimOptions, run
+from common.runtime import run
+from services.testbed_sim.node import SimOptions, SimService
 from services.testbed_sim.scenario import parse_scenario
 
 REPO = Path(__file__).resolve().parent.parent
@@ -83,7 +84,7 @@ def test_node_publishes_obeys_permits_and_stops_when_they_end(router):
 
     def target() -> None:
         try:
-            run(cell, scenario, router.client(), options, shutdown=shutdown, trusted=key.keyring())
+            run(SimService(cell, scenario, options, trusted=key.keyring()), router.client(), shutdown=shutdown)
         except BaseException as exc:  # surfaced by the assertions below
             errors.append(exc)
 

@@ -61,7 +61,8 @@ def main(argv: list[str]) -> int:
     check_reference_reachable(cell, args.sensor)
     opts = zenoh_options(args)
     from common.sensor import SensorModel
-    from services.plc_driver.node import run_driver
+    from common.runtime import run
+    from services.plc_driver.node import DriverService
 
     if replay:
         from services.plc_driver.devices.replay import ReplayDevice, ReplayError
@@ -78,7 +79,7 @@ def main(argv: list[str]) -> int:
         except ValueError as exc:
             raise UsageError(f"--decimate {args.decimate}: {exc}")
     apply_realtime(args.realtime_priority, f"driver {args.sensor}")
-    return run_driver(cell, args.sensor, device, opts, seed=args.seed, faults=faults, shutdown=Shutdown(), publish_raw=args.publish_raw)
+    return run(DriverService(cell, args.sensor, device, seed=args.seed, faults=faults, publish_raw=args.publish_raw), opts, shutdown=Shutdown())
 
 
 if __name__ == "__main__":
