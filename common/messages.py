@@ -227,11 +227,13 @@ class Message(BaseModel):
 RobotMode = Literal["moving", "stopping", "stopped", "fault"]
 FrameKind = Literal["safety", "random", "sweep", "reference"]
 ArbiterRobotState = Literal["RUNNING", "STOPPING", "STOPPED"]
+DeviceKind = Literal["sim", "replay", "hardware"]
 
 # Why the arbiter stopped a robot: the strings on the wire (Incident.cause) ...
 StopCauseName = Literal[
     "intrusion", "stale_detections", "no_safety_frames", "health_fault", "liveliness",
     "curtain_stale", "uncovered", "curtain_flagged", "decode_error", "joints", "unguarded",
+    "simulated_device",
 ]
 
 
@@ -250,6 +252,7 @@ class StopCause(StrEnum):
     DECODE_ERROR = "decode_error"  # an undecodable message on one of the robot's safety keys
     JOINTS = "joints"  # no, stale or invalid joints
     UNGUARDED = "unguarded"  # no sensor of the cell guards the robot
+    SIMULATED_DEVICE = "simulated_device"  # a guarding sensor's frames come from a simulated device in a real cell
 
 
 if {c.value for c in StopCause} != set(get_args(StopCauseName)):
@@ -288,11 +291,13 @@ class Permit(Message):
     """Permission to move. The robot side moves only while it holds one with allowed=true
     and valid_until_ns in the future: loss of signal is a stop."""
 
-    SCHEMA: ClassVar[str] = "plcsafe/Permit@1"
+    SCHEMA: ClassVar[str] = "plcsafe/Permit@2"
     robot: str
     allowed: bool
-    reason: str
+    reason: str = Field(description="why (not) running, for people; not signed: never act on it")
     valid_until_ns: int = Field(ge=0, description="wall clock after which this permit is void, ns")
+    key_id: str = Field(pattern=r"^[0-9a-f]{16}$", description="id of the arbiter key that signed it (common.signing)")
+    signature: bytes = Field(min_length=64, max_length=64, description="Ed25519 over cell, robot, allowed, valid_until_ns, seq, key_id (docs/security.md)")
 
 
 class SafetyCurtain(Message):
@@ -326,8 +331,9 @@ class Detection(Message):
     """The result of one imaged frame: hits in world with their column owners. Published on
     every safety frame, empty or not: it is also the sensor's heartbeat."""
 
-    SCHEMA: ClassVar[str] = "plcsafe/Detection@1"
+    SCHEMA: ClassVar[str] = "plcsafe/Detection@2"
     sensor: str
+    device: DeviceKind = Field(description="kind of device that imaged the frame")
     frame_seq: int = Field(ge=0)
     curtain_seq: int = Field(ge=-1, description="seq of the SafetyCurtain imaged, -1 = none")
     capture_ns: int = Field(ge=0, description="mid-exposure time of the frame, ns")
@@ -354,8 +360,9 @@ class Detection(Message):
 class Health(Message):
     """A sensor's self-check: laser, galvo, the last reference-sheet check."""
 
-    SCHEMA: ClassVar[str] = "plcsafe/Health@1"
+    SCHEMA: ClassVar[str] = "plcsafe/Health@2"
     sensor: str
+    device: DeviceKind = Field(description="kind of device that checked itself")
     laser_on: bool
     laser_ok: bool
     galvo_ok: bool
@@ -509,9 +516,11 @@ class Incident(Message):
 class ResetRequest(Message):
     """An operator's request to resume a robot under manual-reset policy."""
 
-    SCHEMA: ClassVar[str] = "plcsafe/ResetRequest@1"
+    SCHEMA: ClassVar[str] = "plcsafe/ResetRequest@2"
     robot: str
     operator: str = Field(min_length=1)
+    key_id: str = Field(pattern=r"^[0-9a-f]{16}$", description="id of the operator's key that signed it")
+    signature: bytes = Field(min_length=64, max_length=64, description="Ed25519 over cell, robot, operator, stamp_ns, seq, key_id (docs/security.md)")
 
 
 class ResetReply(Message):
@@ -716,6 +725,8 @@ def to_jsonable(msg: Message, *, max_array: int = 64) -> dict[str, Any]:
             return [conv(v) for v in value]
         if isinstance(value, float) and not math.isfinite(value):
             return None
+        if isinstance(value, bytes):
+            return value.hex()
         return value
 
     out: dict[str, Any] = {"schema": msg.SCHEMA}

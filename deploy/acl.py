@@ -54,7 +54,7 @@ SENSOR_ROLES = ("planner", "driver")
 ROBOT_ROLES = ("bridge",)
 # liveliness tokens the tools declare (common.inspect, deploy.observe, the reset command):
 # nothing watches them for safety
-TOOL_TOKENS = ("**/alive/echo/*", "**/alive/observer/*", "**/alive/plcsafe_reset/*", "**/alive/recorder/*")
+TOOL_TOKENS = ("**/alive/echo/*", "**/alive/observer/*", "**/alive/plcsafe_reset/*", "**/alive/recorder/*", "**/alive/view/*")
 
 # the ROS node name of the simulator's ROS 2 robots (services/testbed_sim/ros2.py)
 SIM_ROS_NODE = "testbed_sim_controller"

@@ -23,7 +23,8 @@ import zenoh
 
 from common.bus import SAFETY, free_loopback_port, loopback, zenoh_config
 from common.config import load_cell
-from common.messages import JointState, Permit, encode
+from common.messages import JointState, encode
+from common.signing import SigningKey, sign_permit
 from deploy.certs import Pki
 from lab.probe import probe_record
 
@@ -40,6 +41,7 @@ def _pki(root: Path) -> Pki:
 def _round_trips(port: int, pki: Pki | None, n: int, keys, warmup: int) -> list[float]:
     """n round trips (seconds) permit -> joints through a router on port."""
     tls = (lambda cn: str(pki.identity_dir(cn))) if pki else (lambda cn: None)
+    key = SigningKey.generate()  # the permits are signed as the arbiter's are (signed before the clock starts)
     with zenoh.open(zenoh_config(loopback(port, tls_dir=tls("arbiter.main")))) as arb, \
             zenoh.open(zenoh_config(loopback(port, tls_dir=tls("bridge.gp4-a1")))) as robot:
         pongs = arb.declare_subscriber(keys.joints("gp4-a1"), zenoh.handlers.FifoChannel(1024))
@@ -63,13 +65,13 @@ def _round_trips(port: int, pki: Pki | None, n: int, keys, warmup: int) -> list[
         while pongs.try_recv() is None:  # the two subscriptions are declared end to end
             if time.monotonic() > deadline:
                 raise RuntimeError("no answer through the router within 10 s")
-            permit_pub.put(encode(Permit(stamp_ns=0, seq=0, robot="gp4-a1", allowed=False, reason="warm-up", valid_until_ns=0)))
+            permit_pub.put(encode(sign_permit(key, "testbed", stamp_ns=0, seq=0, robot="gp4-a1", allowed=False, reason="warm-up", valid_until_ns=0)))
             time.sleep(0.05)
         while pongs.try_recv() is not None:
             pass
         out = []
         for i in range(warmup + n):
-            msg = encode(Permit(stamp_ns=time.time_ns(), seq=i, robot="gp4-a1", allowed=True, reason="", valid_until_ns=0))
+            msg = encode(sign_permit(key, "testbed", stamp_ns=time.time_ns(), seq=i, robot="gp4-a1", allowed=True, reason="", valid_until_ns=0))
             t0 = time.perf_counter()
             permit_pub.put(msg)
             pongs.recv()

@@ -29,9 +29,13 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "deploy": ("deploy.systemd:main", "render deployment files (systemd units)"),
     "certs": ("deploy.certs:main", "the cell CA, service certificates and the router's access control"),
     "demo": ("deploy.demo:main", "run the simulated testbed end to end and write a report"),
+    "observe": ("deploy.observer_node:main", "watch a running cell and write a report on exit"),
     "check-config": ("common.config:check_main", "validate a cell configuration file"),
     "record": ("lab.record:record_main", "record a cell's traffic to MCAP (continuous, rotated, or per incident)"),
     "play": ("lab.record:play_main", "republish MCAP recordings at their recorded pace"),
+    "keys": ("common.signing_cli:main", "make, rotate and revoke the cell's permit and operator signing keys"),
+    "view": ("deploy.view.cli:main", "show a running cell in 3D with Rerun (live, or saved to an .rrd file)"),
+    "lockstep": ("lab.lockstep:main", "run a scenario in closed loop in virtual time and write the demo's report"),
 }
 
 # plcsafe bench <name> -> (target, one-line help); every benchmark prints JSON with --json
@@ -47,6 +51,9 @@ BENCHES: dict[str, tuple[str, str]] = {
     "accuracy": ("deploy.experiments:accuracy_main", "the paper's detection table, in simulation"),
     "tls": ("lab.tls_bench:main", "permit latency over plain TCP vs mTLS + access control"),
     "record": ("lab.record_bench:main", "safety-path latency at demo traffic with and without the recorder"),
+    "signing": ("lab.bench.signing:main", "sign and verify cost per permit (Ed25519)"),
+    "coverage": ("lab.coverage:main", "approaches from every side in closed loop: in time, late, missed"),
+    "congestion": ("lab.bench.congestion:main", "safety latency beside a slow subscriber on a state key"),
 }
 
 

@@ -4,6 +4,7 @@ a curtain planner."""
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 
@@ -18,10 +19,12 @@ from common.config import load_cell
 from common.errors import ConfigError
 from common.messages import ArbiterState, Incident, JointState, Permit, RobotStatus, SafetyCurtain, decode
 from common.rmw_node import reply
+from common.runtime import run
+from common.signing import SigningKey, sign_permit
 from conftest import wait_until
 from deploy.ros2cell import write_ros2_cell
 from services.curtain_planner.core import CurtainPlanner
-from services.curtain_planner.node import NodeOptions, run as run_planner
+from services.curtain_planner.node import NodeOptions, PlannerService
 from services.ros2_bridge.core import BridgeConfig, BridgeCore
 from services.ros2_bridge.node import run_bridge
 
@@ -32,6 +35,9 @@ SENSOR = "plc-red"  # guards gp4-b1 and gp4-b2
 Q = np.array([0.2, 0.3, 0.1, 0.0, 0.5, 0.0])
 # The names a MotoROS2 / Yaskawa driver publishes, mapped onto the URDF's in the cell below.
 ROS_NAMES = ["joint_1_s_ros", "joint_2_l_ros", "joint_3_u_ros", "joint_4_r_ros", "joint_5_b_ros", "joint_6_t_ros"]
+KEY = SigningKey.generate()  # the arbiter's permit key in these tests; the bridge trusts only it
+TRUSTED = KEY.keyring()
+SEQ = itertools.count(1)
 
 
 @pytest.fixture(scope="module")
@@ -140,7 +146,7 @@ def att(seq: int, stamp_ns: int, gid: bytes = b"G" * 16) -> bytes:
 
 
 def test_core_maps_names_and_order_and_drops_what_it_cannot_trust(cell):
-    core = BridgeCore(BridgeConfig.from_cell(cell, ROBOT), cell.keys, cell.robot_models[ROBOT])
+    core = BridgeCore(BridgeConfig.from_cell(cell, ROBOT), cell.keys, cell.robot_models[ROBOT], trusted=TRUSTED)
     urdf = list(cell.robot_models[ROBOT].joint_names)
     t = 1_700_000_000_000_000_000
     # the ROS order shuffled: the bridge puts them in the URDF's order
@@ -169,7 +175,7 @@ def test_core_maps_names_and_order_and_drops_what_it_cannot_trust(cell):
 
 
 def test_core_finite_difference_when_the_driver_sends_no_velocities(cell):
-    core = BridgeCore(BridgeConfig.from_cell(cell, ROBOT), cell.keys)
+    core = BridgeCore(BridgeConfig.from_cell(cell, ROBOT), cell.keys, trusted=TRUSTED)
     t = 1_700_000_000_000_000_000
     first = ros_joint_state(t, velocity=[], extra=False)
     first.velocity = np.array([], dtype=np.float64)
@@ -181,12 +187,14 @@ def test_core_finite_difference_when_the_driver_sends_no_velocities(cell):
     np.testing.assert_allclose(js.velocity, np.full(6, 0.4))
 
 
-def permit(allowed: bool, t: int, robot: str = ROBOT, valid_s: float = 0.1) -> Permit:
-    return Permit(stamp_ns=t, seq=0, robot=robot, allowed=allowed, reason="ok" if allowed else "intrusion", valid_until_ns=t + int(valid_s * 1e9))
+def permit(allowed: bool, t: int, robot: str = ROBOT, valid_s: float = 0.1, key: SigningKey = KEY, cell: str = "testbed") -> Permit:
+    """A permit as the arbiter signs it (a new, larger seq each time)."""
+    return sign_permit(key, cell, stamp_ns=t, seq=next(SEQ), robot=robot, allowed=allowed, reason="ok" if allowed else "intrusion",
+                       valid_until_ns=t + int(valid_s * 1e9))
 
 
 def test_core_permits_become_bools_and_stop_enable_calls(cell):
-    core = BridgeCore(BridgeConfig.from_cell(cell, ROBOT), cell.keys)
+    core = BridgeCore(BridgeConfig.from_cell(cell, ROBOT), cell.keys, trusted=TRUSTED)
     t = 1_700_000_000_000_000_000
     out = core.on_permit(permit(False, t), t)  # every robot starts stopped: the first stop is called too
     assert [s.msg.data for s in out.ros] == [False, "intrusion"] and [c.kind for c in out.calls] == ["stop"]
@@ -208,7 +216,7 @@ def test_core_permits_become_bools_and_stop_enable_calls(cell):
     assert core.stop_fault is None and out.status[-1].mode != "fault"
     # a permit for another robot on this robot's key withdraws it
     out = core.on_permit(permit(True, t + 4, robot="gp4-b1"), t + 4)
-    assert out.ros[0].msg.data is False and core.errors["bad_permit"] == 1
+    assert out.ros[0].msg.data is False and core.errors["permit_other_robot"] == 1
     # an enable then a stop that never gets an answer: a fault once the timeout passes
     core.on_permit(permit(True, t + 5), t + 5)
     out = core.on_permit(permit(False, t + 6), t + 6)
@@ -216,8 +224,36 @@ def test_core_permits_become_bools_and_stop_enable_calls(cell):
     assert core.on_tick(t + 6 + 1_000_000_000).faults
 
 
+def test_core_a_permit_the_verifier_refuses_never_becomes_true(cell):
+    """The Bool has no signature: the bridge is where the arbiter's is checked. A forged,
+    tampered, replayed, expired, other cell's or other robot's permit is a withdrawal."""
+    core = BridgeCore(BridgeConfig.from_cell(cell, ROBOT), cell.keys, trusted=TRUSTED)
+    t = 1_700_000_000_000_000_000
+    good = permit(True, t)
+    assert [s.msg.data for s in core.on_permit(good, t).ros] == [True, "ok"]
+    stop = permit(False, t + 1)
+    refused = {  # each made after the grant before it, so its seq is newer
+        "unknown_key": lambda: permit(True, t + 2, key=SigningKey.generate()),  # forged: a key the bridge does not trust
+        "not_a_permit": lambda: ArbiterState(stamp_ns=t, seq=0, robots=[ROBOT], states=["RUNNING"], causes=[""]),
+        "bad_signature": lambda: stop.model_copy(update={"allowed": True, "valid_until_ns": t + 10**9, "seq": next(SEQ)}),  # a stop made a go
+        "other_robot": lambda: permit(True, t + 3, robot="gp4-b1"),
+        "expired": lambda: permit(True, t + 4, valid_s=-0.001),
+    }
+    for reason, make in refused.items():
+        assert core.on_permit(permit(True, t + 5), t + 5).ros[0].msg.data is True  # granted before each
+        out = core.on_permit(make(), t + 6)
+        assert [s.msg.data for s in out.ros][0] is False and reason in out.ros[1].msg.data, reason
+        assert core.errors[f"permit_{reason}"] == 1 and core.verifier.refused[reason] == 1, reason
+    # a replay of a permit it accepted, and a genuine one of another cell
+    core.on_permit(permit(True, t + 7), t + 7)
+    assert core.on_permit(good, t + 8).ros[0].msg.data is False and core.verifier.refused["not_newer"] == 1
+    assert core.on_permit(permit(True, t + 9, cell="another-cell"), t + 9).ros[0].msg.data is False
+    assert core.on_bad_permit(t + 10).ros[0].msg.data is False and core.errors["permit_undecodable"] == 1
+    assert core.on_permit(permit(True, t + 11), t + 11).ros[0].msg.data is True  # a genuine permit still works
+
+
 def test_core_arbiter_state_and_incidents_as_diagnostics(cell):
-    core = BridgeCore(BridgeConfig.from_cell(cell, ROBOT), cell.keys)
+    core = BridgeCore(BridgeConfig.from_cell(cell, ROBOT), cell.keys, trusted=TRUSTED)
     state = ArbiterState(stamp_ns=5, seq=0, robots=["gp4-b1", ROBOT], states=["RUNNING", "STOPPED"], causes=["", "intrusion"])
     (s,) = core.on_arbiter_state(state, 5).ros
     assert s.topic == "/gp4_b2/plcsafe/state" and s.msg.level == 2 and s.msg.message == "STOPPED"
@@ -236,7 +272,7 @@ def test_core_arbiter_state_and_incidents_as_diagnostics(cell):
 def bridge(router, cell):
     shutdown = Shutdown(install=False)
     result = {}
-    thread = threading.Thread(target=lambda: result.setdefault("rc", run_bridge(cell, ROBOT, router.client(), shutdown=shutdown)), daemon=True)
+    thread = threading.Thread(target=lambda: result.setdefault("rc", run_bridge(cell, ROBOT, router.client(), shutdown=shutdown, trusted=TRUSTED)), daemon=True)
     thread.start()
     try:
         yield
@@ -277,7 +313,7 @@ class RosClient:
 def test_a_ros_driver_drives_the_planner_through_the_bridge(router, cell, bridge):
     planner = CurtainPlanner.from_cell(cell, SENSOR)
     shutdown = Shutdown(install=False)
-    thread = threading.Thread(target=lambda: run_planner(cell, SENSOR, router.client(), shutdown, planner, NodeOptions(rate_hz=50)), daemon=True)
+    thread = threading.Thread(target=lambda: run(PlannerService(cell, SENSOR, planner, NodeOptions(rate_hz=50)), router.client(), shutdown=shutdown), daemon=True)
     thread.start()
     curtains: list[SafetyCurtain] = []
     joints: list[JointState] = []
@@ -443,12 +479,12 @@ def test_the_simulators_ros_robot_moves_only_on_the_bridges_permit_and_stops_on_
     """testbed_sim plays gp4-b2 the rmw_zenoh way: its joints reach plcsafe only through the
     bridge, it moves only on the bridge's permit Bool, and the stop service holds it."""
     from common.messages import encode
-    from services.testbed_sim.node import SimOptions, run as run_sim
+    from services.testbed_sim.node import SimOptions, SimService
     from services.testbed_sim.scenario import parse_scenario
 
     scenario = parse_scenario({"seed": 1, "duration_s": 30.0, "actors": []})
     shutdown = Shutdown(install=False)
-    sim = threading.Thread(target=lambda: run_sim(cell, scenario, router.client(), SimOptions(), shutdown=shutdown), daemon=True)
+    sim = threading.Thread(target=lambda: run(SimService(cell, scenario, SimOptions(), trusted=TRUSTED), router.client(), shutdown=shutdown), daemon=True)
     joints: list[JointState] = []
     ros_keys: list[str] = []
     try:

@@ -26,6 +26,7 @@ import numpy as np
 from common.config import Cell
 from common.errors import ConfigError
 from common.messages import Detection, Frame, Health, RawFrame, SafetyCurtain, StaticMap
+from common.runtime.api import RateLimitedLog
 from common.sensor import SensorModel, pixels_above
 from services.plc_driver.detect import StaticMapIndex, find_hits, static_depth_m
 from services.plc_driver.devices.base import Device, DeviceFrame
@@ -150,7 +151,7 @@ class DriverCore:
         self._curtain_owners: np.ndarray | None = None
         self.curtains_rejected = 0
         self.last_hits = None
-        self._last_cap_log_ns = -(1 << 62)
+        self._ratelog = RateLimitedLog(log)
         self.static_map: StaticMapIndex | None = None
         self.frame_seq = 0
         self._det_seq = 0
@@ -245,9 +246,7 @@ class DriverCore:
         keep = slice(None)
         if hits.rows.size > MAX_HITS:  # stay far below the Detection size limit: every k-th hit
             keep = slice(None, None, -(-hits.rows.size // MAX_HITS))
-            if df.capture_ns - self._last_cap_log_ns >= 5_000_000_000:
-                self._last_cap_log_ns = df.capture_ns
-                log.warning("frame %d: %d hits, publishing every %d-th", self.frame_seq, hits.rows.size, keep.step)
+            self._ratelog.warning("hit_cap", df.capture_ns, "frame %d: %d hits, publishing every %d-th", self.frame_seq, hits.rows.size, keep.step)
         if c is None:
             robots: list[str] = []
             owners = np.zeros(0, dtype=np.int16)
@@ -269,7 +268,7 @@ class DriverCore:
             seq, age = c.seq, max(0, df.capture_ns - c.stamp_ns)
         self._det_seq += 1
         return Detection(
-            stamp_ns=df.capture_ns, seq=self._det_seq, sensor=self.sensor_id, frame_seq=self.frame_seq,
+            stamp_ns=df.capture_ns, seq=self._det_seq, sensor=self.sensor_id, device=self.device.kind, frame_seq=self.frame_seq,
             curtain_seq=seq, capture_ns=df.capture_ns, kind="safety",
             points_world=hits.points_world[keep].astype(np.float32), intensities=np.clip(hits.intensities[keep], 0, 1),
             owners=hits_owners, robots=robots, curtain_age_ns=int(age),
@@ -323,7 +322,7 @@ class DriverCore:
         self._health_seq += 1
         h = self.health
         return Health(
-            stamp_ns=int(now_ns), seq=self._health_seq, sensor=self.sensor_id, laser_on=h.laser_on,
+            stamp_ns=int(now_ns), seq=self._health_seq, sensor=self.sensor_id, device=self.device.kind, laser_on=h.laser_on,
             laser_ok=h.laser_ok, galvo_ok=h.galvo_ok, last_reference_ns=h.last_reference_ns,
             fault=h.fault if h.fault is not None else (None if h.learned else "reference check pending"),
             reference_intensity=h.reference_intensity,

@@ -9,7 +9,11 @@
   not have (a gripper's) are ignored. A controller that sends no velocities gets them by finite
   difference over its last two samples (the first such sample is held back).
 - ``on_permit(permit, now_ns)``: the arbiter's permit for this robot becomes a ROS
-  ``std_msgs/msg/Bool`` (allowed) and a ``std_msgs/msg/String`` (the reason); an edge
+  ``std_msgs/msg/Bool`` (allowed) and a ``std_msgs/msg/String`` (the reason). The Bool carries
+  no signature, so the bridge is the robot side that checks the arbiter's: only a permit its
+  :class:`common.signing.PermitVerifier` accepts (signed by a trusted permit key, for this robot,
+  newer than the last, not expired) can become ``true``; any other is a withdrawal (``false``,
+  the reason says why, counted under ``permit_<refusal>``). An edge
   (granted -> withdrawn or back) asks for a call of the robot's stop or enable service.
   ``on_tick`` withdraws on the ROS side a permit whose ``valid_until_ns`` passed unrenewed.
 - ``on_service_reply`` / ``on_tick``: a stop call that fails, times out or answers
@@ -37,6 +41,7 @@ from common.config import Cell
 from common.errors import ConfigError, DecodeError
 from common.keys import Keys
 from common.messages import ArbiterState, Incident, JointState, Permit, RobotStatus
+from common.signing import PermitVerifier, Trusted
 
 if TYPE_CHECKING:
     from common.robot import RobotModel
@@ -56,6 +61,7 @@ class BridgeConfig:
     """One robot's bridge, from the cell (immutable, built once)."""
 
     robot: str
+    cell: str  # the cell's name: part of what the arbiter signs
     domain_id: int
     joints_topic: str
     namespace: str
@@ -74,7 +80,7 @@ class BridgeConfig:
         ros = rc.ros2
         model = cell.robot_models[robot_id]
         return cls(
-            robot=robot_id, domain_id=ros.domain_id, joints_topic=ros.topic, namespace=ros.ros_namespace,
+            robot=robot_id, cell=cell.name, domain_id=ros.domain_id, joints_topic=ros.topic, namespace=ros.ros_namespace,
             urdf_joints=tuple(model.joint_names), ros_to_urdf=dict(ros.joint_names),
             stop_service=ros.stop_service, enable_service=ros.enable_service,
             service_timeout_ns=int(ros.service_timeout_s * 1e9),
@@ -151,8 +157,10 @@ class _Call:
 class BridgeCore:
     """The bridge of one robot (see the module docstring)."""
 
-    def __init__(self, config: BridgeConfig, keys: Keys, model: Optional["RobotModel"] = None):
+    def __init__(self, config: BridgeConfig, keys: Keys, model: Optional["RobotModel"] = None, *, trusted: Trusted):
+        """``trusted``: the arbiter's public permit keys (a Keyring, or the cell's KeyDir)."""
         self.config, self.keys, self.model = config, keys, model
+        self.verifier = PermitVerifier(config.cell, config.robot, trusted)
         self.counters: dict[str, int] = {"received": 0, "published": 0}
         self.errors: dict[str, int] = {}
         self.seq_gaps = 0
@@ -254,19 +262,26 @@ class BridgeCore:
 
     # ------------------------------------------------------------------ plcsafe -> ROS
 
-    def on_permit(self, permit: Permit, now_ns: int) -> Outputs:
-        """The arbiter's permit for this robot (one naming another robot is ignored)."""
-        if permit.robot != self.config.robot:
-            return self.on_bad_permit(now_ns)
-        allowed = bool(permit.allowed and permit.valid_until_ns > now_ns)
-        self._valid_until_ns = permit.valid_until_ns
-        return self._publish_permit(allowed, permit.reason, now_ns)
+    def on_permit(self, permit: Permit | object, now_ns: int) -> Outputs:
+        """A message on this robot's permit key: ``true`` only for a permit the verifier accepts
+        that allows motion; anything else (forged, replayed, expired, for another robot, not a
+        Permit) withdraws it."""
+        verdict = self.verifier.accept(permit, now_ns)
+        if verdict.refused:
+            return self._refused(verdict.refused, now_ns)
+        self._valid_until_ns = verdict.valid_until_ns
+        return self._publish_permit(verdict.allowed, verdict.permit.reason if verdict.permit else "", now_ns)
 
     def on_bad_permit(self, now_ns: int) -> Outputs:
-        """A message on the permit key that is no valid permit for this robot: withdrawn."""
-        self.errors["bad_permit"] = self.errors.get("bad_permit", 0) + 1
+        """A message on the permit key that failed to decode: withdrawn."""
+        self.verifier.refuse("undecodable")
+        return self._refused("undecodable", now_ns)
+
+    def _refused(self, reason: str, now_ns: int) -> Outputs:
+        cause = f"permit_{reason}"
+        self.errors[cause] = self.errors.get(cause, 0) + 1
         self._valid_until_ns = now_ns
-        return self._publish_permit(False, "malformed permit", now_ns)
+        return self._publish_permit(False, f"permit refused ({reason}): stop", now_ns)
 
     def _publish_permit(self, allowed: bool, reason: str, now_ns: int) -> Outputs:
         out = Outputs(ros=[

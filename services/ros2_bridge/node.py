@@ -10,7 +10,7 @@ entity's GID). Service calls are queries with the Trigger request's CDR and an a
 
 On the plcsafe side it is the robot's bridge (liveliness ``alive/robot_bridge/<robot>``, the
 ``bridge.<robot>`` identity of the access control): it publishes ``robot/<r>/joints`` (SAFETY,
-as the simulator) and ``robot/<r>/status`` (STATE), and reads the robot's permit (FIFO), the
+as the simulator) and ``robot/<r>/status`` (STATE), and reads the robot's permit (FIFO; verified by the core before it becomes a ROS ``true``), the
 arbiter's state (newest) and incidents (FIFO).
 
 Zenoh callbacks only append to a deque and wake the loop (never block in a callback); the loop
@@ -28,8 +28,9 @@ from typing import Any, Optional
 from common import rmw_zenoh as rz
 from common.bus import SAFETY, STATE, Bus, Shutdown, ZenohOptions, now_ns
 from common.config import Cell
-from common.messages import ArbiterState, Incident, Permit
+from common.messages import ArbiterState, Incident
 from common.rmw_node import RmwNode
+from common.signing import Trusted, open_cell_keys
 from services.ros2_bridge.core import NODE_NAME, BridgeConfig, BridgeCore, Outputs
 
 log = logging.getLogger("plcsafe.ros2_bridge")
@@ -77,11 +78,13 @@ class RosEndpoints:
 
 
 def run_bridge(cell: Cell, robot_id: str, opts: ZenohOptions, *, shutdown: Optional[Shutdown] = None,
-               ready: Optional[threading.Event] = None) -> int:
-    """Bridge one ROS 2 robot until shutdown; returns the exit code."""
+               ready: Optional[threading.Event] = None, trusted: Optional[Trusted] = None) -> int:
+    """Bridge one ROS 2 robot until shutdown; returns the exit code. ``trusted``: the arbiter's
+    permit keys (default: the cell's keys directory, followed live)."""
     shutdown = shutdown or Shutdown(install=False)
     config = BridgeConfig.from_cell(cell, robot_id)
-    core = BridgeCore(config, cell.keys, cell.robot_models[robot_id])
+    trusted = trusted if trusted is not None else open_cell_keys(cell, log.warning).permit_keys()
+    core = BridgeCore(config, cell.keys, cell.robot_models[robot_id], trusted=trusted)
     keys = cell.keys
     logged: dict[str, tuple[int, float]] = {}
 
@@ -126,8 +129,7 @@ def run_bridge(cell: Cell, robot_id: str, opts: ZenohOptions, *, shutdown: Optio
                 for item in bus.poll(timeout_s, first=(permit_sub,)):
                     t = item.recv_ns
                     if item.sub is permit_sub:
-                        ok = item.message is not None and isinstance(item.message, Permit)
-                        emit(core.on_permit(item.message, t) if ok else core.on_bad_permit(t))
+                        emit(core.on_permit(item.message, t) if item.error is None else core.on_bad_permit(t))
                     elif item.sub is state_sub and isinstance(item.message, ArbiterState):
                         emit(core.on_arbiter_state(item.message, t))
                     elif item.sub is incident_sub and isinstance(item.message, Incident):

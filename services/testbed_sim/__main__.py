@@ -33,10 +33,14 @@ def main(argv: list[str]) -> int:
     setup_logging(args.log_level)
     shutdown = Shutdown()
 
-    from services.testbed_sim.node import SimOptions, run
+    from common.runtime import run
+    from services.testbed_sim.node import SimOptions, SimService
     from services.testbed_sim.scenario import check_against_cell, load_scenario
 
     cell = load_service_cell(args.cell)
+    if not cell.simulated:
+        raise UsageError(f"--cell {args.cell}: the cell {cell.name!r} is not simulated ([cell] simulated = false): "
+                         "the simulator never publishes joints for a real cell")
     scenario = load_scenario(args.scenario)
     check_against_cell(scenario, cell, args.scenario)
     try:
@@ -50,7 +54,7 @@ def main(argv: list[str]) -> int:
     zopts = zenoh_options(args)
     apply_realtime(args.realtime_priority, "testbed_sim (robot controllers)")
     try:
-        return run(cell, scenario, zopts, options, node_id=args.id, shutdown=shutdown)
+        return run(SimService(cell, scenario, options, node_id=args.id), zopts, shutdown=shutdown)
     except ValueError as exc:  # e.g. a speed scale beyond the joints' velocity limits
         raise UsageError(str(exc)) from None
 

@@ -6,8 +6,9 @@ Per such robot a ROS node ``<ns>/testbed_sim_controller`` (its rmw_zenoh tokens 
 - publishes ``sensor_msgs/msg/JointState`` on the robot's ``ros2.topic`` (the joint names its
   ``ros2.joint_names`` map, URDF names otherwise), with rmw_zenoh's key, attachment and CDR —
   and no plcsafe JointState or RobotStatus (the bridge publishes those);
-- obeys the bridge's ``<ns>/plcsafe/permit`` (``std_msgs/msg/Bool``) as it would a plcsafe
-  permit: each True is good for the permit timeout, a False stops it;
+- obeys the bridge's ``<ns>/plcsafe/permit`` (``std_msgs/msg/Bool``): each True is good for the
+  permit timeout, a False (or a Bool that fails to decode) stops it. The Bool carries no
+  signature: the bridge verified the arbiter's before it said True (services/ros2_bridge/core.py);
 - serves ``ros2.stop_service`` / ``ros2.enable_service`` (``std_srvs/srv/Trigger``) when the cell
   names them: after a stop it ignores the permit until an enable, as a controller that cannot
   read permits would.
@@ -27,7 +28,7 @@ import numpy as np
 from common import rmw_zenoh as rz
 from common.bus import SAFETY
 from common.config import Cell
-from common.messages import JointState, Permit
+from common.messages import JointState
 from common.rmw_node import RmwNode, reply
 
 log = logging.getLogger("plcsafe.testbed_sim")
@@ -38,9 +39,8 @@ NODE = "testbed_sim_controller"  # deploy/acl.py SIM_ROS_NODE allows its tokens
 class Ros2Robots:
     """The ROS side of the cell's ROS 2 robots (see the module docstring)."""
 
-    def __init__(self, session: Any, cell: Cell, wake: Callable[[], None], permit_timeout_ns: int):
+    def __init__(self, session: Any, cell: Cell, wake: Callable[[], None]):
         self.robots = [r for r in cell.robots if r.source == "ros2" and r.ros2 is not None]
-        self.permit_timeout_ns = permit_timeout_ns
         self.inbox: deque = deque()  # (robot, recv_ns, kind, value)
         self.held = {r.id: False for r in self.robots}  # stopped through the stop service
         self.nodes: list[RmwNode] = []
@@ -73,8 +73,9 @@ class Ros2Robots:
     def ids(self) -> set[str]:
         return {r.id for r in self.robots}
 
-    def drain(self, on_permit: Callable[[str, Permit, int], None]) -> None:
-        """Hand every permit that arrived to ``on_permit(robot, permit, recv_ns)``."""
+    def drain(self, on_permit: Callable[[str, bool, int], None]) -> None:
+        """Hand every permit Bool that arrived to ``on_permit(robot, allowed, recv_ns)``
+        (:meth:`SimCore.on_ros_permit`)."""
         while self.inbox:
             rid, recv_ns, kind, payload = self.inbox.popleft()
             if kind == "stop":
@@ -88,9 +89,7 @@ class Ros2Robots:
             except rz.RosWireError:
                 self.bad_permits += 1
                 allowed = False
-            allowed = allowed and not self.held[rid]
-            on_permit(rid, Permit(stamp_ns=recv_ns, seq=0, robot=rid, allowed=allowed, reason="ros2",
-                                  valid_until_ns=recv_ns + self.permit_timeout_ns), recv_ns)
+            on_permit(rid, allowed and not self.held[rid], recv_ns)
 
     def publish(self, js: JointState) -> None:
         """A robot's joints as its ROS driver would put them."""
