@@ -26,7 +26,7 @@ from deploy.ros2cell import write_ros2_cell
 from services.curtain_planner.core import CurtainPlanner
 from services.curtain_planner.node import NodeOptions, PlannerService
 from services.ros2_bridge.core import BridgeConfig, BridgeCore
-from services.ros2_bridge.node import run_bridge
+from services.ros2_bridge.node import BridgeService
 
 ROBOT = "gp4-b2"
 # the bridge's last ROS entities are its service clients: once their tokens exist, everything does
@@ -272,7 +272,7 @@ def test_core_arbiter_state_and_incidents_as_diagnostics(cell):
 def bridge(router, cell):
     shutdown = Shutdown(install=False)
     result = {}
-    thread = threading.Thread(target=lambda: result.setdefault("rc", run_bridge(cell, ROBOT, router.client(), shutdown=shutdown, trusted=TRUSTED)), daemon=True)
+    thread = threading.Thread(target=lambda: result.setdefault("rc", run(BridgeService(cell, ROBOT, trusted=TRUSTED), router.client(), shutdown=shutdown)), daemon=True)
     thread.start()
     try:
         yield
@@ -391,6 +391,14 @@ def test_the_bridge_outputs_decode_with_rosbags_and_follow_the_key_layout(router
         assert a.gid == rz.entity_gid(mp)
         assert rz.deserialize(rz.STRING, got[reason_key][-1][0]).data == "ok"
         assert rz.deserialize(rz.DIAGNOSTIC_STATUS, got[state_key][-1][0]).message == "RUNNING"
+        # a permit signed by a key the bridge does not trust, and one naming its key but not signed by it: false
+        n = len(got[bool_key])
+        bus.put(cell.keys.permit(ROBOT), permit(True, now_ns(), valid_s=5.0, key=SigningKey.generate()), {})
+        bus.put(cell.keys.permit(ROBOT), Permit(stamp_ns=now_ns(), seq=next(SEQ), robot=ROBOT, allowed=True, reason="ok",
+                                                valid_until_ns=now_ns() + 5 * 10**9, key_id=KEY.key_id, signature=bytes(64)), {})
+        assert wait_until(lambda: len(got[bool_key]) >= n + 2, 5.0)
+        assert [rz.deserialize(rz.BOOL, p).data for p, _ in got[bool_key][n:]] == [False, False]
+        assert "refused" in rz.deserialize(rz.STRING, got[reason_key][-1][0]).data
         sub.undeclare()
 
 

@@ -28,14 +28,13 @@ def main(argv: list[str]) -> int:
         cell.robot(args.robot)
     except KeyError as exc:
         raise UsageError(f"--robot {args.robot}: {exc.args[0]}") from None
-    from services.ros2_bridge.core import BridgeConfig
+    from common.runtime import run
+    from services.ros2_bridge.node import BridgeService
 
-    BridgeConfig.from_cell(cell, args.robot)  # a ConfigError names the field before the session opens
+    service = BridgeService(cell, args.robot)  # a ConfigError names the field before the session opens
     opts = zenoh_options(args)
     apply_realtime(args.realtime_priority, "ros2 bridge (joints)")
-    from services.ros2_bridge.node import run_bridge
-
-    return run_bridge(cell, args.robot, opts, shutdown=Shutdown())
+    return run(service, opts, shutdown=Shutdown())
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""The ROS 2 bridge's Zenoh adapter: one session, both worlds, :class:`BridgeCore` in between.
+"""The ROS 2 bridge on the node runtime: one session, both worlds, :class:`BridgeCore` in between.
 
 On the ROS side (rmw_zenoh's wire format, common/rmw_zenoh.py) it subscribes to the robot's
 JointState topic, declares a publisher per output topic, and announces itself as rmw_zenoh
@@ -13,33 +13,37 @@ On the plcsafe side it is the robot's bridge (liveliness ``alive/robot_bridge/<r
 as the simulator) and ``robot/<r>/status`` (STATE), and reads the robot's permit (FIFO; verified by the core before it becomes a ROS ``true``), the
 arbiter's state (newest) and incidents (FIFO).
 
-Zenoh callbacks only append to a deque and wake the loop (never block in a callback); the loop
-hands everything to the core and publishes what it returns, joints first.
+:class:`BridgeService` is what :func:`common.runtime.run` runs. The plcsafe side is declared
+as usual (inputs, outputs); the ROS side lives on the runtime's own session (``ctx.bus()``,
+docs/architecture.md): declared in ``start``, its callbacks only append to a deque and wake the
+loop (never block in a callback), ``advance`` hands what they queued to the core, ``stop``
+undeclares it. Every output goes out in the core's order: joints, status, then the ROS samples
+and service calls.
 """
 
 from __future__ import annotations
 
 import logging
-import threading
-import time
 from collections import deque
 from typing import Any, Optional
 
 from common import rmw_zenoh as rz
-from common.bus import SAFETY, STATE, Bus, Shutdown, ZenohOptions, now_ns
+from common.bus import SAFETY, STATE
 from common.config import Cell
-from common.messages import ArbiterState, Incident
+from common.messages import ArbiterState, Incident, Permit
 from common.rmw_node import RmwNode
+from common.runtime import Input, Liveliness, Outputs, QoS, Service, Timer
 from common.signing import Trusted, open_cell_keys
-from services.ros2_bridge.core import NODE_NAME, BridgeConfig, BridgeCore, Outputs
+from services.ros2_bridge.core import NODE_NAME, BridgeConfig, BridgeCore
+from services.ros2_bridge.core import Outputs as CoreOutputs
 
 log = logging.getLogger("plcsafe.ros2_bridge")
 
-__all__ = ["SERVICE", "run_bridge", "RosEndpoints"]
+__all__ = ["SERVICE", "BridgeService", "RosEndpoints"]
 
 SERVICE = "robot_bridge"  # the bridge role's liveliness token (deploy/acl.py)
 JOINT_QUEUE = 64  # ROS samples waiting for the loop; finite differences need each one
-LOG_PERIOD_S = 5.0
+LOG_PERIOD_S = 5.0  # how often the dropped inputs are reported (when their count changed)
 
 
 class RosEndpoints:
@@ -77,74 +81,105 @@ class RosEndpoints:
         self.clients[service].call(rz.trigger_request(), on_reply, on_done, timeout_s)
 
 
-def run_bridge(cell: Cell, robot_id: str, opts: ZenohOptions, *, shutdown: Optional[Shutdown] = None,
-               ready: Optional[threading.Event] = None, trusted: Optional[Trusted] = None) -> int:
-    """Bridge one ROS 2 robot until shutdown; returns the exit code. ``trusted``: the arbiter's
-    permit keys (default: the cell's keys directory, followed live)."""
-    shutdown = shutdown or Shutdown(install=False)
-    config = BridgeConfig.from_cell(cell, robot_id)
-    trusted = trusted if trusted is not None else open_cell_keys(cell, log.warning).permit_keys()
-    core = BridgeCore(config, cell.keys, cell.robot_models[robot_id], trusted=trusted)
-    keys = cell.keys
-    logged: dict[str, tuple[int, float]] = {}
+class BridgeService(Service):
+    """One ROS 2 robot's bridge: its permit, the arbiter's state and incidents in; its joints and
+    status out; the ROS side through :class:`RosEndpoints` (see the module docstring)."""
 
-    with Bus(opts, keys, SERVICE, robot_id, shutdown=shutdown) as bus:
-        permit_sub = bus.subscribe(keys.permit(robot_id), name="permit")
-        state_sub = bus.subscribe(keys.arbiter_state, name="state", depth=1)
-        incident_sub = bus.subscribe(keys.arbiter_incident, name="incident")
-        joints_pub = bus.publisher(keys.joints(robot_id), SAFETY)
-        status_pub = bus.publisher(keys.status(robot_id), STATE)
-        ros = RosEndpoints(bus.session, config, bus.inbox.wake)
-        log.info("bridging robot %s: ROS %s (domain %d) -> %s; permit -> %s%s", robot_id, config.joints_topic,
-                 config.domain_id, keys.joints(robot_id), config.permit_topic,
-                 f"; stop/enable services {config.stop_service or '-'} / {config.enable_service or '-'}")
+    name = SERVICE
 
-        def emit(out: Outputs) -> None:
-            for js in out.joints:
-                joints_pub.put(js)
-            for st in out.status:
-                status_pub.put(st)
-            for sample in out.ros:
-                ros.pubs[sample.topic].put(sample.msg)
-            for call in out.calls:
-                log.info("robot %s: calling %s service %s", robot_id, call.kind, call.service)
-                ros.call(call.call_id, call.service, config.service_timeout_ns / 1e9)
-            for fault in out.faults:
-                log.error("%s", fault)
+    def __init__(self, cell: Cell, robot_id: str, *, trusted: Optional[Trusted] = None):
+        """``trusted``: the arbiter's permit keys (default: the cell's keys directory, followed live)."""
+        self.cell, self.keys, self.robot, self.node_id = cell, cell.keys, robot_id, robot_id
+        self.config = BridgeConfig.from_cell(cell, robot_id)
+        trusted = trusted if trusted is not None else open_cell_keys(cell, log.warning).permit_keys()
+        self.core = BridgeCore(self.config, cell.keys, cell.robot_models[robot_id], trusted=trusted)
+        self.ros: Optional[RosEndpoints] = None
+        self._logged: dict[str, int] = {}
 
-        def report_errors() -> None:
-            t = time.monotonic()
-            for cause, n in core.errors.items():
-                last_n, last_t = logged.get(cause, (0, -1e9))
-                if n != last_n and t - last_t >= LOG_PERIOD_S:
-                    logged[cause] = (n, t)
-                    log.warning("robot %s: dropped %d ROS/plcsafe inputs so far as %s (no joints published for them: the watchdogs stop the robot)", robot_id, n, cause)
+    def inputs(self) -> list[Input | Liveliness]:
+        k, core = self.keys, self.core
+        return [
+            # FIFO and first: no permit is skipped, none waits behind joints
+            Input(k.permit(self.robot), Permit, lambda m, t: self._out(core.on_permit(m, t)), first=True),
+            Input(k.arbiter_state, ArbiterState, lambda m, t: self._out(core.on_arbiter_state(m, t)), depth=1),
+            Input(k.arbiter_incident, Incident, lambda m, t: self._out(core.on_incident(m, t))),
+        ]
 
-        try:
-            if ready is not None:
-                ready.set()
-            while not shutdown.is_set():
-                deadline = core.next_deadline_ns()
-                timeout_s = 0.1 if deadline is None else min(0.1, max(0.0, (deadline - now_ns()) / 1e9))
-                for item in bus.poll(timeout_s, first=(permit_sub,)):
-                    t = item.recv_ns
-                    if item.sub is permit_sub:
-                        emit(core.on_permit(item.message, t) if item.error is None else core.on_bad_permit(t))
-                    elif item.sub is state_sub and isinstance(item.message, ArbiterState):
-                        emit(core.on_arbiter_state(item.message, t))
-                    elif item.sub is incident_sub and isinstance(item.message, Incident):
-                        emit(core.on_incident(item.message, t))
-                while ros.joints:
-                    recv_ns, payload, attachment = ros.joints.popleft()
-                    emit(core.on_ros_joints(payload, attachment, recv_ns))
-                while ros.replies:
-                    call_id, cdr, error = ros.replies.popleft()
-                    emit(core.on_service_reply(call_id, cdr, error, now_ns()))
-                emit(core.on_tick(now_ns()))
-                report_errors()
-        finally:
-            ros.node.close()
-            log.info("robot %s: %d ROS joint samples received, %d published, dropped %s, %d sequence gaps; calls ok %d, failed %d",
-                     robot_id, core.counters["received"], core.counters["published"], core.errors or "none",
-                     core.seq_gaps, core.calls_ok, core.calls_failed)
-    return 0
+    def timers(self) -> list[Timer]:
+        return [
+            # wake when a permit lapses, a call times out, a stop is due again or the status is
+            Timer(lambda t: [], next_ns=self.core.next_deadline_ns, name="bridge deadlines"),
+            Timer(self._report_errors, period_s=LOG_PERIOD_S, name="error report"),
+        ]
+
+    def start(self, now_ns: int) -> Outputs:
+        bus = self.ctx.bus()
+        if bus is None:
+            raise RuntimeError("the ROS 2 bridge speaks rmw_zenoh on the runtime's Zenoh session, and this transport has none")
+        c = self.config
+        self.ros = RosEndpoints(bus.session, c, bus.inbox.wake)
+        log.info("bridging robot %s: ROS %s (domain %d) -> %s; permit -> %s; stop/enable services %s / %s", self.robot, c.joints_topic,
+                 c.domain_id, self.keys.joints(self.robot), c.permit_topic, c.stop_service or "-", c.enable_service or "-")
+        return []
+
+    def on_invalid(self, inp: Input, key: str, reason: str, now_ns: int) -> Outputs:
+        if inp.key == self.keys.permit(self.robot):  # counted and logged by the runtime: no permit, false
+            return self._out(self.core.on_bad_permit(now_ns))
+        return []
+
+    def advance(self, now_ns: int) -> Outputs:
+        ros, core = self.ros, self.core
+        outs: Outputs = []
+        if ros is None:
+            return outs
+        while ros.joints:
+            recv_ns, payload, attachment = ros.joints.popleft()
+            outs += self._out(core.on_ros_joints(payload, attachment, recv_ns))
+        while ros.replies:
+            call_id, cdr, error = ros.replies.popleft()
+            outs += self._out(core.on_service_reply(call_id, cdr, error, now_ns))
+        return outs + self._out(core.on_tick(now_ns))
+
+    def stop(self, now_ns: int) -> Outputs:
+        if self.ros is not None:
+            self.ros.node.close()
+            self.ros = None
+        return []
+
+    def summary(self) -> str:
+        c = self.core
+        return (f"robot {self.robot}: {c.counters['received']} ROS joint samples received, {c.counters['published']} published, "
+                f"dropped {c.errors or 'none'}, {c.seq_gaps} sequence gaps; calls ok {c.calls_ok}, failed {c.calls_failed}")
+
+    # ------------------------------------------------------------------ internals
+
+    def _out(self, out: CoreOutputs) -> Outputs:
+        """The core's outputs in its order: plcsafe joints and status, then (once those went out)
+        the ROS samples, service calls and fault lines."""
+        k = self.keys
+        outs: Outputs = [(k.joints(self.robot), js, QoS.SAFETY) for js in out.joints]
+        outs += [(k.status(self.robot), st, QoS.STATE) for st in out.status]
+        if out.ros or out.calls or out.faults:
+            outs.append(lambda now_ns: self._ros_side(out))
+        return outs
+
+    def _ros_side(self, out: CoreOutputs) -> Outputs:
+        ros = self.ros
+        if ros is None:  # stopped already
+            return []
+        for sample in out.ros:
+            ros.pubs[sample.topic].put(sample.msg)
+        for call in out.calls:
+            log.info("robot %s: calling %s service %s", self.robot, call.kind, call.service)
+            ros.call(call.call_id, call.service, self.config.service_timeout_ns / 1e9)
+        for fault in out.faults:
+            log.error("%s", fault)
+        return []
+
+    def _report_errors(self, now_ns: int) -> Outputs:
+        for cause, n in self.core.errors.items():
+            if n != self._logged.get(cause, 0):
+                self._logged[cause] = n
+                log.warning("robot %s: dropped %d ROS/plcsafe inputs so far as %s (no joints published for them: the watchdogs stop the robot)",
+                            self.robot, n, cause)
+        return []
