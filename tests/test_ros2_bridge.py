@@ -212,6 +212,8 @@ def test_core_permits_become_bools_and_stop_enable_calls(cell):
     assert not core.on_tick(t + 4).calls
     (retry,) = core.on_tick(t + 3 + 1_000_000_000).calls
     assert retry.kind == "stop" and not core.on_tick(t + 3 + 1_000_000_001).calls  # one at a time
+    # while the retry is out, the next deadline is its reply's timeout, not the retry time gone by (no busy loop)
+    assert core.next_deadline_ns() > t + 3 + 1_000_000_001
     out = core.on_service_reply(retry.call_id, rz.trigger_response(True, ""), None, t + 3 + 1_000_000_002)
     assert core.stop_fault is None and out.status[-1].mode != "fault"
     # a permit for another robot on this robot's key withdraws it

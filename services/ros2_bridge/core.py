@@ -362,8 +362,8 @@ class BridgeCore:
     def next_deadline_ns(self) -> Optional[int]:
         """When ``on_tick`` has something to do next (None: nothing pending)."""
         times = [c.sent_ns + self.config.service_timeout_ns for c in self._calls.values()]
-        if self.stop_fault is not None:
-            times.append(self._retry_ns)
+        if self.stop_fault is not None and not self._allowed and not any(c.kind == "stop" for c in self._calls.values()):
+            times.append(self._retry_ns)  # (while a stop call is out, its timeout is the deadline)
         if self._allowed:
             times.append(self._valid_until_ns)
         if self.model is not None or self.stop_fault is not None:
