@@ -180,6 +180,9 @@ class BridgeService(Service):
         for cause, n in self.core.errors.items():
             if n != self._logged.get(cause, 0):
                 self._logged[cause] = n
-                log.warning("robot %s: dropped %d ROS/plcsafe inputs so far as %s (no joints published for them: the watchdogs stop the robot)",
-                            self.robot, n, cause)
+                if cause.startswith("permit_"):
+                    log.warning("robot %s: %d permits refused so far as %s (each one a false on the ROS side)", self.robot, n, cause[7:])
+                else:
+                    log.warning("robot %s: dropped %d ROS joint samples so far as %s (no joints published for them: the watchdogs stop the robot)",
+                                self.robot, n, cause)
         return []
