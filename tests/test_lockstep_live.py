@@ -23,7 +23,7 @@ def test_lockstep_and_live_walk_in_agree_on_which_robots_stopped(tmp_path):
 
     run, port = _start(tmp_path / "live", scenario)  # decimation 4 too; the actors come back every 12 s
     try:
-        with Observer(CELL, loopback(port), actor_kinds=scenario_actor_kinds(str(scenario))) as obs:
+        with Observer(CELL, loopback(port, tls_dir=run.observer_tls), actor_kinds=scenario_actor_kinds(str(scenario))) as obs:
             assert _pump_until(obs, lambda: _running(obs, A), 30), obs.state
             running_ns = time.time_ns()
             held: set[str] = set()  # robots the walker's hits hold stopped (a stop already held for a watchdog counts)
