@@ -63,3 +63,52 @@ def test_the_writer_publishes_each_incident_only_once_it_is_on_disk_in_order(tmp
     assert [s[0] for s in seen] == [f"main-gp4-a1-{n}" for n in range(20)] + ["main-gp4-a1-0"]
     assert all(s[2] for s in seen)
     assert read_incidents(path)["main-gp4-a1-0"]["robot_stopped_ns"] == 5
+
+
+def test_a_full_disk_loses_no_record_the_writer_holds_them_until_space_returns(tmp_path):
+    """On a real full filesystem (a 64 KiB tmpfs): the lines that fail stay in memory, in order,
+    the incidents are still published, and all are on disk once space is freed."""
+    import os
+    import subprocess
+    import time
+
+    import pytest
+
+    if os.geteuid() != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    mnt = tmp_path / "fs"
+    mnt.mkdir()
+    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mnt)], check=True)
+    try:
+        path = mnt / "incidents.jsonl"
+        published: list[str] = []
+        with IncidentLog(path) as log:
+            writer = IncidentWriter(log, lambda inc: published.append(inc.incident_id), retry_s=0.05)
+            # filled before the first line: tmpfs allocates pages, and the free tail of the log's
+            # own last page would take a few more lines
+            filler = mnt / "filler"
+            fd = os.open(filler, os.O_WRONLY | os.O_CREAT)
+            for size in (4096, 1):
+                try:
+                    while True:
+                        os.write(fd, b"\0" * size)
+                except OSError:
+                    pass
+            os.close(fd)
+            for n in range(0, 6):
+                writer.submit(incident(n), "stop")
+            writer.submit(incident(1, stopped_ns=7), "stopped")
+            deadline = time.monotonic() + 5
+            while len(published) < 7 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert len(published) == 7  # every stop is heard of, disk or not
+            assert writer.unwritten == 7 and read_incidents(path) == {}
+            filler.unlink()
+            while writer.unwritten and time.monotonic() < deadline:
+                time.sleep(0.01)
+            writer.close()
+        records = read_incidents(path)
+        assert sorted(records) == [f"main-gp4-a1-{n}" for n in range(6)]
+        assert records["main-gp4-a1-1"]["robot_stopped_ns"] == 7  # order kept: the later line wins
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], check=False)

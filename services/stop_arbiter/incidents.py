@@ -22,12 +22,15 @@ import logging
 import os
 import queue
 import threading
+import time
 from pathlib import Path
 from typing import Any, Callable
 
 from common.messages import Incident, to_jsonable
 
 log = logging.getLogger("plcsafe.stop_arbiter.incidents")
+
+REMIND_S = 30.0  # a disk that keeps failing is logged again this often
 
 __all__ = ["IncidentLog", "IncidentWriter", "incident_record", "read_incidents", "read_lines"]
 
@@ -45,6 +48,7 @@ class IncidentLog:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
         self.written = 0
+        self._torn = False  # a failed write left a partial line at the end
         self._terminate_torn_line()
 
     def _terminate_torn_line(self) -> None:
@@ -61,13 +65,21 @@ class IncidentLog:
                 log.warning("%s: the last line was torn (a crash mid-write?); it is skipped when read", self.path)
 
     def append(self, incident: Incident, event: str) -> None:
-        """Write one line and make it durable (one write, then fsync)."""
+        """Write one line and make it durable (one write, then fsync). An OSError (a full disk)
+        may leave part of the line written: the next append first ends that torn line."""
         line = (json.dumps(incident_record(incident, event), separators=(",", ":")) + "\n").encode()
+        if self._torn:
+            line = b"\n" + line
         view = memoryview(line)
-        while view:
-            n = os.write(self._fd, view)
-            view = view[n:]
-        os.fsync(self._fd)
+        try:
+            while view:
+                n = os.write(self._fd, view)
+                view = view[n:]
+            os.fsync(self._fd)
+        except OSError:
+            self._torn = self._torn or len(view) < len(line)
+            raise
+        self._torn = False
         self.written += 1
 
     def close(self) -> None:
@@ -89,35 +101,77 @@ class IncidentWriter:
     the permit heartbeat (and every other robot's stops) for that long. The writer keeps the
     promise of the log instead: ``on_written`` (the bus publication) runs only once the line
     is on disk. Lines are written in submission order. ``close()`` drains the queue.
+
+    A line that cannot be written (a full disk, an I/O error) is kept in memory, in order, and
+    written again every ``retry_s`` and before any later line, until it is on disk; meanwhile
+    the incident is published anyway (the stop happened; the operator must hear of it), and
+    ``unwritten`` counts the lines held. At ``close()`` whatever still cannot be written is
+    logged as lost, line by line.
     """
 
-    def __init__(self, log: IncidentLog, on_written: Callable[[Incident], None]):
-        self.log, self._on_written = log, on_written
+    def __init__(self, log: IncidentLog, on_written: Callable[[Incident], None], *, retry_s: float = 0.5):
+        self.log, self._on_written, self.retry_s = log, on_written, retry_s
         self._queue: queue.Queue = queue.Queue()
+        self._pending: list[tuple[Incident, str]] = []  # not yet on disk, in submission order
+        self._failing_since: float | None = None
+        self._reminded = 0.0
         self._thread = threading.Thread(target=self._run, name="incident-writer", daemon=True)
         self._thread.start()
+
+    @property
+    def unwritten(self) -> int:
+        return len(self._pending)
 
     def submit(self, incident: Incident, event: str) -> None:
         """Queue one line (never blocks the caller)."""
         self._queue.put((incident, event))
 
-    def _run(self) -> None:
-        while True:
-            item = self._queue.get()
-            if item is None:
-                return
-            incident, event = item
+    def _flush(self) -> bool:
+        """Write the held lines in order; False when one still fails (the rest stay held). A
+        failing disk is logged when it starts failing, every ``REMIND_S`` while it fails, and
+        when the held lines are on disk again."""
+        while self._pending:
+            incident, event = self._pending[0]
             try:
                 self.log.append(incident, event)
-            except OSError as exc:  # the stop already happened; never lose the bus record
-                log.error("incident log %s: write failed: %s", self.log.path, exc)
+            except OSError as exc:
+                now = time.monotonic()
+                if self._failing_since is None or now - self._reminded >= REMIND_S:
+                    log.error("incident log %s: write failed: %s (%d record(s) held in memory, retried every %g s)",
+                              self.log.path, exc, len(self._pending), self.retry_s)
+                    self._reminded = now
+                if self._failing_since is None:
+                    self._failing_since = now
+                return False
+            self._pending.pop(0)
+        if self._failing_since is not None:
+            log.warning("incident log %s: the held records are written (the disk failed for %.1f s)", self.log.path,
+                        time.monotonic() - self._failing_since)
+            self._failing_since = None
+        return True
+
+    def _run(self) -> None:
+        while True:
             try:
-                self._on_written(incident)
+                item = self._queue.get(timeout=self.retry_s if self._pending else None)
+            except queue.Empty:
+                self._flush()
+                continue
+            if item is None:
+                if not self._flush():
+                    for incident, event in self._pending:
+                        log.error("incident log %s: LOST %s line of incident %s (%s, %s): could not be written",
+                                  self.log.path, event, incident.incident_id, incident.robot, incident.cause)
+                return
+            self._pending.append(item)
+            self._flush()
+            try:
+                self._on_written(item[0])
             except Exception:  # a closing session must not kill the writer before the queue drains
-                log.exception("incident %s: publication failed", incident.incident_id)
+                log.exception("incident %s: publication failed", item[0].incident_id)
 
     def close(self, timeout_s: float = 5.0) -> None:
-        """Write everything queued, then stop the thread."""
+        """Write everything queued (held lines get one last try), then stop the thread."""
         self._queue.put(None)
         self._thread.join(timeout_s)
 
