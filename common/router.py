@@ -10,6 +10,7 @@ enforces the cell's access control; without, it warns that anyone may publish an
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 from dataclasses import replace
@@ -19,6 +20,19 @@ import zenoh
 from common.bus import Shutdown, ZenohOptions, add_zenoh_args, zenoh_config
 from common.realtime import add_realtime_arg, apply_realtime
 from common.tls import INSECURE_WARNING
+
+
+# A subscriber that cannot keep up (a monitoring tool taking 20 ms a message) on the state keys:
+# with Zenoh's BLOCK the router waited on it and the safety traffic of every other client with
+# it (plcsafe bench faults: every robot of the cell stopped, safety-path p99 14x). State
+# messages are sent again at their rate (status 10 Hz, health 1 Hz, world 100 Hz), so the router
+# drops them for a subscriber whose queue is full instead (docs/reliability.md). Key
+# expressions without the cell prefix: a router serves any cell. Overridable with --cfg qos/network:...
+STATE_KEYS_EGRESS = ["**/sim/world", "**/sim/intrusion", "**/arbiter/state", "**/robot/*/status", "**/sensor/*/health"]
+ROUTER_DEFAULTS: dict[str, str] = {
+    "qos/network": json.dumps([{"id": "state keys: drop for a subscriber that cannot keep up", "messages": ["put"],
+                                "flows": ["egress"], "key_exprs": STATE_KEYS_EGRESS, "overwrite": {"congestion_control": "drop"}}]),
+}
 
 
 def main(argv: list[str]) -> int:
@@ -41,6 +55,10 @@ def main(argv: list[str]) -> int:
     except ValueError as exc:
         print(f"plcsafe router: {exc}", file=sys.stderr)
         return 2
+    overridden = {item.partition(":")[0] for item in opts.cfg}
+    for key, value in ROUTER_DEFAULTS.items():
+        if key not in overridden:
+            conf.insert_json5(key, value)
     if not opts.tls_dir:
         logging.getLogger("router").warning(INSECURE_WARNING)
     with zenoh.open(conf) as session:
