@@ -20,6 +20,7 @@ import argparse
 import itertools
 import json
 import logging
+import os
 import signal
 import threading
 import time
@@ -56,9 +57,34 @@ BULK: dict[str, Any] = {
 }
 
 
+# Test only: with PLCSAFE_TEST_CLOCK_OFFSET_FILE set, now_ns() adds the integer (ns) that file
+# holds, re-read every 10 ms on a daemon thread. `plcsafe bench faults` steps one host's wall clock
+# this way: CLOCK_REALTIME cannot be given a namespace of its own (a time namespace offsets only
+# CLOCK_MONOTONIC and CLOCK_BOOTTIME), and stepping the machine's clock would step every host.
+# Never set in a deployment (docs/reliability.md).
+TEST_CLOCK_ENV = "PLCSAFE_TEST_CLOCK_OFFSET_FILE"
+_clock_offset_ns = 0
+
+
 def now_ns() -> int:
     """Wall-clock time, ns (the clock of every stamp on the wire)."""
-    return time.time_ns()
+    return time.time_ns() + _clock_offset_ns
+
+
+def _follow_test_clock(path: str) -> None:
+    global _clock_offset_ns
+    while True:
+        try:
+            with open(path) as f:
+                _clock_offset_ns = int(f.read().strip() or 0)
+        except (OSError, ValueError):
+            pass  # keep the last offset while the file is rewritten
+        time.sleep(0.01)
+
+
+if os.environ.get(TEST_CLOCK_ENV):
+    log.warning("test clock: now_ns() follows the offset in %s (never in a deployment)", os.environ[TEST_CLOCK_ENV])
+    threading.Thread(target=_follow_test_clock, args=(os.environ[TEST_CLOCK_ENV],), name="test-clock", daemon=True).start()
 
 
 # --------------------------------------------------------------------------- config
@@ -384,7 +410,7 @@ class Bus:
         inbox = self.inbox
 
         def on_sample(sample: Any) -> None:
-            inbox.push(sub, (str(sample.key_expr), time.time_ns(), sample.payload.to_bytes()))
+            inbox.push(sub, (str(sample.key_expr), now_ns(), sample.payload.to_bytes()))
 
         self._entities.append(self.session.declare_subscriber(key, on_sample))
         return sub
@@ -395,7 +421,7 @@ class Bus:
         inbox = self.inbox
 
         def on_token(sample: Any) -> None:
-            inbox.push(sub, (str(sample.key_expr), time.time_ns(), sample.kind == zenoh.SampleKind.PUT))
+            inbox.push(sub, (str(sample.key_expr), now_ns(), sample.kind == zenoh.SampleKind.PUT))
 
         self._entities.append(self.session.liveliness().declare_subscriber(key, on_token, history=True))
         return sub
