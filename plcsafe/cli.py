@@ -43,6 +43,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "latency": ("deploy.experiments:latency_main", "the paper's latency table, in simulation"),
     "accuracy": ("deploy.experiments:accuracy_main", "the paper's detection table, in simulation"),
     "tls": ("lab.tls_bench:main", "permit latency over plain TCP vs mTLS + access control"),
+    "faults": ("lab.faults.bench:main", "faults injected into the running cell: time to rest, recovery, incidents"),
 }
 
 
