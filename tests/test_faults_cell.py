@@ -1,0 +1,48 @@
+"""Real faults injected into the running cell by the fault bench's own machinery (lab.faults):
+every service a process, mTLS, plc-red's host in a network namespace, the incident log on a
+1 MiB tmpfs. Needs root (namespaces, mounts).
+
+- SIGKILL of plc-blue's driver: workstation A's robots come to rest, workstation B's keep
+  moving, the supervisor's restart brings A back (auto resume), no incident lost;
+- the incident log's disk full while stops happen: every incident the arbiter published is in
+  the log once space returns.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+
+import pytest
+
+from lab.faults.bench import A, ALL, Bench
+from lab.faults.cell import FaultCell
+from lab.faults.netns import HostNamespace
+from lab.faults.rows import FaultSpec
+
+pytestmark = pytest.mark.subprocess
+
+
+def test_driver_kill_and_a_full_incident_disk(tmp_path):
+    why = HostNamespace.available()
+    if why:
+        pytest.skip(why)
+    with FaultCell(tmp_path / "cell", subnet="10.231.78.0") as fc:
+        bench = Bench(fc, hold_s=1.0, recover_s=60.0)
+        spec = FaultSpec("SIGKILL driver", A, bench.b.stop(bench.b.detections_s), "stale detections")
+        row = bench.trial(spec, lambda: fc.signal("driver-plc-blue", signal.SIGKILL), None)
+        assert row["all_moving_before"]
+        assert all(v is not None for v in row["at_rest_ms"].values()), row  # A came to rest ...
+        assert row["others_kept_moving"] is True, row  # ... B did not stop
+        assert row["recovered"] and row["incidents_lost"] == 0 and row["incidents_on_bus"] >= 2, row
+
+        bench.disk_full()
+        row = bench.rows[-1]
+        assert row["incidents_on_bus"] >= 2 and row["incidents_lost"] == 0, row
+        assert row["recovered"], row
+    # nothing left behind
+    assert fc.ns.name not in subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    assert str(fc.tmpfs) not in open("/proc/mounts").read()
+    assert not any(p.poll() is None for p in fc.procs.values())
+    assert ALL and os.path.exists(tmp_path / "cell" / "incidents.jsonl")
