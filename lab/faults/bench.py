@@ -131,7 +131,8 @@ class Bench:
         fc = self.fc
         for ms in (+CLOCK_STEP_MS, -CLOCK_STEP_MS):
             spec = FaultSpec(f"{NETNS_SENSOR}'s host clock stepped {ms:+.0f} ms (undone by a 5 % slew)", B, self.b.stop(self.b.detections_s),
-                             "arbiter: stale detections (a sensor's Detections stamped earlier than the last are ignored)",
+                             "arbiter: stale or ignored detections (stamped earlier than the last), a curtain too old or "
+                             "flagged (joints too old by the host's clock): the detection budget, the smallest",
                              expect_stop=ms < 0)
             self.trial(spec, lambda ms=ms: fc.set_clock_offset_ms(ms), lambda ms=ms: self._slew_to_zero(ms), hold_s=2.0)
 
