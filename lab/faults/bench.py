@@ -186,6 +186,9 @@ class Bench:
 
     def flood(self, rate: float, procs: int = 2) -> None:
         fc = self.fc
+        if not fc.tls:  # without TLS only signed permits (not yet verified by the simulator) would refuse a forgery
+            print("  flood: skipped with --insecure (no access control; permits are not signed yet)", file=sys.stderr)
+            return
         keys = [fc.cell.keys.permit(r) for r in A]
         for i in range(procs):
             argv = [sys.executable, "-m", "lab.faults.tools", "flood", "--rate", str(rate / procs), "--alive", f"{fc.cell.keys.prefix}/alive/observer/flood{i}",
@@ -324,6 +327,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--subnet", default="10.231.77.0", help="the private /30 of the veth pair (default 10.231.77.0)")
     ap.add_argument("--router-cfg", action="append", default=[], metavar="KEY:VALUE", help="a Zenoh setting for the router (repeatable), e.g. transport/link/tx/lease:300")
     ap.add_argument("--host-cfg", action="append", default=[], metavar="KEY:VALUE", help=f"a Zenoh setting for {NETNS_SENSOR}'s services in the namespace (repeatable)")
+    ap.add_argument("--insecure", action="store_true", help="plain TCP, no certificates or access control (the flood is skipped)")
     ap.add_argument("--out", default="runs/bench-faults")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
@@ -337,7 +341,7 @@ def main(argv: list[str]) -> int:
     probe = probe_record()
     t_start = time.time()
     error = None
-    with FaultCell(run_dir, cell_budgets=args.cell_budgets, subnet=args.subnet, router_cfg=tuple(args.router_cfg), host_cfg=tuple(args.host_cfg)) as fc:
+    with FaultCell(run_dir, cell_budgets=args.cell_budgets, subnet=args.subnet, router_cfg=tuple(args.router_cfg), host_cfg=tuple(args.host_cfg), tls=not args.insecure) as fc:
         print(f"cell up ({run_dir}); injecting faults", file=sys.stderr, flush=True)
         bench = Bench(fc, args.hold_s, args.recover_s)
         bench.repeat = args.repeat
@@ -349,7 +353,7 @@ def main(argv: list[str]) -> int:
             print(f"stopped early: {exc}", file=sys.stderr)
     result = {
         "probe": probe, "probe_after": probe_record(), "loadavg": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(t_start)),
-        "seconds": round(time.time() - t_start, 1), "run_dir": str(run_dir), "cell": str(fc.cell_path.name), "safety": budgets.safety,
+        "seconds": round(time.time() - t_start, 1), "run_dir": str(run_dir), "bus": "tcp (--insecure)" if args.insecure else "mTLS + access control", "cell": str(fc.cell_path.name), "safety": budgets.safety,
         "rows": bench.rows, "all_ok": error is None and all(r["ok"] for r in bench.rows), "error": error,
     }
     (run_dir / "faults.json").write_text(json.dumps(result, indent=1))

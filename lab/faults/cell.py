@@ -104,13 +104,16 @@ class Monitor:
 class FaultCell:
     """The running cell of the fault bench (see the module docstring)."""
 
-    def __init__(self, run_dir: Path, *, cell_budgets: bool = False, subnet: str = "10.231.77.0", decimate: int = 2, realtime: bool = True, router_cfg: tuple[str, ...] = (), host_cfg: tuple[str, ...] = ()):
+    def __init__(self, run_dir: Path, *, cell_budgets: bool = False, subnet: str = "10.231.77.0", decimate: int = 2, realtime: bool = True, router_cfg: tuple[str, ...] = (), host_cfg: tuple[str, ...] = (), tls: bool = True):
         self.run_dir = run_dir.resolve()
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.cell_path = TESTBED if cell_budgets else derive_cell(TESTBED, self.run_dir, **ONE_MACHINE_SAFETY)
         self.cell = load_cell(self.cell_path)
         self.robots = [r.id for r in self.cell.robots]
-        self.decimate, self.realtime, self.router_cfg, self.host_cfg = decimate, realtime, router_cfg, host_cfg
+        self.decimate, self.realtime, self.router_cfg, self.host_cfg, self.tls = decimate, realtime, router_cfg, host_cfg, tls
+        self.proto = "tls" if tls else "tcp"
+        self.observer_tls: str | None = None
+        self.operator_tls: str | None = None
         tag = f"pf{os.getpid() % 100000}"
         self.ns = HostNamespace(f"plcsafe-faults-{os.getpid()}", tag, subnet)
         self.port = free_loopback_port()
@@ -131,14 +134,14 @@ class FaultCell:
             cell=str(self.cell_path), router=f"tcp/127.0.0.1:{self.port}", scenario=str(SCENARIO),
             sim_args=["--duration-s", "36000"], planner_args={}, driver_args={SUPERVISED_SENSOR: ["--decimate", str(self.decimate)]},
             arbiter_args=["--incident-log", str(self.incident_log)], sensors=[SUPERVISED_SENSOR], with_reconstructor=False,
-            realtime=self.realtime, tls_dir=str(self.run_dir / "pki"))
+            realtime=self.realtime, tls_dir=str(self.run_dir / "pki") if self.tls else None)
         doc = tomlkit.parse(text)
         for svc in doc["services"]:
             if svc["name"] == "router":  # also on the veth pair, for the sensor host in the namespace
                 cmd = list(svc["command"])
                 i = cmd.index("{router}")
                 extra = [x for c in self.router_cfg for x in ("--cfg", c)]
-                svc["command"] = cmd[: i + 1] + ["--listen", f"tls/{self.ns.root_ip}:{self.port}", *extra] + cmd[i + 1:]
+                svc["command"] = cmd[: i + 1] + ["--listen", f"{self.proto}/{self.ns.root_ip}:{self.port}", *extra] + cmd[i + 1:]
                 svc["restart"] = "always"  # "router restart" is a clean exit, then a start
             if svc["name"] == "sim":
                 svc["restart"] = "on-failure"  # the robot controllers come back after a kill
@@ -166,14 +169,14 @@ class FaultCell:
         self.ns.__enter__()
         (self.run_dir / "stack.toml").write_text(self._stack_text())
         self.stack = load_stack(self.run_dir / "stack.toml")
-        observer = throwaway_pki(self.stack, "observer.faults", "operator.faults")
-        pki = Pki(Path(self.stack.tls_dir))
-        pki.issue("router", "main", hosts=["127.0.0.1", "localhost", self.ns.root_ip])
-        for role in ("planner", "driver"):
-            pki.issue(role, NETNS_SENSOR)
-        self.pki = pki
-        self.observer_tls = str(pki.identity_dir("observer.faults"))
-        self.operator_tls = str(observer)
+        pki = None
+        if self.tls:
+            self.operator_tls = str(throwaway_pki(self.stack, "observer.faults", "operator.faults"))
+            pki = Pki(Path(self.stack.tls_dir))
+            pki.issue("router", "main", hosts=["127.0.0.1", "localhost", self.ns.root_ip])  # + the veth end
+            for role in ("planner", "driver"):
+                pki.issue(role, NETNS_SENSOR)
+            self.observer_tls = str(pki.identity_dir("observer.faults"))
         self.clock_file.write_text("0")
         self.supervisor = Supervisor(self.stack, "all", self.run_dir / "run", cwd=REPO)
         self._thread = threading.Thread(target=self.supervisor.run, args=(self._stop,), name="supervisor", daemon=True)
@@ -185,18 +188,18 @@ class FaultCell:
                 argv += ["--decimate", str(self.decimate)]
             if self.realtime:
                 argv += ["--realtime-priority", str(REALTIME[role])]
-            argv += ["--connect", f"tls/{self.ns.root_ip}:{self.port}", "--no-multicast-scouting", "--cfg", "connect/timeout_ms:-1",
-                     "--tls", str(pki.identity_dir(f"{role}.{NETNS_SENSOR}")), *[x for c in self.host_cfg for x in ("--cfg", c)]]
+            argv += ["--connect", f"{self.proto}/{self.ns.root_ip}:{self.port}", "--no-multicast-scouting", "--cfg", "connect/timeout_ms:-1",
+                     *(["--tls", str(pki.identity_dir(f"{role}.{NETNS_SENSOR}"))] if pki else []), *[x for c in self.host_cfg for x in ("--cfg", c)]]
             self.start_process(f"{role}-{NETNS_SENSOR}", self.ns.exec_argv(argv), env={TEST_CLOCK_ENV: str(self.clock_file)})
         self.monitor = Monitor(self.client_opts(self.observer_tls), self.cell.keys.prefix)
         self._wait(lambda: all(c.ready for c in self.supervisor.children), 180, "every supervised service")
         self._wait(self.host_alive, 90, f"{NETNS_SENSOR}'s planner and driver in the namespace")
         self.wait_moving(self.robots, 120)
 
-    def client_opts(self, tls_dir: str) -> ZenohOptions:
-        return ZenohOptions(mode="client", connect=(f"tls/127.0.0.1:{self.port}",), no_multicast_scouting=True, tls_dir=tls_dir)
+    def client_opts(self, tls_dir: str | None) -> ZenohOptions:
+        return ZenohOptions(mode="client", connect=(f"{self.proto}/127.0.0.1:{self.port}",), no_multicast_scouting=True, tls_dir=tls_dir)
 
-    def client_argv(self, tls_dir: str) -> list[str]:
+    def client_argv(self, tls_dir: str | None) -> list[str]:
         return [*self.client_opts(tls_dir).to_argv(), "--cfg", "connect/timeout_ms:-1"]
 
     def start_process(self, name: str, argv: list[str], env: dict[str, str] | None = None) -> subprocess.Popen:
