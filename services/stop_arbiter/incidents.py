@@ -12,6 +12,9 @@ Every line is written with one ``write`` call and ``fsync``-ed before the Incide
 published on the bus (by :class:`IncidentWriter`, on its own thread so that a slow disk never
 stalls the safety loop), so a SIGKILL at any moment after a publication leaves the record on
 disk. A crash during a write can leave a torn last line; :func:`read_incidents` skips it.
+While the disk refuses a line (full), the writer holds it in memory and retries, and the
+Incident is published without waiting: then, and only then, a published Incident may not be on
+disk yet (it is written when space returns, or logged as LOST when the arbiter exits first).
 This module never imports zenoh.
 """
 
