@@ -39,7 +39,9 @@ def test_driver_kill_and_a_full_incident_disk(tmp_path):
 
         bench.disk_full()
         row = bench.rows[-1]
-        assert row["incidents_on_bus"] >= 2 and row["incidents_lost"] == 0, row
+        assert row["arbiter_writes_failed"] > 0, row  # the full disk was hit ...
+        assert row["arbiter_held_records_written"], row
+        assert row["incidents_on_bus"] >= 2 and row["incidents_lost"] == 0, row  # ... and nothing lost
         assert row["recovered"], row
     # nothing left behind
     assert fc.ns.name not in subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout

@@ -170,17 +170,34 @@ class Bench:
         driver = f"driver-{SUPERVISED_SENSOR}"
         spec = FaultSpec("incident log's disk full (1 MiB tmpfs), stops injected (SIGSTOP plc-blue's driver 0.4 s)", A,
                          self.b.stop(self.b.detections_s), "arbiter: stale detections")
-        def extra(_t0: int, _end: int) -> dict:
-            # the free tail of the log's last page can take a few lines: say whether a write failed
-            text = "".join(p.read_text(errors="replace") for p in sorted((fc.run_dir / "run" / "logs").glob("arbiter.log*")))
-            return {"arbiter_writes_failed": text.count("write failed: [Errno 28]") - self._enospc_before,
-                    "arbiter_held_records_written": "the held records are written" in text}
+        def arbiter_log() -> str:
+            return "".join(p.read_text(errors="replace") for p in sorted((fc.run_dir / "run" / "logs").glob("arbiter.log*")))
 
-        text0 = "".join(p.read_text(errors="replace") for p in sorted((fc.run_dir / "run" / "logs").glob("arbiter.log*")))
-        self._enospc_before = text0.count("write failed: [Errno 28]")
+        def failed_writes() -> int:
+            return arbiter_log().count("write failed: [Errno 28]") - enospc_before
+
+        def more_stops_then_free() -> None:
+            # the free tail of the log file's last tmpfs page takes a few lines (~9): stop A again
+            # until a write has failed, so that the full disk is exercised, then free the space
+            for _ in range(3):
+                if failed_writes() > 0:
+                    break
+                fc.signal(driver, signal.SIGSTOP)
+                time.sleep(0.4)
+                fc.signal(driver, signal.SIGCONT)
+                self.extra_stops += 1
+                fc.wait_moving(list(ALL), self.recover_s)
+            free_and_wait()
+
+        def extra(_t0: int, _end: int) -> dict:
+            return {"arbiter_writes_failed": failed_writes(), "extra_stops_to_fill_the_last_page": self.extra_stops,
+                    "arbiter_held_records_written": "the held records are written" in arbiter_log()}
+
+        enospc_before = arbiter_log().count("write failed: [Errno 28]")
+        self.extra_stops = 0
         try:
             self.trial(spec, lambda: fc.signal(driver, signal.SIGSTOP), lambda: fc.signal(driver, signal.SIGCONT), hold_s=0.4,
-                       after_recovery=free_and_wait, extra=extra)
+                       after_recovery=more_stops_then_free, extra=extra)
         finally:
             filler.unlink(missing_ok=True)
 
