@@ -92,6 +92,7 @@ class Bench:
                    fc.sim_log_stops(t0 - 2_000_000_000) if spec.measure == "log" else [])
         row = score(spec, w, ALL)
         row["all_moving_before"] = ready
+        row["ok"] = row["ok"] and ready  # a fault injected into a cell at rest says nothing
         if extra is not None:
             row.update(extra(t0, end))
         self.rows.append(row)
