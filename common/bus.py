@@ -64,9 +64,7 @@ BULK: dict[str, Any] = {
 }
 
 
-def now_ns() -> int:
-    """Wall-clock time, ns (the clock of every stamp on the wire)."""
-    return time.time_ns()
+from common.clock import TEST_CLOCK_ENV, now_ns  # noqa: E402,F401  (the wall clock of every stamp)
 
 
 # --------------------------------------------------------------------------- config
@@ -392,7 +390,7 @@ class Bus:
         inbox = self.inbox
 
         def on_sample(sample: Any) -> None:
-            inbox.push(sub, (str(sample.key_expr), time.time_ns(), sample.payload.to_bytes()))
+            inbox.push(sub, (str(sample.key_expr), now_ns(), sample.payload.to_bytes()))
 
         self._entities.append(self.session.declare_subscriber(key, on_sample))
         return sub
@@ -403,7 +401,7 @@ class Bus:
         inbox = self.inbox
 
         def on_token(sample: Any) -> None:
-            inbox.push(sub, (str(sample.key_expr), time.time_ns(), sample.kind == zenoh.SampleKind.PUT))
+            inbox.push(sub, (str(sample.key_expr), now_ns(), sample.kind == zenoh.SampleKind.PUT))
 
         self._entities.append(self.session.liveliness().declare_subscriber(key, on_token, history=True))
         return sub

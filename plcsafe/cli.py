@@ -54,6 +54,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "signing": ("lab.bench.signing:main", "sign and verify cost per permit (Ed25519)"),
     "coverage": ("lab.coverage:main", "approaches from every side in closed loop: in time, late, missed"),
     "congestion": ("lab.bench.congestion:main", "safety latency beside a slow subscriber on a state key"),
+    "faults": ("lab.faults.bench:main", "faults injected into the running cell: time to rest, recovery, incidents"),
 }
 
 

@@ -17,9 +17,10 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from dataclasses import dataclass
 from typing import Any, Iterable, Protocol
+
+from common.clock import now_ns as wall_now_ns
 
 from common.runtime.api import Input, Liveliness, Outputs, QoS, RateLimitedLog, Service, Timer, message_owner_mismatch
 
@@ -38,7 +39,7 @@ class WallClock:
     """The wall clock in ns, the clock of every stamp on the wire."""
 
     def now_ns(self) -> int:
-        return time.time_ns()
+        return wall_now_ns()  # common.clock: with the test-only offset of plcsafe bench faults
 
 
 class VirtualClock:
