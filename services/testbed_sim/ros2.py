@@ -69,10 +69,6 @@ class Ros2Robots:
 
                     node.serve(service, rz.TRIGGER, on_query)
 
-    @property
-    def ids(self) -> set[str]:
-        return {r.id for r in self.robots}
-
     def drain(self, on_permit: Callable[[str, bool, int], None]) -> None:
         """Hand every permit Bool that arrived to ``on_permit(robot, allowed, recv_ns)``
         (:meth:`SimCore.on_ros_permit`)."""
