@@ -9,6 +9,7 @@ Stable API (the reconstructor's benchmark and tests use it directly)::
     frame.imaged_ranges_m, frame.clamped   # where the galvo actually put the curtain
     dev.model                              # SensorModel at the device's resolution (use it for geometry)
     dev.set_laser(on, power=1.0); dev.inject_fault("galvo_stuck" | "laser_power_drop", factor=0.5)
+    img = dev.flood_image(world_state, tags=[FlangeTag(...)])  # (rows, cols) float32 0..1, laser off
 
 Physics per frame (DESIGN section 3; every approximation is listed in docs/plc_driver.md):
 
@@ -42,6 +43,11 @@ Physics per frame (DESIGN section 3; every approximation is listed in docs/plc_d
    frame is N(0, noise_sigma); drawing a full frame of normals instead costs ~5 ms here, a
    third of a 60 Hz frame.
 
+``flood_image`` is the camera alone, laser off, in ambient (or flood) light: every surface at
+``exposure · reflectance``, AprilTags on robot flanges drawn exactly (devices/simtag.py), then
+defocus blur (a Gaussian of ``blur_sigma_px``) and shot and read noise. The hand-eye calibration
+(``plcsafe calibrate``) images its tag this way.
+
 The reference sheet is a white target behind an attenuating filter, fixed at
 ``reference.range_m`` in the reference columns of every frame, so its return on a reference
 curtain is ``reference_level`` (about 0.7, below saturation, so that a power drop shows).
@@ -52,13 +58,16 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from typing import Sequence
 
 import numpy as np
+from scipy.ndimage import gaussian_filter
 
 from common.config import Cell, SensorConfig
 from common.messages import GRAVITY_MPS2, WorldState
 from common.sensor import SensorModel
 from services.plc_driver.devices.base import DeviceFrame
+from services.plc_driver.devices.simtag import FlangeTag, render_tag
 from services.plc_driver.geometry import Solid, View, cast_solid, cast_static, pixel_rects, solid_from_world
 
 FAULTS = ("galvo_stuck", "laser_power_drop")
@@ -76,6 +85,9 @@ FREE_FLIGHT_EXTRAPOLATION_S = 0.24  # a body in free flight follows its parabola
 NOISE_BANK_FRAMES = 4  # frames of read noise drawn ahead
 NOISE_BANK_PAD = 64  # a frame reads its bank frame at a random offset of up to this many rows and columns
 NOISE_REFRESH_ROWS = 16  # bank rows redrawn per frame: the whole bank is new every ~180 frames
+FLOOD_EXPOSURE = 0.8  # flood image: a surface of reflectance 1 reads this (laser off, ambient or flood light)
+FLOOD_BLUR_PX = 0.7  # flood image: defocus, the sigma of a Gaussian blur in pixels
+FLOOD_FULL_WELL = 2000.0  # flood image: photo-electrons at saturation; shot noise sigma = sqrt(I / this)
 WORLD_HISTORY = 24  # world snapshots kept (240 ms at the simulator's 100 Hz): the driver's backlog is shorter
 
 
@@ -573,3 +585,41 @@ class SimDevice:
             laser_on=self._laser_on,
             laser_power=self.laser_power if self._laser_on else 0.0,
         )
+
+    def flood_image(self, world: WorldState, tags: Sequence[FlangeTag] = (), *, exposure: float = FLOOD_EXPOSURE,
+                    blur_sigma_px: float = FLOOD_BLUR_PX, full_well: float = FLOOD_FULL_WELL,
+                    supersample: int = 4) -> np.ndarray:
+        """The camera's image of ``world`` with the laser off, in ambient or flood light:
+        (rows, cols) float32, 0..1.
+
+        The world is queued as by ``set_world`` and rendered as ``depth_m`` gives it; every
+        surface reads ``exposure · reflectance``. Each tag in ``tags`` is fixed to its robot's
+        flange (the robot's joints in ``world``) and composited by exact ray-plane intersection
+        with ``supersample``² rays per pixel, hidden where the scene is nearer. Then a
+        Gaussian defocus blur of ``blur_sigma_px``, shot noise (``full_well`` photo-electrons at
+        saturation) and the device's read noise (``noise_sigma``), clipped to 0..1. Same seed,
+        same calls: same images. ``image()`` is unaffected.
+        """
+        if not (exposure > 0 and blur_sigma_px >= 0 and full_well > 0):
+            raise ValueError(f"flood_image needs exposure > 0, blur_sigma_px >= 0, full_well > 0; got {exposure}, {blur_sigma_px}, {full_well}")
+        self.set_world(world)
+        depth, refl = self.depth_m()
+        albedo = np.where(np.isfinite(depth), refl.astype(np.float64), 0.0)
+        sfw = self._sensor_from_world
+        positions = dict(zip(world.robots, world.positions))
+        models = self.cell.robot_models
+        for tag in tags:
+            if tag.robot not in positions or tag.robot not in models:
+                raise ValueError(f"flood_image: the tag's robot {tag.robot!r} is not in the world (robots: {list(world.robots)})")
+            wfb = self.cell.robot(tag.robot).world_from_base
+            wff = models[tag.robot].frame_in_world(np.asarray(positions[tag.robot], dtype=np.float64), tag.frame, wfb)
+            rect, values = render_tag(self.camera, tag, sfw @ wff @ tag.flange_from_tag, depth, albedo, supersample=supersample)
+            if rect is not None:
+                r0, r1, c0, c1 = rect
+                albedo[r0:r1, c0:c1] = values
+        img = exposure * albedo
+        if blur_sigma_px > 0:
+            img = gaussian_filter(img, blur_sigma_px, mode="nearest")
+        sigma = np.sqrt(self.noise_sigma**2 + np.clip(img, 0.0, None) / full_well)
+        img = img + sigma * self._rng.standard_normal(img.shape)
+        return np.clip(img, 0.0, 1.0).astype(np.float32)
