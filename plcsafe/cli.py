@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "deploy": ("deploy.systemd:main", "render deployment files (systemd units)"),
     "demo": ("deploy.demo:main", "run the simulated testbed end to end and write a report"),
     "check-config": ("common.config:check_main", "validate a cell configuration file"),
+    "calibrate": ("deploy.calibrate.cli:main", "calibrate a PLC's pose with an AprilTag on a robot's flange"),
 }
 
 # plcsafe bench <name> -> (target, one-line help); every benchmark prints JSON with --json
@@ -41,6 +42,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "instrument": ("deploy.instrument.bench:main", "PLC placement search"),
     "latency": ("deploy.experiments:latency_main", "the paper's latency table, in simulation"),
     "accuracy": ("deploy.experiments:accuracy_main", "the paper's detection table, in simulation"),
+    "calibrate": ("lab.bench.calibrate:main", "eye-on-base calibration error against the simulator's truth"),
 }
 
 

@@ -25,7 +25,8 @@ from common.config import StaticSection
 from common.robot import RobotModel
 
 SEGMENT_SAMPLES = 24  # points along each camera-to-plate line checked against the robots
-PLATE_CLEARANCE_M = 0.02  # the plate's corners and edges keep this far from every robot
+PLATE_CLEARANCE_M = 0.02  # the plate keeps this far from every robot ...
+HUB_RADIUS_M = 0.06  # ... but within this of its centre, where it is fixed to the flange's tool stub
 STATIC_CLEARANCE_M = 0.05  # ... and this far from the floor and the static boxes
 
 
@@ -54,10 +55,10 @@ class ViewPlan:
 
 
 def _plate_points(half: float) -> np.ndarray:
-    """(8, 3) the plate's corners and edge midpoints, in the tag frame (its centre sits on
-    the flange's tool stub: clearance is asked of the rim)."""
-    g = np.array([-half, 0.0, half])
-    return np.array([[x, y, 0.0] for x in g for y in g if x or y])
+    """(25, 3) a 5 x 5 grid over the plate, rim included, in the tag frame: a link that
+    passes through the plate between its corners would otherwise go unseen."""
+    g = np.linspace(-half, half, 5)
+    return np.array([[x, y, 0.0] for x in g for y in g])
 
 
 def _static_clear(points: np.ndarray, static: StaticSection) -> bool:
@@ -71,7 +72,7 @@ def _static_clear(points: np.ndarray, static: StaticSection) -> bool:
 
 
 def plan_poses(robot: RobotModel, world_from_base: np.ndarray, view: ViewPlan, n: int, *, obstacles: Sequence[Obstacle] = (),
-               static: StaticSection | None = None, seed: int = 0, max_angle_deg: float = 60.0, margin_px: float = 8.0,
+               static: StaticSection | None = None, seed: int = 0, max_angle_deg: float = 50.0, margin_px: float = 8.0,
                candidates: int = 6000) -> np.ndarray:
     """(k, dof) joint vectors, k <= n (fewer when fewer samples qualify), spread over the
     reachable views of the tag; see the module docstring for what qualifies."""
@@ -85,6 +86,7 @@ def plan_poses(robot: RobotModel, world_from_base: np.ndarray, view: ViewPlan, n
     cam_origin = view.world_from_camera[:3, 3]
     cos_max = math.cos(math.radians(max_angle_deg))
     plate = _plate_points(view.plate_half_m)
+    clearance = np.where(np.linalg.norm(plate, axis=1) < HUB_RADIUS_M, 0.0, PLATE_CLEARANCE_M)
     corners_h = np.c_[plate, np.ones(len(plate))]
     fractions = np.linspace(0.0, 1.0, SEGMENT_SAMPLES, endpoint=False)
     kept_q, kept_f = [], []
@@ -109,7 +111,7 @@ def plan_poses(robot: RobotModel, world_from_base: np.ndarray, view: ViewPlan, n
         ends = pts_world - 0.03 * (pts_world - cam_origin) / np.linalg.norm(pts_world - cam_origin, axis=1, keepdims=True)
         sight = (cam_origin + fractions[:, None, None] * (ends - cam_origin)[None]).reshape(-1, 3)
         own = robot.distance_to_surface(np.vstack([sight, pts_world]), q, world_from_base)
-        if np.any(own[: len(sight)] <= 0.0) or np.any(own[len(sight):] <= PLATE_CLEARANCE_M):
+        if np.any(own[: len(sight)] <= 0.0) or np.any(own[len(sight):] <= clearance):
             continue
         if any(np.any(ob.model.distance_to_surface(np.vstack([sight, pts_world]), ob.q, ob.world_from_base) <= PLATE_CLEARANCE_M)
                for ob in obstacles):
