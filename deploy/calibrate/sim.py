@@ -28,6 +28,10 @@ from services.plc_driver.devices.simtag import FlangeTag
 
 DEFAULT_TAG = TagSpec(tag_id=0, size_m=0.20)  # ~25 px across from the testbed's mounts, ~4 m away
 DEFAULT_TAG_OFFSET_M = 0.045  # the plate's face beyond tool0: clear of the GP4's 40 mm tool stub
+# White border around the tag, in code cells: with one cell, the blur carries the dark scene
+# beyond the plate into the margin and the edge fit reads the square 0.05-0.1 px small
+# (2-3 mm of depth error at 4 m); with two, under 0.015 px (docs/calibration.md).
+DEFAULT_MARGIN_CELLS = 2.0
 
 
 def home_positions(cell: Cell) -> dict[str, np.ndarray]:
@@ -65,7 +69,7 @@ class SimRig:
     """The simulated camera of one sensor and the robot carrying the tag."""
 
     def __init__(self, cell: Cell, sensor_id: str, robot_id: str, tag: TagSpec, flange_from_tag: np.ndarray, *,
-                 world_from_sensor: np.ndarray | None = None, seed: int = 0, decimate: int = 1, margin_cells: float = 1.0):
+                 world_from_sensor: np.ndarray | None = None, seed: int = 0, decimate: int = 1, margin_cells: float = DEFAULT_MARGIN_CELLS):
         truth = cell if world_from_sensor is None else cell_with_sensor_pose(cell, sensor_id, world_from_sensor)
         self.cell = truth
         self.robot_id = robot_id
