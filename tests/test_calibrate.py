@@ -50,6 +50,12 @@ def test_rendered_tag_is_detected_within_a_pixel_of_its_projection(cell):
         assert np.linalg.norm(refined - truth, axis=1).max() < 1.0
         # the edge fit does better than ArUco's corners on average, never much worse
         assert np.linalg.norm(refined - truth, axis=1).mean() <= np.linalg.norm(found - truth, axis=1).mean() + 0.1
+    # same seed, same calls: same images; another seed: other noise
+    again = sim.SimRig(cell, SENSOR, ROBOT, sim.DEFAULT_TAG, flange_from_tag, seed=3)
+    other = sim.SimRig(cell, SENSOR, ROBOT, sim.DEFAULT_TAG, flange_from_tag, seed=4)
+    first = sim.SimRig(cell, SENSOR, ROBOT, sim.DEFAULT_TAG, flange_from_tag, seed=3).capture(qs[0])
+    assert np.array_equal(again.capture(qs[0]), first)
+    assert not np.array_equal(other.capture(qs[0]), first)
 
 
 def test_tag_texture_is_exact_at_a_cell_edge():

@@ -20,7 +20,7 @@ as it does on the simulated device's. Never imports zenoh or a service.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Sequence
 
 import cv2
@@ -186,9 +186,9 @@ def detect_tag(image: np.ndarray, tag_id: int, detector: cv2.aruco.ArucoDetector
 def refine_corners(image: np.ndarray, corners_px: np.ndarray, *, iterations: int = 2, samples_per_side: int = 24) -> np.ndarray:
     """Corners (4, 2) of a tag re-located from its black square's four edges.
 
-    ArUco's corner refinements (sub-pixel, contour, AprilTag) leave 0.3-0.9 px RMS on a tag
-    25-60 px across (measured on the simulated device's images, docs/calibration.md); the edges
-    hold far more information than the corners. Along each side, at ``samples_per_side`` points
+    ArUco's corner refinements (sub-pixel, contour, AprilTag) leave 0.66-0.84 px RMS on a tag
+    ~25 px across, this 0.11 px (the simulated device's images, docs/calibration.md): the
+    edges hold far more information than the corners. Along each side, at ``samples_per_side`` points
     away from its ends, the image is sampled across the edge (bilinear, within half a code
     cell on either side, so inside the one-cell black border and the white margin), the
     sub-pixel crossing of the level halfway between that side's black and white is found, a
@@ -359,7 +359,7 @@ def solve_robust(observations: Sequence[Observation], camera: Camera, tag: TagSp
         bound = max(outlier_floor_px, outlier_factor * float(np.median(rest))) if rest.size else math.inf
         if len(keep) <= min_poses or cal.per_pose_rms_px[worst] <= bound:
             rejected = tuple(sorted(set(range(len(observations))) - set(keep)))
-            return Calibration(**{**cal.__dict__, "rejected": rejected})
+            return replace(cal, rejected=rejected)
         del keep[worst]
 
 

@@ -598,7 +598,8 @@ class SimDevice:
         with ``supersample``² rays per pixel, hidden where the scene is nearer. Then a
         Gaussian defocus blur of ``blur_sigma_px``, shot noise (``full_well`` photo-electrons at
         saturation) and the device's read noise (``noise_sigma``), clipped to 0..1. Same seed,
-        same calls: same images. ``image()`` is unaffected.
+        same calls: same images (it draws from the device's generator, as ``image()`` does;
+        ``image()`` never draws tags).
         """
         if not (exposure > 0 and blur_sigma_px >= 0 and full_well > 0):
             raise ValueError(f"flood_image needs exposure > 0, blur_sigma_px >= 0, full_well > 0; got {exposure}, {blur_sigma_px}, {full_well}")

@@ -37,7 +37,8 @@ class FlangeTag:
     robot: the robot carrying it; frame: the robot frame it is fixed to (``tool0``, the
     flange); flange_from_tag: (4, 4) pose of the tag frame in that frame; tag_id: the
     36h11 code; size_m: side of the black square; margin_cells: white plate border, in cells
-    (a 36h11 tag is 8 cells across, its 6 x 6 code inside a one-cell black border).
+    (a 36h11 tag is 8 cells across, its 6 x 6 code inside a one-cell black border; with one
+    cell of white the blur carries what lies beyond the plate into the margin).
     """
 
     robot: str
@@ -45,7 +46,7 @@ class FlangeTag:
     size_m: float
     flange_from_tag: np.ndarray = field(repr=False)
     frame: str = "tool0"
-    margin_cells: float = 1.0
+    margin_cells: float = 2.0
 
     def __post_init__(self) -> None:
         pose = np.asarray(self.flange_from_tag, dtype=np.float64)
