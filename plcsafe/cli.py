@@ -36,6 +36,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "keys": ("common.signing_cli:main", "make, rotate and revoke the cell's permit and operator signing keys"),
     "view": ("deploy.view.cli:main", "show a running cell in 3D with Rerun (live, or saved to an .rrd file)"),
     "lockstep": ("lab.lockstep:main", "run a scenario in closed loop in virtual time and write the demo's report"),
+    "calibrate": ("deploy.calibrate.cli:main", "calibrate a PLC's pose with an AprilTag on a robot's flange"),
 }
 
 # plcsafe bench <name> -> (target, one-line help); every benchmark prints JSON with --json
@@ -55,6 +56,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "coverage": ("lab.coverage:main", "approaches from every side in closed loop: in time, late, missed"),
     "congestion": ("lab.bench.congestion:main", "safety latency beside a slow subscriber on a state key"),
     "faults": ("lab.faults.bench:main", "faults injected into the running cell: time to rest, recovery, incidents"),
+    "calibrate": ("lab.bench.calibrate:main", "eye-on-base calibration error against the simulator's truth"),
 }
 
 
