@@ -615,9 +615,13 @@ def _draw_scene(ax: Any, scene: StopScene) -> None:
     for sensor, verts, tris, rgb in scene.curtains:
         polys, colors = [], []
         for t in tris:
+            if not np.isfinite(verts[t]).all():
+                continue  # a column with the laser off has no surface
             clipped = clip_polygon_to_box(verts[t], lo, hi)
-            if len(clipped) >= 3:
-                polys.append(clipped)
+            # fanned into triangles: polygons of unequal length make matplotlib pad its face array
+            # with uninitialised values, which its autoscaling then reads (NaN axis limits at random)
+            for k in range(1, len(clipped) - 1):
+                polys.append(np.stack([clipped[0], clipped[k], clipped[k + 1]]))
                 colors.append(_rgb(rgb[t[0]], 0.28))
         if polys:
             ax.add_collection3d(Poly3DCollection(polys, facecolors=colors, edgecolor="none"))
