@@ -60,12 +60,25 @@ def test_a_reach_from_the_sensors_side_is_stopped_in_time_and_one_from_the_far_s
 def test_the_far_mounts_of_the_four_plc_cell_keep_the_program_in_view():
     """testbed-4plc's far sensors are the near ones turned 180 deg about their workstation: over
     the arms' program at speed nothing is flagged, cut off at the image edge or on the sheet."""
+    cell = load_cell("testbed-4plc")
+    assert sensors_for(cell, "gp4-a1") == ["plc-blue", "plc-blue-far"]
+    _assert_program_in_view(cell, ("plc-blue-far", "plc-red-far"))
+
+
+def test_the_gap_and_end_mounts_keep_the_program_in_view():
+    """testbed-6plc adds the near mounts turned 90 deg towards the gap, testbed-8plc those
+    turned the other way, to the end walls: each keeps the program in view as the near ones."""
+    six, eight = load_cell("testbed-6plc"), load_cell("testbed-8plc")
+    assert sensors_for(six, "gp4-b2") == ["plc-red", "plc-red-far", "plc-red-gap"]
+    assert len(sensors_for(eight, "gp4-a1")) == 4
+    _assert_program_in_view(eight, ("plc-blue-gap", "plc-red-gap", "plc-blue-end", "plc-red-end"))
+
+
+def _assert_program_in_view(cell, sensors):
     from services.curtain_planner.core import CurtainPlanner, JointSample
     from services.testbed_sim.core import build_trajectory
 
-    cell = load_cell("testbed-4plc")
-    assert sensors_for(cell, "gp4-a1") == ["plc-blue", "plc-blue-far"]
-    for sid in ("plc-blue-far", "plc-red-far"):
+    for sid in sensors:
         planner = CurtainPlanner.from_cell(cell, sid)
         a, b = cell.sensor(sid).reference.columns
         trajs = {r: build_trajectory(cell.robot_models[r]) for r in planner.robot_ids}
