@@ -315,12 +315,9 @@ class SafetyCurtain(Message):
     feasible: bool = Field(description="the galvo can follow this curtain as planned")
     target_capture_ns: int = Field(0, ge=0, description="capture time the robots' poses were predicted for, ns")
     flagged_robots: list[str] = Field(default_factory=list, description="robots with stale/invalid joints: no curtain, stop")
-    robot_margins_m: list[float] = Field(default_factory=list, description="per robot (as robots), the margin its hull was grown by, m; empty = margin_m for every robot")
 
     @model_validator(mode="after")
     def _consistent(self) -> "SafetyCurtain":
-        if self.robot_margins_m and (len(self.robot_margins_m) != len(self.robots) or not all(math.isfinite(m) and m >= 0 for m in self.robot_margins_m)):
-            raise _ArrayError(FieldTypeError, "robot_margins_m must have one finite margin >= 0 per robot, or none", "robot_margins_m")
         if self.owners.shape != self.ranges_m.shape:
             raise _ArrayError(ArrayShapeError, f"owners {list(self.owners.shape)} vs ranges_m {list(self.ranges_m.shape)}", "owners")
         if len(self.joint_stamps_ns) != len(self.robots):

@@ -199,43 +199,6 @@ def test_a_larger_curtain_margin_widens_the_protective_distance():
     assert "gp4-a1" in arb.threatened("plc-blue", det, clock.now)
 
 
-def _in_a2_zone_only() -> np.ndarray:
-    """A point inside gp4-a2's stationary zone and more than that zone + 0.3 m from gp4-a1, in
-    3D and in plc-blue's projection (where its curtain is grown), though within 1.0 m of it."""
-    cell = base_cell()
-    zone = default_margin_m(cell, "gp4-a1", 1 / 60)
-    grid = np.stack(np.meshgrid(np.arange(3.0, 4.61, 0.05), np.arange(2.35, 3.56, 0.1), np.arange(0.8, 2.21, 0.1), indexing="ij"), -1).reshape(-1, 3)
-    d_a1, d_a2 = distance("gp4-a1", grid), distance("gp4-a2", grid)
-    ok = (d_a2 < zone - 0.1) & (d_a1 > zone + 0.3) & (projected_hull_distance("plc-blue", "gp4-a1", grid) > zone + 0.3) & (d_a1 < 1.0)
-    assert ok.any()
-    return grid[ok][np.argmin(d_a2[ok])]
-
-
-def test_a_hit_in_a_fast_neighbours_margin_only_does_not_stop_this_robot():
-    """The curtain's largest margin is the fast arm's: mapped with it, a hit on the fast arm's
-    curtain stopped its slow neighbour too (false stops in ``plcsafe bench coverage``). Each
-    robot is threatened within its own margin: the fast one stops, the slow one runs on."""
-    point = _in_a2_zone_only()
-    det = lambda c: detection("plc-blue", 99, c.now, [point], owners=[-1])  # noqa: E731 - by distance alone
-    clock = running(Clock())
-    arb = clock.arbiter
-    arb.on_curtain(curtain("plc-blue", clock.now, margin_m=1.0), clock.now)  # no per-robot margins: the largest for both
-    assert sorted(arb.threatened("plc-blue", det(clock), clock.now)) == ["gp4-a1", "gp4-a2"]
-    arb.on_curtain(curtain("plc-blue", clock.now, margin_m=1.0, robot_margins_m=[0.62, 1.0]), clock.now)  # gp4-a2 fast
-    assert list(arb.threatened("plc-blue", det(clock), clock.now)) == ["gp4-a2"]
-    clock.frames(10, hits={"plc-blue": np.array([point])}, owners={"plc-blue": [-1]})
-    assert only_stopped(clock, ["gp4-a2"])
-
-
-def test_a_robot_is_still_threatened_within_its_own_larger_margin():
-    clock = running(Clock())
-    arb = clock.arbiter
-    point = _in_a2_zone_only()
-    det = detection("plc-blue", 99, clock.now, [point], owners=[-1])
-    arb.on_curtain(curtain("plc-blue", clock.now, margin_m=1.0, robot_margins_m=[1.0, 0.62]), clock.now)  # gp4-a1 fast
-    assert sorted(arb.threatened("plc-blue", det, clock.now)) == ["gp4-a1", "gp4-a2"]
-
-
 def test_hits_follow_the_robot_through_its_joints():
     clock = running(Clock())
     arb = clock.arbiter

@@ -137,14 +137,13 @@ def health(sensor: str, now_ns: int, fault: Optional[str] = None, device: str = 
     return Health(stamp_ns=now_ns, seq=0, sensor=sensor, device=device, last_reference_ns=now_ns, fault=fault, **values)
 
 
-def curtain(sensor: str, now_ns: int, margin_m: float = 0.6, flagged: Iterable[str] = (), robot_margins_m: Iterable[float] = ()) -> SafetyCurtain:
+def curtain(sensor: str, now_ns: int, margin_m: float = 0.6, flagged: Iterable[str] = ()) -> SafetyCurtain:
     cell = base_cell()
     robots = list(cell.sensor(sensor).guards)
     w = 8
     return SafetyCurtain(
         stamp_ns=now_ns, seq=0, sensor=sensor, ranges_m=np.full(w, 2.5, dtype=np.float32), owners=np.zeros(w, dtype=np.int16),
         robots=robots, joint_stamps_ns=[now_ns] * len(robots), margin_m=margin_m, plan_ns=1000, feasible=True, flagged_robots=list(flagged),
-        robot_margins_m=list(robot_margins_m),
     )
 
 

@@ -391,23 +391,6 @@ def test_stale_joints_flag_one_robot_and_the_other_keeps_its_curtain():
     assert np.any(plan.owners == 0)
 
 
-def test_the_curtain_message_carries_each_robots_own_margin():
-    """A moving arm beside a still one: each hull grown by its own margin, and the message says
-    so per robot (the arbiter maps a hit to a robot within that robot's margin)."""
-    from services.curtain_planner.core import curtain_message
-
-    planner = CurtainPlanner.from_cell(CELL, "plc-blue")
-    q = np.array([0.2, 0.3, 0.1, 0.0, 0.5, 0.0])
-    moving = {"gp4-a1": still(GP4, q, qdot=np.array([2.0, 1.0, 1.0, 0.0, 0.0, 0.0])), "gp4-a2": still(GP4, q)}
-    plan = planner.plan(moving, NOW_NS)
-    msg = curtain_message("plc-blue", plan, 1, NOW_NS)
-    own = [m.total_m for m in plan.margins]
-    assert msg.robot_margins_m == pytest.approx(own) and own[0] > own[1] + 0.1
-    assert msg.margin_m == pytest.approx(max(own))
-    stale = planner.plan({"gp4-a1": moving["gp4-a1"]}, NOW_NS)  # gp4-a2 flagged: the largest
-    assert curtain_message("plc-blue", stale, 2, NOW_NS).robot_margins_m == pytest.approx([own[0], own[0]])
-
-
 @pytest.mark.parametrize(
     "names, position, velocity, why",
     [

@@ -130,17 +130,6 @@ class CurtainPlan:
         return max((m.total_m for m in self.margins if m is not None), default=0.0)
 
     @property
-    def robot_margins_m(self) -> list[float]:
-        """Per robot, the margin its hull was grown by: the arbiter maps a hit to a robot within
-        that robot's own margin, not the largest (a slow arm beside a fast one is not stopped for
-        a hit on the fast one's curtain). A robot flagged before its margin, and every robot of a
-        curtain reporting a farther margin (planar), gets ``margin_m``."""
-        if self.reported_margin_m is not None:
-            return [self.reported_margin_m] * len(self.robots)
-        largest = self.margin_m
-        return [largest if m is None else m.total_m for m in self.margins]
-
-    @property
     def flagged_robots(self) -> list[str]:
         return [r for r in self.robots if r in self.flagged]
 
@@ -403,5 +392,4 @@ def curtain_message(sensor_id: str, plan: CurtainPlan, seq: int, stamp_ns: int) 
         feasible=bool(plan.feasible),
         target_capture_ns=int(plan.target_capture_ns),
         flagged_robots=plan.flagged_robots,
-        robot_margins_m=[float(m) for m in plan.robot_margins_m],
     )

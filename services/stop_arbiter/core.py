@@ -186,8 +186,7 @@ class _Sensor:
     last_detection_ns: Optional[int] = None
     last_capture_ns: int = -1
     last_safety_ns: Optional[int] = None
-    margin_m: Optional[float] = None  # the latest curtain's largest margin
-    robot_margins_m: dict[str, float] = field(default_factory=dict)  # the latest curtain's margin per robot (empty: margin_m for all)
+    margin_m: Optional[float] = None
     alive: dict[str, bool] = field(default_factory=lambda: {s: False for s in WATCHED_SERVICES})
     rot_t: np.ndarray = field(init=False)  # world point @ rot_t + trans = point in the sensor frame
     trans: np.ndarray = field(init=False)
@@ -493,7 +492,6 @@ class Arbiter:
             log.warning("curtain of unknown sensor %r ignored", curtain.sensor)
             return Actions()
         sensor.margin_m = float(curtain.margin_m)
-        sensor.robot_margins_m = dict(zip(curtain.robots, map(float, curtain.robot_margins_m)))
         robots = [self.robots[r] for r in sensor.guards]
         for robot in robots:
             self._clear(robot, StopCause.DECODE_ERROR, sensor.id, sensor.keys["curtain"])
@@ -666,7 +664,7 @@ class Arbiter:
         (robots no hit threatens are absent).
 
         With fresh joints, a hit threatens a robot when it lies within the protective distance
-        ``reach`` = the robot's curtain margin (``_margin``) + half the curtain thickness at the hit's depth + position
+        ``reach`` = curtain margin + half the curtain thickness at the hit's depth + position
         uncertainty + mapping tolerance of the robot, measured the way the curtain is built: to
         the prism swept along the sensor's y axis, over the robot's y extent, by the convex hull
         of its x-z projection (the planner grows exactly that hull by the margin). The prism
@@ -702,7 +700,8 @@ class Arbiter:
             if self._fresh_q(robot, now_ns) is None:
                 continue
             fresh[r] = True
-            reach[r] = self._margin(robot, sensor) + slack + robot.model.sampling_error_m
+            margin = sensor.margin_m if sensor.margin_m is not None else robot.default_margin_m[sensor.id]
+            reach[r] = margin + slack + robot.model.sampling_error_m
             y_min[r], y_max[r], planes[r] = self._footprint(robot, sensor)
         masks = np.empty((n, k), dtype=np.bool_)
         model = sensor.model
@@ -718,16 +717,6 @@ class Arbiter:
                 self._last_unmapped_log = t
                 log.info("%s frame %d: %d hit(s) far from every guarded robot, not a threat (%d so far)", det.sensor, det.frame_seq, unmapped, self.unmapped_hits)
         return out
-
-    @staticmethod
-    def _margin(robot: _Robot, sensor: _Sensor) -> float:
-        """The margin the sensor's latest curtain grew this robot's hull by: its own when the
-        curtain says (``robot_margins_m``), else the curtain's largest; the robot's stationary
-        margin until a curtain arrived. A slow arm beside a fast one is threatened within its
-        own margin, not the fast one's: a hit on the fast arm's curtain does not stop it."""
-        if sensor.margin_m is None:
-            return robot.default_margin_m[sensor.id]
-        return sensor.robot_margins_m.get(robot.id, sensor.margin_m)
 
     def _footprint(self, robot: _Robot, sensor: _Sensor) -> tuple[float, float, np.ndarray]:
         """:func:`_footprint_at` the robot's latest joints, cached per joint message."""
