@@ -21,7 +21,7 @@ service is ready:
 The probe session runs under SCHED_FIFO (priority 29, when allowed), so that its own
 scheduling does not pass for the cell's.
 
-Beside each run a :class:`common.stallprobe.StallProbe` reports the machine's own stalls, and
+Beside each run a :class:`lab.stallprobe.StallProbe` reports the machine's own stalls, and
 the report carries the machine-speed probe (``lab.probe.probe_record``). The recorder's own
 figures (messages, drops, deepest queue, longest lag, file size) come from its log line.
 """
@@ -40,7 +40,7 @@ import numpy as np
 from common.bus import Bus, free_loopback_port, loopback
 from common.config import load_cell
 from common.messages import Detection, Permit
-from common.stallprobe import StallProbe
+from lab.stallprobe import StallProbe
 from deploy.demo import ONE_MACHINE_SAFETY, Run, demo_stack_text, derive_cell, resolve_scenario
 from lab.probe import probe_record
 

@@ -10,7 +10,7 @@ minus the stamp taken when the publisher built the message, one machine, one clo
 ``--rounds`` alternations of two phases of ``--seconds`` each: without, then with a slow
 subscriber process whose callback takes ``--slow-ms`` per state message. Prints the safety
 path's p50/p99/max in each (pooled over the rounds), and ``ratio`` = p99 with / p99 without
-(target <= 2), beside the machine-speed probe and a :class:`common.stallprobe.StallProbe`'s
+(target <= 2), beside the machine-speed probe and a :class:`lab.stallprobe.StallProbe`'s
 count of the machine's own stalls (with the p99 of the samples that overlapped none). The
 publisher reports what its state sender dropped (a full queue) at exit. ``--inline``
 publishes as the services did before the runtime (both puts from the loop's thread, one
@@ -66,7 +66,7 @@ class CongestionPublisher(Service):
         """The next pair, the safety message stamped stamp_ns (when it is built)."""
         self.seq += 1
         det = Detection(
-            stamp_ns=stamp_ns, seq=self.seq, sensor="s1", frame_seq=self.seq, curtain_seq=self.seq, capture_ns=now_ns,
+            stamp_ns=stamp_ns, seq=self.seq, sensor="s1", device="sim", frame_seq=self.seq, curtain_seq=self.seq, capture_ns=now_ns,
             kind="safety", points_world=self._points, intensities=np.zeros(SAFETY_POINTS, np.float32),
             owners=np.zeros(SAFETY_POINTS, np.int16), robots=["r1"], curtain_age_ns=0, healthy=True,
         )
@@ -202,7 +202,7 @@ def run_bench(seconds: float, rounds: int, rate_hz: float, state_kb: int, state_
     that the machine's drifting load falls on both alike); samples pooled per condition."""
     import zenoh
 
-    from common.stallprobe import StallProbe
+    from lab.stallprobe import StallProbe
     from lab.probe import probe_record
 
     port = free_loopback_port()
