@@ -17,7 +17,6 @@ import json
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 
@@ -30,6 +29,7 @@ from deploy.demo import ONE_MACHINE_SAFETY, REPO, SCENARIOS, Run, demo_stack_tex
 from deploy.observe import Observer, scenario_actor_kinds
 from deploy.report import Recording, detections_per_actor
 from lab.record import read_recording
+from test_e2e import _pump_until
 
 CELL = load_cell("testbed")
 SENSORS = [s.id for s in CELL.sensors]
@@ -37,13 +37,6 @@ SCENARIO = SCENARIOS / "walk.toml"
 EDGE_NS = 500_000_000  # detections this close to the live window's ends are left out of comparisons
 
 
-def _pump_until(obs: Observer, pred, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        obs.pump(0.05)
-        if pred():
-            return True
-    return pred()
 
 
 @pytest.fixture(scope="module")
