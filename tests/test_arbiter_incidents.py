@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
+import pytest
 
 from common.messages import Incident
 from services.stop_arbiter.incidents import IncidentLog, IncidentWriter, read_incidents, read_lines
@@ -65,17 +67,13 @@ def test_the_writer_publishes_each_incident_only_once_it_is_on_disk_in_order(tmp
     assert read_incidents(path)["main-gp4-a1-0"]["robot_stopped_ns"] == 5
 
 
+@pytest.mark.skipif(os.geteuid() != 0, reason="mounting a tmpfs needs root")
 def test_a_full_disk_loses_no_record_the_writer_holds_them_until_space_returns(tmp_path):
     """On a real full filesystem (a 64 KiB tmpfs): the lines that fail stay in memory, in order,
     the incidents are still published, and all are on disk once space is freed."""
-    import os
     import subprocess
     import time
 
-    import pytest
-
-    if os.geteuid() != 0:
-        pytest.skip("mounting a tmpfs needs root")
     mnt = tmp_path / "fs"
     mnt.mkdir()
     subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mnt)], check=True)

@@ -24,10 +24,11 @@ from lab.faults.rows import FaultSpec
 pytestmark = pytest.mark.subprocess
 
 
+NO_NAMESPACES = HostNamespace.available()  # None where namespaces can be made (root, ip netns)
+
+
+@pytest.mark.skipif(NO_NAMESPACES is not None, reason=NO_NAMESPACES or "")
 def test_driver_kill_and_a_full_incident_disk(tmp_path):
-    why = HostNamespace.available()
-    if why:
-        pytest.skip(why)
     with FaultCell(tmp_path / "cell", subnet="10.231.78.0") as fc:
         bench = Bench(fc, hold_s=1.0, recover_s=60.0)
         spec = FaultSpec("SIGKILL driver", A, bench.b.stop(bench.b.detections_s), "stale detections")
