@@ -332,6 +332,18 @@ def main(argv: list[str]) -> int:
     schedule = cell.sensors[0].schedule
     safety_share = schedule.count("safety") / len(schedule)
     joint_budget_s = cell.safety.joint_timeout_s if args.cell_budgets else ONE_MACHINE_SAFETY["joint_timeout_s"]
+    def check(phase: str, at, from_ns: int):
+        """Measure what the observer saw since from_ns at load ``at``, decide, and keep the attempt."""
+        measured = measure_warmup(obs.rec, from_ns, time.time_ns(), world_wanted_hz=WORLD_RATE_HZ, safety_share=safety_share,
+                                  fps=at.fps, joint_budget_s=joint_budget_s)
+        decision = decide(at, measured, loads)
+        attempts.append((phase, decision, measured))
+        return decision
+
+    def lower(decision) -> bool:
+        """Whether to restart at the decision's lower load (adapting, and checks left)."""
+        return decision.next is not None and not args.no_adapt and len(attempts) < MAX_WARMUPS
+
     while True:
         port = free_loopback_port()
         run_dir = out_dir if not attempts else out_dir / f"after-check-{len(attempts)}"
@@ -360,12 +372,9 @@ def main(argv: list[str]) -> int:
                 t_end = time.monotonic() + duration_s
                 _watch(obs, console, live_view, time.monotonic() + WARMUP_S, "warm-up")
                 obs.catch_up(time.time_ns())
-                warm = measure_warmup(obs.rec, t0_ns + int(1e9), time.time_ns(), world_wanted_hz=WORLD_RATE_HZ, safety_share=safety_share,
-                                      fps=load.fps, joint_budget_s=joint_budget_s)
-                decision = decide(load, warm, loads)
-                attempts.append(("warm-up", decision, warm))
+                decision = check("warm-up", load, t0_ns + int(1e9))
                 console.print(f"warm-up at {load.text()}: {decision.why}")
-                if decision.next is not None and not args.no_adapt and len(attempts) < MAX_WARMUPS:
+                if lower(decision):
                     load = decision.next
                     continue
                 warm_end_ns = time.time_ns()
@@ -374,12 +383,9 @@ def main(argv: list[str]) -> int:
                 # the run kept up where it mattered unless an intrusion found its robot stopped by a watchdog
                 lost = intrusions_lost_to_watchdogs(obs.rec)
                 if lost:
-                    during = measure_warmup(obs.rec, warm_end_ns, time.time_ns(), world_wanted_hz=WORLD_RATE_HZ, safety_share=safety_share,
-                                            fps=load.fps, joint_budget_s=joint_budget_s)
-                    decision = decide(load, during, loads)
-                    attempts.append(("run", decision, during))
+                    decision = check("run", load, warm_end_ns)
                     console.print(f"the run at {load.text()}: intrusions of {', '.join(lost)} found their robots stopped by watchdogs; {decision.why}")
-                    if decision.next is not None and not args.no_adapt and len(attempts) < MAX_WARMUPS:
+                    if lower(decision):
                         load = decision.next
                         continue
                 obs.rec.notes.append("observer: " + (f"caught up {behind_s:.1f} s after the observation window" if behind_s is not None
@@ -400,7 +406,7 @@ def main(argv: list[str]) -> int:
     if view_rc:
         obs.rec.notes.append(f"view: plcsafe view exited with {view_rc} (log: run/logs/view.log)")
     obs.rec.notes.append(f"cell {cell_path.name}" + ("" if args.cell_budgets else f", watchdog budgets for one machine: {ONE_MACHINE_SAFETY}")
-                         + f"; SCHED_FIFO: " + ("no" if args.no_realtime else f"yes, on CPUs {rt_cpus or 'all'} (the simulator at nice {SIM_NICE})")
+                         + "; SCHED_FIFO: " + ("no" if args.no_realtime else f"yes, on CPUs {rt_cpus or 'all'} (the simulator at nice {SIM_NICE})")
                          + f"; bus: {'plain TCP (--insecure)' if args.insecure else 'mTLS + access control, CA made for the run'}"
                          + (f"; on ROS 2 through plcsafe ros2-bridge: {', '.join(args.ros2)}" if args.ros2 else ""))
     report = write_report(obs.rec, out_dir)
