@@ -8,10 +8,21 @@ from __future__ import annotations
 
 import time
 
+import os
+
 import pytest
 import zenoh
+from hypothesis import settings
 
 from common.bus import ZenohOptions, free_loopback_port, loopback, zenoh_config
+
+
+# The suite's property tests draw the same examples on every run ("ci", the default), so `make
+# test` on a commit passes or fails the same way every time; HYPOTHESIS_PROFILE=explore draws
+# new random examples on each run, to hunt for the cases the fixed ones miss.
+settings.register_profile("ci", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
 def free_port() -> int:

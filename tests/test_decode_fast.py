@@ -80,7 +80,7 @@ def _mutated_array(draw, wire):
     if what == "dtype":
         wire["dtype"] = draw(st.sampled_from(["<f4", "<f8", ">f4", "=f4", "<i2", ">i2", "<i4", "|u1", "f4", 4, None]))
     elif what == "shape":
-        shape = list(wire["shape"])
+        shape = list(wire["shape"]) if isinstance(wire["shape"], (list, tuple)) else []  # a replaced map's shape may be anything
         wire["shape"] = draw(st.one_of(
             st.just(shape[::-1]), st.just(shape + [1]), st.just(shape[:-1]),
             st.lists(st.one_of(st.integers(-2, 6), st.booleans(), st.floats(0, 3)), max_size=3),
