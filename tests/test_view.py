@@ -238,3 +238,21 @@ def test_plcsafe_view_saves_what_it_hears_on_the_bus(router, tmp_path):
 def test_view_needs_somewhere_to_show_it():
     out = subprocess.run([sys.executable, "-m", "plcsafe", "view", "--cell", "testbed"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "--save" in out.stderr
+
+
+def test_rerun_analytics_are_switched_off_for_a_new_user_and_a_users_choice_is_kept(tmp_path, monkeypatch):
+    import json
+
+    from deploy.view.cli import rerun_analytics_off
+
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "new"))
+    rerun_analytics_off()
+    config = tmp_path / "new" / "rerun" / "analytics.json"
+    assert json.loads(config.read_text())["analytics_enabled"] is False
+
+    chosen = tmp_path / "chose" / "rerun" / "analytics.json"
+    chosen.parent.mkdir(parents=True)
+    chosen.write_text(json.dumps({"analytics_enabled": True}))
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "chose"))
+    rerun_analytics_off()
+    assert json.loads(chosen.read_text()) == {"analytics_enabled": True}

@@ -34,6 +34,21 @@ def rerun_viewer() -> str:
     return str(exe) if exe.is_file() else "rerun"
 
 
+def rerun_analytics_off() -> None:
+    """Rerun's viewer and SDK send anonymous usage data to Rerun's servers unless the user's
+    Rerun config says not to; a cell's network has no business talking to the internet. For a
+    user with no Rerun analytics config yet, write one with analytics off (what
+    ``rerun analytics disable`` does) before Rerun starts; a choice the user made is kept."""
+    config = Path(os.environ.get("XDG_CONFIG_HOME") or Path.home() / ".config") / "rerun" / "analytics.json"
+    if config.exists():
+        return
+    try:
+        subprocess.run([rerun_viewer(), "analytics", "disable"], check=True, capture_output=True, timeout=60)
+        log.info("Rerun's usage analytics switched off for this user (%s)", config)
+    except (OSError, subprocess.SubprocessError) as exc:
+        log.warning("could not switch off Rerun's usage analytics (%s): run `rerun analytics disable`", exc)
+
+
 # The viewer listens for SDK connections; only ever on loopback (its default is every interface).
 VIEWER_BIND = ["--bind", "127.0.0.1"]
 
@@ -140,6 +155,7 @@ def main(argv: list[str]) -> int:
     add_common_args(ap, realtime=False)
     args = ap.parse_args(argv)
     setup_logging(args.log_level)
+    rerun_analytics_off()
     if args.screenshot is not None and args.open is None:
         raise UsageError("--screenshot needs --open FILE.rrd")
     if args.open is not None:
