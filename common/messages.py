@@ -219,6 +219,9 @@ class Message(BaseModel):
 
     SCHEMA: ClassVar[str] = ""
     MAX_BYTES: ClassVar[int] = _SAFETY_MAX_BYTES
+    # seq counts up by one per message, so a gap between two is a lost message; False where seq
+    # is only strictly increasing (a signed message's seq is the wall clock in ns).
+    SEQ_STEP_ONE: ClassVar[bool] = True
 
     stamp_ns: int = Field(ge=0, description="wall-clock time of publication, ns")
     seq: int = Field(ge=0, description="per-publisher sequence number")
@@ -292,6 +295,7 @@ class Permit(Message):
     and valid_until_ns in the future: loss of signal is a stop."""
 
     SCHEMA: ClassVar[str] = "plcsafe/Permit@2"
+    SEQ_STEP_ONE: ClassVar[bool] = False  # seq = max(last + 1, now_ns): common.signing.next_seq
     robot: str
     allowed: bool
     reason: str = Field(description="why (not) running, for people; not signed: never act on it")
@@ -517,6 +521,7 @@ class ResetRequest(Message):
     """An operator's request to resume a robot under manual-reset policy."""
 
     SCHEMA: ClassVar[str] = "plcsafe/ResetRequest@2"
+    SEQ_STEP_ONE: ClassVar[bool] = False  # seq = the stamp
     robot: str
     operator: str = Field(min_length=1)
     key_id: str = Field(pattern=r"^[0-9a-f]{16}$", description="id of the operator's key that signed it")

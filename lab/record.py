@@ -51,6 +51,7 @@ from typing import Any, Callable, Iterable, Iterator
 import msgpack
 
 from common.errors import DecodeError
+from common import messages as msgs
 from common.messages import REGISTRY, Incident, decode, json_schema
 
 log = logging.getLogger("plcsafe.record")
@@ -60,9 +61,9 @@ SCHEMA_ENCODING = "jsonschema"
 CHUNK_BYTES = 2 << 20
 STATS_PERIOD_S = 10.0
 # The QoS each message type is published with (by its service): play uses the same.
-_BULK_SCHEMAS = {"plcsafe/Frame@1", "plcsafe/RawFrame@1", "plcsafe/Cloud@1"}
-_SAFETY_SCHEMAS = {"plcsafe/JointState@1", "plcsafe/SafetyCurtain@1", "plcsafe/Detection@1", "plcsafe/Permit@1",
-                   "plcsafe/ResetRequest@1", "plcsafe/ResetReply@1"}
+# (From the classes: the schema strings carry versions, which a copied literal would miss.)
+_BULK_SCHEMAS = {c.SCHEMA for c in (msgs.Frame, msgs.RawFrame, msgs.Cloud)}
+_SAFETY_SCHEMAS = {c.SCHEMA for c in (msgs.JointState, msgs.SafetyCurtain, msgs.Detection, msgs.Permit, msgs.ResetRequest, msgs.ResetReply)}
 
 
 def peek(payload: bytes) -> tuple[str | None, int, int]:
@@ -338,7 +339,8 @@ class Recorder:
             st.not_plcsafe += 1
         else:
             last = self._last_seq.get(key)
-            if last is not None and seq > last + 1:
+            cls = REGISTRY.get(schema)
+            if last is not None and seq > last + 1 and (cls is None or cls.SEQ_STEP_ONE):
                 st.seq_gaps += seq - last - 1
                 st.gaps_by_key[key] = st.gaps_by_key.get(key, 0) + seq - last - 1
             self._last_seq[key] = seq

@@ -177,3 +177,36 @@ def test_a_stuck_writer_never_holds_up_a_publisher_and_the_losses_are_counted(ro
         stats = rec.stop()
     assert stuck.seqs[-1] == 2999 and len(stuck.seqs) < 3000  # the oldest went when the ring was full
     assert stats.seq_gaps == 2999 - stuck.seqs[0] - (len(stuck.seqs) - 1) > 0
+
+
+def test_a_signed_messages_clock_sequence_is_not_counted_as_lost_messages(router_port):
+    """A Permit's seq is the arbiter's wall clock in ns (common.signing.next_seq): strictly
+    increasing, never contiguous; the recorder counts seq gaps only where seq steps by one."""
+    from common.signing import SigningKey, next_seq, sign_permit
+
+    key = SigningKey.generate()
+    with zenoh.open(zenoh_config(router_port.client())) as rs, zenoh.open(zenoh_config(router_port.client())) as ps:
+        rec = start_recorder(rs, K.everything, out=None)
+        pub_p = ps.declare_publisher(K.permit("gp4-a1"), **STATE)
+        pub_h = ps.declare_publisher(K.health("plc-blue"), **STATE)
+        _wait_matching(pub_p)
+        seq = 0
+        for i in range(20):
+            now = time.time_ns()
+            seq = next_seq(seq, now)
+            pub_p.put(encode(sign_permit(key, CELL.name, stamp_ns=now, seq=seq, robot="gp4-a1", allowed=False, reason="test", valid_until_ns=now + 60_000_000)))
+            pub_h.put(health(2 * i, now))  # every other health seq: 19 messages lost
+            time.sleep(0.002)
+        deadline = time.monotonic() + 10
+        while rec.stats.written < 40 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        stats = rec.stop()
+    assert stats.written == 40
+    assert stats.gaps_by_key == {K.health("plc-blue"): 19} and stats.seq_gaps == 19
+
+
+def test_play_sends_every_current_schema_with_the_qos_its_service_uses():
+    from common.messages import REGISTRY
+    from lab.record import _BULK_SCHEMAS, _SAFETY_SCHEMAS
+
+    assert _BULK_SCHEMAS | _SAFETY_SCHEMAS <= set(REGISTRY)  # no stale schema version left behind
