@@ -233,7 +233,7 @@ DeviceKind = Literal["sim", "replay", "hardware"]
 StopCauseName = Literal[
     "intrusion", "stale_detections", "no_safety_frames", "health_fault", "liveliness",
     "curtain_stale", "uncovered", "curtain_flagged", "decode_error", "joints", "unguarded",
-    "simulated_device",
+    "simulated_device", "arbiter_stalled", "arbiter_restart",
 ]
 
 
@@ -253,6 +253,8 @@ class StopCause(StrEnum):
     JOINTS = "joints"  # no, stale or invalid joints
     UNGUARDED = "unguarded"  # no sensor of the cell guards the robot
     SIMULATED_DEVICE = "simulated_device"  # a guarding sensor's frames come from a simulated device in a real cell
+    ARBITER_STALLED = "arbiter_stalled"  # the arbiter itself did not run for longer than the permit timeout + stopping time: the robot came to rest
+    ARBITER_RESTART = "arbiter_restart"  # the previous arbiter run ended without a clean exit while the robot was permitted
 
 
 if {c.value for c in StopCause} != set(get_args(StopCauseName)):

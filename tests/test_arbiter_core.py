@@ -724,3 +724,52 @@ def test_a_simulated_device_never_vouches_for_a_real_cell():
 def test_a_simulated_cell_accepts_simulated_devices():
     clock = running(Clock())
     assert clock.cell.simulated and all(clock.permitted().values())
+
+
+# ------------------------------------------------------------------ the arbiter's own stalls and deaths
+
+
+def test_a_stall_the_robots_came_to_rest_in_stops_them_with_an_incident_and_resumes_as_after_any_stop():
+    clock = running(Clock())
+    arb = clock.arbiter
+    s = clock.cell.safety
+    rest_ns = int((s.permit_timeout_s + s.robot_stopping_time_s) * 1e9)
+    arb._last_call_ns = clock.now  # the node calls check_stall before every event; the Clock does not
+    assert not arb.check_stall(clock.now + rest_ns - 1_000_000)  # a shorter gap only slowed them: nothing
+    assert all(clock.permitted().values())
+    t = clock.now + rest_ns - 1_000_000
+    acts = arb.check_stall(t + rest_ns + 1_000_000)
+    assert sorted(p.robot for p in acts.permits) == sorted(ALL) and not any(p.allowed for p in acts.permits)
+    assert sorted(i.robot for i in acts.incidents) == sorted(ALL)
+    assert {i.cause for i in acts.incidents} == {StopCause.ARBITER_STALLED} and "did not run for" in acts.incidents[0].detail
+    clock.now = t + rest_ns + 1_000_000
+    assert not arb.causes_of("gp4-a1")  # the stall is over once noticed; the stop stands
+    clock.report_stopped()
+    clock.frames(clock.cell.safety.resume_clear_frames)
+    assert all(clock.permitted().values())
+
+
+def test_a_stall_under_manual_reset_waits_for_a_reset():
+    clock = running(Clock(cell_variant(robots={"gp4-a1": {"resume": "manual"}})))
+    arb = clock.arbiter
+    s = clock.cell.safety
+    arb._last_call_ns = clock.now
+    clock.now += int((s.permit_timeout_s + s.robot_stopping_time_s) * 1e9) + 1_000_000
+    assert len(arb.check_stall(clock.now).incidents) == 4
+    clock.report_stopped()
+    clock.frames(60)
+    assert only_stopped(clock, ["gp4-a1"]) and arb.blocking("gp4-a1", clock.now) == "awaiting manual reset"
+    assert arb.on_reset(reset("gp4-a1", clock.now), clock.now).replies[0].accepted and all(clock.permitted().values())
+
+
+def test_an_unclean_restart_records_a_stop_of_every_robot_permitted_when_the_previous_run_died():
+    clock = Clock()
+    alive_ns = clock.now - 3_000_000_000
+    previous = {"arbiter_id": "main", "pid": 123, "started_ns": alive_ns - 10**10, "alive_ns": alive_ns, "running": ["gp4-a1", "gp4-b2", "gp4-zz"], "clean": False}
+    acts = clock.arbiter.on_unclean_restart(previous, clock.now)
+    assert [i.robot for i in acts.incidents] == ["gp4-a1", "gp4-b2"] and not acts.permits
+    first = acts.incidents[0]
+    assert first.cause == StopCause.ARBITER_RESTART and first.detection_ns == clock.now and first.permit_withdrawn_ns == alive_ns
+    assert "pid 123" in first.detail and "3.0 s before" in first.detail
+    done = clock.arbiter.on_status(status("gp4-a1", clock.now + 5), clock.now + 5).incidents
+    assert [(i.incident_id, i.robot_stopped_ns) for i in done] == [(first.incident_id, clock.now + 5)]

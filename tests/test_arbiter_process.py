@@ -21,7 +21,7 @@ import zenoh
 from common.bus import wait_for_liveliness, zenoh_config
 from common.config import load_cell
 from conftest import wait_until
-from services.stop_arbiter.incidents import read_incidents
+from services.stop_arbiter.incidents import alive_path, read_alive, read_incidents
 from services.stop_arbiter.reset import request_reset
 from test_arbiter_support import NEAR_A1_ONLY, Feeder, base_cell, cell_file, make_keys
 
@@ -112,6 +112,18 @@ def test_sigkill_stops_every_robot_and_a_restart_under_manual_reset_resumes_none
             assert after and not any(p.allowed for p in after)
             assert all(feeder.mode(r) == "stopped" for r in ALL)
 
+            # The restarted arbiter found the previous run's alive record not clean: the stop that
+            # death caused is in the log, one incident per robot permitted then, completed once
+            # the robot reported stopped.
+            log_path = tmp_path / "inc.jsonl"
+            restart = lambda: {r["robot"]: r for r in read_incidents(log_path).values() if r["cause"] == "arbiter_restart"}  # noqa: E731
+            assert wait_until(lambda: set(restart()) == set(ALL) and all(r["robot_stopped_ns"] for r in restart().values()), 10), restart()
+            for record in restart().values():
+                assert killed_ns - 1_500_000_000 < record["permit_withdrawn_ns"] <= killed_ns  # last known alive: at most a state period before
+                assert restarted_ns < record["detection_ns"] <= record["robot_stopped_ns"]
+            starts = [json.loads(line) for line in log_path.read_text().splitlines() if '"arbiter_start"' in line]
+            assert [s["previous_exit"] for s in starts] == [None, "unclean"] and starts[1]["previous"]["pid"] != starts[1]["pid"]
+
             _reset_all(cell, opts, ["gp4-b2"], operator)
             assert wait_until(lambda: feeder.mode("gp4-b2") == "moving", 5)
             assert all(feeder.mode(r) == "stopped" for r in ALL[:3])
@@ -166,6 +178,39 @@ def test_sigterm_withdraws_every_permit_and_exits_cleanly(router, tmp_path):
             assert all(feeder.permits[r].reason == "arbiter shutting down" for r in ALL)
         finally:
             _stop(arbiter)
+    alive = read_alive(alive_path(tmp_path / "inc.jsonl"))
+    assert alive["clean"] and alive["pid"] == arbiter.pid
+    events = [json.loads(line)["event"] for line in (tmp_path / "inc.jsonl").read_text().splitlines()]
+    assert events[0] == "arbiter_start" and events[-1] == "arbiter_exit"
+
+
+def test_sigstop_past_the_robots_rest_stops_them_with_a_record_and_they_resume_as_after_any_stop(router, tmp_path):
+    path = cell_file(tmp_path, wide=True)
+    cell = load_cell(path)
+    cell.__dict__["robot_models"] = base_cell().robot_models
+    opts = router.client()
+    log_path = tmp_path / "inc.jsonl"
+    arbiter = None
+    with Feeder(cell, opts) as feeder:
+        try:
+            arbiter = _start("services.stop_arbiter", ["--cell", path, "--incident-log", str(log_path), "--log-level", "WARNING", *opts.to_argv()], tmp_path / "arbiter.log")
+            assert _wait_alive(router, cell.keys.alive("stop_arbiter", "main")), (tmp_path / "arbiter.log").read_text()
+            assert wait_until(lambda: all(feeder.holds_permit(r) for r in ALL), 15)
+            s = cell.safety
+            arbiter.send_signal(signal.SIGSTOP)
+            time.sleep(s.permit_timeout_s + s.robot_stopping_time_s + 0.3)  # the fault itself: frozen past the robots' rest
+            thawed_ns = time.time_ns()
+            arbiter.send_signal(signal.SIGCONT)
+            stalled = lambda: {i.robot: i for i in feeder.incidents if i.cause == "arbiter_stalled"}  # noqa: E731
+            assert wait_until(lambda: set(stalled()) == set(ALL), 5), [(i.robot, i.cause) for i in feeder.incidents]
+            with feeder.lock:
+                first = {r: next(p for _, p in feeder.permit_log if p.robot == r and p.stamp_ns >= thawed_ns) for r in ALL}
+            assert not any(p.allowed for p in first.values())  # the first permit after the thaw is a stop
+            assert wait_until(lambda: all(feeder.holds_permit(r) for r in ALL), 10)  # auto: resumed as after any stop
+        finally:
+            _stop(arbiter)
+    logged = {r["robot"] for r in read_incidents(log_path).values() if r["cause"] == "arbiter_stalled"}
+    assert logged == set(ALL)
 
 
 def test_the_benchmark_runs_and_reports_its_json_names():

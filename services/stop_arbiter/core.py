@@ -275,6 +275,8 @@ class Arbiter:
         self.arbiter_id = arbiter_id
         self.mapping_tolerance_m = float(mapping_tolerance_m)
         self.started_ns = now_ns
+        self._last_call_ns = now_ns  # the latest event time (check_stall)
+        self._stall_ns = int(cell.safety.permit_timeout_s * 1e9)
         self._state_seq = 0
         self._reply_seq = 0
         self._incident_seq = 0
@@ -603,6 +605,57 @@ class Arbiter:
         acts.replies.append(self._reply(req, now_ns, True, "reset accepted"))
         return acts
 
+    def check_stall(self, now_ns: int) -> Actions:
+        """Called with the time of every event before the event itself. A gap since the previous
+        event means the arbiter itself did not run (frozen, starved of CPU) and renewed no
+        permit: a permitted robot whose permit timeout plus stopping time fit in the gap has
+        certainly come to rest on its own. Each such robot is stopped here with an incident of
+        cause ``arbiter_stalled`` (detected now; the gap is in its detail) and resumes as after
+        any stop (clear frames, its stop completed, under manual policy a reset). A shorter gap
+        (longer than the permit validity) only slows the robots: they resume on the next
+        permit, as the robot side does, and nothing is recorded."""
+        last = self._last_call_ns
+        if now_ns <= last + self._stall_ns:
+            self._last_call_ns = max(last, now_ns)
+            return Actions()
+        self._last_call_ns = now_ns
+        gap_ns = now_ns - last
+        robots = [r for r in self.robots.values() if r.state == RUNNING and gap_ns > self._stall_ns + r.stopping_time_s * 1e9]
+        for robot in robots:
+            detail = (f"the arbiter did not run for {gap_ns / 1e6:.0f} ms (> the permit timeout + the robot's stopping time, "
+                      f"{self._stall_ns / 1e6 + robot.stopping_time_s * 1e3:.0f} ms; last ran at {last} ns): no permit was renewed, "
+                      "the robot came to rest on its own permit timeout")
+            self._set(robot, StopCause.ARBITER_STALLED, "", detail, now_ns)
+        acts = self._evaluate(robots, now_ns)
+        for robot in robots:  # the stall is over once noticed; the stop stands
+            self._clear(robot, StopCause.ARBITER_STALLED)
+        return acts
+
+    def on_unclean_restart(self, previous: dict, now_ns: int) -> Actions:
+        """The previous run of this arbiter ended without a clean exit (killed, crashed, power
+        lost): ``previous`` is its last alive record (``arbiter_id``, ``pid``, ``started_ns``,
+        ``alive_ns``, ``running``: the robots it permitted then; incidents.read_alive). Each of
+        those robots lost its permits when that run died and stopped on its own permit timeout:
+        one incident each, of cause ``arbiter_restart``, detected now, with ``permit_withdrawn_ns``
+        the last instant the previous run is known to have run (its permits lapsed at most one
+        heartbeat and the permit validity later); it is completed when the robot reports stopped."""
+        acts = Actions()
+        alive_ns = int(previous.get("alive_ns", 0))
+        for robot_id in previous.get("running", []):
+            robot = self.robots.get(robot_id)
+            if robot is None:
+                continue
+            detail = (f"the previous arbiter run ({previous.get('arbiter_id')}, pid {previous.get('pid')}) ended without a clean exit; "
+                      f"last known alive {(now_ns - alive_ns) / 1e9:.1f} s before this start, when the robot was permitted: "
+                      "it stopped on its own permit timeout")
+            robot.incident = self._incident(robot, Cause(StopCause.ARBITER_RESTART, "", detail, now_ns), detail, now_ns, withdrawn_ns=alive_ns)
+            acts.incidents.append(robot.incident)
+        return acts
+
+    def running(self) -> list[str]:
+        """The robots permitted now."""
+        return [r.id for r in self.robots.values() if r.allowed]
+
     def tick(self, now_ns: int) -> Actions:
         """Check every deadline (detections, safety frames, joints) and pending resumes."""
         for sensor in self.sensors.values():
@@ -794,11 +847,15 @@ class Arbiter:
         robot.needs_reset = robot.policy == "manual"
         acts.state_changed = True
         acts.permits.append(self.permit(robot.id, now_ns))
-        self._incident_seq += 1
-        points = cause.points_world if cause.points_world is not None else np.zeros((0, 3), dtype=np.float32)
         others = [c.text() for c in list(robot.causes.values())[1:]]
         detail = cause.text() + (f"; also: {'; '.join(others)}" if others else "")
-        incident = Incident(
+        robot.incident = self._incident(robot, cause, detail, now_ns, withdrawn_ns=now_ns)
+        acts.incidents.append(robot.incident)  # the adapter logs it, once the permit is out
+
+    def _incident(self, robot: _Robot, cause: Cause, detail: str, now_ns: int, *, withdrawn_ns: int) -> Incident:
+        self._incident_seq += 1
+        points = cause.points_world if cause.points_world is not None else np.zeros((0, 3), dtype=np.float32)
+        return Incident(
             stamp_ns=now_ns,
             seq=self._incident_seq,
             incident_id=f"{self.arbiter_id}-{robot.id}-{now_ns}-{self._incident_seq}",
@@ -807,13 +864,11 @@ class Arbiter:
             sensor=cause.sensor,
             first_hit_capture_ns=cause.first_hit_capture_ns,
             detection_ns=cause.since_ns,
-            permit_withdrawn_ns=now_ns,
+            permit_withdrawn_ns=withdrawn_ns,
             robot_stopped_ns=0,
             hit_points_world=points,
             detail=detail,
         )
-        robot.incident = incident
-        acts.incidents.append(incident)  # the adapter logs it, once the permit is out
 
     def _reply(self, req: ResetRequest, now_ns: int, accepted: bool, reason: str) -> ResetReply:
         self._reply_seq += 1

@@ -18,6 +18,15 @@ disk. A crash during a write can leave a torn last line; :func:`read_incidents` 
 While the disk refuses a line (full), the writer holds it in memory and retries, and the
 Incident is published without waiting: then, and only then, a published Incident may not be on
 disk yet (it is written when space returns, or logged as LOST when the arbiter exits first).
+Beside the log, the arbiter keeps its **alive record** (``<log>.alive``, :func:`alive_path`): one
+JSON object, replaced atomically by the writer thread every state period and whenever the set
+of permitted robots changes: ``arbiter_id``, ``pid``, ``started_ns``, ``alive_ns`` (when it was
+written), ``running`` (the robots permitted then) and ``clean`` (true only once a clean exit
+has drained the log). A started arbiter that finds the record not clean knows its previous
+run died (SIGKILL, a crash, power lost) and logs the stops that death caused
+(docs/stop_arbiter.md, "Incidents"). The log itself gets an ``arbiter_start`` line at every start
+and an ``arbiter_exit`` line at a clean exit.
+
 This module never imports zenoh.
 """
 
@@ -38,7 +47,38 @@ log = logging.getLogger("plcsafe.stop_arbiter.incidents")
 
 REMIND_S = 30.0  # a disk that keeps failing is logged again this often
 
-__all__ = ["IncidentLog", "IncidentWriter", "incident_record", "read_incidents", "read_lines", "read_resets", "reset_record"]
+__all__ = ["IncidentLog", "IncidentWriter", "alive_path", "incident_record", "read_alive", "read_incidents", "read_lines", "read_resets",
+           "reset_record", "write_alive"]
+
+_ALIVE = "alive"  # a queue item of the writer: replace the alive record (not held on failure)
+
+
+def alive_path(log_path: str | Path) -> Path:
+    """The alive record beside an incident log."""
+    p = Path(log_path)
+    return p.with_name(p.name + ".alive")
+
+
+def write_alive(path: str | Path, record: dict[str, Any]) -> None:
+    """Replace the alive record atomically (a reader sees the old one or the new one). Not
+    fsync-ed: it survives the death of the process, which is what it is for; after a power loss
+    it may be older (conservative: it is the last time known alive)."""
+    p = Path(path)
+    tmp = p.with_name(p.name + ".tmp")
+    tmp.write_text(json.dumps(record, separators=(",", ":")))
+    os.replace(tmp, p)
+
+
+def read_alive(path: str | Path) -> dict[str, Any] | None:
+    """The alive record, or None when there is none (a first start) or it cannot be read."""
+    try:
+        record = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError) as exc:
+        log.warning("%s: unreadable alive record (%s): the previous run's end is unknown", path, exc)
+        return None
+    return record if isinstance(record, dict) else None
 
 
 def incident_record(incident: Incident, event: str) -> dict[str, Any]:
@@ -125,6 +165,7 @@ class IncidentWriter:
         self._pending: list[tuple[Incident | None, Any]] = []  # not yet on disk, in submission order (None: a record)
         self._failing_since: float | None = None
         self._reminded = 0.0
+        self._alive_failed = -REMIND_S
         self._thread = threading.Thread(target=self._run, name="incident-writer", daemon=True)
         self._thread.start()
 
@@ -139,6 +180,11 @@ class IncidentWriter:
     def submit_record(self, record: dict[str, Any]) -> None:
         """Queue one non-incident line (a reset record), written in order, published by nobody."""
         self._queue.put((None, record))
+
+    def submit_alive(self, path: Path, record: dict[str, Any]) -> None:
+        """Queue a replacement of the alive record (a failure is logged, never held: the next one
+        replaces it)."""
+        self._queue.put((_ALIVE, (path, record)))
 
     def _flush(self) -> bool:
         """Write the held lines in order; False when one still fails (the rest stay held). A
@@ -183,6 +229,15 @@ class IncidentWriter:
                             log.error("incident log %s: LOST %s line of incident %s (%s, %s): could not be written",
                                       self.log.path, event, incident.incident_id, incident.robot, incident.cause)
                 return
+            if item[0] is _ALIVE:
+                try:
+                    write_alive(*item[1])
+                except OSError as exc:
+                    now = time.monotonic()
+                    if now - self._alive_failed >= REMIND_S:
+                        log.error("alive record %s: write failed: %s", item[1][0], exc)
+                        self._alive_failed = now
+                continue
             self._pending.append(item)
             self._flush()
             if item[0] is None:

@@ -16,6 +16,7 @@ on that key, which on a safety key stops the robots concerned.
 from __future__ import annotations
 
 import logging
+import os
 import sys
 from pathlib import Path
 from typing import Optional
@@ -25,7 +26,7 @@ from common.messages import Detection, Health, JointState, ResetRequest, RobotSt
 from common.runtime import Input, Liveliness, Outputs, QoS, Service, Timer, WallClock
 from common.signing import KeyDir, open_cell_keys
 from services.stop_arbiter.core import WATCHED_SERVICES, Actions, Arbiter
-from services.stop_arbiter.incidents import IncidentLog, IncidentWriter
+from services.stop_arbiter.incidents import IncidentLog, IncidentWriter, alive_path, read_alive, write_alive
 
 log = logging.getLogger("plcsafe.stop_arbiter")
 
@@ -52,6 +53,9 @@ class ArbiterService(Service):
         signing_keys = signing_keys or open_cell_keys(cell, log.warning)
         extra.update(signer=signing_keys, operators=signing_keys.operator_keys())
         self.ilog = IncidentLog(self.path)  # opened now: an unwritable log refuses to start
+        self.alive_file = alive_path(self.path)
+        self.previous = read_alive(self.alive_file)  # the previous run's last alive record, before this one replaces it
+        self._running: list[str] | None = None  # the permitted robots in the last alive record queued
         self.arbiter = Arbiter(cell, WallClock().now_ns() if start_ns is None else start_ns, arbiter_id=node_id, **extra)
         self.internal_ms: list[float] = []  # receipt of the input -> stop permit handed to the transport
         self.writer: IncidentWriter | None = None
@@ -88,13 +92,25 @@ class ArbiterService(Service):
         # interval a sample arriving while the loop computes waits up to 5 ms for it.
         sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
         log.info("stop arbiter %s up: %d robots, %d sensors, incidents -> %s", self.node_id, len(self.cell.robots), len(self.cell.sensors), self.path)
+        prev = self.previous
+        unclean = prev is not None and not prev.get("clean")
+        self.writer.submit_record({"event": "arbiter_start", "stamp_ns": now_ns, "arbiter_id": self.node_id, "pid": os.getpid(),
+                                   "previous_exit": None if prev is None else ("unclean" if unclean else "clean"),
+                                   **({"previous": prev} if unclean else {})})
+        if unclean:
+            acts = self.arbiter.on_unclean_restart(prev, now_ns)
+            log.warning("the previous arbiter run (pid %s) ended without a clean exit, last known alive %.1f s ago; robots permitted then: %s",
+                        prev.get("pid"), (now_ns - int(prev.get("alive_ns", 0))) / 1e9, ", ".join(prev.get("running", [])) or "none")
+            for incident in acts.incidents:
+                self.writer.submit(incident, "stop")  # on disk, then on the bus
+        self._alive(now_ns)
         return []  # the heartbeat and state timers fire at start
 
     def advance(self, now_ns: int) -> Outputs:
-        return self._actions(self.arbiter.tick(now_ns))
+        return self._actions(self.arbiter.check_stall(now_ns).extend(self.arbiter.tick(now_ns)))
 
     def on_invalid(self, inp: Input, key: str, reason: str, now_ns: int) -> Outputs:
-        return self._actions(self.arbiter.on_decode_error(key, now_ns, reason), now_ns)
+        return self._actions(self.arbiter.check_stall(now_ns).extend(self.arbiter.on_decode_error(key, now_ns, reason)), now_ns)
 
     def stop(self, now_ns: int) -> Outputs:
         """Withdraw every permit explicitly (the robots would stop on their timeout anyway),
@@ -102,7 +118,7 @@ class ArbiterService(Service):
         outs: Outputs = []
         for r in self.cell.robots:  # signed as withdrawn (a copy with allowed flipped would not verify)
             outs.append((self.keys.permit(r.id), self.arbiter.permit(r.id, now_ns, withdraw="arbiter shutting down"), QoS.SAFETY))
-        outs.append(lambda t: self._close())
+        outs.append(self._close)
         return outs
 
     def summary(self) -> str:
@@ -115,16 +131,30 @@ class ArbiterService(Service):
     # ------------------------------------------------------------------ internals
 
     def _on(self, handler):
-        return lambda msg, now_ns: self._actions(handler(msg, now_ns), now_ns)
+        # a stall is noticed before the event: its stops go out ahead of whatever the event does
+        return lambda msg, now_ns: self._actions(self.arbiter.check_stall(now_ns).extend(handler(msg, now_ns)), now_ns)
 
     def _on_alive(self, key: str, alive: bool, now_ns: int) -> Outputs:
         parsed = self.keys.parse_alive(key)
-        return [] if parsed is None else self._actions(self.arbiter.on_liveliness(parsed[0], parsed[1], alive, now_ns))
+        stalled = self.arbiter.check_stall(now_ns)
+        return self._actions(stalled if parsed is None else stalled.extend(self.arbiter.on_liveliness(parsed[0], parsed[1], alive, now_ns)))
+
+    def _alive_record(self, now_ns: int, clean: bool = False) -> dict:
+        return {"arbiter_id": self.node_id, "pid": os.getpid(), "started_ns": self.arbiter.started_ns, "alive_ns": now_ns,
+                "running": self.arbiter.running(), "clean": clean}
+
+    def _alive(self, now_ns: int) -> None:
+        """Queue the alive record (every state period, and when the permitted robots change)."""
+        if self.writer is not None:
+            record = self._alive_record(now_ns)
+            self._running = record["running"]
+            self.writer.submit_alive(self.alive_file, record)
 
     def _beat(self, now_ns: int) -> Outputs:
         return [(self.keys.permit(p.robot), p, QoS.SAFETY) for p in self.arbiter.permits(now_ns)]
 
     def _state(self, now_ns: int) -> Outputs:
+        self._alive(now_ns)
         return [(self.keys.arbiter_state, self.arbiter.state_message(now_ns), QoS.SNAPSHOT)]
 
     def _actions(self, acts: Actions, recv_ns: int = 0) -> Outputs:
@@ -145,6 +175,8 @@ class ArbiterService(Service):
         for permit in acts.permits:
             if permit.allowed:
                 log.info("%s resumed", permit.robot)
+        if acts.permits and self.arbiter.running() != self._running:
+            self._alive(sent_ns)
         for incident in acts.incidents:
             if incident.robot_stopped_ns == 0:
                 if incident.robot in stopped:
@@ -164,9 +196,16 @@ class ArbiterService(Service):
             outs.append((self.keys.arbiter_state, self.arbiter.state_message(sent_ns), QoS.SNAPSHOT))
         return outs
 
-    def _close(self) -> Outputs:
+    def _close(self, now_ns: int) -> Outputs:
+        """Drain the log, then mark this run's alive record clean (a run that never gets here
+        is found unclean by the next start)."""
         if self.writer is not None:
+            self.writer.submit_record({"event": "arbiter_exit", "stamp_ns": now_ns, "arbiter_id": self.node_id, "pid": os.getpid()})
             self.writer.close()
             self.writer = None
+            try:
+                write_alive(self.alive_file, self._alive_record(now_ns, clean=True))
+            except OSError as exc:
+                log.error("alive record %s: could not mark the exit clean: %s (the next start reports an unclean exit)", self.alive_file, exc)
         self.ilog.__exit__(None, None, None)
         return []
