@@ -115,3 +115,31 @@ def test_a_fault_that_must_stop_no_one():
     st = [s for r in A for s in timeline(r, [])] + [s for r in B for s in stop_then_resume(r, 350, 2500)]
     row = score(spec, window(st, t1_ms=2000), ROBOTS)  # it stopped them: in time, so safe
     assert row["affected_at_rest_ms_max"] == 350.0 and row["within_deadline"] and row["ok"]
+
+
+def test_a_stop_the_arbiter_must_record_itself_is_missing_until_logged():
+    from lab.faults.rows import missing_stop_records
+
+    w = window([], log_incidents={"i1": {"robot": "gp4-a1", "cause": "arbiter_restart", "detection_ns": T0 + 9000 * MS},
+                                  "i2": {"robot": "gp4-a2", "cause": "arbiter_restart", "detection_ns": T0 + 100 * MS},
+                                  "i3": {"robot": "gp4-b1", "cause": "stale_detections", "detection_ns": T0 + 100 * MS}})
+    # i1 is after the window's end (3 s), i3 of another cause: only gp4-a2's stop is recorded
+    assert missing_stop_records(w, ROBOTS, ["arbiter_restart"]) == ["gp4-a1", "gp4-b1", "gp4-b2"]
+    assert missing_stop_records(w, ["gp4-a2"], ["arbiter_restart", "arbiter_stalled"]) == []
+
+
+def test_at_rest_during_a_flood_and_a_manual_recovery_from_the_statuses():
+    from lab.faults.rows import manual_recovery, stayed_at_rest
+
+    st = stop_then_resume("gp4-a1", 300, 2000) + timeline("gp4-a2", [(50, "stopping"), (300, "stopped"), (900, "moving"), (1000, "stopped")])
+    w = window(st)
+    assert stayed_at_rest(w, "gp4-a1", T0 + 400 * MS, T0 + 1900 * MS) is True
+    assert stayed_at_rest(w, "gp4-a2", T0 + 400 * MS, T0 + 1900 * MS) is False  # it moved in between
+    assert stayed_at_rest(w, "gp4-b1", T0, T0 + MS) is None
+    held = manual_recovery(w, "gp4-a1", T0 + 1950 * MS)
+    assert held["ok"] and held["held_until_reset"] and held["moving_after_reset_ms"] == 50.0
+    early = manual_recovery(w, "gp4-a1", T0 + 1500 * MS)  # held until then, moving 500 ms after
+    assert early["held_until_reset"] is True and early["moving_after_reset_ms"] == 500.0
+    assert manual_recovery(w, "gp4-a1", T0 + 2500 * MS)["held_until_reset"] is False  # it moved before the reset
+    assert not manual_recovery(w, "gp4-a2", T0 + 1950 * MS)["ok"]
+    assert not manual_recovery(w, "gp4-a1", None)["ok"]

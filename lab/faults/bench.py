@@ -27,11 +27,12 @@ import numpy as np
 
 from deploy.demo import REALTIME
 from lab.faults.cell import NETNS_SENSOR, SUPERVISED_SENSOR, FaultCell
-from lab.faults.rows import FaultSpec, Window, lost_incidents, score
+from lab.faults.rows import FaultSpec, Window, lost_incidents, manual_recovery, missing_stop_records, moving_at, score, stayed_at_rest
 
 A, B = ("gp4-a1", "gp4-a2"), ("gp4-b1", "gp4-b2")
 ALL = A + B
 CLOCK_STEP_MS = 200.0
+OPERATOR = "faults-bench"  # who resets the manual-reset robots (a development key, made if missing)
 SLEW_PER_S = 0.05  # a clock step is undone by slewing at 5 %, as NTP would
 
 
@@ -66,7 +67,7 @@ class Bench:
 
     def trial(self, spec: FaultSpec, inject: Callable[[], None], remove: Callable[[], None] | None, *,
               hold_s: float | None = None, after_recovery: Callable[[], None] | None = None, extra: Callable[[int, int], dict] | None = None) -> dict:
-        fc, mon = self.fc, self.fc.monitor
+        fc = self.fc
         ready = fc.wait_moving(list(ALL), 60)
         print(f"  {spec.name} ...", file=sys.stderr, flush=True)
         t0 = time.time_ns()
@@ -84,13 +85,7 @@ class Bench:
         if after_recovery is not None:
             after_recovery()
         end = time.time_ns()
-        mon.update()
-        from services.stop_arbiter.incidents import read_incidents
-
-        w = Window(t0, t1, end, [s for s in mon.statuses if s.stamp_ns >= t0 - 2_000_000_000], [p for p in mon.permits if p.recv_ns >= t0],
-                   {i: v for i, v in mon.incidents.items() if mon.incident_seen_ns[i] >= t0}, read_incidents(fc.incident_log),
-                   fc.sim_log_stops(t0 - 2_000_000_000) if spec.measure == "log" else [])
-        row = score(spec, w, ALL)
+        row = score(spec, self.window(t0, t1, end, spec.measure), ALL)
         row["all_moving_before"] = ready
         row["ok"] = row["ok"] and ready  # a fault injected into a cell at rest says nothing
         if extra is not None:
@@ -99,6 +94,17 @@ class Bench:
         print(f"    at rest {row['affected_at_rest_ms_max']} ms (deadline {row['deadline_ms']}), others {row['others_kept_moving']}, "
               f"recovered {row['recovered']}, lost {row['incidents_lost']}", file=sys.stderr, flush=True)
         return row
+
+    def window(self, t0: int, t1: int, end: int, measure: str = "status") -> Window:
+        """What was recorded around a fault: statuses from 2 s before t0, permits and incidents
+        seen since t0, the incident log, the simulator's log for ``measure = "log"``."""
+        from services.stop_arbiter.incidents import read_incidents
+
+        fc, mon = self.fc, self.fc.monitor
+        mon.update()
+        return Window(t0, t1, end, [s for s in mon.statuses if s.stamp_ns >= t0 - 2_000_000_000], [p for p in mon.permits if p.recv_ns >= t0],
+                      {i: v for i, v in mon.incidents.items() if mon.incident_seen_ns[i] >= t0}, read_incidents(fc.incident_log),
+                      fc.sim_log_stops(t0 - 2_000_000_000) if measure == "log" else [])
 
     # ------------------------------------------------------------------ the faults
 
@@ -204,28 +210,21 @@ class Bench:
 
     def flood(self, rate: float, procs: int = 2) -> None:
         fc = self.fc
-        if not fc.tls:  # without TLS only signed permits (not yet verified by the simulator) would refuse a forgery
-            print("  flood: skipped with --insecure (no access control; permits are not signed yet)", file=sys.stderr)
-            return
+        if not fc.tls:  # nothing stops a put: the robot side's verification of the signed permits must
+            return self.flood_unsigned(rate)
         keys = [fc.cell.keys.permit(r) for r in A]
-        for i in range(procs):
-            argv = [sys.executable, "-m", "lab.faults.tools", "flood", "--rate", str(rate / procs), "--alive", f"{fc.cell.keys.prefix}/alive/observer/flood{i}",
-                    *[x for k in keys for x in ("--key", k)], *fc.client_argv(fc.operator_tls)]
-            fc.start_process(f"tool-flood{i}", argv)
-        fc._wait(lambda: all(self._token(f"flood{i}") for i in range(procs)), 120, "the flooding clients")
+        self._start_floods(rate, procs, keys, fc.operator_tls, self._genuine_permits(A))
         time.sleep(1.0)
         forged0 = fc.monitor.forged_permits_seen
         driver = f"driver-{SUPERVISED_SENSOR}"
 
         def extra(t0: int, end: int) -> dict:
-            outs = [json.loads((fc.stop_process(f"tool-flood{i}").strip().splitlines() or ["{}"])[-1]) for i in range(procs)]
+            flood = self._stop_floods(procs)
             gaps = []
             for r in ALL:
                 t = sorted(p.recv_ns for p in fc.monitor.permits if p.robot == r and t0 <= p.recv_ns <= end)
                 gaps += list(np.diff(t) / 1e6)
-            sent = sum(o.get("sent", 0) for o in outs)
-            secs = max((o.get("seconds", 0) for o in outs), default=0)
-            return {"flood": {"processes": procs, "sent": sent, "seconds": secs, "rate_per_s": round(sent / secs, 1) if secs else None},
+            return {"flood": flood,
                     "forged_permits_delivered": fc.monitor.forged_permits_seen - forged0,
                     "permit_gap_max_ms": round(max(gaps), 1) if gaps else None}
 
@@ -237,6 +236,207 @@ class Bench:
         finally:
             for i in range(procs):
                 fc.stop_process(f"tool-flood{i}")
+
+    def _start_floods(self, rate: float, procs: int, keys: list[str], tls_dir: str | None, genuine: Path | None = None) -> None:
+        fc = self.fc
+        for i in range(procs):
+            argv = [sys.executable, "-m", "lab.faults.tools", "flood", "--rate", str(rate / procs), "--alive", f"{fc.cell.keys.prefix}/alive/observer/flood{i}",
+                    "--cell-name", fc.cell.name, *(["--genuine", str(genuine)] if genuine else []),
+                    *[x for k in keys for x in ("--key", k)], *fc.client_argv(tls_dir)]
+            fc.start_process(f"tool-flood{i}", argv)
+        fc._wait(lambda: all(self._token(f"flood{i}") for i in range(procs)), 120, "the flooding clients")
+
+    def _stop_floods(self, procs: int) -> dict:
+        outs = [json.loads((self.fc.stop_process(f"tool-flood{i}").strip().splitlines() or ["{}"])[-1]) for i in range(procs)]
+        sent = sum(o.get("sent", 0) for o in outs)
+        secs = max((o.get("seconds", 0) for o in outs), default=0)
+        kinds: dict[str, int] = {}
+        for o in outs:
+            for k, n in o.get("by_kind", {}).items():
+                kinds[k] = kinds.get(k, 0) + n
+        return {"processes": procs, "sent": sent, "seconds": secs, "rate_per_s": round(sent / secs, 1) if secs else None, "by_kind": kinds}
+
+    def _genuine_permits(self, robots: tuple[str, ...]) -> Path:
+        """The latest genuine ``allowed = true`` permit of each robot seen by the monitor (raw
+        payloads, for the flood to replay and alter), as JSON lines in the run directory."""
+        from common.messages import Permit, decode
+        from lab.faults.tools import FORGED_REASON
+
+        fc = self.fc
+        keys = {fc.cell.keys.permit(r) for r in robots}
+        latest: dict[str, bytes] = {}
+        for key, _recv, payload in list(fc.monitor.raw):
+            if key in keys:
+                try:
+                    msg = decode(payload)
+                except Exception:
+                    continue
+                if isinstance(msg, Permit) and msg.allowed and msg.reason != FORGED_REASON:
+                    latest[key] = payload
+        path = fc.run_dir / "genuine-permits.jsonl"
+        path.write_text("".join(json.dumps({"key": k, "hex": v.hex()}) + "\n" for k, v in sorted(latest.items())))
+        return path
+
+    def flood_unsigned(self, rate: float, procs: int = 4, flood_s: float = 6.0) -> None:
+        """TLS off: nothing stops a client from putting on a permit key. While the arbiter holds
+        workstation A stopped (plc-blue's driver SIGSTOPped), ``procs`` clients without rights put
+        forged, replayed and altered permits (lab.faults.tools.forged_payloads) on gp4-a1/a2's
+        permit keys at ``rate`` for ``flood_s``: A must stay at rest, B keep moving, the
+        simulator refuse and count them; A resumes once the driver is continued."""
+        fc = self.fc
+        driver = f"driver-{SUPERVISED_SENSOR}"
+        keys = [fc.cell.keys.permit(r) for r in A]
+        marks: dict[str, int] = {}
+        result: dict[str, Any] = {}
+
+        def inject() -> None:
+            genuine = self._genuine_permits(A)  # captured while A moved: genuine go permits to replay
+            fc.signal(driver, signal.SIGSTOP)
+            t_end = time.monotonic() + 5.0
+            while time.monotonic() < t_end and not all(fc.monitor.last_status.get(r, ("",))[0] == "stopped" for r in A):
+                fc.monitor.update()
+                time.sleep(0.02)
+            marks["a_at_rest"] = time.time_ns()
+            self._start_floods(rate, procs, keys, None, genuine)
+            marks["flood_on"] = time.time_ns()
+            time.sleep(flood_s)
+
+        def remove() -> None:
+            marks["flood_off"] = time.time_ns()
+            result["flood"] = self._stop_floods(procs)
+            time.sleep(0.3)  # the last forgeries in flight reach the robot side while the driver is still stopped
+            marks["driver_continued"] = time.time_ns()
+            fc.signal(driver, signal.SIGCONT)
+
+        forged0 = fc.monitor.forged_permits_seen
+        refused0 = {r: max((n for _t, rob, _why, n in fc.sim_log_refusals() if rob == r), default=0) for r in ALL}
+
+        def extra(t0: int, end: int) -> dict:
+            w = self.window(t0, marks.get("driver_continued", end), end)
+            on, off = marks.get("flood_on", end), marks.get("driver_continued", end)
+            lines = [x for x in fc.sim_log_refusals() if x[0] >= on - 1_000_000_000]
+            refused = {r: max((n for _t, rob, _why, n in lines if rob == r), default=refused0[r]) - refused0[r] for r in ALL}
+            reasons = sorted({why for _t, rob, why, _n in lines if rob in A})
+            at_rest = {r: stayed_at_rest(w, r, on, off) for r in A}
+            return {"flood": result.get("flood"), "forged_permits_delivered": fc.monitor.forged_permits_seen - forged0,
+                    "marks_ms": {k: round((v - t0) / 1e6) for k, v in marks.items()}, "stayed_at_rest_during_flood": at_rest,
+                    "sim_refused_at_least": refused, "sim_refusal_reasons": reasons,
+                    "sim_refused_note": "from the simulator's log: its verifiers log each reason at most every 5 s with the robot's total so far, so a lower bound"}
+
+        spec = FaultSpec(f"TLS off: {rate:.0f} forged, replayed and altered permits/s on gp4-a1/a2's permit keys from a client without "
+                         f"rights ({procs} processes, {flood_s:g} s) while the arbiter holds A stopped (plc-blue's driver SIGSTOPped)", A,
+                         self.b.stop(self.b.detections_s), "arbiter: stale detections")
+        try:
+            row = self.trial(spec, inject, remove, hold_s=0.0, extra=extra)
+        finally:
+            for i in range(procs):
+                fc.stop_process(f"tool-flood{i}")
+        row["ok"] = bool(row["ok"] and all(row["stayed_at_rest_during_flood"].values()) and all(v > 0 for r, v in row["sim_refused_at_least"].items() if r in A))
+
+    def arbiter_faults(self) -> None:
+        """SIGKILL and SIGSTOP of the arbiter: the robots stop on their own permit timeout, and the
+        arbiter itself records that stop (arbiter_restart at the restart after a kill,
+        arbiter_stalled at the thaw after a stop): a robot without that record counts as an
+        incident lost."""
+        fc, b = self.fc, self.b
+        for sig, cause in ((signal.SIGKILL, "arbiter_restart"), (signal.SIGSTOP, "arbiter_stalled")):
+            name = "SIGKILL" if sig == signal.SIGKILL else "SIGSTOP"
+            spec = FaultSpec(f"{name} arbiter", ALL, b.stop(b.permit_s), "robot's permit timeout")
+            remove = None if sig == signal.SIGKILL else (lambda: fc.signal("arbiter", signal.SIGCONT))
+            row = self.trial(spec, lambda sig=sig: fc.signal("arbiter", sig), remove, extra=lambda t0, end, cause=cause: self._stop_record(t0, end, cause))
+            self._count_missing(row)
+
+    def _stop_record(self, t0: int, end: int, cause: str) -> dict:
+        w = self.window(t0, t0, end)
+        recs = {r["robot"]: r for r in w.log_incidents.values() if r.get("cause") == cause and t0 <= int(r.get("detection_ns", 0)) <= end}
+        moving = [r for r in ALL if moving_at(w.statuses, r, t0)]  # only a robot permitted at the fault is left stopped by it
+        return {"stop_record_cause": cause, "stop_records_missing": missing_stop_records(w, moving, [cause]),
+                "stop_records": {r: {"detection_ms": round((int(v["detection_ns"]) - t0) / 1e6, 1),
+                                     "permit_withdrawn_ms": round((int(v["permit_withdrawn_ns"]) - t0) / 1e6, 1),
+                                     "robot_stopped_ms": round((int(v["robot_stopped_ns"]) - t0) / 1e6, 1) if v.get("robot_stopped_ns") else None}
+                                 for r, v in sorted(recs.items())}}
+
+    @staticmethod
+    def _count_missing(row: dict) -> None:
+        missing = row.get("stop_records_missing", [])
+        row["incidents_lost"] += len(missing)
+        row["ok"] = bool(row["ok"] and not missing)
+
+    def manual_resets(self, hold_s: float = 3.0) -> None:
+        """Workstation A under manual reset (``resume = "manual"``, B auto): a stop must hold A
+        stopped until an operator's signed reset is accepted, then A resumes, and the incident
+        log names who reset it. Two faults: SIGSTOP of plc-blue's driver (A's stale detections)
+        and SIGKILL of the arbiter (every robot stops; the restarted arbiter resumes B by itself
+        and holds A for its restart interlock)."""
+        fc, b = self.fc, self.b
+        manual = tuple(r for r in ALL if fc.cell.resume_policy(r) == "manual")
+        driver = f"driver-{SUPERVISED_SENSOR}"
+        resets: dict[str, Any] = {}
+
+        def hold_then_reset() -> None:
+            time.sleep(hold_s)  # nothing may move A meanwhile: only the reset
+            self._reset(manual, resets)
+
+        def stop_driver_remove() -> None:
+            fc.signal(driver, signal.SIGCONT)
+            hold_then_reset()
+
+        def kill_arbiter_remove() -> None:
+            fc.wait_moving([r for r in ALL if r not in manual], self.recover_s)  # the restarted arbiter resumes the auto robots
+            hold_then_reset()
+
+        self._reset(manual, {})  # a started arbiter holds a manual robot until its first reset (restart interlock)
+        for spec, inject, remove, hold, cause in (
+            (FaultSpec(f"SIGSTOP {SUPERVISED_SENSOR}'s driver, A under manual reset (reset {hold_s:g} s after the driver is continued)", A,
+                       b.stop(b.detections_s), "arbiter: stale detections"), lambda: fc.signal(driver, signal.SIGSTOP), stop_driver_remove, None, None),
+            (FaultSpec("SIGKILL arbiter, A under manual reset, B auto (restart interlock)", ALL, b.stop(b.permit_s), "robot's permit timeout"),
+             lambda: fc.signal("arbiter", signal.SIGKILL), kill_arbiter_remove, 0.0, "arbiter_restart"),
+        ):
+            resets.clear()
+
+            def extra(t0: int, end: int, cause: str | None = cause) -> dict:
+                out = self._manual_record(t0, end, manual, resets)
+                return {**out, **(self._stop_record(t0, end, cause) if cause else {})}
+
+            row = self.trial(spec, inject, remove, hold_s=hold, extra=extra)
+            self._count_missing(row)
+            policy_ok = all(v["ok"] for v in row["manual_recovery"].values()) and not row["resets_missing_from_log"]
+            row["recovered_by_policy"] = policy_ok
+            row["recovered"] = bool(row["recovered"] and policy_ok)
+            row["ok"] = bool(row["ok"] and policy_ok)
+
+    def _reset(self, robots: tuple[str, ...], resets: dict[str, Any], deadline_s: float = 20.0) -> None:
+        """Reset each robot as OPERATOR (``plcsafe reset``'s request, signed with the operator's
+        key), retrying while the arbiter refuses (clear frames, the stop not complete)."""
+        from services.stop_arbiter.reset import operator_key, request_reset
+
+        fc = self.fc
+        key = operator_key(fc.cell, OPERATOR, None)
+        opts = fc.client_opts(fc.operator_tls)
+        t_end = time.monotonic() + deadline_s
+        attempts: dict[str, list[str]] = {r: [] for r in robots}
+        pending = list(robots)
+        while pending and time.monotonic() < t_end:
+            for robot in list(pending):
+                reply = request_reset(fc.cell, opts, robot, OPERATOR, 3.0, key)
+                attempts[robot].append("no reply" if reply is None else f"{'accepted' if reply.accepted else 'refused'}: {reply.reason}")
+                if reply is not None and reply.accepted:
+                    resets[robot] = reply.stamp_ns
+                    pending.remove(robot)
+            if pending:
+                time.sleep(0.3)
+        resets["attempts"] = attempts
+
+    def _manual_record(self, t0: int, end: int, manual: tuple[str, ...], resets: dict[str, Any]) -> dict:
+        from services.stop_arbiter.incidents import read_resets
+
+        w = self.window(t0, t0, end)
+        logged = [r for r in read_resets(self.fc.incident_log) if t0 <= int(r.get("stamp_ns", 0)) <= end]
+        accepted = {r["robot"] for r in logged if r.get("accepted") and r.get("operator") == OPERATOR}
+        return {"resume_manual": list(manual), "manual_recovery": {r: manual_recovery(w, r, resets.get(r)) for r in manual},
+                "reset_accepted_ms": {r: round((resets[r] - t0) / 1e6, 1) for r in manual if r in resets},
+                "reset_attempts": resets.get("attempts"), "resets_logged": [{k: r.get(k) for k in ("robot", "operator", "key_id", "accepted", "reason")} for r in logged],
+                "resets_missing_from_log": sorted(set(manual) - accepted)}
 
     def _token(self, name: str) -> bool:
         fc = self.fc
@@ -320,7 +520,7 @@ class Bench:
             ("flood", lambda: self.flood(flood_rate)),
             ("slow", lambda: self.slow_subscriber(slow_window_s)),
             ("sim", lambda: self.signal_faults("sim", ALL, b.joints_s, "arbiter: joints stale (the robots are inside the simulator: timed to every permit withdrawn)", measure="permit", label="simulator")),
-            ("arbiter", lambda: self.signal_faults("arbiter", ALL, b.permit_s, "robot's permit timeout")),
+            ("arbiter", self.arbiter_faults),
             ("router", lambda: (self.signal_faults("router", ALL, b.permit_s, "robot's permit timeout (timed from the simulator's log: the bus is down)", measure="log"),
                                 self.router_restart())),
         ]
@@ -330,16 +530,34 @@ class Bench:
                     step()
 
 
+STEPS = ("driver", "planner", "netns", "clock", "disk", "flood", "slow", "sim", "arbiter", "router", "reset")
+
+
+def sim_refused_total(run_dir: Path) -> dict[str, int]:
+    """The permits the simulator refused over the whole run, by reason: the summary each of its
+    runs logs at exit ("permit messages rejected {...}"), summed."""
+    import ast
+    import re
+
+    total: dict[str, int] = {}
+    for path in sorted((run_dir / "run" / "logs").glob("sim.log*")):
+        for m in re.finditer(r"permit messages rejected (\{[^}]*\})", path.read_text(errors="replace")):
+            for reason, n in ast.literal_eval(m.group(1)).items():
+                total[reason] = total.get(reason, 0) + int(n)
+    return total
+
+
 def main(argv: list[str]) -> int:
     """``plcsafe bench faults``: every fault injected into the running cell, with its row."""
     from lab.probe import probe_record
 
     ap = argparse.ArgumentParser(prog="plcsafe bench faults", description=main.__doc__)
-    ap.add_argument("--only", default="", help="comma list of: driver,planner,netns,clock,disk,flood,slow,sim,arbiter,router (default: all)")
+    ap.add_argument("--only", default="", help=f"comma list of: {','.join(STEPS)} (default: all)")
     ap.add_argument("--hold-s", type=float, default=1.5, help="how long a stopped process or a cut link is held (default 1.5 s: past the 1 s lease)")
     ap.add_argument("--recover-s", type=float, default=30.0, help="how long every robot may take to move again (default 30 s)")
     ap.add_argument("--repeat", type=int, default=1, help="inject each selected fault this many times (default 1)")
     ap.add_argument("--flood-rate", type=float, default=10000.0)
+    ap.add_argument("--manual-hold-s", type=float, default=3.0, help="reset: how long A must stay stopped after the fault is removed before the operator resets it")
     ap.add_argument("--slow-window-s", type=float, default=8.0, help="safety-path timing window without and with the slow subscriber")
     ap.add_argument("--cell-budgets", action="store_true", help="the cell's own watchdog budgets (default: widened for one machine, as the demo)")
     ap.add_argument("--subnet", default="10.231.77.0", help="the private /30 of the veth pair (default 10.231.77.0)")
@@ -350,6 +568,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     only = {x for x in args.only.split(",") if x} or None
+    if only and only - set(STEPS):
+        ap.error(f"--only: unknown {sorted(only - set(STEPS))}; choose from {','.join(STEPS)}")
 
     def on_term(signum: int, _frame: Any) -> None:
         raise KeyboardInterrupt(f"signal {signum}")
@@ -359,26 +579,42 @@ def main(argv: list[str]) -> int:
     probe = probe_record()
     t_start = time.time()
     error = None
-    with FaultCell(run_dir, cell_budgets=args.cell_budgets, subnet=args.subnet, router_cfg=tuple(args.router_cfg), host_cfg=tuple(args.host_cfg), tls=not args.insecure) as fc:
-        print(f"cell up ({run_dir}); injecting faults", file=sys.stderr, flush=True)
-        bench = Bench(fc, args.hold_s, args.recover_s)
-        bench.repeat = args.repeat
-        budgets = bench.b
-        try:
-            bench.run(only, args.flood_rate, args.slow_window_s)
-        except RuntimeError as exc:  # a service or tool that did not come up: keep the rows so far
-            error = str(exc)
-            print(f"stopped early: {exc}", file=sys.stderr)
+    cell_kw = dict(cell_budgets=args.cell_budgets, subnet=args.subnet, router_cfg=tuple(args.router_cfg), host_cfg=tuple(args.host_cfg), tls=not args.insecure)
+    rows: list[dict[str, Any]] = []
+    cells: list[dict[str, Any]] = []
+    # the manual-reset rows run in a cell of their own (A under manual reset), after the others
+    runs = [(run_dir, (), (only or set(STEPS)) - {"reset"}), (run_dir / "manual", A, (only or set(STEPS)) & {"reset"})]
+    for cell_dir, manual, steps in runs:
+        if not steps or error is not None:
+            continue
+        with FaultCell(cell_dir, manual=manual, **cell_kw) as fc:
+            print(f"cell up ({cell_dir}); injecting faults", file=sys.stderr, flush=True)
+            bench = Bench(fc, args.hold_s, args.recover_s)
+            bench.repeat = args.repeat
+            cells.append({"cell": fc.cell_path.name, "run_dir": str(cell_dir), "resume_manual": list(manual), "safety": bench.b.safety})
+            try:
+                if manual:
+                    for _ in range(args.repeat):
+                        bench.manual_resets(args.manual_hold_s)
+                else:
+                    bench.run(steps, args.flood_rate, args.slow_window_s)
+            except RuntimeError as exc:  # a service or tool that did not come up: keep the rows so far
+                error = str(exc)
+                print(f"stopped early: {exc}", file=sys.stderr)
+            finally:
+                rows += bench.rows
+        cells[-1]["sim_refused_permits"] = sim_refused_total(cell_dir)
     result = {
         "probe": probe, "probe_after": probe_record(), "loadavg": os.getloadavg(), "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(t_start)),
-        "seconds": round(time.time() - t_start, 1), "run_dir": str(run_dir), "bus": "tcp (--insecure)" if args.insecure else "mTLS + access control", "cell": str(fc.cell_path.name), "safety": budgets.safety,
-        "rows": bench.rows, "all_ok": error is None and all(r["ok"] for r in bench.rows), "error": error,
+        "seconds": round(time.time() - t_start, 1), "run_dir": str(run_dir), "bus": "tcp (--insecure)" if args.insecure else "mTLS + access control",
+        "cell": cells[0]["cell"] if cells else None, "safety": cells[0]["safety"] if cells else None, "cells": cells,
+        "rows": rows, "all_ok": error is None and all(r["ok"] for r in rows), "error": error,
     }
     (run_dir / "faults.json").write_text(json.dumps(result, indent=1))
     if args.json:
         print(json.dumps(result))
     else:
-        for r in bench.rows:
+        for r in rows:
             print(f"{'ok ' if r['ok'] else 'BAD'} {r['fault'][:70]:70s} {str(r['affected_at_rest_ms_max']):>7} / {r['deadline_ms']:>6} ms  "
                   f"others {r['others_kept_moving']}  recovered {r['recovered']}  lost {r['incidents_lost']}")
         print(f"probe {probe['loop_3m_s']} s, load {os.getloadavg()}, run {run_dir}")

@@ -40,6 +40,21 @@ SUPERVISED_SENSOR, NETNS_SENSOR = "plc-blue", "plc-red"
 TMPFS_BYTES = 1 << 20
 
 
+def manual_cell(src: Path, out_dir: Path, robots: tuple[str, ...]) -> Path:
+    """A copy of a cell file whose ``robots`` resume only on an operator's reset (``resume =
+    "manual"``, the per-robot override of [safety] resume)."""
+    doc = tomlkit.parse(src.read_text())
+    missing = set(robots) - {str(r["id"]) for r in doc["robots"]}
+    if missing:
+        raise ValueError(f"{src}: no robot {sorted(missing)} to put under manual reset")
+    for r in doc["robots"]:
+        if str(r["id"]) in robots:
+            r["resume"] = "manual"
+    path = out_dir / f"{src.stem}-manual.toml"
+    path.write_text(tomlkit.dumps(doc))
+    return path
+
+
 def _sh(*argv: str, check: bool = True) -> subprocess.CompletedProcess:
     return subprocess.run(list(argv), capture_output=True, text=True, check=check, timeout=20)
 
@@ -74,6 +89,8 @@ class Monitor:
             try:
                 msg = decode(payload)
             except Exception:
+                if key.endswith("/permit"):  # with TLS off a flood's undecodable forgeries arrive too
+                    self.forged_permits_seen += 1
                 continue
             if isinstance(msg, RobotStatus):
                 self.statuses.append(Status(msg.robot, msg.stamp_ns, msg.mode))
@@ -104,10 +121,14 @@ class Monitor:
 class FaultCell:
     """The running cell of the fault bench (see the module docstring)."""
 
-    def __init__(self, run_dir: Path, *, cell_budgets: bool = False, subnet: str = "10.231.77.0", decimate: int = 2, realtime: bool = True, router_cfg: tuple[str, ...] = (), host_cfg: tuple[str, ...] = (), tls: bool = True):
+    def __init__(self, run_dir: Path, *, cell_budgets: bool = False, subnet: str = "10.231.77.0", decimate: int = 2, realtime: bool = True, router_cfg: tuple[str, ...] = (), host_cfg: tuple[str, ...] = (), tls: bool = True,
+                 manual: tuple[str, ...] = ()):
+        """``manual``: robots given ``resume = "manual"`` in the cell run (the others keep the testbed's auto)."""
         self.run_dir = run_dir.resolve()
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.cell_path = TESTBED if cell_budgets else derive_cell(TESTBED, self.run_dir, **ONE_MACHINE_SAFETY)
+        if manual:
+            self.cell_path = manual_cell(self.cell_path, self.run_dir, manual)
         self.cell = load_cell(self.cell_path)
         self.robots = [r.id for r in self.cell.robots]
         self.decimate, self.realtime, self.router_cfg, self.host_cfg, self.tls = decimate, realtime, router_cfg, host_cfg, tls
@@ -194,7 +215,7 @@ class FaultCell:
         self.monitor = Monitor(self.client_opts(self.observer_tls), self.cell.keys.prefix)
         self._wait(lambda: all(c.ready for c in self.supervisor.children), 180, "every supervised service")
         self._wait(self.host_alive, 90, f"{NETNS_SENSOR}'s planner and driver in the namespace")
-        self.wait_moving(self.robots, 120)
+        self.wait_moving([r for r in self.robots if self.cell.resume_policy(r) == "auto"], 120)  # a manual robot awaits its first reset
 
     def client_opts(self, tls_dir: str | None) -> ZenohOptions:
         return ZenohOptions(mode="client", connect=(f"{self.proto}/127.0.0.1:{self.port}",), no_multicast_scouting=True, tls_dir=tls_dir)
@@ -278,17 +299,31 @@ class FaultCell:
     def sim_log_stops(self, since_ns: int) -> list[Status]:
         """The simulator's own record of its robots' modes (its log lines ``robot R: MODE``), for
         when the bus was down and its statuses reached no one (logging's local time, ms)."""
+        out = []
+        for t, m in self._sim_log(r"INFO plcsafe\.testbed_sim: robot (\S+): (moving|stopping|stopped)$"):
+            if t >= since_ns:
+                out.append(Status(m.group(1), t, m.group(2)))
+        return out
+
+    def sim_log_refusals(self) -> list[tuple[int, str, str, int]]:
+        """The simulator's log lines of refused permits, (ns, robot, reason, refused so far by
+        that robot): its verifiers log each reason at most every 5 s, with the robot's total."""
+        return [(t, m.group(1), m.group(2), int(m.group(3)))
+                for t, m in self._sim_log(r"WARNING \S+: robot (\S+): permit refused \((\w+).*; (\d+) refused so far")]
+
+    def _sim_log(self, pattern: str) -> list[tuple[int, Any]]:
+        """(ns, match) of every line of the simulator's log matching pattern after its time
+        stamp (logging's local time, ms)."""
         import re
         from datetime import datetime
 
         out = []
         for path in sorted((self.run_dir / "run" / "logs").glob("sim.log*")):
             for line in path.read_text(errors="replace").splitlines():
-                m = re.match(r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d),(\d{3}) INFO plcsafe\.testbed_sim: robot (\S+): (moving|stopping|stopped)$", line)
+                head = re.match(r"(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d),(\d{3}) ", line)
+                m = re.match(pattern, line[head.end():]) if head else None
                 if m:
-                    t = int((datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S").timestamp() * 1000 + int(m.group(2))) * 1_000_000)
-                    if t >= since_ns:
-                        out.append(Status(m.group(3), t, m.group(4)))
+                    out.append((int((datetime.strptime(head.group(1), "%Y-%m-%d %H:%M:%S").timestamp() * 1000 + int(head.group(2))) * 1_000_000), m))
         return out
 
     def set_clock_offset_ms(self, ms: float) -> None:

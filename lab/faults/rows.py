@@ -157,3 +157,35 @@ def score(spec: FaultSpec, w: Window, robots: Iterable[str]) -> dict[str, Any]:
     }
     row["ok"] = bool(within and others_ok is not False and recovered and not lost)
     return row
+
+
+# ------------------------------------------------------------------ what some rows add (each a pure function of the record)
+
+
+def missing_stop_records(w: Window, robots: Iterable[str], causes: Iterable[str]) -> list[str]:
+    """The robots whose stop the incident log does not hold: no logged incident of one of
+    ``causes`` for the robot detected in the window (an arbiter's death or stall is recorded
+    by the arbiter itself: ``arbiter_restart``, ``arbiter_stalled``)."""
+    causes = set(causes)
+    have = {r.get("robot") for r in w.log_incidents.values()
+            if r.get("cause") in causes and w.t0_ns <= int(r.get("detection_ns", 0)) <= w.end_ns}
+    return [r for r in robots if r not in have]
+
+
+def stayed_at_rest(w: Window, robot: str, from_ns: int, until_ns: int) -> bool | None:
+    """Every status of the robot stamped in [from_ns, until_ns] says ``stopped`` (None: none
+    was stamped there, so nothing can be said)."""
+    seen = [s for s in w.statuses if s.robot == robot and from_ns <= s.stamp_ns <= until_ns]
+    return None if not seen else all(s.mode == "stopped" for s in seen)
+
+
+def manual_recovery(w: Window, robot: str, reset_ns: int | None) -> dict[str, Any]:
+    """A robot under manual reset: it must not move from its first ``stopped`` after t0 until
+    the operator's reset was accepted (``reset_ns``), and must move after it."""
+    stopped = min((s.stamp_ns for s in w.statuses if s.robot == robot and s.mode == "stopped" and s.stamp_ns >= w.t0_ns), default=None)
+    if stopped is None or reset_ns is None:
+        return {"held_until_reset": None if stopped is None else False, "moving_after_reset_ms": None, "ok": False}
+    held = not any(s.robot == robot and s.mode == "moving" and stopped <= s.stamp_ns < reset_ns for s in w.statuses)
+    after = min((s.stamp_ns for s in w.statuses if s.robot == robot and s.mode == "moving" and s.stamp_ns >= reset_ns), default=None)
+    return {"held_until_reset": held, "held_ms": round((reset_ns - stopped) / 1e6, 1),
+            "moving_after_reset_ms": None if after is None else round((after - reset_ns) / 1e6, 1), "ok": held and after is not None}

@@ -1,8 +1,13 @@
 """Misbehaving clients of the cell's bus, each run as its own process by the fault bench.
 
-``python -m lab.faults.tools flood --key K --rate 10000 [zenoh flags]``: puts forged "run"
-permits (``reason = FORGED_REASON``) on K at the given rate with the safety QoS, until
-SIGTERM; then prints one JSON line (sent, seconds, rate).
+``python -m lab.faults.tools flood --key K --rate 10000 [--genuine FILE] [zenoh flags]``: puts
+forged "run" permits on K at the given rate with the safety QoS, until SIGTERM; then prints one
+JSON line (sent, seconds, rate, sent per kind). The forgeries (:func:`forged_payloads`), cycled:
+the old unsigned schema, today's schema with the arbiter's key id and no valid signature, a
+permit signed with the tool's own key, and, given the genuine ``allowed = true`` permits the
+bench captured while the robot moved (``--genuine``: JSON lines ``{"key", "hex"}``), that
+permit replayed as it was and altered (validity stretched, seq raised). Every decodable one
+says ``reason = FORGED_REASON`` (the reason is not signed: a replay so marked still verifies).
 
 ``python -m lab.faults.tools slow --key K [--key K2 ...] --delay-ms 20 [zenoh flags]``: a
 subscriber whose callback takes 20 ms per message (a monitoring tool that cannot keep up;
@@ -26,13 +31,42 @@ import signal
 import sys
 import threading
 import time
+from typing import Any
 
 FORGED_REASON = "forged by plcsafe bench faults"
+VALID_S = 3600  # every forgery claims to be valid for an hour
+
+
+def forged_payloads(robot: str, cell: str, genuine: bytes | None, now_ns: int, variants: int = 64) -> dict[str, list[bytes]]:
+    """The payloads of each kind of forgery for one robot's permit key (see the module docstring),
+    ``variants`` of each with growing stamps and seqs, built once so that the flood only puts."""
+    import msgpack
+
+    from common.messages import Permit, decode, encode
+    from common.signing import SigningKey, sign_permit
+
+    own = SigningKey.generate()
+    real = decode(genuine) if genuine else None
+    key_id = real.key_id if isinstance(real, Permit) else "0" * 16
+    out: dict[str, list[bytes]] = {"unsigned": [], "zero_signature": [], "own_key": []}
+    if isinstance(real, Permit):
+        out["replayed"], out["altered"] = [], []
+    for i in range(variants):
+        t = now_ns + i
+        until = t + VALID_S * 10**9
+        base = {"stamp_ns": t, "seq": t, "robot": robot, "allowed": True, "reason": FORGED_REASON, "valid_until_ns": until}
+        out["unsigned"].append(msgpack.packb({"schema": "plcsafe/Permit@1", **base}, use_bin_type=True))
+        out["zero_signature"].append(msgpack.packb({"schema": Permit.SCHEMA, **base, "key_id": key_id, "signature": bytes(64)}, use_bin_type=True))
+        out["own_key"].append(encode(sign_permit(own, cell, stamp_ns=t, seq=t, robot=robot, allowed=True, reason=FORGED_REASON, valid_until_ns=until)))
+        if isinstance(real, Permit):
+            out["replayed"].append(encode(real.model_copy(update={"reason": FORGED_REASON})))
+            out["altered"].append(encode(real.model_copy(update={"reason": FORGED_REASON, "valid_until_ns": until, "seq": max(real.seq, t) + 1})))
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
     from common.bus import SAFETY, add_zenoh_args, zenoh_config, ZenohOptions, _encoding
-    from common.messages import Permit, decode, encode
+    from common.messages import Permit, decode
     from common.realtime import add_realtime_arg, apply_realtime
 
     import zenoh
@@ -43,6 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--alive", required=True, help="liveliness token key to declare once on the bus")
     ap.add_argument("--rate", type=float, default=10000.0)
     ap.add_argument("--delay-ms", type=float, default=20.0)
+    ap.add_argument("--genuine", default=None, help="flood: JSON lines {key, hex} of genuine permits to replay and alter")
+    ap.add_argument("--cell-name", default="testbed", help="flood: the cell name the own-key forgeries are signed for")
     add_zenoh_args(ap)
     add_realtime_arg(ap)
     args = ap.parse_args(argv)
@@ -53,22 +89,34 @@ def main(argv: list[str] | None = None) -> int:
     with zenoh.open(zenoh_config(ZenohOptions.from_args(args))) as session:
         token = session.liveliness().declare_token(args.alive)
         if args.tool == "flood":
-            robot = args.key[0].rstrip("/").split("/")[-2]
+            genuine: dict[str, bytes] = {}
+            if args.genuine:
+                with open(args.genuine) as f:
+                    genuine = {d["key"]: bytes.fromhex(d["hex"]) for d in map(json.loads, f) if d}
             now = time.time_ns()
-            msg = Permit(stamp_ns=now, seq=1, robot=robot, allowed=True, reason=FORGED_REASON, valid_until_ns=now + 3_600_000_000_000)
-            payload, enc = encode(msg), _encoding(msg)
-            pubs = [session.declare_publisher(k, **SAFETY) for k in args.key]
+            enc = _encoding(Permit)
+            plan: list[tuple[Any, bytes, str]] = []  # (publisher, payload, kind), interleaved over keys and kinds
+            per_key = []
+            for k in args.key:
+                pub = session.declare_publisher(k, **SAFETY)
+                kinds = forged_payloads(k.rstrip("/").split("/")[-2], args.cell_name, genuine.get(k), now)
+                per_key.append([(pub, p, kind) for i in range(len(next(iter(kinds.values())))) for kind, ps in kinds.items() for p in ps[i:i + 1]])
+            for group in zip(*per_key):
+                plan += group
             sent, t0 = 0, time.monotonic()
+            by_kind: dict[str, int] = {}
             batch = max(1, int(args.rate / 1000))  # one batch a millisecond
             while not stop.is_set():
                 for _ in range(batch):
-                    pubs[sent % len(pubs)].put(payload, encoding=enc)
+                    pub, payload, kind = plan[sent % len(plan)]
+                    pub.put(payload, encoding=enc)
+                    by_kind[kind] = by_kind.get(kind, 0) + 1
                     sent += 1
                 ahead = sent / args.rate - (time.monotonic() - t0)
                 if ahead > 0:
                     time.sleep(ahead)
             secs = time.monotonic() - t0
-            print(json.dumps({"sent": sent, "seconds": round(secs, 3), "rate_per_s": round(sent / secs, 1)}), flush=True)
+            print(json.dumps({"sent": sent, "seconds": round(secs, 3), "rate_per_s": round(sent / secs, 1), "by_kind": by_kind}), flush=True)
         elif args.tool == "time":
             latency: dict[str, list[float]] = {}
             last: dict[str, int] = {}
