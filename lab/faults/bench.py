@@ -4,8 +4,10 @@ Per fault: wait until every robot moves; inject at t0; hold; remove at t1 (a kil
 by the supervisor's restart: t1 = t0); wait until every robot moves again; score the window
 (``lab.faults.rows``): the affected robots' time to rest against the deadline of the watchdog
 path that must catch the fault (its budget + the robot's 0.28 s stop), the other
-workstation's robots, the recovery (the testbed resumes automatically: ``resume = "auto"``)
-and the incidents the arbiter published against the lines of its log.
+workstation's robots, the recovery (the testbed resumes automatically: ``resume = "auto"``;
+the ``reset`` rows run in a second cell with workstation A under manual reset and check that
+policy) and the incidents the arbiter published against the lines of its log (for the
+arbiter's own faults, also its own record of the stop they caused).
 
 Workstation A (gp4-a1, gp4-a2) is guarded by plc-blue, whose planner and driver run under the
 supervisor; workstation B (gp4-b1, gp4-b2) by plc-red, whose host is a network namespace.
@@ -277,12 +279,14 @@ class Bench:
         path.write_text("".join(json.dumps({"key": k, "hex": v.hex()}) + "\n" for k, v in sorted(latest.items())))
         return path
 
-    def flood_unsigned(self, rate: float, procs: int = 4, flood_s: float = 6.0) -> None:
+    def flood_unsigned(self, rate: float, procs: int | None = None, flood_s: float = 6.0) -> None:
         """TLS off: nothing stops a client from putting on a permit key. While the arbiter holds
         workstation A stopped (plc-blue's driver SIGSTOPped), ``procs`` clients without rights put
         forged, replayed and altered permits (lab.faults.tools.forged_payloads) on gp4-a1/a2's
         permit keys at ``rate`` for ``flood_s``: A must stay at rest, B keep moving, the
-        simulator refuse and count them; A resumes once the driver is continued."""
+        simulator refuse and count them; A resumes once the driver is continued. One process
+        per 2,500/s (at least 4): a Python publisher here puts 5,000/s at most."""
+        procs = procs or max(4, -(-int(rate) // 2500))
         fc = self.fc
         driver = f"driver-{SUPERVISED_SENSOR}"
         keys = [fc.cell.keys.permit(r) for r in A]
