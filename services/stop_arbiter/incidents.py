@@ -18,6 +18,7 @@ disk. A crash during a write can leave a torn last line; :func:`read_incidents` 
 While the disk refuses a line (full), the writer holds it in memory and retries, and the
 Incident is published without waiting: then, and only then, a published Incident may not be on
 disk yet (it is written when space returns, or logged as LOST when the arbiter exits first).
+
 Beside the log, the arbiter keeps its **alive record** (``<log>.alive``, :func:`alive_path`): one
 JSON object, replaced atomically by the writer thread every state period and whenever the set
 of permitted robots changes: ``arbiter_id``, ``pid``, ``started_ns``, ``alive_ns`` (when it was
