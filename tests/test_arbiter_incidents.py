@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from common.messages import Incident
-from services.stop_arbiter.incidents import IncidentLog, IncidentWriter, read_incidents, read_lines
+from services.stop_arbiter.incidents import IncidentLog, IncidentWriter, alive_path, read_alive, read_incidents, read_lines, write_alive
 
 
 def incident(n: int, stopped_ns: int = 0) -> Incident:
@@ -70,7 +70,8 @@ def test_the_writer_publishes_each_incident_only_once_it_is_on_disk_in_order(tmp
 @pytest.mark.skipif(os.geteuid() != 0, reason="mounting a tmpfs needs root")
 def test_a_full_disk_loses_no_record_the_writer_holds_them_until_space_returns(tmp_path):
     """On a real full filesystem (a 64 KiB tmpfs): the lines that fail stay in memory, in order,
-    the incidents are still published, and all are on disk once space is freed."""
+    the incidents are still published, and all are on disk once space is freed — also while the
+    alive record beside the log is rewritten more often than the retry period."""
     import subprocess
     import time
 
@@ -82,6 +83,8 @@ def test_a_full_disk_loses_no_record_the_writer_holds_them_until_space_returns(t
         published: list[str] = []
         with IncidentLog(path) as log:
             writer = IncidentWriter(log, lambda inc: published.append(inc.incident_id), retry_s=0.05)
+            alive = alive_path(path)
+            write_alive(alive, {"alive_ns": 0})  # its one block, before the disk fills
             # filled before the first line: tmpfs allocates pages, and the free tail of the log's
             # own last page would take a few more lines
             filler = mnt / "filler"
@@ -98,13 +101,18 @@ def test_a_full_disk_loses_no_record_the_writer_holds_them_until_space_returns(t
             writer.submit(incident(1, stopped_ns=7), "stopped")
             deadline = time.monotonic() + 5
             while len(published) < 7 and time.monotonic() < deadline:
+                writer.submit_alive(alive, {"alive_ns": time.time_ns()})
                 time.sleep(0.01)
             assert len(published) == 7  # every stop is heard of, disk or not
             assert writer.unwritten == 7 and read_incidents(path) == {}
             filler.unlink()
+            deadline = time.monotonic() + 1.0  # 20 retry periods
             while writer.unwritten and time.monotonic() < deadline:
+                writer.submit_alive(alive, {"alive_ns": time.time_ns()})
                 time.sleep(0.01)
+            assert not writer.unwritten  # written by the retries, not only by the last try at close
             writer.close()
+            assert read_alive(alive)["alive_ns"] > 0
         records = read_incidents(path)
         assert sorted(records) == [f"main-gp4-a1-{n}" for n in range(6)]
         assert records["main-gp4-a1-1"]["robot_stopped_ns"] == 7  # order kept: the later line wins

@@ -20,7 +20,7 @@ Incident is published without waiting: then, and only then, a published Incident
 disk yet (it is written when space returns, or logged as LOST when the arbiter exits first).
 
 Beside the log, the arbiter keeps its **alive record** (``<log>.alive``, :func:`alive_path`): one
-JSON object, replaced atomically by the writer thread every state period and whenever the set
+JSON object, rewritten in place by the writer thread every state period and whenever the set
 of permitted robots changes: ``arbiter_id``, ``pid``, ``started_ns``, ``alive_ns`` (when it was
 written), ``running`` (the robots permitted then) and ``clean`` (true only once a clean exit
 has drained the log). A started arbiter that finds the record not clean knows its previous
@@ -60,14 +60,23 @@ def alive_path(log_path: str | Path) -> Path:
     return p.with_name(p.name + ".alive")
 
 
+ALIVE_BYTES = 4096  # the alive record is rewritten in place, padded to this size
+
+
 def write_alive(path: str | Path, record: dict[str, Any]) -> None:
-    """Replace the alive record atomically (a reader sees the old one or the new one). Not
-    fsync-ed: it survives the death of the process, which is what it is for; after a power loss
-    it may be older (conservative: it is the last time known alive)."""
-    p = Path(path)
-    tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text(json.dumps(record, separators=(",", ":")))
-    os.replace(tmp, p)
+    """Rewrite the alive record in place: one ``pwrite`` at offset 0, padded with spaces to
+    ``ALIVE_BYTES``, so that the file keeps the one block it got at its first write (no block is
+    freed and taken again: a full disk neither takes the record away nor gets a block from it).
+    Not fsync-ed: it survives the death of the process, which is what it is for; after a power
+    loss it may be older (conservative: it is the last time known alive) or torn (unreadable:
+    :func:`read_alive` says so)."""
+    data = json.dumps(record, separators=(",", ":")).encode()
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT, 0o644)
+    try:
+        data += b" " * (max(ALIVE_BYTES, os.fstat(fd).st_size) - len(data))  # over all of an older, longer record
+        os.pwrite(fd, data, 0)
+    finally:
+        os.close(fd)
 
 
 def read_alive(path: str | Path) -> dict[str, Any] | None:
@@ -167,6 +176,7 @@ class IncidentWriter:
         self._failing_since: float | None = None
         self._reminded = 0.0
         self._alive_failed = -REMIND_S
+        self._retry_at = 0.0  # when the held lines are tried again at the latest
         self._thread = threading.Thread(target=self._run, name="incident-writer", daemon=True)
         self._thread.start()
 
@@ -206,6 +216,7 @@ class IncidentWriter:
                     self._reminded = now
                 if self._failing_since is None:
                     self._failing_since = now
+                self._retry_at = now + self.retry_s
                 return False
             self._pending.pop(0)
         if self._failing_since is not None:
@@ -238,6 +249,8 @@ class IncidentWriter:
                     if now - self._alive_failed >= REMIND_S:
                         log.error("alive record %s: write failed: %s", item[1][0], exc)
                         self._alive_failed = now
+                if self._pending and time.monotonic() >= self._retry_at:
+                    self._flush()  # these items come as often as the retry would: retry here too
                 continue
             self._pending.append(item)
             self._flush()
