@@ -267,14 +267,16 @@ class Bench:
         fc = self.fc
         keys = {fc.cell.keys.permit(r) for r in robots}
         latest: dict[str, bytes] = {}
-        for key, _recv, payload in list(fc.monitor.raw):
-            if key in keys:
+        for key, _recv, payload in reversed(list(fc.monitor.raw)):  # the latest first
+            if key in keys and key not in latest:
                 try:
                     msg = decode(payload)
                 except Exception:
                     continue
                 if isinstance(msg, Permit) and msg.allowed and msg.reason != FORGED_REASON:
                     latest[key] = payload
+                    if len(latest) == len(keys):
+                        break
         path = fc.run_dir / "genuine-permits.jsonl"
         path.write_text("".join(json.dumps({"key": k, "hex": v.hex()}) + "\n" for k, v in sorted(latest.items())))
         return path
