@@ -18,6 +18,16 @@ disk. A crash during a write can leave a torn last line; :func:`read_incidents` 
 While the disk refuses a line (full), the writer holds it in memory and retries, and the
 Incident is published without waiting: then, and only then, a published Incident may not be on
 disk yet (it is written when space returns, or logged as LOST when the arbiter exits first).
+
+Beside the log, the arbiter keeps its **alive record** (``<log>.alive``, :func:`alive_path`): one
+JSON object, rewritten in place by the writer thread every state period and whenever the set
+of permitted robots changes: ``arbiter_id``, ``pid``, ``started_ns``, ``alive_ns`` (when it was
+written), ``running`` (the robots permitted then) and ``clean`` (true only once a clean exit
+has drained the log). A started arbiter that finds the record not clean knows its previous
+run died (SIGKILL, a crash, power lost) and logs the stops that death caused
+(docs/stop_arbiter.md, "Incidents"). The log itself gets an ``arbiter_start`` line at every start
+and an ``arbiter_exit`` line at a clean exit.
+
 This module never imports zenoh.
 """
 
@@ -38,7 +48,47 @@ log = logging.getLogger("plcsafe.stop_arbiter.incidents")
 
 REMIND_S = 30.0  # a disk that keeps failing is logged again this often
 
-__all__ = ["IncidentLog", "IncidentWriter", "incident_record", "read_incidents", "read_lines", "read_resets", "reset_record"]
+__all__ = ["IncidentLog", "IncidentWriter", "alive_path", "incident_record", "read_alive", "read_incidents", "read_lines", "read_resets",
+           "reset_record", "write_alive"]
+
+_ALIVE = "alive"  # a queue item of the writer: replace the alive record (not held on failure)
+
+
+def alive_path(log_path: str | Path) -> Path:
+    """The alive record beside an incident log."""
+    p = Path(log_path)
+    return p.with_name(p.name + ".alive")
+
+
+ALIVE_BYTES = 4096  # the alive record is rewritten in place, padded to this size
+
+
+def write_alive(path: str | Path, record: dict[str, Any]) -> None:
+    """Rewrite the alive record in place: one ``pwrite`` at offset 0, padded with spaces to
+    ``ALIVE_BYTES``, so that the file keeps the one block it got at its first write (no block is
+    freed and taken again: a full disk neither takes the record away nor gets a block from it).
+    Not fsync-ed: it survives the death of the process, which is what it is for; after a power
+    loss it may be older (conservative: it is the last time known alive) or torn (unreadable:
+    :func:`read_alive` says so)."""
+    data = json.dumps(record, separators=(",", ":")).encode()
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT, 0o644)
+    try:
+        data += b" " * (max(ALIVE_BYTES, os.fstat(fd).st_size) - len(data))  # over all of an older, longer record
+        os.pwrite(fd, data, 0)
+    finally:
+        os.close(fd)
+
+
+def read_alive(path: str | Path) -> dict[str, Any] | None:
+    """The alive record, or None when there is none (a first start) or it cannot be read."""
+    try:
+        record = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError) as exc:
+        log.warning("%s: unreadable alive record (%s): the previous run's end is unknown", path, exc)
+        return None
+    return record if isinstance(record, dict) else None
 
 
 def incident_record(incident: Incident, event: str) -> dict[str, Any]:
@@ -125,6 +175,8 @@ class IncidentWriter:
         self._pending: list[tuple[Incident | None, Any]] = []  # not yet on disk, in submission order (None: a record)
         self._failing_since: float | None = None
         self._reminded = 0.0
+        self._alive_failed = -REMIND_S
+        self._retry_at = 0.0  # when the held lines are tried again at the latest
         self._thread = threading.Thread(target=self._run, name="incident-writer", daemon=True)
         self._thread.start()
 
@@ -139,6 +191,11 @@ class IncidentWriter:
     def submit_record(self, record: dict[str, Any]) -> None:
         """Queue one non-incident line (a reset record), written in order, published by nobody."""
         self._queue.put((None, record))
+
+    def submit_alive(self, path: Path, record: dict[str, Any]) -> None:
+        """Queue a replacement of the alive record (a failure is logged, never held: the next one
+        replaces it)."""
+        self._queue.put((_ALIVE, (path, record)))
 
     def _flush(self) -> bool:
         """Write the held lines in order; False when one still fails (the rest stay held). A
@@ -159,6 +216,7 @@ class IncidentWriter:
                     self._reminded = now
                 if self._failing_since is None:
                     self._failing_since = now
+                self._retry_at = now + self.retry_s
                 return False
             self._pending.pop(0)
         if self._failing_since is not None:
@@ -183,6 +241,17 @@ class IncidentWriter:
                             log.error("incident log %s: LOST %s line of incident %s (%s, %s): could not be written",
                                       self.log.path, event, incident.incident_id, incident.robot, incident.cause)
                 return
+            if item[0] is _ALIVE:
+                try:
+                    write_alive(*item[1])
+                except OSError as exc:
+                    now = time.monotonic()
+                    if now - self._alive_failed >= REMIND_S:
+                        log.error("alive record %s: write failed: %s", item[1][0], exc)
+                        self._alive_failed = now
+                if self._pending and time.monotonic() >= self._retry_at:
+                    self._flush()  # these items come as often as the retry would: retry here too
+                continue
             self._pending.append(item)
             self._flush()
             if item[0] is None:
