@@ -346,6 +346,7 @@ class Detection(Message):
     healthy: bool
     galvo_clamped: bool = Field(False, description="the galvo could not follow the curtain exactly")
     uncovered_robots: list[str] = Field(default_factory=list, description="robots this frame did not guard")
+    missed: Optional[str] = Field(None, description="why the slot was not imaged (no curtain in time, the camera dropped it); the frame vouches for nothing")
 
     @model_validator(mode="after")
     def _consistent(self) -> "Detection":
@@ -433,6 +434,9 @@ class RawFrame(Message):
     sweep_id: int = Field(-1, ge=-1)
     sweep_index: int = Field(-1, ge=-1)
     sweep_size: int = Field(0, ge=0)
+    missed: Optional[str] = Field(None, description="why the device did not image the slot (then no pixels)")
+    galvo_ok: bool = Field(True, description="the device's galvo driver reported no fault")
+    interlock: Optional[str] = Field(None, description="why the device's eye-safety interlock switched the laser off, if it did")
 
     @model_validator(mode="after")
     def _consistent(self) -> "RawFrame":

@@ -341,6 +341,38 @@ def test_hits_during_the_clear_run_restart_it():
     assert len({i.incident_id for i in clock.incidents()}) == 1  # a hit while stopped is no new stop
 
 
+MISSED = "no curtain submitted before the exposure"
+
+
+def test_missed_slots_vouch_for_nothing_and_stop_once_they_outlast_the_deadline():
+    clock = running(Clock())
+    # a missed slot names every guarded robot uncovered (for a reader that knows no better)
+    clock.frames(2, missed=MISSED, uncovered=list(ALL))
+    assert all(clock.permitted().values())  # within the detection deadline, as a gap would be
+    clock.frames(3, missed=MISSED, uncovered=list(ALL))
+    assert not any(clock.permitted().values())
+    incidents = clock.incidents()
+    assert {i.cause for i in incidents} == {"stale_detections"}
+    assert all("slots missed" in i.detail for i in incidents)
+
+
+def test_a_missed_slot_is_no_clear_frame_and_a_hit_run_goes_on_through_it():
+    clock = running(Clock())
+    clock.frames(3, hits=HIT_A1)
+    clock.frame(missed=MISSED)  # the intruder is presumed still there
+    assert clock.arbiter.permitted("gp4-a1")
+    clock.frame(hits=HIT_A1)  # the fifth frame of the run
+    assert not clock.arbiter.permitted("gp4-a1")
+    clock.report_stopped(["gp4-a1"])
+    n = clock.cell.safety.resume_clear_frames
+    clock.frames(n - 1)
+    clock.frame(missed=MISSED)  # breaks the clear run
+    clock.frames(n - 1)
+    assert not clock.arbiter.permitted("gp4-a1")
+    clock.frame()
+    assert clock.arbiter.permitted("gp4-a1")
+
+
 def test_a_robot_without_status_resumes_only_after_its_stopping_time():
     clock = running(Clock())
     arb = clock.arbiter

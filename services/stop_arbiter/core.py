@@ -185,6 +185,7 @@ class _Sensor:
     last_detection_ns: Optional[int] = None
     last_capture_ns: int = -1
     last_safety_ns: Optional[int] = None
+    missed: int = 0  # Detections of slots the sensor did not image
     margin_m: Optional[float] = None
     alive: dict[str, bool] = field(default_factory=lambda: {s: False for s in WATCHED_SERVICES})
     rot_t: np.ndarray = field(init=False)  # world point @ rot_t + trans = point in the sensor frame
@@ -426,6 +427,8 @@ class Arbiter:
             self._ratelog.warning("out_of_order", now_ns, "%s: detection captured at %d, not after the previous one (%d); ignored (%d so far)", det.sensor, det.capture_ns, sensor.last_capture_ns, self.out_of_order)
             return Actions()
         sensor.last_capture_ns = det.capture_ns
+        if det.missed is not None:
+            return self._missed(sensor, det, now_ns)
         sensor.last_detection_ns = now_ns
         robots = [self.robots[r] for r in sensor.guards]
         self._check_device(sensor, robots, det.device, "Detection", now_ns)
@@ -457,6 +460,20 @@ class Arbiter:
                     self._clear(robot, StopCause.UNCOVERED, sensor.id)
                 self._count(robot, sensor.id, det, threatened.get(robot.id), now_ns)
         return self._evaluate(robots, now_ns)
+
+    def _missed(self, sensor: _Sensor, det: Detection, now_ns: int) -> Actions:
+        """A slot the sensor did not image vouches for nothing: the detection deadlines keep
+        running from the last imaged frame (so missed slots stop the robots once they outlast
+        it), no robot counts it as a clear frame, and a run of frames with hits goes on through
+        it (the intrusion is presumed still there)."""
+        sensor.missed += 1
+        self._ratelog.warning("missed", now_ns, "%s frame %d: slot not imaged: %s (%d missed so far)", det.sensor, det.frame_seq, det.missed, sensor.missed)
+        for robot_id in sensor.guards:
+            run = self.robots[robot_id].runs[sensor.id]
+            run.clear = 0
+            if run.hits:
+                run.hits += 1
+        return Actions()
 
     def on_health(self, health: Health, now_ns: int) -> Actions:
         """A sensor's Health: a fault, or laser/galvo not ok, stops the robots it guards."""
@@ -611,7 +628,7 @@ class Arbiter:
             for robot_id in sensor.guards:
                 robot = self.robots[robot_id]
                 if late is not None:
-                    self._set(robot, StopCause.STALE_DETECTIONS, sensor.id, late, now_ns)
+                    self._set(robot, StopCause.STALE_DETECTIONS, sensor.id, late + (f" ({sensor.missed} slots missed so far)" if sensor.missed else ""), now_ns)
                 if late_safety is not None:
                     self._set(robot, StopCause.NO_SAFETY_FRAMES, sensor.id, late_safety, now_ns)
         timeout_ns = int(self.safety.joint_timeout_s * 1e9)
