@@ -19,10 +19,11 @@ Who does what, as the processes do it:
   robot comes to rest along its path within its stopping time (0.28 s in the testbed);
 - each planner plans at its sensor's frame rate (ticks half a frame after the camera's slot
   boundaries) from the joints that had arrived, and its curtain leaves ``planning`` later;
-- each driver images slot ``[S, S + P)`` once it has ended, with the curtain that had arrived by
-  ``S`` (the driver node's rule), on a ``SimDevice`` that holds the simulator's world at the
-  slot's start and end (the device is the physical world: it sees the true scene, not a
-  message); its Detection leaves ``frame_work`` after the slot's end;
+- each driver submits slot ``[S, S + P)`` at ``S`` with the curtain that had arrived by then
+  (the driver node's rule: the latest curtain before the exposure begins) and receives it at
+  ``S + P`` from a ``SimDevice`` that holds the simulator's world at the slot's start and end
+  (the device is the physical world: it sees the true scene, not a message); its Detection
+  leaves ``frame_work`` after the slot's end;
 - the arbiter handles each message at its arrival, checks its deadlines after every message and
   at its heartbeat (``permit_rate_hz``), publishes every permit at the heartbeat and a changed
   one ``arbitration`` after the input that changed it.
@@ -150,6 +151,7 @@ class _SensorLoop:
     margins_m: dict[str, float] = field(default_factory=dict)  # per robot, the margin of the last plan
     last_health_ns: int = -(1 << 62)
     last_published_ns: int = 0
+    slot: int = 0  # the next slot to submit
 
 
 class Lockstep:
@@ -353,16 +355,18 @@ class Lockstep:
         self._send(msg, f"curtain/{sensor.id}>arbiter", self._arbiter_in, work)
 
     def _slot_boundary(self, sensor: _SensorLoop) -> None:
-        """A slot boundary: the world of this instant to the device, then image the slot that ended."""
+        """A slot boundary: the world of this instant to the device, the slot that ended
+        received, and the slot that begins submitted with the curtain that had arrived."""
         sensor.device.set_world(self.sim.world_state(self._world_seq))
-        start = self.t_ns - sensor.period_ns
-        if start < 0:
-            return
         pending = sorted(sensor.arrived, key=lambda a: a[0])
-        while pending and pending[0][0] <= start:
+        while pending and pending[0][0] <= self.t_ns:
             sensor.driver.on_curtain(pending.pop(0)[1])
         sensor.arrived = pending
-        out = sensor.driver.step(start)
+        out = sensor.driver.receive(sensor.slot - 1, self.t_ns) if sensor.slot > 0 else None
+        sensor.driver.submit(sensor.slot, self.t_ns, self.t_ns)
+        sensor.slot += 1
+        if out is None:
+            return
         # the driver works its frames one after the other: it publishes them in order
         published = max(self.t_ns + self._delay("frame_work"), sensor.last_published_ns + 1)
         sensor.last_published_ns = published

@@ -456,3 +456,70 @@ def test_a_huge_intrusion_is_subsampled_to_fit_a_detection(cell, full_model):
     assert MAX_HITS // 2 <= det.points_world.shape[0] <= MAX_HITS
     assert len(encode(det)) < 2 * 1024 * 1024
     assert np.allclose(full_model.to_sensor(np.asarray(det.points_world, dtype=np.float64))[:, 2], 1.5, atol=1e-3)
+
+
+# --------------------------------------------------------------------------- the device seam
+
+
+def test_a_missed_safety_slot_is_published_missed_with_every_robot_uncovered(cell, full_model):
+    dev = SimDevice(full_model, cell, seed=5, decimate=4)
+    core = DriverCore(cell, SENSOR, dev, seed=3, publish_raw=True)
+    x, y = person_spot(full_model, cell)
+    dev.set_world(WorldState(stamp_ns=0, seq=0, sim_time_ns=0, robots=[], positions=[], shapes=person(x, y)))
+    ranges, _ = torso_curtain(full_model, x, y)
+    period = core.period_ns
+    run(core, 3, period)  # the reference frames
+    core.on_curtain(curtain(ranges, seq=9, stamp_ns=3 * period))
+    on_time = core.step(3 * period).detection
+    assert on_time.missed is None and on_time.points_world.shape[0] > 0 and "gp4-a2" not in on_time.uncovered_robots
+    slot, start = 10, 4 * period
+    assert not core.submit(slot, start, start + 1)  # the submit came after the exposure began
+    out = core.receive(slot, start + period)
+    det = out.detection
+    assert det.missed and "late" in det.missed and det.frame_seq == on_time.frame_seq + 1
+    assert det.points_world.shape[0] == 0 and sorted(det.uncovered_robots) == sorted(cell.sensor(SENSOR).guards)
+    assert det.curtain_seq == 9 and det.healthy  # the sensor is fine: the slot was not imaged
+    assert out.raw.missed == det.missed and out.raw.pixel_rows.size == 0 and not out.raw.laser_on
+    assert core.missed == 1 and core.step(5 * period).detection.missed is None
+
+
+def test_a_newer_curtain_replaces_a_submitted_one_until_the_exposure_begins(cell, full_model):
+    dev = SimDevice(full_model, cell, seed=5, decimate=4)
+    core = DriverCore(cell, SENSOR, dev, seed=3)
+    period = core.period_ns
+    run(core, 3, period)
+    core.on_curtain(curtain(planar_ranges(full_model, 2.0), seq=1, stamp_ns=0))
+    start = 10 * period
+    assert core.submit(100, start, start - period)
+    core.on_curtain(curtain(planar_ranges(full_model, 2.2), seq=2, stamp_ns=start - 1))
+    core.refresh(start - 1)  # in time: slot 100 takes curtain 2
+    core.on_curtain(curtain(planar_ranges(full_model, 2.4), seq=3, stamp_ns=start + 1))
+    core.refresh(start + 1)  # too late: the exposure began with curtain 2
+    assert core.receive(100, start + period).detection.curtain_seq == 2
+
+
+def test_a_missed_reference_slot_is_made_up_by_the_next_slot(cell, full_model):
+    dev = SimDevice(full_model, cell, seed=5, decimate=4)
+    core = DriverCore(cell, SENSOR, dev, seed=3)
+    period = core.period_ns
+    assert not core.submit(0, 0, 1)  # the first learning frame: too late
+    assert core.receive(0, period).kind == "reference"
+    kinds = [core.step((1 + i) * period).kind for i in range(4)]
+    assert kinds == ["reference"] * 3 + ["safety"]  # three clean learning frames after all
+    assert core.health.learned and core.health.fault is None
+
+
+def test_the_devices_interlock_is_a_latched_health_fault(cell, full_model):
+    dev = SimDevice(full_model, cell, seed=5, decimate=4)
+    core = DriverCore(cell, SENSOR, dev, seed=3)
+    core.on_curtain(curtain(planar_ranges(full_model, 2.2)))
+    period = core.period_ns
+    run(core, 10, period)
+    dev.inject_fault("galvo_stuck")
+    assert dev.status(0).interlock and not dev.laser_on
+    out = core.step(10 * period)  # the very next frame reports it
+    assert out.health is not None and "interlock" in out.health.fault and "galvo" in out.health.fault
+    assert not out.health.laser_on and not out.health.galvo_ok
+    assert not out.device_frame.laser_on and out.device_frame.interlock
+    later = [core.step((11 + i) * period) for i in range(20)]
+    assert all(not o.detection.healthy and o.detection.points_world.shape[0] == 0 for o in later if o.detection is not None)

@@ -1,4 +1,4 @@
-"""The driver's slot clock: the camera's grid, its buffers, and which curtain each slot images."""
+"""The driver's slot clock: the camera's grid, each slot submitted a period ahead and received after it."""
 
 from __future__ import annotations
 
@@ -11,77 +11,47 @@ from services.plc_driver.slots import Slot, SlotClock
 P = 16_000_000  # a 16 ms frame period
 
 
-def test_a_slot_is_due_only_once_its_exposure_has_ended():
-    clock = SlotClock(P, first_end_ns=1000)
-    assert clock.due(999) is None
-    slot = clock.due(1000)
-    assert slot == Slot(1000 - P, buffered=False)
-    clock.imaged(slot)
-    assert clock.due(1000 + P - 1) is None and clock.next_ns == 1000 + P
+def test_a_slot_is_submitted_a_period_ahead_and_received_once_its_exposure_has_ended():
+    clock = SlotClock(P, first_start_ns=P // 2)
+    assert clock.to_submit(0) == [Slot(0, P // 2), Slot(1, P // 2 + P)]  # both begin within 1.5 periods
+    assert clock.to_submit(0) == []
+    assert clock.due(P // 2 + P - 1) is None  # slot 0 still exposing
+    assert clock.to_submit(clock.next_ns) == [Slot(2, P // 2 + 2 * P)]  # the turn at its end: the one after next
+    assert clock.due(clock.next_ns) == Slot(0, P // 2)
+    assert clock.next_ns == P // 2 + 2 * P and clock.take_late() == 0
 
 
-def test_a_short_lag_is_imaged_from_the_buffer_in_order():
-    clock = SlotClock(P, first_end_ns=0, backlog=3)
-    now = 2 * P + 5  # two more slots ended while the loop was busy
-    starts = []
+def test_after_a_stall_every_slot_is_submitted_and_received_in_order():
+    clock = SlotClock(P, first_start_ns=0)
+    assert clock.to_submit(-P) == [Slot(0, 0)]
+    now = 5 * P + 3  # the loop stalled: slots 1..5 were not submitted before they began
+    late = clock.to_submit(now)
+    assert [s.seq for s in late] == [1, 2, 3, 4, 5, 6]
+    assert [s.start_ns <= now for s in late] == [True] * 5 + [False]  # the device refuses the first five
+    got = []
     while (slot := clock.due(now)) is not None:
-        assert clock.settle(slot, lambda start: False)
-        clock.imaged(slot)
-        starts.append((slot.start_ns, slot.buffered))
-    assert starts == [(-P, True), (0, True), (P, False)]
-    assert clock.take_counts() == (2, 0) and clock.take_counts() == (0, 0)
-
-
-def test_beyond_the_buffer_the_oldest_slots_are_dropped():
-    clock = SlotClock(P, first_end_ns=0, backlog=3)
-    slot = clock.due(10 * P)  # ten slots ended behind the first: only three are held
-    assert clock.dropped == 7
-    assert slot == Slot(6 * P, buffered=True)
-
-
-def test_a_buffered_slot_with_a_stale_curtain_is_dropped_but_the_live_one_is_imaged():
-    clock = SlotClock(P, first_end_ns=0, backlog=3)
-    now = 2 * P
-    imaged = []
-    while (slot := clock.due(now)) is not None:
-        if clock.settle(slot, lambda start: True):  # the planner stalled: every curtain is stale
-            clock.imaged(slot)
-            imaged.append(slot)
-    assert imaged == [Slot(P, buffered=False)]  # the newest slot is always imaged, stale or not
-    assert clock.dropped == 2
-
-
-def test_a_slot_images_the_curtains_that_arrived_before_its_exposure_began():
-    clock = SlotClock(P, first_end_ns=P)
-    clock.curtain_arrived(-5, "a")
-    clock.curtain_arrived(0, "b")
-    clock.curtain_arrived(3, "c")  # arrived during the exposure: the next slot's
-    slot = clock.due(P)
-    assert clock.curtains_for(slot) == ["a", "b"]
-    clock.imaged(slot)
-    assert clock.curtains_for(clock.due(2 * P)) == ["c"]
+        got.append(slot.seq)
+    assert got == [0, 1, 2, 3, 4]  # every ended slot is received (the device says which it missed)
+    assert clock.take_late() == 4 and clock.take_late() == 0
 
 
 def test_bad_parameters_are_refused():
     with pytest.raises(ValueError):
         SlotClock(0, 0)
-    with pytest.raises(ValueError):
-        SlotClock(P, 0, backlog=-1)
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.lists(st.integers(min_value=0, max_value=8 * P), min_size=1, max_size=40), st.integers(min_value=0, max_value=5))
-def test_slots_are_imaged_in_order_on_the_grid_and_every_ended_slot_is_accounted_for(steps, backlog):
-    clock = SlotClock(P, first_end_ns=0, backlog=backlog)
-    now, last, imaged = 0, None, 0
+@given(st.lists(st.integers(min_value=0, max_value=8 * P), min_size=1, max_size=40))
+def test_slots_are_submitted_before_received_on_the_grid_each_once(steps):
+    clock = SlotClock(P, first_start_ns=P // 2)
+    now, submitted, received = 0, [], []
     for dt in steps:
         now += dt
+        submitted += clock.to_submit(now)
         while (slot := clock.due(now)) is not None:
-            assert slot.start_ns % P == 0 and slot.start_ns + P <= now  # on the grid, ended
-            assert last is None or slot.start_ns > last  # never twice, never backwards
-            assert (now - (slot.start_ns + P)) // P <= backlog  # never older than the buffer holds
-            assert clock.settle(slot, lambda start: False)
-            clock.imaged(slot)
-            last, imaged = slot.start_ns, imaged + 1
-    # every slot that ended was imaged or dropped
-    assert imaged + clock.dropped == clock.next_ns // P
+            assert slot.start_ns + P <= now  # ended
+            received.append(slot)
+    assert submitted == [clock.slot(k) for k in range(len(submitted))]  # each once, in order
+    assert received == submitted[: len(received)]  # received in the order submitted, none skipped
+    assert clock.slot(len(received)).start_ns + P > now  # every slot that ended was received
+    assert submitted[-1].start_ns > now  # and the next one to begin is submitted

@@ -180,6 +180,7 @@ def test_the_driver_on_the_replay_device_publishes_the_recorded_detections(recor
                 [sys.executable, "-m", "services.plc_driver", "--cell", str(CELL.path), "--sensor", sensor, "--device", f"replay:{path}",
                  "--connect", router.endpoint, "--no-multicast-scouting"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
             replayed: dict[int, int] = {}
+            missed = 0  # slots the replaying driver missed itself (a loaded machine): their frames are skipped
             ended = False
             try:
                 deadline = time.monotonic() + len(raw_seqs) / CELL.sensor(sensor).fps + 60
@@ -190,6 +191,9 @@ def test_the_driver_on_the_replay_device_publishes_the_recorded_detections(recor
                             if det.frame_seq > len(raw_seqs):  # past the recording: dark frames, laser off
                                 assert not det.healthy and det.points_world.shape[0] == 0
                                 ended = True
+                            elif det.missed is not None:
+                                missed += 1
+                                assert det.points_world.shape[0] == 0
                             else:
                                 replayed[det.frame_seq] = det.points_world.shape[0]
             finally:
@@ -201,6 +205,7 @@ def test_the_driver_on_the_replay_device_publishes_the_recorded_detections(recor
     # replayed frame n is the n-th recorded frame (a raw frame lost on the bulk key would shift them)
     pairs = {raw_seqs[n - 1]: hits for n, hits in replayed.items()}
     compared = {seq: hits for seq, hits in pairs.items() if seq in recorded_hits}
-    assert len(compared) >= 0.9 * len(recorded_hits)  # the replay's own subscriber saw nearly all (before it subscribed: none lost)
+    assert len(compared) + missed >= 0.9 * len(recorded_hits), missed  # the replay's own subscriber saw nearly all (before it subscribed: none lost)
+    assert missed < 0.1 * len(recorded_hits), out[-2000:]
     assert compared == {seq: recorded_hits[seq] for seq in compared}
     assert sum(compared.values()) > 0

@@ -1,25 +1,32 @@
-"""The driver's logic, frame by frame: pick the curtain, image it, detect, check health.
+"""The driver's logic, slot by slot: pick the curtain, submit it, receive the frame, detect, check health.
 
-``DriverCore.step(start_ns)`` runs one frame on a Device and returns the messages to publish:
-a Detection on every safety frame (empty or not: it is the sensor's heartbeat), a sparse Frame
-for sweep and random frames, a decimated full image about once a second, and Health when it
-changed; with ``publish_raw`` also a RawFrame of every frame (for recordings and the replay
-device). Inputs arrive through ``on_curtain`` (a SafetyCurtain) and ``on_static_map``. A device
-that can only play back what it recorded (devices/replay.py) also dictates the schedule: its
-``recorded_slots()`` replaces the scheduler, so each frame is asked for as it was imaged.
+The device is driven through its seam (devices/base.py): ``DriverCore.submit(slot, start_ns,
+now_ns)`` picks the slot's curtain and submits it before the slot's exposure;
+``DriverCore.receive(slot, now_ns)`` takes its frame after the exposure and returns the messages
+to publish: a Detection on every safety slot (empty or not: it is the sensor's heartbeat), a
+sparse Frame for sweep and random frames, a decimated full image about once a second, and Health
+when it changed; with ``publish_raw`` also a RawFrame of every slot (for recordings and the
+replay device). ``refresh(now_ns)`` resubmits a newer curtain to submitted safety slots that have
+not begun; ``step(start_ns)`` runs one slot on time (submit, then receive after its end), for
+callers that step slot by slot. Inputs arrive through ``on_curtain`` (a SafetyCurtain) and
+``on_static_map``. A device that can only play back what it recorded (devices/replay.py) also
+dictates the schedule: its ``recorded_slots()`` replaces the scheduler.
 
 Fail closed: a malformed curtain is rejected (the previous one is kept and its age keeps
 growing, so the arbiter stops when it is stale); with no curtain the laser images nothing and
 the Detection carries ``curtain_seq = -1`` and every guarded robot as uncovered; a failed
 reference check switches the laser off and every Detection from then on says
-``healthy = false``. Pure logic: never imports zenoh (node.py is the adapter).
+``healthy = false``; so does a tripped device interlock, which Health reports. A slot the device
+did not image (no curtain in time, the camera dropped it) gives a Detection with ``missed`` set,
+no hits and every guarded robot uncovered: it vouches for nothing. Pure logic: never imports
+zenoh (node.py is the adapter).
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -97,6 +104,17 @@ def resample_owners(owners: np.ndarray, cols: int) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class Submitted:
+    """A slot as submitted: its plan, and for a safety slot the curtain it holds."""
+
+    slot: Slot
+    start_ns: int
+    ranges_m: np.ndarray  # (W,) at the device's resolution, as submitted
+    curtain: SafetyCurtain | None = None
+    owners: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
 class StepOutput:
     """What one frame produced (None: nothing to publish of that kind)."""
 
@@ -144,7 +162,7 @@ class DriverCore:
         self.scheduler = recorded() if recorded is not None else Scheduler(self.config, self.model, seed=seed, start_ns=start_ns, reference_columns=self.reference_columns)
         self.publish_raw = publish_raw
         self._raw_seq = 0
-        self.health = HealthState(laser_on=device.laser_on)
+        self.health = HealthState(laser_on=device.status(start_ns).laser_on)
         self.monitor = ReferenceMonitor(self.config.reference, self.noise_floor)
         self.curtain: SafetyCurtain | None = None
         self._curtain_ranges: np.ndarray | None = None
@@ -161,6 +179,10 @@ class DriverCore:
         self.image_decimation = image_decimation
         self.image_period_ns = int(image_period_s * 1e9)
         self._last_image_ns = -(1 << 62)
+        self.period_ns = round(device.frame_period_s * 1e9)
+        self.pending: dict[int, Submitted] = {}  # submitted slots not yet received
+        self._next_slot = 0  # after the last slot submitted (step() numbers its slots from it)
+        self.missed = 0  # slots the device did not image
 
     # ------------------------------------------------------------------ inputs
 
@@ -191,40 +213,75 @@ class DriverCore:
 
     # ------------------------------------------------------------------ frames
 
-    def curtain_stale_at(self, start_ns: int) -> bool:
-        """Would a safety frame starting at start_ns image a curtain older than the cell's
-        ``curtain_max_age_s`` at its capture (mid-exposure), which the arbiter refuses?"""
-        c = self.curtain
-        if c is None:
-            return False
-        capture_ns = start_ns + 0.5 * (self.model.width - 1) * self.model.column_time_s * 1e9
-        return capture_ns - c.stamp_ns > self.cell.safety.curtain_max_age_s * 1e9
-
-    def step(self, start_ns: int) -> StepOutput:
-        """Image one frame starting at start_ns and return what to publish."""
-        slot = self.scheduler.next(start_ns)
-        if slot.kind == "safety":
+    def submit(self, slot: int, start_ns: int, now_ns: int) -> bool:
+        """Plan slot (its exposure begins at start_ns) and submit its curtain to the device at
+        now_ns; False when the device refused it as late (the slot will come back missed).
+        Every slot must be submitted, in order, late or not: the schedule advances with each."""
+        plan = self.scheduler.next(start_ns)
+        if plan.kind == "safety":
             ranges = self._curtain_ranges if self._curtain_ranges is not None else np.full(self.model.width, np.nan)
+            sub = Submitted(plan, int(start_ns), ranges, self.curtain, self._curtain_owners)
         else:
-            ranges = slot.ranges_m
-        df = self.device.image(ranges, start_ns)
+            sub = Submitted(plan, int(start_ns), plan.ranges_m)
+        ok = self.device.submit(slot, sub.ranges_m, start_ns, now_ns)
+        self.pending[slot] = sub
+        self._next_slot = max(self._next_slot, slot + 1)
+        return ok
+
+    def refresh(self, now_ns: int) -> None:
+        """Resubmit the curtain in use to every submitted safety slot that holds an older one
+        and has not begun (the device refuses those that have: they keep what they hold)."""
+        for slot, sub in self.pending.items():
+            if sub.slot.kind == "safety" and sub.curtain is not self.curtain and sub.start_ns >= now_ns:
+                if self.device.submit(slot, self._curtain_ranges, sub.start_ns, now_ns):
+                    self.pending[slot] = replace(sub, ranges_m=self._curtain_ranges, curtain=self.curtain, owners=self._curtain_owners)
+
+    def receive(self, slot: int, now_ns: int) -> StepOutput:
+        """Receive a submitted slot's frame after its exposure and return what to publish."""
+        sub = self.pending.pop(slot)
+        df = self.device.receive(slot, sub.start_ns, now_ns)
         self.frame_seq += 1
+        self._device_health(df)
         detection = frame = None
-        if slot.kind == "safety":
-            detection = self._detect(df)
-        elif slot.kind == "reference":
+        if df.missed is not None:
+            self.missed += 1
+            self._ratelog.warning("missed", df.capture_ns, "sensor %s: %s slot %d not imaged: %s (%d so far)", self.sensor_id, sub.slot.kind, slot, df.missed, self.missed)
+            if sub.slot.kind == "reference":
+                getattr(self.scheduler, "reference_missed", lambda: None)()
+        if sub.slot.kind == "safety":
+            detection = self._detect(df, sub)
+        elif sub.slot.kind == "reference" and df.missed is None:
             self._reference(df)
-        if slot.kind in ("sweep", "random"):
-            frame = self._frame(df, slot)
-        if df.capture_ns - self._last_image_ns >= self.image_period_ns:
+        if sub.slot.kind in ("sweep", "random") and df.missed is None:
+            frame = self._frame(df, sub.slot)
+        if df.missed is None and df.capture_ns - self._last_image_ns >= self.image_period_ns:
             self._last_image_ns = df.capture_ns
-            frame = self._frame(df, slot, with_image=True) if frame is None else frame.model_copy(update={"image": self._decimated(df.intensity), "decimation": self.image_decimation})
-        self.health.laser_on = self.device.laser_on
+            frame = self._frame(df, sub.slot, with_image=True) if frame is None else frame.model_copy(update={"image": self._decimated(df.intensity), "decimation": self.image_decimation})
         health = None
         if self.health.key() != self._health_key:
             health = self.health_message(df.capture_ns)
-        raw = self._raw(df, slot) if self.publish_raw else None
-        return StepOutput(slot.kind, df, detection, frame, health, raw)
+        raw = self._raw(df, sub.slot) if self.publish_raw else None
+        return StepOutput(sub.slot.kind, df, detection, frame, health, raw)
+
+    def step(self, start_ns: int) -> StepOutput:
+        """One slot on time (numbered after the last submitted): submitted at its start,
+        received at its end."""
+        slot = self._next_slot
+        self.submit(slot, start_ns, start_ns)
+        return self.receive(slot, start_ns + self.period_ns)
+
+    def _device_health(self, df: DeviceFrame) -> None:
+        """The device's own word: its laser state, and a galvo fault or tripped interlock as a
+        latched fault (the driver switches the laser off too)."""
+        h = self.health
+        h.laser_on = self.device.status(df.capture_ns).laser_on
+        if (df.interlock is not None or not df.galvo_ok) and h.fault is None:
+            h.galvo_ok = h.galvo_ok and df.galvo_ok
+            what = f"eye-safety interlock of the device: {df.interlock}" if df.interlock is not None else "the device reports a galvo fault"
+            h.fault = f"{what}; laser off"
+            self.device.set_laser(False)
+            h.laser_on = False
+            log.error("sensor %s: %s", self.sensor_id, h.fault)
 
     def _reference(self, df: DeviceFrame) -> None:
         if self.health.fault is not None:
@@ -235,8 +292,8 @@ class DriverCore:
             self.health.laser_on = False
             log.error("sensor %s: %s", self.sensor_id, self.health.fault)
 
-    def _detect(self, df: DeviceFrame) -> Detection:
-        c = self.curtain
+    def _detect(self, df: DeviceFrame, sub: Submitted) -> Detection:
+        c = sub.curtain
         hits = find_hits(
             df.intensity, df.imaged_ranges_m, self.model, self.static_depth,
             noise_floor=self.noise_floor, tolerance_m=self.tolerance_m,
@@ -255,10 +312,10 @@ class DriverCore:
             hits_owners = np.full(hits.rows[keep].size, -1, dtype=np.int16)
         else:
             robots = list(c.robots)
-            owners = self._curtain_owners
+            owners = sub.owners
             hits_owners = owners[hits.cols[keep]].astype(np.int16)
             uncovered = list(c.flagged_robots)
-            planned = np.isfinite(self._curtain_ranges)
+            planned = np.isfinite(sub.ranges_m)
             a, b = self.reference_columns
             blind = planned & ~np.isfinite(df.imaged_ranges_m)
             blind[a:b] = planned[a:b]
@@ -266,13 +323,16 @@ class DriverCore:
                 if o >= 0 and robots[o] not in uncovered:
                     uncovered.append(robots[o])
             seq, age = c.seq, max(0, df.capture_ns - c.stamp_ns)
+        if df.missed is not None:  # the slot guarded no one
+            uncovered += [r for r in self.full_config.guards if r not in uncovered]
         self._det_seq += 1
         return Detection(
             stamp_ns=df.capture_ns, seq=self._det_seq, sensor=self.sensor_id, device=self.device.kind, frame_seq=self.frame_seq,
             curtain_seq=seq, capture_ns=df.capture_ns, kind="safety",
             points_world=hits.points_world[keep].astype(np.float32), intensities=np.clip(hits.intensities[keep], 0, 1),
             owners=hits_owners, robots=robots, curtain_age_ns=int(age),
-            healthy=self.health.healthy and df.laser_on, galvo_clamped=df.clamped, uncovered_robots=uncovered,
+            healthy=self.health.healthy and (df.laser_on or df.missed is not None), galvo_clamped=df.clamped, uncovered_robots=uncovered,
+            missed=df.missed,
         )
 
     def _frame(self, df: DeviceFrame, slot: Slot, with_image: bool = False) -> Frame:
@@ -307,8 +367,9 @@ class DriverCore:
             clamped=df.clamped, laser_on=df.laser_on, laser_power=min(1.0, max(0.0, df.laser_power)),
             threshold=self.noise_floor, pixel_rows=rows.astype(np.uint16), pixel_cols=cols.astype(np.uint16),
             pixel_intensities=df.intensity[rows, cols].astype(np.float32), reference_columns=[a, b],
-            reference_strip=df.intensity[:, a:b].astype(np.float32) if slot.kind == "reference" else None,
+            reference_strip=df.intensity[:, a:b].astype(np.float32) if slot.kind == "reference" and df.missed is None else None,
             sweep_id=slot.sweep_id, sweep_index=slot.sweep_index, sweep_size=slot.sweep_size,
+            missed=df.missed, galvo_ok=df.galvo_ok, interlock=df.interlock,
         )
 
     def _decimated(self, intensity: np.ndarray) -> np.ndarray:

@@ -10,11 +10,15 @@ whenever it changes; with ``publish_raw`` also every frame as imaged on ``sensor
 a recorder's copy, never worth a stall of the loop; docs/recording.md). Liveliness: service
 ``plc_driver``, id = the sensor id.
 
-The slot, backlog and stale-curtain rules are :class:`services.plc_driver.slots.SlotClock`'s
-(pure, tested on their own); messages are stamped at publication. A curtain that fails to
-decode (or has the wrong type or sensor) is "no valid curtain": the previous one is kept and
-its age keeps growing, so the arbiter stops when it goes stale. A log line every 10 s reports
-the rate, late (imaged from the buffer) and dropped frames.
+Each turn (the end of a slot) submits the curtain of the slot that begins a period later and
+receives the slot that ended; a curtain that arrives before a submitted slot begins replaces its
+curtain (``DriverCore.refresh``). When to submit and receive is
+:class:`services.plc_driver.slots.SlotClock`'s (pure, tested on their own); what the device did
+with each slot (imaged, or missed and why) is the device's to say; messages are stamped at
+publication. A curtain that fails to decode (or has the wrong type or sensor) is "no valid
+curtain": the previous one is kept and its age keeps growing, so the arbiter stops when it goes
+stale. A log line every 10 s reports the rate, late (received from the camera's buffer) and
+missed slots.
 """
 
 from __future__ import annotations
@@ -71,7 +75,8 @@ class DriverService(Service):
         self.core = DriverCore(cell, sensor_id, device, seed=seed, start_ns=self.start_ns, publish_raw=publish_raw)
         self.faults = sorted(faults, key=lambda f: f.after_s)
         self.max_frames = max_frames
-        self.slots = SlotClock(int(device.frame_period_s * 1e9), self.start_ns)
+        self.slots = self._slot_grid(self.start_ns)
+        self._missed = 0  # core.missed at the last rate line
         self.frames = 0
         self.last_health_ns = 0
         self._window = (self.start_ns, 0, 0.0)  # (start, frames, frame work s) of the rate line
@@ -79,7 +84,7 @@ class DriverService(Service):
     def inputs(self) -> list[Input | Liveliness]:
         k = self.keys
         return [
-            # the last few: each slot images the one that had arrived when its exposure began
+            # the last few, in order of arrival: each refreshes the submitted slots not yet begun
             Input(k.curtain(self.sensor_id), SafetyCurtain, self._curtain, depth=4),
             Input(k.static_map, StaticMap, self._static_map, depth=1),
             *self.device.inputs(k),  # what the device itself listens to (a simulated one: the world)
@@ -95,7 +100,15 @@ class DriverService(Service):
     def start(self, now_ns: int) -> Outputs:
         d = self.device
         log.info("driver %s up: %dx%d at %.0f fps, schedule %s", self.sensor_id, d.cols, d.rows, 1e9 / self.slots.period_ns, self.core.config.schedule)
+        self.slots = self._slot_grid(now_ns)
+        self._submit(now_ns)
         return []
+
+    def _slot_grid(self, now_ns: int) -> SlotClock:
+        """The grid from now: its first slot begins after the device's lead and half a period,
+        so the first two are submitted in time (later ones about a period ahead, each turn)."""
+        period_ns = round(self.device.frame_period_s * 1e9)
+        return SlotClock(period_ns, now_ns + int(self.device.submit_lead_s * 1e9) + period_ns // 2)
 
     def on_invalid(self, inp: Input, key: str, reason: str, now_ns: int) -> Outputs:
         if inp.key == self.keys.curtain(self.sensor_id):
@@ -108,8 +121,13 @@ class DriverService(Service):
     # ------------------------------------------------------------------ handlers
 
     def _curtain(self, msg: SafetyCurtain, now_ns: int) -> Outputs:
-        self.slots.curtain_arrived(now_ns, msg)
+        if self.core.on_curtain(msg):
+            self.core.refresh(now_ns)  # in force for the submitted slots that have not begun
         return []
+
+    def _submit(self, now_ns: int) -> None:
+        for slot in self.slots.to_submit(now_ns + int(self.device.submit_lead_s * 1e9)):
+            self.core.submit(slot.seq, slot.start_ns, now_ns)
 
     def _static_map(self, msg: StaticMap, now_ns: int) -> Outputs:
         self.core.on_static_map(msg)
@@ -124,16 +142,12 @@ class DriverService(Service):
         return []
 
     def _frame(self, now_ns: int) -> Outputs:
+        self._submit(now_ns)  # first: a submit is cheap and due before its slot begins
         slot = self.slots.due(now_ns)
         if slot is None:
             return []
         t0 = time.perf_counter()
-        for curtain in self.slots.curtains_for(slot):
-            self.core.on_curtain(curtain)
-        if not self.slots.settle(slot, self.core.curtain_stale_at):
-            return []
-        out = self.core.step(slot.start_ns)
-        self.slots.imaged(slot)
+        out = self.core.receive(slot.seq, now_ns)
         start, n, work_s = self._window
         self._window = (start, n + 1, work_s + time.perf_counter() - t0)
         t = self.ctx.now_ns()  # stamped at publication, after the frame's work
@@ -156,10 +170,10 @@ class DriverService(Service):
         start, n, work_s = self._window
         elapsed_s = (now_ns - start) / 1e9
         if elapsed_s > 0:
-            late, dropped = self.slots.take_counts()
+            missed, self._missed = self.core.missed - self._missed, self.core.missed
             log.info(
-                "driver %s: %.1f fps (target %.0f), frame work %.1f ms mean, %d late and %d dropped frames, %d curtains rejected",
-                self.sensor_id, n / elapsed_s, 1e9 / self.slots.period_ns, 1e3 * work_s / max(1, n), late, dropped, self.core.curtains_rejected,
+                "driver %s: %.1f fps (target %.0f), frame work %.1f ms mean, %d late and %d missed slots, %d curtains rejected",
+                self.sensor_id, n / elapsed_s, 1e9 / self.slots.period_ns, 1e3 * work_s / max(1, n), self.slots.take_late(), missed, self.core.curtains_rejected,
             )
         self._window = (now_ns, 0, 0.0)
         return []

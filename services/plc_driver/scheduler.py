@@ -9,7 +9,8 @@ first safety frame is trusted) and then at least once per ``reference.period_s``
 last non-safety slot before the period would run out (so checks are never further apart than
 the period and no safety frame is displaced); only when the pattern has no non-safety slot
 within the period does it take a safety slot once due (that safety frame waits one frame:
-safety is never delayed by more than one frame).
+safety is never delayed by more than one frame). A reference slot the device missed is made
+up by the next slot planned (``reference_missed``).
 
 Sweep ids come from the scheduler's start time (ms) plus a counter, so a sweep cut short by a
 driver restart is never merged with a later one. Pure numpy; never imports zenoh.
@@ -107,6 +108,11 @@ class Scheduler:
             if self.pattern[(start + k) % n] != "safety":
                 return k
         return 10**9
+
+    def reference_missed(self) -> None:
+        """A reference slot was not imaged (the device missed it): the next slot planned is a
+        reference slot instead (while learning too: the check needs its clean frames)."""
+        self._learn_left += 1
 
     def next(self, now_ns: int) -> Slot:
         """The slot of the frame starting at now_ns."""

@@ -1,89 +1,76 @@
-"""The driver's slot clock: which frame to image when, as a camera's buffers would hold them.
+"""The driver's slot clock: when to submit each slot's curtain and when to receive its frame.
 
-Frames follow the camera's clock: a fixed grid of slots one frame period long. A slot is imaged
-once its exposure has ended (its capture stamp lies in the past, as a camera's would), with the
-curtain that had arrived when its exposure began.
+Frames follow the camera's clock: a fixed grid of slots one frame period long, slot k exposing
+``[first_start_ns + k·P, first_start_ns + (k + 1)·P)``. A slot's curtain is submitted to the device
+about a period before its exposure begins (at the end of the slot two before it, when the
+driver turns anyway), and replaced by every newer curtain that arrives before it begins, so it images
+the latest curtain that had arrived when its exposure began, as a real device must load it. Its
+frame is received once its exposure has ended (its capture stamp lies in the past, as a
+camera's would).
 
-When the loop falls behind (a frame took longer than a period, or the machine stalled), the
-slots that ended meanwhile wait as a camera's buffers hold them, up to ``backlog`` of them, and
-are imaged one after the other; older ones are dropped, the oldest first, as a camera
-overwrites its oldest buffer. A buffered slot whose curtain was already stale is dropped too
-(imaged, it could only report the curtain stale; the live slot and the arbiter's detection
-deadline speak for that time). The newest slot is always imaged, stale or not.
+Every slot is submitted and received, in order, whatever the load: a slot whose turn to submit
+comes only after its exposure began is still submitted (the device refuses it as late and
+reports the slot missed), and when the loop falls behind, the ended slots are received one after
+the other from the camera's buffers (the device reports those it no longer holds as missed). So
+a missed slot is always reported, never skipped here.
 
 Pure: time is passed in, nothing is imaged here. :class:`services.plc_driver.node.DriverService`
-asks :meth:`SlotClock.due` on its frame deadline and tells it what became of the slot.
+asks it on its frame deadline.
 """
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
-from typing import Any, Callable
-
-BACKLOG_FRAMES = 3  # ended slots held while the loop catches up (a camera's spare buffers)
-HELD_CURTAINS = 8  # curtains received but not yet in force (a slot takes those that preceded it)
 
 
 @dataclass(frozen=True)
 class Slot:
-    """One slot to image: its exposure start, and whether it waited in the buffer."""
+    """One slot of the grid: its number and exposure start."""
 
+    seq: int
     start_ns: int
-    buffered: bool
 
 
 class SlotClock:
-    """The slot grid, the camera's buffers and the curtains waiting for their slot."""
+    """The slot grid, the slots submitted ahead and the next one to receive."""
 
-    def __init__(self, period_ns: int, first_end_ns: int, *, backlog: int = BACKLOG_FRAMES, held_curtains: int = HELD_CURTAINS):
-        if period_ns <= 0 or backlog < 0:
-            raise ValueError(f"period_ns must be > 0 and backlog >= 0, got {period_ns}, {backlog}")
-        self.period_ns, self.backlog = int(period_ns), int(backlog)
-        self.next_ns = int(first_end_ns)  # end of the next slot to image
-        self.late = 0  # slots imaged from the buffer
-        self.dropped = 0  # slots overwritten, or skipped as stale
-        self._arrived: deque[tuple[int, Any]] = deque(maxlen=held_curtains)
+    def __init__(self, period_ns: int, first_start_ns: int):
+        if period_ns <= 0:
+            raise ValueError(f"period_ns must be > 0, got {period_ns}")
+        self.period_ns, self.first_start_ns = int(period_ns), int(first_start_ns)
+        self.submitted = 0  # slots submitted so far (the next to submit)
+        self.received = 0  # slots received so far (the next to receive)
+        self.late = 0  # slots received from the camera's buffer (a period or more after their end)
 
-    def curtain_arrived(self, recv_ns: int, curtain: Any) -> None:
-        """A curtain received at recv_ns; it is in force for the slots that begin after it."""
-        self._arrived.append((recv_ns, curtain))
+    def slot(self, seq: int) -> Slot:
+        return Slot(seq, self.first_start_ns + seq * self.period_ns)
 
-    def due(self, now_ns: int) -> Slot | None:
-        """The slot to image now (the oldest still buffered), or None while the next one is
-        still exposing. Slots beyond the buffer are dropped here, the oldest first."""
-        if now_ns < self.next_ns:
-            return None
-        behind = (now_ns - self.next_ns) // self.period_ns  # slots that have also ended since
-        if behind > self.backlog:  # more than the camera holds: the oldest are gone
-            self.dropped += behind - self.backlog
-            self.next_ns += (behind - self.backlog) * self.period_ns
-        return Slot(self.next_ns - self.period_ns, behind > 0)
+    @property
+    def next_ns(self) -> int:
+        """The end of the next slot to receive (the driver's next turn)."""
+        return self.slot(self.received).start_ns + self.period_ns
 
-    def curtains_for(self, slot: Slot) -> list[Any]:
-        """The curtains that had arrived when the slot's exposure began, oldest first (taken)."""
+    def to_submit(self, now_ns: int) -> list[Slot]:
+        """The slots to submit now, in order: every one not yet submitted that begins within
+        1.5 periods from now (so at the turn that ends slot k, slot k + 2; those that began
+        already included: they come back missed)."""
         out = []
-        while self._arrived and self._arrived[0][0] <= slot.start_ns:
-            out.append(self._arrived.popleft()[1])
+        while self.slot(self.submitted).start_ns <= now_ns + self.period_ns + self.period_ns // 2:
+            out.append(self.slot(self.submitted))
+            self.submitted += 1
         return out
 
-    def settle(self, slot: Slot, curtain_stale_at: Callable[[int], bool]) -> bool:
-        """After loading the slot's curtains: True to image it, False when it is a buffered slot
-        whose curtain was already stale (dropped; the clock moved on)."""
-        if slot.buffered and curtain_stale_at(slot.start_ns):
-            self.dropped += 1
-            self.next_ns += self.period_ns
-            return False
-        return True
-
-    def imaged(self, slot: Slot) -> None:
-        """The slot was imaged: move on to the next."""
-        if slot.buffered:
+    def due(self, now_ns: int) -> Slot | None:
+        """The oldest submitted slot whose exposure has ended, or None (taken: receive it)."""
+        if self.received >= self.submitted or now_ns < self.next_ns:
+            return None
+        if now_ns - self.next_ns >= self.period_ns:
             self.late += 1
-        self.next_ns += self.period_ns
+        slot = self.slot(self.received)
+        self.received += 1
+        return slot
 
-    def take_counts(self) -> tuple[int, int]:
-        """(late, dropped) since the last call (for the driver's periodic rate line)."""
-        out = (self.late, self.dropped)
-        self.late = self.dropped = 0
+    def take_late(self) -> int:
+        """Slots received from the buffer since the last call (for the driver's rate line)."""
+        out, self.late = self.late, 0
         return out

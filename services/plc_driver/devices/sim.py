@@ -4,12 +4,18 @@ Stable API (the reconstructor's benchmark and tests use it directly)::
 
     dev = SimDevice(sensor_model, cell, seed=0, decimate=1)
     dev.set_world(world_state)             # WorldState from testbed_sim (robots by joints, actors by shapes)
-    frame = dev.image(ranges_m, start_ns)  # ranges_m: (dev.cols,) range per column (NaN = laser off)
+    frame = dev.image(ranges_m, start_ns)  # the renderer: ranges_m (dev.cols,) per column (NaN = laser off)
     frame.intensity                        # (dev.rows, dev.cols) float32 0..1
     frame.imaged_ranges_m, frame.clamped   # where the galvo actually put the curtain
     dev.model                              # SensorModel at the device's resolution (use it for geometry)
     dev.set_laser(on, power=1.0); dev.inject_fault("galvo_stuck" | "laser_power_drop", factor=0.5)
     img = dev.flood_image(world_state, tags=[FlangeTag(...)])  # (rows, cols) float32 0..1, laser off
+
+The driver goes through the device seam (devices/base.py): ``submit(slot, ranges, start_ns,
+now_ns)`` before the slot's exposure, ``receive(slot, start_ns, now_ns)`` after it (rendered then,
+from the world snapshots around the exposure), ``status(now_ns)``. A stuck galvo trips the
+device's eye-safety interlock at once (a galvo driver's fault output wired to the laser enable):
+the laser stays off, whatever ``set_laser`` asks, and ``status`` says why.
 
 Physics per frame (DESIGN section 3; every approximation is listed in docs/plc_driver.md):
 
@@ -58,6 +64,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from dataclasses import replace
 from typing import Sequence
 
 import numpy as np
@@ -68,11 +75,12 @@ from common.keys import Keys
 from common.messages import GRAVITY_MPS2, WorldState
 from common.runtime.api import Input
 from common.sensor import SensorModel
-from services.plc_driver.devices.base import DeviceFrame
+from services.plc_driver.devices.base import DeviceFrame, DeviceStatus, SlotBook, missed_frame
 from services.plc_driver.devices.simtag import FlangeTag, render_tag
 from services.plc_driver.geometry import Solid, View, cast_solid, cast_static, pixel_rects, solid_from_world
 
 FAULTS = ("galvo_stuck", "laser_power_drop")
+GALVO_INTERLOCK = "galvo fault: the mirror does not follow its command"
 
 ROBOT_REFLECTANCE = 0.6
 Z_REF_M = 2.0  # a white surface at this depth returns ~1 on the curtain's centre line
@@ -166,6 +174,7 @@ class SimDevice:
     """A simulated PLC device (see the module docstring for the physics and the stable API)."""
 
     kind = "sim"  # Detection.device / Health.device: never vouches for a cell that is not simulated
+    submit_lead_s = 0.0  # rendered after the exposure: a curtain is in time up to its start
 
     def __init__(
         self,
@@ -193,7 +202,9 @@ class SimDevice:
         self._power_factor = 1.0
         self._stuck_angle: float | None = None
         self._last_angle = 0.0
+        self._interlock: str | None = None
         m = self.model
+        self._book = SlotBook(round(m.frame_period_s * 1e9))
         self._sensor_from_world = m.sensor_from_world
         self._gravity_sensor = self._sensor_from_world[:3, :3] @ np.asarray(GRAVITY_MPS2)
         self.camera = View(np.zeros(3), m.fx, m.fy, m.cx, m.cy, m.height, m.width)
@@ -242,24 +253,44 @@ class SimDevice:
 
     @property
     def laser_on(self) -> bool:
-        return self._laser_on
+        """The laser is enabled: asked for and the interlock not tripped."""
+        return self._laser_on and self._interlock is None
 
     @property
     def laser_power(self) -> float:
         return self._power * self._power_factor
 
     def set_laser(self, on: bool, power: float = 1.0) -> None:
-        """Switch the laser; power is relative (0..1)."""
+        """Switch the laser; power is relative (0..1). A tripped interlock keeps it off."""
         if not 0.0 <= power <= 1.0:
             raise ValueError(f"laser power must be within 0..1, got {power}")
         self._laser_on = bool(on)
         self._power = float(power)
 
+    def status(self, now_ns: int) -> DeviceStatus:
+        on = self.laser_on
+        return DeviceStatus(int(now_ns), on, self.laser_power if on else 0.0, self._stuck_angle is None, self._interlock)
+
+    def submit(self, slot: int, ranges_m: np.ndarray, start_ns: int, now_ns: int) -> bool:
+        if np.shape(ranges_m) != (self.model.width,):
+            raise ValueError(f"ranges_m must have shape ({self.model.width},), got {np.shape(ranges_m)}")
+        return self._book.submit(slot, ranges_m, start_ns, now_ns)
+
+    def receive(self, slot: int, start_ns: int, now_ns: int) -> DeviceFrame:
+        """The slot's frame, rendered now from the world around its exposure (or missed)."""
+        ranges, missed = self._book.take(slot, start_ns, now_ns)
+        status = self.status(start_ns + self._book.period_ns)
+        if missed is not None:
+            return missed_frame(self.model, slot, start_ns, missed, ranges, status)
+        return replace(self.image(ranges, start_ns), slot=slot, galvo_ok=status.galvo_ok, interlock=status.interlock)
+
     def inject_fault(self, kind: str, factor: float = 0.5) -> None:
-        """Inject a hardware fault: ``galvo_stuck`` (the galvo stays at its current angle) or
-        ``laser_power_drop`` (the laser emits ``factor`` of its set power)."""
+        """Inject a hardware fault: ``galvo_stuck`` (the galvo stays at its current angle; the
+        interlock switches the laser off) or ``laser_power_drop`` (the laser emits ``factor`` of
+        its set power)."""
         if kind == "galvo_stuck":
             self._stuck_angle = self._last_angle
+            self._interlock = GALVO_INTERLOCK
         elif kind == "laser_power_drop":
             if not 0.0 <= factor < 1.0:
                 raise ValueError(f"laser_power_drop factor must be within [0, 1), got {factor}")
@@ -554,7 +585,7 @@ class SimDevice:
         commanded = np.where(np.isfinite(cmd), ranges, np.nan)
 
         img = self._read_noise()
-        if self._laser_on and self.laser_power > 0 and np.isfinite(imaged).any():
+        if self.laser_on and self.laser_power > 0 and np.isfinite(imaged).any():
             zc = (imaged * self._dz).astype(np.float32)
             half = (0.5 * m.thickness_m(zc)).astype(np.float32)
             off = ~np.isfinite(zc)
@@ -591,8 +622,8 @@ class SimDevice:
             start_ns=int(start_ns),
             capture_ns=int(start_ns + round(mid * 1e9)),
             column_time_s=m.column_time_s,
-            laser_on=self._laser_on,
-            laser_power=self.laser_power if self._laser_on else 0.0,
+            laser_on=self.laser_on,
+            laser_power=self.laser_power if self.laser_on else 0.0,
         )
 
     def flood_image(self, world: WorldState, tags: Sequence[FlangeTag] = (), *, exposure: float = FLOOD_EXPOSURE,
