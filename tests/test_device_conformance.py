@@ -64,7 +64,7 @@ class Rig:
 
     device: Device
     curtain_m: np.ndarray
-    clock: VirtualClock
+    clock: VirtualClock  # anything with now_ns() and wait_until(t_ns) (a hardware rig: the wall clock, sleeping)
     galvo_fault: Callable[[], int | None]
     slots: int | None = None  # slots the device has frames for (a recording's length); None: any
 
@@ -166,6 +166,13 @@ def lit(frame: DeviceFrame) -> int:
 
 
 # --------------------------------------------------------------------------- the contract
+
+
+def test_the_device_implements_the_seam(rig):
+    dev = rig.device
+    assert isinstance(dev, Device) and dev.kind in ("sim", "replay", "hardware")
+    assert 0 <= dev.submit_lead_s < 0.5 * dev.frame_period_s  # the driver submits about a period ahead
+    assert (dev.rows, dev.cols) == (dev.model.height, dev.model.width) and rig.curtain_m.shape == (dev.cols,)
 
 
 def test_timestamps_rise_strictly_within_and_across_frames(rig):
