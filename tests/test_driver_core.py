@@ -523,3 +523,17 @@ def test_the_devices_interlock_is_a_latched_health_fault(cell, full_model):
     assert not out.device_frame.laser_on and out.device_frame.interlock
     later = [core.step((11 + i) * period) for i in range(20)]
     assert all(not o.detection.healthy and o.detection.points_world.shape[0] == 0 for o in later if o.detection is not None)
+
+
+def test_a_buffered_safety_slot_with_a_stale_curtain_is_skipped_as_missed(cell, full_model):
+    dev = SimDevice(full_model, cell, seed=5, decimate=4)
+    core = DriverCore(cell, SENSOR, dev, seed=3)
+    period = core.period_ns
+    run(core, 3, period)
+    core.on_curtain(curtain(planar_ranges(full_model, 2.2), seq=4, stamp_ns=0))
+    start = 3 * period + int(cell.safety.curtain_max_age_s * 1e9)  # the curtain is stale at its capture
+    assert core.submit(3, start, start) and core.submit(4, start + period, start)
+    buffered = core.receive(3, start + 2 * period)  # slot 4 has ended too: the loop is behind
+    assert buffered.detection.missed and "stale" in buffered.detection.missed
+    live = core.receive(4, start + 2 * period)  # the newest slot is always imaged, stale or not
+    assert live.detection.missed is None and live.detection.curtain_age_ns > cell.safety.curtain_max_age_s * 1e9

@@ -90,3 +90,20 @@ def _health():
     from common.messages import Health
 
     return Health(stamp_ns=1, seq=1, sensor=SENSOR, device="sim", laser_on=True, laser_ok=True, galvo_ok=True, last_reference_ns=0, fault=None)
+
+
+def test_a_slot_the_driver_skips_skips_its_recorded_frame_too(tmp_path):
+    path = tmp_path / "rec.mcap"
+    recorded, _ranges, _period = _record(path, frames=12)
+    dev = ReplayDevice(path, CELL, SENSOR)
+    schedule = dev.recorded_slots()
+    period, t0 = round(dev.frame_period_s * 1e9), 10**15
+    for k in range(4):
+        schedule.next(t0 + k * period)  # the driver plans (and submits) slots 0..3
+        assert dev.submit(k, np.full(dev.cols, np.nan), t0 + k * period, t0 + k * period)
+    dev.receive(0, t0, t0 + period)
+    f = dev.receive(3, t0 + 3 * period, t0 + 4 * period)  # 1 and 2 reported missed by the driver itself
+    raw = recorded[3].raw
+    assert raw.kind != recorded[1].raw.kind and f.missed is None
+    assert np.array_equal(f.intensity[raw.pixel_rows, raw.pixel_cols], raw.pixel_intensities)
+    assert np.count_nonzero(f.intensity) == raw.pixel_rows.size

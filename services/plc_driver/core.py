@@ -36,7 +36,7 @@ from common.messages import Detection, Frame, Health, RawFrame, SafetyCurtain, S
 from common.runtime.api import RateLimitedLog
 from common.sensor import SensorModel, pixels_above
 from services.plc_driver.detect import StaticMapIndex, find_hits, static_depth_m
-from services.plc_driver.devices.base import Device, DeviceFrame
+from services.plc_driver.devices.base import Device, DeviceFrame, missed_frame
 from services.plc_driver.health import HealthState, ReferenceMonitor
 from services.plc_driver.scheduler import Scheduler, Slot
 
@@ -237,9 +237,18 @@ class DriverCore:
                     self.pending[slot] = replace(sub, ranges_m=self._curtain_ranges, curtain=self.curtain, owners=self._curtain_owners)
 
     def receive(self, slot: int, now_ns: int) -> StepOutput:
-        """Receive a submitted slot's frame after its exposure and return what to publish."""
+        """Receive a submitted slot's frame after its exposure and return what to publish.
+
+        A safety slot waiting in the camera's buffer (another slot has ended since) whose
+        curtain was already stale at its capture is not received but reported missed: imaged,
+        it could only report the curtain stale, and skipping it catches the loop up (the live
+        slot and the arbiter's detection deadline speak for that time)."""
         sub = self.pending.pop(slot)
-        df = self.device.receive(slot, sub.start_ns, now_ns)
+        if sub.slot.kind == "safety" and now_ns - sub.start_ns >= 2 * self.period_ns and self._stale(sub):
+            df = missed_frame(self.model, slot, sub.start_ns, "waited in the camera's buffer with a stale curtain: skipped to catch up",
+                              sub.ranges_m, self.device.status(now_ns))
+        else:
+            df = self.device.receive(slot, sub.start_ns, now_ns)
         self.frame_seq += 1
         self._device_health(df)
         detection = frame = None
@@ -269,6 +278,11 @@ class DriverCore:
         slot = self._next_slot
         self.submit(slot, start_ns, start_ns)
         return self.receive(slot, start_ns + self.period_ns)
+
+    def _stale(self, sub: Submitted) -> bool:
+        """Was the slot's curtain older than the cell's ``curtain_max_age_s`` at its capture?"""
+        capture_ns = sub.start_ns + 0.5 * (self.model.width - 1) * self.model.column_time_s * 1e9
+        return sub.curtain is not None and capture_ns - sub.curtain.stamp_ns > self.cell.safety.curtain_max_age_s * 1e9
 
     def _device_health(self, df: DeviceFrame) -> None:
         """The device's own word: its laser state, and a galvo fault or tripped interlock as a

@@ -120,7 +120,8 @@ class Device(Protocol):
         ...
 
     def receive(self, slot: int, start_ns: int, now_ns: int) -> DeviceFrame:
-        """The slot's frame, once its exposure has ended (slots in increasing order, each once).
+        """The slot's frame, once its exposure has ended (slots in increasing order, each at
+        most once: one the driver skips, it reports missed itself).
         A slot with no curtain accepted in time, or whose frame the camera no longer holds,
         comes back with ``missed`` set (dark, laser off, nothing imaged)."""
         ...
@@ -153,11 +154,11 @@ class SlotBook:
     buffer_frames: int = BUFFER_FRAMES
     _curtains: dict[int, np.ndarray] = field(default_factory=dict)
     _late: set[int] = field(default_factory=set)
-    _received: int | None = None
+    received: int | None = None  # the last slot received
 
     def submit(self, slot: int, ranges_m: np.ndarray, start_ns: int, now_ns: int) -> bool:
         """Hold ranges_m for slot unless it comes too late (see Device.submit)."""
-        if self._received is not None and slot <= self._received:
+        if self.received is not None and slot <= self.received:
             raise ValueError(f"slot {slot} was already received")
         if now_ns > start_ns - self.lead_ns:
             if slot not in self._curtains:
@@ -172,9 +173,9 @@ class SlotBook:
         end_ns = start_ns + self.period_ns
         if now_ns < end_ns:
             raise ValueError(f"slot {slot} is still exposing until {end_ns} (now {now_ns})")
-        if self._received is not None and slot <= self._received:
-            raise ValueError(f"slot {slot} received after slot {self._received}: each once, in order")
-        self._received = slot
+        if self.received is not None and slot <= self.received:
+            raise ValueError(f"slot {slot} received after slot {self.received}: each once, in order")
+        self.received = slot
         ranges = self._curtains.pop(slot, None)
         late = slot in self._late
         for s in [s for s in self._curtains if s < slot]:

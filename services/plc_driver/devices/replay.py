@@ -165,7 +165,11 @@ class ReplayDevice:
     def receive(self, slot: int, start_ns: int, now_ns: int) -> DeviceFrame:
         """The slot's recorded frame, its times shifted to start at start_ns (or missed). The
         command is kept as submitted; the recording says what was imaged."""
+        last = self._book.received
         ranges, missed = self._book.take(slot, start_ns, now_ns)
+        for _ in range(slot - last - 1 if last is not None else 0):  # slots the driver skipped: their frames too
+            if self._scheduled:
+                self._scheduled.popleft()
         raw = self._scheduled.popleft() if self._scheduled else self._advance()
         self._playing = raw if raw is not None else self._playing  # past the end: its last status, the laser off
         m = self.model
