@@ -85,6 +85,8 @@ class SafetySection(_Strict):
     transport_s: float = Field(0.005, ge=0, le=1.0, description="budget for bus transport, detection to permit")
     intrusion_allowance_m: float = Field(0.0, ge=0, le=1.0, description="ISO 13855 C (reach-through), m")
     position_uncertainty_m: float = Field(0.02, ge=0, le=0.5, description="calibration and encoder uncertainty, m")
+    pose_adopt_max_m: float = Field(0.02, ge=0, le=0.5, description="a reconstructor pose refinement moving a sensor further than this from the cell file's pose is a health fault, not adopted, m")
+    pose_adopt_max_deg: float = Field(0.5, ge=0, le=10.0, description="... or turning it more than this, degrees")
     margin_mode: Literal["computed", "fixed"] = "computed"
     fixed_margin_m: float = Field(0.30, ge=0, le=3.0, description="margin when margin_mode = fixed (paper: 0.30)")
     permit_rate_hz: float = Field(50.0, ge=50.0, le=1000.0)

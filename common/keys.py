@@ -66,6 +66,9 @@ class Keys:
     def cloud(self, sensor: str) -> str:
         return self._k("sensor", check_id("sensor", sensor), "cloud")
 
+    def pose(self, sensor: str) -> str:
+        return self._k("sensor", check_id("sensor", sensor), "pose")
+
     # workstation
     @property
     def map(self) -> str:

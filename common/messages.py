@@ -53,6 +53,7 @@ __all__ = [
     "RawFrame",
     "Cloud",
     "StaticMap",
+    "SensorPoseEstimate",
     "ArbiterState",
     "Incident",
     "ResetRequest",
@@ -369,6 +370,8 @@ class Health(Message):
     last_reference_ns: int = Field(ge=0)
     fault: Optional[str]
     reference_intensity: float = Field(0.0, ge=0, description="mean return from the reference sheet")
+    pose_offset_m: float = Field(0.0, ge=0, description="how far the pose the driver adopted (SensorPoseEstimate) moves the sensor from the cell file's, m")
+    pose_offset_deg: float = Field(0.0, ge=0, description="... and turns it, degrees")
 
 
 class Frame(Message):
@@ -482,6 +485,31 @@ class StaticMap(Message):
     source_sweeps: list[int] = Field(default_factory=list)
 
 
+class SensorPoseEstimate(Message):
+    """The reconstructor's refined pose of one sensor: its registration to the static model and
+    to the sensors whose sweeps overlap its own, combined. Drivers and planners adopt it only
+    within the cell's bound (``safety.pose_adopt_max_m`` / ``_deg``) of the cell file's pose;
+    beyond it the driver reports a health fault."""
+
+    SCHEMA: ClassVar[str] = "plcsafe/SensorPoseEstimate@1"
+    sensor: str
+    sweep_id: int = Field(ge=-1, description="the sensor's sweep that produced this estimate")
+    world_from_sensor: Array("<f8", (4, 4)) = Field(description="refined pose")
+    calibrated_world_from_sensor: Array("<f8", (4, 4)) = Field(description="the cell file's pose the refinement is relative to")
+    translation_m: float = Field(ge=0, description="how far the refinement moves the sensor's origin from the calibrated pose, m")
+    rotation_deg: float = Field(ge=0, description="rotation angle of the refinement, degrees")
+    fitness: float = Field(ge=0, le=1, description="share of the sweep's points with a model correspondence at the refined pose")
+    rmse_m: float = Field(ge=0, description="point-to-plane inlier RMSE against the static model, m")
+    constraints: list[str] = Field(description="what the estimate rests on: 'model' and/or 'pair:<other sensor>'")
+    constraint_fitness: list[float] = Field(description="fitness of each constraint's registration")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "SensorPoseEstimate":
+        if len(self.constraint_fitness) != len(self.constraints):
+            raise _ArrayError(FieldTypeError, "one fitness per constraint", "constraint_fitness")
+        return self
+
+
 class ArbiterState(Message):
     """Per-robot state of the stop arbiter."""
 
@@ -582,7 +610,7 @@ REGISTRY: dict[str, type[Message]] = {
     cls.SCHEMA: cls
     for cls in (
         JointState, RobotStatus, Permit, SafetyCurtain, Detection, Health, Frame, RawFrame, Cloud,
-        StaticMap, ArbiterState, Incident, ResetRequest, ResetReply, WorldState, IntrusionEvent,
+        StaticMap, SensorPoseEstimate, ArbiterState, Incident, ResetRequest, ResetReply, WorldState, IntrusionEvent,
     )
 }
 

@@ -28,6 +28,7 @@ KEYS: list[tuple[str, str, str, str, str]] = [
     ("sensor/<sensor>/frame", "Frame", "plc_driver", "bulk", "every sweep/random frame; decimated images ~1 Hz"),
     ("sensor/<sensor>/raw", "RawFrame", "plc_driver --publish-raw", "bulk", "every frame (for recordings and the replay device)"),
     ("sensor/<sensor>/cloud", "Cloud", "reconstructor", "bulk", "per sweep"),
+    ("sensor/<sensor>/pose", "SensorPoseEstimate", "reconstructor", "state", "per sweep of the sensor or of one overlapping it"),
     ("map", "Cloud", "reconstructor", "bulk", "per registration"),
     ("map/static", "StaticMap", "reconstructor", "snapshot", "per registration + periodic"),
     ("arbiter/state", "ArbiterState", "stop_arbiter", "snapshot", "on change + 2 Hz"),

@@ -16,7 +16,7 @@ Pure numpy; shared by the planner (ranges -> angles, feasibility), the driver (i
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import numpy as np
@@ -88,6 +88,12 @@ class SensorModel:
             column_dirs_xz=dirs,
             row_slopes=slopes,
         )
+
+    def with_pose(self, world_from_sensor: np.ndarray) -> "SensorModel":
+        """The same sensor at another pose (a refined one: ``common.pose``)."""
+        wfs = np.array(world_from_sensor, dtype=np.float64)
+        wfs.flags.writeable = False
+        return replace(self, world_from_sensor=wfs)
 
     # ------------------------------------------------------------------ timing
 

@@ -144,7 +144,7 @@ def _sim(k: Keys, cell: CellIds, _name: str) -> list[str]:
 
 
 def _reconstructor(k: Keys, cell: CellIds, _name: str) -> list[str]:
-    return [k.cloud(s) for s in cell.sensors] + [k.map, k.static_map]
+    return [k.cloud(s) for s in cell.sensors] + [k.pose(s) for s in cell.sensors] + [k.map, k.static_map]
 
 
 # role -> the keys an identity of that role may put

@@ -77,7 +77,8 @@ def messages(draw, cls):
                   healthy=draw(st.booleans()), galvo_clamped=draw(st.booleans()))
     elif cls is m.Health:
         kw = dict(sensor=draw(ids), device=draw(devices), laser_on=draw(st.booleans()), laser_ok=draw(st.booleans()), galvo_ok=draw(st.booleans()),
-                  last_reference_ns=draw(ns), fault=draw(st.one_of(st.none(), st.text(max_size=30))), reference_intensity=draw(pos))
+                  last_reference_ns=draw(ns), fault=draw(st.one_of(st.none(), st.text(max_size=30))), reference_intensity=draw(pos),
+                  pose_offset_m=draw(pos), pose_offset_deg=draw(pos))
     elif cls is m.Frame:
         kw = dict(sensor=draw(ids), frame_seq=draw(ns), capture_ns=draw(ns), kind="sweep", rows=draw(st.integers(1, 9)), cols=w,
                   ranges_m=arr(draw, "<f4", (w,), nan=True), pixel_rows=arr(draw, "<u2", (k,)), pixel_cols=arr(draw, "<u2", (k,)),
@@ -100,6 +101,11 @@ def messages(draw, cls):
                   world_from_sensor=draw(st.one_of(st.none(), st.just(np.eye(4)))), fitness=draw(pos), rmse_m=draw(pos))
     elif cls is m.StaticMap:
         kw = dict(voxel_m=draw(st.floats(0.001, 1.0)), occupied_world=arr(draw, "<f4", (k, 3)), source_sweeps=draw(st.lists(st.integers(0, 99), max_size=3)))
+    elif cls is m.SensorPoseEstimate:
+        cons = draw(st.lists(st.sampled_from(["model", "pair:a", "pair:b"]), max_size=3))
+        kw = dict(sensor=draw(ids), sweep_id=draw(st.integers(-1, 99)), world_from_sensor=arr(draw, "<f8", (4, 4)),
+                  calibrated_world_from_sensor=np.eye(4), translation_m=draw(pos), rotation_deg=draw(pos),
+                  fitness=draw(st.floats(0, 1)), rmse_m=draw(pos), constraints=cons, constraint_fitness=[draw(st.floats(0, 1)) for _ in cons])
     elif cls is m.ArbiterState:
         kw = dict(robots=robots, states=[draw(st.sampled_from(["RUNNING", "STOPPING", "STOPPED"])) for _ in robots],
                   causes=[draw(st.text(max_size=10)) for _ in robots])

@@ -21,7 +21,7 @@ def test_every_message_is_documented_and_every_documented_key_is_built_by_keys()
     keys = Keys("p")
     built = {
         keys.joints("R"), keys.status("R"), keys.permit("R"), keys.curtain("S"), keys.detections("S"),
-        keys.health("S"), keys.frame("S"), keys.raw_frame("S"), keys.cloud("S"), keys.map, keys.static_map, keys.arbiter_state,
+        keys.health("S"), keys.frame("S"), keys.raw_frame("S"), keys.cloud("S"), keys.pose("S"), keys.map, keys.static_map, keys.arbiter_state,
         keys.arbiter_incident, keys.arbiter_reset, keys.arbiter_reset_reply, keys.sim_world, keys.sim_intrusion,
         keys.alive("V", "I"),
     }

@@ -122,27 +122,67 @@ def dense_sweep_arrays(cfg, rows: int, cols: int, depth_map: np.ndarray, depths:
     return model, (np.concatenate(pix), np.concatenate(inten), np.concatenate(kidx), ranges)
 
 
+def relative_error(world_from_i: np.ndarray, world_from_j: np.ndarray, true_i: np.ndarray, true_j: np.ndarray) -> tuple[float, float]:
+    """(m, deg): sensor i's pose in sensor j's frame, as estimated, against the truth."""
+    return pose_error(np.linalg.inv(world_from_j) @ world_from_i, np.linalg.inv(true_j) @ true_i)
+
+
+def pair_report(rec: Reconstructor, cell: Cell, truth: dict[str, np.ndarray], model_poses: dict[str, np.ndarray]) -> dict:
+    """Per pair of sensors: the pairwise registration against the true relative pose (sensor
+    i in sensor j's frame), beside the relative pose the two model registrations alone give and
+    the one of the combined estimates."""
+    out = {}
+    for (i, j), pair in sorted(rec.pairs.items()):
+        entry = pair.summary()
+        entry["combined"] = pair.accepted and (i, j) not in rec.pair_excluded
+        if (i, j) in rec.pair_excluded:
+            entry["left_out"] = rec.pair_excluded[(i, j)]
+        if pair.accepted:
+            # C moves i's cloud (through its calibrated pose) onto j's: i's pose as j's cloud sees it
+            te, re = relative_error(pair.correction @ rec.calibrated[i], rec.calibrated[j], truth[i], truth[j])
+            entry.update(trans_err_mm=round(te * 1e3, 2), rot_err_deg=round(re, 4))
+        if i in model_poses and j in model_poses:
+            te, re = relative_error(model_poses[i], model_poses[j], truth[i], truth[j])
+            entry.update(model_only_trans_err_mm=round(te * 1e3, 2), model_only_rot_err_deg=round(re, 4))
+        te, re = relative_error(rec.poses[i], rec.poses[j], truth[i], truth[j])
+        entry.update(combined_trans_err_mm=round(te * 1e3, 2), combined_rot_err_deg=round(re, 4))
+        before = relative_error(rec.calibrated[i], rec.calibrated[j], truth[i], truth[j])
+        entry["calibrated"] = {"trans_err_mm": round(before[0] * 1e3, 1), "rot_err_deg": round(before[1], 3)}
+        out[f"{i}~{j}"] = entry
+    return out
+
+
 def run(args: argparse.Namespace) -> dict:
+    from deploy.calibrate.sim import cell_with_sensor_pose
     from services.plc_driver.devices.sim import SimDevice
 
     cell = load_cell(args.cell)
     rng = np.random.default_rng(args.seed)
     world = world_state(cell)
-    rec = Reconstructor(cell, learn_sweeps=1, min_sweeps=1, refine=args.refine)
+    # The simulated sensors sit where the cell file says (the truth); the reconstructor is
+    # given a cell file whose every sensor pose is off by the perturbation (its calibration).
+    truth = {s.id: s.world_from_sensor for s in cell.sensors}
+    calibrated = cell
+    for s in cell.sensors:
+        calibrated = cell_with_sensor_pose(calibrated, s.id, perturb_pose(truth[s.id], rng, translation_m=args.perturb_m, rotation_deg=args.perturb_deg))
+    rec = Reconstructor(calibrated, learn_sweeps=1, min_sweeps=1, refine=args.refine, pairwise=not args.no_pairwise)
     per_sensor = {}
     worst = {"merge_s": 0.0, "icp_s": 0.0, "trans_err_m": 0.0, "rot_err_deg": 0.0}
     all_err = []
     dense = None
     frames_per_sweep = 0
+    model_poses: dict[str, np.ndarray] = {}
+    sweeps = {}
     for s in cell.sensors:
         device = SimDevice(SensorModel.from_config(s), cell, seed=args.seed, decimate=args.decimate)
         device.set_world(world)
         depths = sweep_depths(cell, s.id, args.frames, args.offset_m)
         frames_per_sweep = len(depths)
-        frames = sim_sweep(device, s.noise_floor, depths)
+        sweeps[s.id] = (device, depths, sim_sweep(device, s.noise_floor, depths))
+    for s in cell.sensors:
+        device, depths, frames = sweeps[s.id]
         m = device.model
-        truth = s.world_from_sensor
-        perturbed = perturb_pose(truth, rng, translation_m=args.perturb_m, rotation_deg=args.perturb_deg)
+        perturbed = rec.calibrated[s.id]
         merge_t = []
         for _ in range(args.repeats):
             t0 = time.perf_counter()
@@ -156,10 +196,12 @@ def run(args: argparse.Namespace) -> dict:
             result = rec.process_sweep(s.id, 1, frames)
             icp_t.append(result.icp_s)
         reg = result.registration
-        te, re = pose_error(result.world_from_sensor, truth)
-        before = pose_error(perturbed, truth)
+        if reg is not None and reg.accepted:
+            model_poses[s.id] = reg.world_from_sensor
+        te, re = pose_error(result.world_from_sensor, truth[s.id])
+        before = pose_error(perturbed, truth[s.id])
         rec_world = points_to_world(merged.points_sensor, result.world_from_sensor)
-        true_world = true_points_world(device, merged.rows, merged.cols, truth)
+        true_world = true_points_world(device, merged.rows, merged.cols, truth[s.id])
         rng_ok = np.linalg.norm(merged.points_sensor, axis=1) <= args.max_range_m
         err = np.linalg.norm(rec_world - true_world, axis=1)[rng_ok & np.all(np.isfinite(true_world), axis=1)]
         all_err.append(err)
@@ -180,8 +222,6 @@ def run(args: argparse.Namespace) -> dict:
         }
         worst["merge_s"] = max(worst["merge_s"], float(np.median(merge_t)))
         worst["icp_s"] = max(worst["icp_s"], float(np.median(icp_t)))
-        worst["trans_err_m"] = max(worst["trans_err_m"], te)
-        worst["rot_err_deg"] = max(worst["rot_err_deg"], re)
         if dense is None and args.dense_fraction > 0:
             depth_map, _ = device.depth_m()
             dense_model, arrays = dense_sweep_arrays(s, m.height, m.width, depth_map, depths, args.dense_fraction, args.seed)
@@ -192,6 +232,16 @@ def run(args: argparse.Namespace) -> dict:
                 points_to_world(md.points_sensor, perturbed)
                 dt.append(time.perf_counter() - t0)
             dense = {"merge_dense_s": round(float(np.median(dt)), 4), "merge_dense_min_s": round(float(np.min(dt)), 4), "lit_fraction_dense": round(len(arrays[0]) / len(depths) / (m.width * m.height), 4)}
+    # the final poses (a later sensor's pair constraint may have moved an earlier one)
+    for sid, entry in per_sensor.items():
+        te, re = pose_error(rec.poses[sid], truth[sid])
+        entry.update(trans_err_m=round(te, 5), rot_err_deg=round(re, 4))
+        est = rec.estimates.get(sid)
+        entry["constraints"] = list(est.constraints) if est else []
+        worst["trans_err_m"] = max(worst["trans_err_m"], te)
+        worst["rot_err_deg"] = max(worst["rot_err_deg"], re)
+    pairs = pair_report(rec, cell, truth, model_poses)
+    used = [p for p in pairs.values() if p["accepted"]]
     errs = np.concatenate(all_err) if all_err else np.zeros(0)
     out = {
         "frames_per_sweep": frames_per_sweep,
@@ -200,10 +250,14 @@ def run(args: argparse.Namespace) -> dict:
         "trans_err_m": round(worst["trans_err_m"], 5),
         "rot_err_deg": round(worst["rot_err_deg"], 4),
         "cloud_median_err_m": round(float(np.median(errs)), 5) if len(errs) else None,
+        "pairs_registered": len(used),
+        "pair_trans_err_mm": max((p["trans_err_mm"] for p in used), default=None),
+        "pair_rot_err_deg": max((p["rot_err_deg"] for p in used), default=None),
     }
     out.update(dense or {})
     out["sensors"] = per_sensor
-    out["settings"] = {"decimate": args.decimate, "seed": args.seed, "repeats": args.repeats, "offset_m": args.offset_m, "refine": rec.refine}
+    out["pairs"] = pairs
+    out["settings"] = {"cell": cell.name, "decimate": args.decimate, "seed": args.seed, "repeats": args.repeats, "offset_m": args.offset_m, "refine": rec.refine, "pairwise": rec.pairwise}
     if args.out:
         from services.reconstructor.pipeline import write_ply
 
@@ -225,6 +279,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--max-range-m", type=float, default=4.0)
     ap.add_argument("--dense-fraction", type=float, default=0.08, help="lit fraction of the synthetic dense-case merge timing (0 = skip)")
     ap.add_argument("--refine", default="centroid", choices=("centroid", "tent", "none"), help="sub-step depth refinement of the merge")
+    ap.add_argument("--no-pairwise", action="store_true", help="register to the static model only (no sensor-to-sensor constraints)")
     ap.add_argument("--out", default=None, help="write the merged map as PLY")
     args = ap.parse_args(argv)
     if args.frames == 0:
@@ -235,11 +290,13 @@ def main(argv: list[str]) -> int:
         print(json.dumps(out))
     else:
         print(f"  machine-speed probe: {out['probe']['loop_3m_s']} s for the 3 M-iteration loop")
-        for k in ("frames_per_sweep", "merge_s", "icp_s", "trans_err_m", "rot_err_deg", "cloud_median_err_m", "merge_dense_s", "lit_fraction_dense"):
+        for k in ("frames_per_sweep", "merge_s", "icp_s", "trans_err_m", "rot_err_deg", "cloud_median_err_m", "pairs_registered", "pair_trans_err_mm", "pair_rot_err_deg", "merge_dense_s", "lit_fraction_dense"):
             if k in out:
                 print(f"{k:>20}: {out[k]}")
         for sid, s in out["sensors"].items():
             print(f"{sid}: {json.dumps(s)}")
+        for pid, p in out["pairs"].items():
+            print(f"{pid}: {json.dumps(p)}")
     return 0
 
 

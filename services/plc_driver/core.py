@@ -25,7 +25,8 @@ import numpy as np
 
 from common.config import Cell
 from common.errors import ConfigError
-from common.messages import Detection, Frame, Health, RawFrame, SafetyCurtain, StaticMap
+from common.messages import Detection, Frame, Health, RawFrame, SafetyCurtain, SensorPoseEstimate, StaticMap
+from common.pose import PoseBound
 from common.runtime.api import RateLimitedLog
 from common.sensor import SensorModel, pixels_above
 from services.plc_driver.detect import StaticMapIndex, find_hits, static_depth_m
@@ -153,6 +154,8 @@ class DriverCore:
         self.last_hits = None
         self._ratelog = RateLimitedLog(log)
         self.static_map: StaticMapIndex | None = None
+        self.pose_bound = PoseBound.from_cell(cell, sensor_id)
+        self.poses_rejected = 0
         self.frame_seq = 0
         self._det_seq = 0
         self._frame_msg_seq = 0
@@ -188,6 +191,33 @@ class DriverCore:
     def on_static_map(self, msg: StaticMap) -> None:
         """Take the reconstructor's map of the static scene for the static discount."""
         self.static_map = StaticMapIndex(msg.occupied_world, msg.voxel_m)
+
+    def on_pose_estimate(self, msg: SensorPoseEstimate) -> bool:
+        """Take the reconstructor's refined pose of this sensor (``common.pose``). Within the
+        cell's bound of the cell file's pose it is adopted: hits are taken to world through it
+        and the configured static scene is cast from it (True). Beyond the bound it latches a
+        pose health fault (Detections say unhealthy, the arbiter stops the guarded robots) and
+        the pose in use stays. A malformed estimate is counted, logged and dropped."""
+        verdict = self.pose_bound.judge(msg)
+        if verdict.kind == "invalid":
+            self.poses_rejected += 1
+            log.warning("sensor %s: pose estimate seq %d dropped (%d so far): %s", self.sensor_id, msg.seq, self.poses_rejected, verdict.reason)
+            return False
+        if self.health.pose_fault is not None:
+            log.warning("sensor %s: pose estimate of sweep %d (%.1f mm / %.2f deg) ignored: pose fault latched until the driver restarts",
+                        self.sensor_id, msg.sweep_id, verdict.translation_m * 1e3, verdict.rotation_deg)
+            return False
+        if verdict.kind == "fault":
+            self.health.pose_fault = verdict.reason
+            log.error("sensor %s: %s", self.sensor_id, verdict.reason)
+            return False
+        self.model = self.device.model.with_pose(msg.world_from_sensor)
+        self.static_depth = static_depth_m(self.model, self.cell.static)
+        self.health.pose_offset = (round(verdict.translation_m, 4), round(verdict.rotation_deg, 3))
+        log.info("sensor %s: adopted the refined pose of sweep %d: %.1f mm / %.3f deg from the cell file's (bound %.0f mm / %g deg; from %s)",
+                 self.sensor_id, msg.sweep_id, verdict.translation_m * 1e3, verdict.rotation_deg,
+                 self.pose_bound.max_m * 1e3, self.pose_bound.max_deg, ", ".join(msg.constraints))
+        return True
 
     # ------------------------------------------------------------------ frames
 
@@ -324,6 +354,6 @@ class DriverCore:
         return Health(
             stamp_ns=int(now_ns), seq=self._health_seq, sensor=self.sensor_id, device=self.device.kind, laser_on=h.laser_on,
             laser_ok=h.laser_ok, galvo_ok=h.galvo_ok, last_reference_ns=h.last_reference_ns,
-            fault=h.fault if h.fault is not None else (None if h.learned else "reference check pending"),
-            reference_intensity=h.reference_intensity,
+            fault=h.fault_text(), reference_intensity=h.reference_intensity,
+            pose_offset_m=h.pose_offset[0], pose_offset_deg=h.pose_offset[1],
         )

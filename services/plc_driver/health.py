@@ -44,15 +44,27 @@ class HealthState:
     fault: str | None = None
     reference_intensity: float = 0.0
     learned: bool = False
+    # The sensor's pose (common.pose): a refinement beyond the cell's bound latches this fault
+    # (the laser stays on: the eye-safety check is unaffected); the one adopted, (m, deg).
+    pose_fault: str | None = None
+    pose_offset: tuple[float, float] = (0.0, 0.0)
 
     @property
     def healthy(self) -> bool:
         """Detections may be trusted: no fault and the reference return is known good."""
-        return self.fault is None and self.learned and self.laser_on
+        return self.fault is None and self.pose_fault is None and self.learned and self.laser_on
 
     def key(self) -> tuple:
         """What a Health message carries (to publish on change)."""
-        return (self.laser_on, self.laser_ok, self.galvo_ok, self.fault, self.learned)
+        return (self.laser_on, self.laser_ok, self.galvo_ok, self.fault, self.learned, self.pose_fault, self.pose_offset)
+
+    def fault_text(self) -> str | None:
+        """The Health message's fault: the eye-safety fault and the pose fault, or why the
+        sensor is not yet trusted."""
+        faults = [f for f in (self.fault, self.pose_fault) if f is not None]
+        if faults:
+            return "; ".join(faults)
+        return None if self.learned else "reference check pending"
 
 
 @dataclass

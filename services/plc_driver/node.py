@@ -24,7 +24,7 @@ import time
 from dataclasses import dataclass
 
 from common.config import Cell
-from common.messages import SafetyCurtain, StaticMap
+from common.messages import SafetyCurtain, SensorPoseEstimate, StaticMap
 from common.runtime import Input, Liveliness, Outputs, QoS, Service, Timer, WallClock
 from services.plc_driver.core import DriverCore
 from services.plc_driver.devices.base import Device, FaultInjectable
@@ -82,6 +82,7 @@ class DriverService(Service):
             # the last few: each slot images the one that had arrived when its exposure began
             Input(k.curtain(self.sensor_id), SafetyCurtain, self._curtain, depth=4),
             Input(k.static_map, StaticMap, self._static_map, depth=1),
+            Input(k.pose(self.sensor_id), SensorPoseEstimate, self._pose, depth=4),
             *self.device.inputs(k),  # what the device itself listens to (a simulated one: the world)
         ]
 
@@ -100,10 +101,12 @@ class DriverService(Service):
     def on_invalid(self, inp: Input, key: str, reason: str, now_ns: int) -> Outputs:
         if inp.key == self.keys.curtain(self.sensor_id):
             self.core.curtains_rejected += 1  # no valid curtain: the previous one ages and goes stale
+        elif inp.key == self.keys.pose(self.sensor_id):
+            self.core.poses_rejected += 1  # the pose in use stays (the runtime logged why)
         return []
 
     def summary(self) -> str:
-        return f"driver {self.sensor_id}: {self.frames} frames, {self.core.curtains_rejected} curtains rejected"
+        return f"driver {self.sensor_id}: {self.frames} frames, {self.core.curtains_rejected} curtains rejected, {self.core.poses_rejected} pose estimates rejected"
 
     # ------------------------------------------------------------------ handlers
 
@@ -114,6 +117,10 @@ class DriverService(Service):
     def _static_map(self, msg: StaticMap, now_ns: int) -> Outputs:
         self.core.on_static_map(msg)
         log.info("static map: %d voxels of %.3f m", msg.occupied_world.shape[0], msg.voxel_m)
+        return []
+
+    def _pose(self, msg: SensorPoseEstimate, now_ns: int) -> Outputs:
+        self.core.on_pose_estimate(msg)  # a changed Health goes out with the next frame
         return []
 
     def _fault(self, now_ns: int) -> Outputs:

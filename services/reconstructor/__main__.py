@@ -22,7 +22,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--learn-sweeps", type=int, default=2, help="sweeps per sensor the static map is learned from before it freezes (default 2)")
     ap.add_argument("--min-sweeps", type=int, default=2, help="of those, how many must see a voxel (default 2)")
     ap.add_argument("--robot-clearance-m", type=float, default=0.10, help="never static within this of a robot (default 0.10 m)")
-    ap.add_argument("--static-frame", default="calibrated", choices=("calibrated", "refined"), help="pose the static map is built with: the drivers' calibrated one (default) or the refined one")
+    ap.add_argument("--static-frame", default="refined", choices=("calibrated", "refined"), help="pose the static map is built with: the refined one the drivers adopt within the cell's bound (default) or the cell file's")
+    ap.add_argument("--no-pairwise", action="store_true", help="register each sensor to the static model only, not also to the sensors whose sweeps overlap its own")
     ap.add_argument("--sweep-timeout-s", type=float, default=5.0, help="discard a partial sweep with no frame for this long (default 5 s)")
     ap.add_argument("--max-missing", type=int, default=2, help="frames of a sweep that may be lost on the way (BULK drops) before it is discarded (default 2; 0 = all required)")
     ap.add_argument("--republish-s", type=float, default=2.0, help="re-publish the static map this often (default 2 s)")
@@ -48,7 +49,7 @@ def main(argv: list[str]) -> int:
         cell, refine=args.refine, static_voxel_m=args.static_voxel_m, learn_sweeps=args.learn_sweeps,
         min_sweeps=args.min_sweeps, robot_clearance_m=args.robot_clearance_m, static_frame=args.static_frame,
         sweep_timeout_s=args.sweep_timeout_s, max_missing=args.max_missing, register=args.registration != "off",
-        method="auto" if args.registration == "off" else args.registration,
+        method="auto" if args.registration == "off" else args.registration, pairwise=not args.no_pairwise,
     )
     options = NodeOptions(out_ply=args.out, republish_s=args.republish_s, map_republish_s=args.map_republish_s)
     return run(ReconstructorService(cell, rec, options, node_id=args.id), opts, shutdown=shutdown)

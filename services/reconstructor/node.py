@@ -3,10 +3,11 @@
 Subscribes to every sensor's ``sensor/<id>/frame`` (a bounded FIFO: a frame dropped by the
 bus or the inbox leaves a gap, and the sweep it belonged to is discarded, never merged) and
 every robot's joints (to cut the robots out of the static map). On each completed sweep it
-publishes that sensor's registered ``Cloud`` on ``sensor/<id>/cloud``, the merged map on
+publishes every sensor's refined pose as a ``SensorPoseEstimate`` on ``sensor/<id>/pose`` (STATE),
+that sensor's registered ``Cloud`` on ``sensor/<id>/cloud``, the merged map on
 ``map`` (BULK) and the ``StaticMap`` on ``map/static`` (SNAPSHOT), and writes the map as PLY when
 asked. The static map is re-published every ``republish_s`` so late-joining drivers get it,
-the latest clouds and the map every ``map_republish_s``.
+the poses, the latest clouds and the map every ``map_republish_s``.
 
 Not on the safety path: a bad message or a failing sweep is logged, counted and dropped, and
 the node carries on. Liveliness: ``alive/reconstructor/<id>``. :class:`ReconstructorService` is
@@ -22,8 +23,8 @@ import numpy as np
 
 from common.config import Cell
 from common.runtime import Input, Liveliness, Outputs, QoS, RateLimitedLog, Service, Timer
-from common.messages import Cloud, Frame, JointState
-from services.reconstructor.pipeline import Reconstructor, SweepResult, write_ply
+from common.messages import Cloud, Frame, JointState, SensorPoseEstimate
+from services.reconstructor.pipeline import PoseEstimate, Reconstructor, SweepResult, write_ply
 
 log = logging.getLogger("plcsafe.reconstructor")
 
@@ -109,7 +110,7 @@ class ReconstructorService(Service):
     def publish(self, result: SweepResult) -> Outputs:
         """A processed sweep: its cloud, the merged map, the static map; the PLY if asked."""
         pts, inten = self.rec.map_points()
-        outs = [self._cloud(result), *self.publish_map(result.sweep_id, (pts, inten)), *self.publish_static()]
+        outs = [*self.publish_poses(), self._cloud(result), *self.publish_map(result.sweep_id, (pts, inten)), *self.publish_static()]
         if self.options.out_ply:
             try:
                 write_ply(self.options.out_ply, pts, inten)
@@ -130,8 +131,20 @@ class ReconstructorService(Service):
         """Every sensor's latest cloud and the merged map again (late joiners; BULK may drop)."""
         if not self.rec.latest:
             return []
-        outs = [self._cloud(r) for r in self.rec.latest.values()]
+        outs = [*self.publish_poses(), *(self._cloud(r) for r in self.rec.latest.values())]
         return outs + self.publish_map(max(r.sweep_id for r in self.rec.latest.values()))
+
+    def publish_poses(self) -> Outputs:
+        """Every sensor's refined pose (STATE: the drivers judge and adopt them)."""
+        return [(self.keys.pose(e.sensor), self.pose_message(e), QoS.STATE) for e in self.rec.estimates.values()]
+
+    def pose_message(self, e: PoseEstimate) -> SensorPoseEstimate:
+        return SensorPoseEstimate(
+            stamp_ns=self.ctx.now_ns(), seq=self._next_seq(), sensor=e.sensor, sweep_id=e.sweep_id,
+            world_from_sensor=e.world_from_sensor, calibrated_world_from_sensor=self.rec.calibrated[e.sensor],
+            translation_m=e.translation_m, rotation_deg=e.rotation_deg, fitness=min(1.0, e.fitness), rmse_m=e.rmse_m,
+            constraints=list(e.constraints), constraint_fitness=list(e.constraint_fitness),
+        )
 
     def publish_map(self, sweep_id: int = -1, points: tuple[np.ndarray, np.ndarray] | None = None) -> Outputs:
         """The merged map (``points``: its points and intensities if already at hand), and when

@@ -2,9 +2,11 @@
 
 Per sensor: complete sweeps (``SweepAssembler``) are merged per pixel (``merge_sweep``),
 taken to world through the sensor's current pose, filtered (voxel down-sampling, statistical
-outlier removal) and registered to the static model (``register_to_model``); an accepted
-registration refines the pose used for that sensor's next sweeps and random frames. The
-registered cloud, with the robots cut out, feeds the static map (``StaticMapBuilder``).
+outlier removal) and registered to the static model (``register_to_model``) and to every other sensor's latest
+sweep where the two overlap (``pairwise.register_pair``); the constraints combine into each
+sensor's refined pose (``pairwise.combine``), used for its next sweeps and random frames and
+published as a ``SensorPoseEstimate``. The registered cloud, with the robots cut out, feeds the
+static map (``StaticMapBuilder``).
 Random-curtain returns accumulate in a rolling voxel map between sweeps.
 
 The node calls this; tests and the benchmark call it directly. Never imports zenoh.
@@ -31,6 +33,8 @@ from services.reconstructor.core import (
     points_to_world,
     transform,
 )
+from common.pose import pose_delta
+from services.reconstructor.pairwise import ModelConstraint, PairRegistration, combine, model_information, register_pair
 from services.reconstructor.register import Registration, StaticModel, filter_cloud, register_to_model, remove_outliers
 from services.reconstructor.staticmap import StaticMapBuilder, robot_clear
 
@@ -50,6 +54,20 @@ def model_at_resolution(cfg: SensorConfig, rows: int, cols: int) -> SensorModel:
     return SensorModel.from_config(cfg.model_copy(update=dict(intrinsics=intr)))
 
 
+def swept_inside(model: SensorModel, points_sensor: np.ndarray, frames: tuple[Frame, ...] | list[Frame]) -> np.ndarray:
+    """(K,) bool: the merged point lies at least the slab's half-thickness inside the sweep's
+    first and last curtain depths. A surface nearer an end is lit by part of its slab profile
+    only, and the centroid of a cut profile is pulled inwards: such points lay 1-3 cm below the
+    floor where two testbed sensors' sweeps overlap (their far ends), and tilted a pairwise
+    registration by 0.4 deg."""
+    dz = model.column_dirs_xz[:, 1]
+    ends = [float(np.nanmedian(np.asarray(f.ranges_m, dtype=np.float64) * dz)) for f in (frames[0], frames[-1])]
+    lo, hi = min(ends), max(ends)
+    z = points_sensor[:, 2]
+    half = 0.5 * model.thickness_m(z)
+    return (z - half >= lo) & (z + half <= hi)
+
+
 @dataclass(frozen=True)
 class SweepResult:
     """One sensor's processed sweep."""
@@ -63,6 +81,21 @@ class SweepResult:
     raw_points: int
     merge_s: float
     icp_s: float
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    """A sensor's refined pose (what ``SensorPoseEstimate`` carries)."""
+
+    sensor: str
+    sweep_id: int  # the sensor's own sweep it was last refined with (-1: only through a pair so far)
+    world_from_sensor: np.ndarray  # (4, 4)
+    translation_m: float  # from the calibrated pose
+    rotation_deg: float
+    fitness: float  # the sensor's last registration to the model
+    rmse_m: float
+    constraints: tuple[str, ...]  # "model", "pair:<other>"
+    constraint_fitness: tuple[float, ...]
 
 
 class Reconstructor:
@@ -85,8 +118,9 @@ class Reconstructor:
         random_voxel_m: float = 0.03,
         random_half_life_s: float = 60.0,
         joint_window_s: float = 60.0,
-        static_frame: str = "calibrated",
+        static_frame: str = "refined",
         method: str = "auto",
+        pairwise: bool = True,
     ):
         self.cell = cell
         self.refine = refine
@@ -99,6 +133,7 @@ class Reconstructor:
             raise ValueError(f"static_frame must be calibrated or refined, got {static_frame!r}")
         self.static_frame = static_frame
         self.method = method
+        self.pairwise = pairwise
         self.sensors = [s.id for s in cell.sensors]
         self.assemblers = {s: SweepAssembler(s, timeout_s=sweep_timeout_s, max_missing=max_missing) for s in self.sensors}
         self.calibrated = {s.id: s.world_from_sensor for s in cell.sensors}
@@ -107,6 +142,11 @@ class Reconstructor:
         self.static_map = StaticMapBuilder(static_voxel_m, learn_sweeps=learn_sweeps, min_sweeps=min_sweeps)
         self.random = VoxelAccumulator(random_voxel_m, half_life_s=random_half_life_s)
         self.latest: dict[str, SweepResult] = {}
+        self.estimates: dict[str, PoseEstimate] = {}  # per sensor, its refined pose
+        self.pairs: dict[tuple[str, str], PairRegistration] = {}  # the last registration of each pair
+        self.pair_excluded: dict[tuple[str, str], str] = {}  # accepted pairs the combination left out, and why
+        self._model: dict[str, ModelConstraint] = {}  # each sensor's last accepted model registration
+        self._pair_clouds: dict[str, np.ndarray] = {}  # each sensor's last sweep through its calibrated pose, robots cut out
         self.errors = 0
         self._models: dict[tuple[str, int, int], SensorModel] = {}
         self._joints: dict[str, tuple[list[int], list[np.ndarray]]] = {r.id: ([], []) for r in cell.robots}
@@ -178,7 +218,8 @@ class Reconstructor:
     # ------------------------------------------------------------------ processing
 
     def process_sweep(self, sensor: str, sweep_id: int, frames: tuple[Frame, ...] | list[Frame]) -> SweepResult:
-        """Merge, back-project, filter, register and record one complete sweep."""
+        """Merge, back-project, filter, register (to the model and to the overlapping sensors)
+        and record one complete sweep."""
         m = self.model(sensor, frames[0].rows, frames[0].cols)
         t0 = time.perf_counter()
         merged = merge_sweep(m, frames, refine=self.refine)
@@ -190,26 +231,43 @@ class Reconstructor:
         fp, fi = remove_outliers(voxelised, vi)
         reg = None
         pose = initial
+        joints = self.joint_samples(frames[0].capture_ns, frames[-1].capture_ns)
         if self.register and self.static_model is not None:
             reg = register_to_model(sensor, voxelised, initial, self.static_model, method=self.method)
+            cal_from_initial = self.calibrated[sensor] @ np.linalg.inv(initial)
             if reg.accepted:
-                pose = reg.world_from_sensor
-                fp = transform(fp, reg.correction)
-                self.poses[sensor] = pose
+                self._model[sensor] = ModelConstraint(
+                    reg.world_from_sensor @ np.linalg.inv(self.calibrated[sensor]),
+                    model_information(transform(voxelised, reg.correction), self.static_model), reg.fitness)
+            else:
+                self._model.pop(sensor, None)  # the last one described another sweep
+            if self.pairwise:
+                # the pairwise input: the sweep through the calibrated pose, robots cut out
+                # (they move between two sensors' sweeps), without the surfaces at either end of
+                # the sweep's depths
+                inner = swept_inside(m, merged.points_sensor, frames)
+                pp, pi = filter_cloud(pts[inner], merged.intensity[inner], voxel_m=self.cloud_voxel_m)
+                moved = reg.correction if reg.accepted else np.eye(4)
+                clear = robot_clear(self.cell, transform(pp, moved), joints, self.robot_clearance_m)
+                self._pair_clouds[sensor] = transform(pp[clear], cal_from_initial)
+                self._register_pairs(sensor)
+            refined = self._combine(sensor, sweep_id, reg)
+            pose = initial if refined is None else refined
+            fp = transform(fp, pose @ np.linalg.inv(initial))
         icp_s = time.perf_counter() - t1
         result = SweepResult(sensor, sweep_id, fp, fi, reg, pose, len(pts), merge_s, icp_s)
         self.latest[sensor] = result
-        # The drivers compute their hit points through the calibrated pose of the cell file, so
-        # the static map is built in that frame (whatever error the calibration has, the map
-        # shares it and still lines up with the drivers' points); static_frame="refined" uses
-        # the registered pose instead, for drivers that adopt the refined poses.
+        # The drivers take their hits to world through the pose they adopted (the refined one,
+        # within the cell's bound; common.pose), so the static map is built in that frame by
+        # default; static_frame="calibrated" uses the cell file's pose instead, for drivers that
+        # do not adopt refinements.
         if self.static_frame == "calibrated" and pose is not self.calibrated[sensor]:
             back = self.calibrated[sensor] @ np.linalg.inv(pose)
             static_pts = transform(fp, back)
         else:
             static_pts = fp
         # robots are cut out where they really are: in the registered cloud
-        clear = robot_clear(self.cell, fp, self.joint_samples(frames[0].capture_ns, frames[-1].capture_ns), self.robot_clearance_m)
+        clear = robot_clear(self.cell, fp, joints, self.robot_clearance_m)
         self.static_map.add_sweep(sensor, sweep_id, static_pts[clear])
         if reg is not None:
             log.info(
@@ -218,6 +276,48 @@ class Reconstructor:
                 "" if reg.accepted else f" (rejected: {reg.reason})",
             )
         return result
+
+    def _register_pairs(self, sensor: str) -> None:
+        """Register the sensor's new cloud with every other sensor's latest (the source is the
+        one of the smaller id, so each pair is one constraint), from the relative pose their
+        model registrations give (identity where one has none)."""
+        for other, cloud in self._pair_clouds.items():
+            if other == sensor:
+                continue
+            src, tgt = sorted((sensor, other))
+            ms, mt = self._model.get(src), self._model.get(tgt)
+            init = np.linalg.inv(mt.correction) @ ms.correction if ms is not None and mt is not None else np.eye(4)
+            pair = register_pair(src, tgt, self._pair_clouds[src], self._pair_clouds[tgt], init=init)
+            self.pairs[(src, tgt)] = pair
+            if pair.accepted:
+                log.info("%s -> %s: pairwise registration: overlap %.0f%%, fitness %.3f, rmse %.4f m, %d points",
+                         src, tgt, 100 * pair.overlap, pair.fitness, pair.rmse_m, pair.n_points)
+            else:
+                log.debug("%s -> %s: no pairwise constraint: %s", src, tgt, pair.reason)
+
+    def _combine(self, sensor: str, sweep_id: int, reg: Registration | None) -> np.ndarray | None:
+        """Combine the model and pairwise constraints into every reachable sensor's refined
+        pose (``pairwise.combine``); update the poses and the estimates; the sensor's new pose."""
+        corrections, excluded = combine(self.sensors, self._model, list(self.pairs.values()))
+        for key, why in excluded.items():
+            if self.pair_excluded.get(key) is None:
+                log.warning("%s -> %s: pairwise registration left out: %s", *key, why)
+        self.pair_excluded = excluded
+        pairs = [p for k, p in self.pairs.items() if p.accepted and k not in excluded]
+        for s, x in corrections.items():
+            pose = x @ self.calibrated[s]
+            self.poses[s] = pose
+            mine = [p for p in pairs if s in (p.source, p.target)]
+            cons = (["model"] if s in self._model else []) + [f"pair:{p.target if p.source == s else p.source}" for p in mine]
+            fit = ([self._model[s].fitness] if s in self._model else []) + [p.fitness for p in mine]
+            prev = self.estimates.get(s)
+            if s == sensor and reg is not None:
+                fitness, rmse = reg.fitness, reg.rmse_m
+            else:
+                fitness, rmse = (prev.fitness, prev.rmse_m) if prev is not None else (0.0, 0.0)
+            t, r = pose_delta(pose, self.calibrated[s])
+            self.estimates[s] = PoseEstimate(s, sweep_id if s == sensor else (prev.sweep_id if prev else -1), pose, t, r, fitness, rmse, tuple(cons), tuple(fit))
+        return self.poses[sensor] if sensor in corrections else None
 
     # ------------------------------------------------------------------ outputs
 

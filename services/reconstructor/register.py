@@ -32,6 +32,7 @@ import numpy as np
 import open3d as o3d
 
 from common.config import Cell
+from common.pose import rotation_angle_deg
 from services.reconstructor.core import transform, voxel_downsample
 
 log = logging.getLogger("plcsafe.reconstructor")
@@ -81,12 +82,6 @@ class Registration:
             "accepted": self.accepted,
             "reason": self.reason,
         }
-
-
-def rotation_angle_deg(rot: np.ndarray) -> float:
-    """Angle of a rotation matrix, degrees."""
-    c = (np.trace(rot) - 1.0) / 2.0
-    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
 
 
 def pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:

@@ -177,6 +177,7 @@ class SimDevice:
         noise_sigma: float = NOISE_SIGMA,
         ambient: float = AMBIENT,
         motion_blocks: int = MOTION_BLOCKS,
+        true_world_from_sensor: np.ndarray | None = None,
     ):
         if decimate < 1 or sensor_model.width // decimate < 2:
             raise ValueError(f"decimate must be >= 1 and leave >= 2 columns, got {decimate}")
@@ -194,7 +195,9 @@ class SimDevice:
         self._stuck_angle: float | None = None
         self._last_angle = 0.0
         m = self.model
-        self._sensor_from_world = m.sensor_from_world
+        # Where the sensor really is: the cell file's pose (``model``, what the driver knows),
+        # unless told otherwise (a sensor bumped after calibration: the physics uses this).
+        self._sensor_from_world = m.sensor_from_world if true_world_from_sensor is None else m.with_pose(true_world_from_sensor).sensor_from_world
         self._gravity_sensor = self._sensor_from_world[:3, :3] @ np.asarray(GRAVITY_MPS2)
         self.camera = View(np.zeros(3), m.fx, m.fy, m.cx, m.cy, m.height, m.width)
         # the laser's shadow map: a half-resolution view from the laser origin over its FOV
