@@ -14,7 +14,10 @@ holds the cell file's pose as the calibrated one and judges each estimate with
   was bumped or its calibration is wrong: its curtain and its hits are no longer where the
   cell file says, and adopting the change silently would move the protection without anyone
   looking. The driver latches a health fault, the arbiter stops the robots the sensor guards;
-- ``adopt``: within the bound; the service uses the refined pose from now on.
+- ``adopt``: within the bound; the service uses the refined pose from now on;
+- ``latched``: a valid estimate after a fault: the fault holds until the service restarts (a
+  person must look at a sensor that moved; a later estimate back within the bound does not
+  clear it), and nothing more is adopted.
 
 The bound is measured from the cell file's pose, never from the pose last adopted, so a drift
 in small steps cannot walk a sensor out of it. Pure numpy.
@@ -65,7 +68,7 @@ def rigid_error(pose: np.ndarray) -> str | None:
 class PoseVerdict:
     """What a service does with one estimate (see the module docstring)."""
 
-    kind: Literal["adopt", "fault", "invalid"]
+    kind: Literal["adopt", "fault", "invalid", "latched"]
     translation_m: float = 0.0
     rotation_deg: float = 0.0
     reason: str = ""
@@ -80,6 +83,7 @@ class PoseBound:
     max_m: float
     max_deg: float
     last_stamp_ns: int = -1
+    fault: str | None = None  # the first estimate beyond the bound, latched
 
     @classmethod
     def from_cell(cls, cell, sensor_id: str) -> "PoseBound":
@@ -100,9 +104,12 @@ class PoseBound:
         if msg.stamp_ns <= self.last_stamp_ns:
             return PoseVerdict("invalid", t, r, "not newer than the estimate judged before")
         self.last_stamp_ns = msg.stamp_ns
+        if self.fault is not None:
+            return PoseVerdict("latched", t, r, self.fault)
         if t > self.max_m or r > self.max_deg:
-            return PoseVerdict("fault", t, r, (
+            self.fault = (
                 f"pose refinement {t * 1e3:.1f} mm / {r:.2f} deg from the cell file's pose exceeds the bound "
-                f"{self.max_m * 1e3:.0f} mm / {self.max_deg:g} deg (sweep {msg.sweep_id}, from {', '.join(msg.constraints)}): "
-                "sensor moved or miscalibrated; not adopted"))
+                f"{self.max_m * 1e3:.0f} mm / {self.max_deg:g} deg (sweep {msg.sweep_id}, from {', '.join(msg.constraints) or 'nothing'}): "
+                "sensor moved or miscalibrated; not adopted")
+            return PoseVerdict("fault", t, r, self.fault)
         return PoseVerdict("adopt", t, r)

@@ -43,6 +43,7 @@ __all__ = [
     "CurtainPlan",
     "CurtainPlanner",
     "static_fallback_ranges",
+    "cell_floor_ranges",
     "to_float32_conservative",
     "curtain_message",
 ]
@@ -161,20 +162,22 @@ def static_fallback_ranges(sensor: SensorModel, floor_z_m: float, boxes: Sequenc
     return np.where(best <= sensor.max_range_m, best, np.nan)
 
 
+def cell_floor_ranges(cell: Cell, sensor: SensorModel) -> np.ndarray:
+    """:func:`static_fallback_ranges` of the cell's floor and boxes, seen from the sensor's pose."""
+    return static_fallback_ranges(sensor, cell.static.floor_z_m, [(b.world_from_box, np.asarray(b.size_m)) for b in cell.static.boxes])
+
+
 class CurtainPlanner:
     """Plans the safety curtain of one sensor. Build once (that compiles, or loads, the kernels),
     call :meth:`plan` per frame. Holds per-frame scratch buffers: one thread plans with it."""
 
     def __init__(self, sensor: SensorModel, robots: Sequence[GuardedRobot], options: PlannerOptions, *, floor_ranges_m: np.ndarray | None = None):
-        self.sensor = sensor
         self.robots = tuple(robots)
         self.robot_ids = tuple(r.robot_id for r in self.robots)
         self.options = options
         self._dirs = np.ascontiguousarray(sensor.column_dirs_xz)
         self._angles = np.arctan2(self._dirs[:, 0], self._dirs[:, 1])
-        sfw = sensor.sensor_from_world
-        self._rot_xz_t = np.ascontiguousarray(sfw[[0, 2], :3].T)  # world point @ this + trans = (x, z)
-        self._trans_xz = sfw[[0, 2], 3].copy()
+        self._set_frame(sensor)
         # One compiled chain per robot model (renamed copies of one URDF share it).
         chains: dict[int, Chain] = {}
         for r in self.robots:
@@ -193,15 +196,37 @@ class CurtainPlanner:
             fallback = np.asarray(floor_ranges_m, dtype=np.float64)
             if fallback.shape != (w,):
                 raise ValueError(f"floor_ranges_m must have shape ({w},), got {fallback.shape}")
-        fallback.setflags(write=False)
-        self.fallback_ranges_m = fallback  # (W,) range of a column that meets no hull
-        self._fallback_theta = np.empty(w)  # and its beam angle, for the galvo stage
-        beam_angles(fallback, self._dirs, sensor.baseline_m, self._fallback_theta)
-        self._fallback_theta.setflags(write=False)
+        self._set_fallback(fallback)
         # per-frame scratch the kernels fill (never handed out)
         self._points = np.zeros((len(self.robots), self._max_extreme, 2))
         self._hull_buf = np.empty((len(self.robots), self._max_extreme + 1, 2))
         self._warm_up()
+
+    def _set_frame(self, sensor: SensorModel) -> None:
+        self.sensor = sensor
+        sfw = sensor.sensor_from_world
+        self._rot_xz_t = np.ascontiguousarray(sfw[[0, 2], :3].T)  # world point @ this + trans = (x, z)
+        self._trans_xz = sfw[[0, 2], 3].copy()
+
+    def _set_fallback(self, fallback: np.ndarray) -> None:
+        fallback.setflags(write=False)
+        self.fallback_ranges_m = fallback  # (W,) range of a column that meets no hull
+        theta = np.empty(self.sensor.width)  # and its beam angle, for the galvo stage
+        beam_angles(fallback, self._dirs, self.sensor.baseline_m, theta)
+        theta.setflags(write=False)
+        self._fallback_theta = theta
+
+    def adopt_pose(self, world_from_sensor: np.ndarray, floor_ranges_m: np.ndarray | None = None) -> None:
+        """Plan from now on for the sensor at this pose (a refined one, within the cell's bound
+        of the cell file's: ``common.pose``): the robots' hulls are taken into the sensor's frame
+        through it; with ``fallback = "floor"``, ``floor_ranges_m`` (W,) is the floor fallback
+        seen from there (``static_fallback_ranges``)."""
+        self._set_frame(self.sensor.with_pose(world_from_sensor))
+        if self.options.fallback == "floor" and floor_ranges_m is not None:
+            fallback = np.array(floor_ranges_m, dtype=np.float64)
+            if fallback.shape != (self.sensor.width,):
+                raise ValueError(f"floor_ranges_m must have shape ({self.sensor.width},), got {fallback.shape}")
+            self._set_fallback(fallback)
 
     def _warm_up(self) -> None:
         """Plan once with every robot at rest at its zero pose, so that the compiled kernels are
@@ -227,9 +252,7 @@ class CurtainPlanner:
             if r.id in cfg.guards
         ]
         options = PlannerOptions.from_cell(cell, sensor.frame_period_s, **option_overrides)
-        boxes = [(b.world_from_box, np.asarray(b.size_m)) for b in cell.static.boxes]
-        floor = static_fallback_ranges(sensor, cell.static.floor_z_m, boxes)
-        return cls(sensor, robots, options, floor_ranges_m=floor)
+        return cls(sensor, robots, options, floor_ranges_m=cell_floor_ranges(cell, sensor))
 
     # ------------------------------------------------------------------ inputs
 

@@ -18,8 +18,9 @@ from dataclasses import dataclass
 
 from common.config import Cell
 from common.runtime import Input, Liveliness, Outputs, QoS, RateLimitedLog, Service, Timer
-from common.messages import JointState
-from services.curtain_planner.core import CurtainPlan, CurtainPlanner, JointSample, curtain_message
+from common.messages import JointState, SensorPoseEstimate
+from common.pose import PoseBound
+from services.curtain_planner.core import CurtainPlan, CurtainPlanner, JointSample, cell_floor_ranges, curtain_message
 from services.curtain_planner.planar import FixedPlanar
 
 log = logging.getLogger("plcsafe.curtain_planner")
@@ -49,9 +50,12 @@ class PlannerService(Service):
         self.seq = 0
         self.robot_of_key = {self.keys.joints(r): r for r in planner.robot_ids}
         self._flags = RateLimitedLog(log)
+        self.pose_bound = PoseBound.from_cell(cell, sensor_id)
+        self.poses_rejected = 0
 
     def inputs(self) -> list[Input | Liveliness]:
-        return [Input(self.keys.joints(r), JointState, self._joints_of(r), depth=1, owner=("robot", r)) for r in self.planner.robot_ids]
+        return [*(Input(self.keys.joints(r), JointState, self._joints_of(r), depth=1, owner=("robot", r)) for r in self.planner.robot_ids),
+                Input(self.keys.pose(self.sensor_id), SensorPoseEstimate, self._pose, depth=4)]
 
     def timers(self) -> list[Timer]:
         return [Timer(self._plan, period_s=self.period_s, name="frame")]
@@ -61,6 +65,9 @@ class PlannerService(Service):
         return []
 
     def on_invalid(self, inp: Input, key: str, reason: str, now_ns: int) -> Outputs:
+        if inp.key == self.keys.pose(self.sensor_id):
+            self.poses_rejected += 1  # the pose in use stays (the runtime logged why)
+            return []
         # "invalid" until a good one arrives: the core flags the robot, the arbiter stops it
         self.latest[self.robot_of_key[inp.key]] = f"unusable joint message on {key}: {reason}"
         return []
@@ -74,6 +81,23 @@ class PlannerService(Service):
             return []
 
         return on
+
+    def _pose(self, msg: SensorPoseEstimate, now_ns: int) -> Outputs:
+        """The reconstructor's refined pose of the sensor (``common.pose``): within the cell's
+        bound, the curtains are planned through it from the next frame on; beyond it, or after
+        such a one, the pose in use stays (the driver reports the health fault that stops the
+        robots); a malformed one is counted and dropped."""
+        verdict = self.pose_bound.judge(msg)
+        if verdict.kind == "invalid":
+            self.poses_rejected += 1
+            log.warning("pose estimate seq %d dropped (%d so far): %s", msg.seq, self.poses_rejected, verdict.reason)
+        elif verdict.kind in ("fault", "latched"):
+            log.error("pose estimate of sweep %d not adopted: %s", msg.sweep_id, verdict.reason)
+        else:
+            self.planner.adopt_pose(msg.world_from_sensor, cell_floor_ranges(self.cell, self.planner.sensor.with_pose(msg.world_from_sensor)))
+            log.info("planning through the refined pose of sweep %d: %.1f mm / %.3f deg from the cell file's (from %s)",
+                     msg.sweep_id, verdict.translation_m * 1e3, verdict.rotation_deg, ", ".join(msg.constraints))
+        return []
 
     def _plan(self, now_ns: int) -> Outputs:
         plan = self.planner.plan(self.latest, now_ns)

@@ -203,8 +203,8 @@ class DriverCore:
             self.poses_rejected += 1
             log.warning("sensor %s: pose estimate seq %d dropped (%d so far): %s", self.sensor_id, msg.seq, self.poses_rejected, verdict.reason)
             return False
-        if self.health.pose_fault is not None:
-            log.warning("sensor %s: pose estimate of sweep %d (%.1f mm / %.2f deg) ignored: pose fault latched until the driver restarts",
+        if verdict.kind == "latched":
+            log.warning("sensor %s: pose estimate of sweep %d (%.1f mm / %.2f deg) not adopted: pose fault latched until the driver restarts",
                         self.sensor_id, msg.sweep_id, verdict.translation_m * 1e3, verdict.rotation_deg)
             return False
         if verdict.kind == "fault":

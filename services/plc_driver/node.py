@@ -120,8 +120,15 @@ class DriverService(Service):
         return []
 
     def _pose(self, msg: SensorPoseEstimate, now_ns: int) -> Outputs:
-        self.core.on_pose_estimate(msg)  # a changed Health goes out with the next frame
-        return []
+        """A refined pose: judged by the core; a Health it changed goes out at once (before the
+        next frame's Detection says unhealthy, so the arbiter's incident names the reason)."""
+        before = self.core.health.key()
+        self.core.on_pose_estimate(msg)
+        if self.core.health.key() == before:
+            return []
+        t = self.ctx.now_ns()
+        self.last_health_ns = t
+        return [(self.keys.health(self.sensor_id), self.core.health_message(t), QoS.STATE)]
 
     def _fault(self, now_ns: int) -> Outputs:
         f = self.faults.pop(0)
