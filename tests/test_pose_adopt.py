@@ -247,3 +247,22 @@ def test_combine_weighs_constraints_by_their_information_and_leaves_out_a_disagr
     np.testing.assert_allclose(x["b"], x_b, atol=1e-9)
     # a sensor no constraint reaches gets no estimate
     assert set(combine(["a", "b", "c"], model, [])[0]) == {"a", "b"}
+
+
+def test_bench_recon_reports_each_pairs_error_against_the_true_relative_pose():
+    import argparse
+
+    from lab.bench.recon import run
+
+    args = argparse.Namespace(cell="testbed-4plc", frames=200, offset_m=0.0043, decimate=2, seed=1, repeats=1, perturb_m=0.05, perturb_deg=3.0,
+                              max_range_m=4.0, dense_fraction=0.0, refine="centroid", out=None, no_pairwise=False)
+    out = run(args)
+    assert len(out["pairs"]) == 6  # every pair of the four sensors, registered or not (and why)
+    used = {k: p for k, p in out["pairs"].items() if p["accepted"]}
+    assert {"plc-blue~plc-blue-far", "plc-red~plc-red-far"} <= set(used), {k: p["reason"] for k, p in out["pairs"].items()}
+    for p in used.values():
+        assert p["trans_err_mm"] < 20 and p["rot_err_deg"] < 0.3, p  # from 5 cm / 3 deg per sensor: the calibrated poses' error
+        assert p["calibrated"]["trans_err_mm"] > 50
+    assert out["pairs"]["plc-blue~plc-red"]["reason"].startswith("overlap")  # the two workstations' sensors barely overlap
+    assert out["pair_trans_err_mm"] == max(p["trans_err_mm"] for p in used.values())
+    assert out["trans_err_m"] < 0.01

@@ -87,7 +87,7 @@ class PairRegistration:
     source: str
     target: str
     correction: np.ndarray  # (4, 4) C: moves the source's calibrated-frame cloud onto the target's
-    fitness: float  # share of the source's overlap points with a correspondence at the final distance
+    fitness: float  # share of the source's overlap points whose nearest target plane lies within the finest gate
     rmse_m: float  # point-to-plane inlier RMSE
     overlap: float  # share of the source's points within overlap_m of the target before ICP
     n_points: int  # source points in the overlap
@@ -140,7 +140,7 @@ def register_pair(
     *,
     init: np.ndarray | None = None,
     overlap_m: float = 0.10,
-    min_overlap: float = 0.10,
+    min_overlap: float = 0.05,
     min_points: int = 300,
     min_fitness: float = 0.5,
     max_translation_m: float = 0.3,
@@ -210,13 +210,16 @@ def register_pair(
             delta = move @ delta
             if np.abs(step).max() < 1e-7:
                 break
-    # fitness, rmse and information at the finest gate
+    # fitness, rmse and information: inliers are the source points with a target point within
+    # 3 voxels whose plane lies within the finest gate (a neighbour-distance gate alone would
+    # count the target's point spacing: ~4 cm at 5 m from a 1/4-resolution camera)
     p = transform(src, delta)
-    d, i = tree.query(p, distance_upper_bound=gates_m[-1])
-    ok = np.isfinite(d)
-    fitness = float(ok.mean())
-    pp, n = p[ok], normals[i[ok]]
-    r = np.einsum("ij,ij->i", pp - tgt[i[ok]], n)
+    d, i = tree.query(p, distance_upper_bound=max(gates_m[-1], 3 * voxel_m))
+    near = np.isfinite(d)
+    r_all = np.einsum("ij,ij->i", p[near] - tgt[i[near]], normals[i[near]])
+    inlier = np.abs(r_all) <= gates_m[-1]
+    fitness = float(inlier.sum() / len(p))
+    pp, n, r = p[near][inlier], normals[i[near][inlier]], r_all[inlier]
     rmse = float(np.sqrt(np.mean(r * r))) if len(r) else 0.0
     current = delta @ init
     c_now = delta[:3, :3] @ centre + delta[:3, 3]

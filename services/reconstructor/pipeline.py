@@ -232,29 +232,32 @@ class Reconstructor:
         reg = None
         pose = initial
         joints = self.joint_samples(frames[0].capture_ns, frames[-1].capture_ns)
+        moved = np.eye(4)  # initial world -> registered world
         if self.register and self.static_model is not None:
             reg = register_to_model(sensor, voxelised, initial, self.static_model, method=self.method)
-            cal_from_initial = self.calibrated[sensor] @ np.linalg.inv(initial)
             if reg.accepted:
+                moved = reg.correction
                 self._model[sensor] = ModelConstraint(
                     reg.world_from_sensor @ np.linalg.inv(self.calibrated[sensor]),
                     model_information(transform(voxelised, reg.correction), self.static_model), reg.fitness)
             else:
                 self._model.pop(sensor, None)  # the last one described another sweep
+        # robots are cut out where they really are: in the registered cloud
+        t2 = time.perf_counter()
+        clear = robot_clear(self.cell, transform(fp, moved), joints, self.robot_clearance_m)
+        clear_s = time.perf_counter() - t2
+        if reg is not None:
             if self.pairwise:
                 # the pairwise input: the sweep through the calibrated pose, robots cut out
                 # (they move between two sensors' sweeps), without the surfaces at either end of
                 # the sweep's depths
-                inner = swept_inside(m, merged.points_sensor, frames)
-                pp, pi = filter_cloud(pts[inner], merged.intensity[inner], voxel_m=self.cloud_voxel_m)
-                moved = reg.correction if reg.accepted else np.eye(4)
-                clear = robot_clear(self.cell, transform(pp, moved), joints, self.robot_clearance_m)
-                self._pair_clouds[sensor] = transform(pp[clear], cal_from_initial)
+                inner = swept_inside(m, transform(fp, np.linalg.inv(initial)), frames)
+                self._pair_clouds[sensor] = transform(fp[clear & inner], self.calibrated[sensor] @ np.linalg.inv(initial))
                 self._register_pairs(sensor)
             refined = self._combine(sensor, sweep_id, reg)
             pose = initial if refined is None else refined
             fp = transform(fp, pose @ np.linalg.inv(initial))
-        icp_s = time.perf_counter() - t1
+        icp_s = time.perf_counter() - t1 - clear_s
         result = SweepResult(sensor, sweep_id, fp, fi, reg, pose, len(pts), merge_s, icp_s)
         self.latest[sensor] = result
         # The drivers take their hits to world through the pose they adopted (the refined one,
@@ -266,8 +269,6 @@ class Reconstructor:
             static_pts = transform(fp, back)
         else:
             static_pts = fp
-        # robots are cut out where they really are: in the registered cloud
-        clear = robot_clear(self.cell, fp, joints, self.robot_clearance_m)
         self.static_map.add_sweep(sensor, sweep_id, static_pts[clear])
         if reg is not None:
             log.info(
