@@ -1,19 +1,25 @@
 """``plcsafe bench recon``: sweep the simulated testbed, merge, register, measure.
 
-Both sensors sweep the simulated testbed (the driver's ``SimDevice``; robots standing at a
-fixed pose, nobody in the cell) with planar curtains; each sensor's calibrated pose is
-perturbed by 5 cm in a random direction and 3° about a random axis (seeded) before its
-cloud is back-projected and registered. Prints::
+Every sensor of the cell sweeps the simulated testbed (the driver's ``SimDevice`` at the cell
+file's poses, the truth; robots standing at a fixed pose, nobody in the cell) with planar
+curtains; the reconstructor is given a cell file whose every sensor pose is perturbed by 5 cm
+in a random direction and 3° about a random axis (seeded): its calibration. Prints::
 
-    {"frames_per_sweep", "merge_s", "icp_s", "trans_err_m", "rot_err_deg", "cloud_median_err_m", ...}
+    {"frames_per_sweep", "merge_s", "icp_s", "pairs_s", "trans_err_m", "rot_err_deg", "cloud_median_err_m",
+     "pairs_registered", "pair_trans_err_mm", "pair_rot_err_deg", ..., "sensors": {...}, "pairs": {...}}
 
 ``merge_s``: median wall time of merge + back-projection of one full sweep (worst sensor);
-``icp_s``: median of filtering + registration (worst sensor); errors are the worst sensor's
-recovered pose against the simulator's true pose, and the median distance between each
+``icp_s``: median of filtering + registration to the model and to the overlapping sensors +
+their combination (worst sensor), ``pairs_s`` the pairwise part; errors are the worst sensor's
+refined pose against the simulator's true pose, and the median distance between each
 reconstructed pixel point (through the refined pose) and the same pixel's true surface point
 (within ``--max-range-m``). ``merge_dense_s`` times the merge on a synthetic sweep with about
-``--dense-fraction`` of the pixels lit per frame (the dense worst case). The machine is shared:
-read medians, and expect noise.
+``--dense-fraction`` of the pixels lit per frame (the dense worst case). ``pairs``: per pair of
+sensors, its registration (accepted or why not: overlap, fitness, directions pinned) and the
+error of the relative pose it gives (sensor i in sensor j's frame) against the truth, in mm and
+degrees, beside the relative pose of the two model registrations alone and of the combined
+estimates; ``pair_trans_err_mm`` / ``pair_rot_err_deg`` are the worst accepted pair's. The
+machine is shared: read medians, and expect noise.
 """
 
 from __future__ import annotations
@@ -127,7 +133,7 @@ def relative_error(world_from_i: np.ndarray, world_from_j: np.ndarray, true_i: n
     return pose_error(np.linalg.inv(world_from_j) @ world_from_i, np.linalg.inv(true_j) @ true_i)
 
 
-def pair_report(rec: Reconstructor, cell: Cell, truth: dict[str, np.ndarray], model_poses: dict[str, np.ndarray]) -> dict:
+def pair_report(rec: Reconstructor, truth: dict[str, np.ndarray], model_poses: dict[str, np.ndarray]) -> dict:
     """Per pair of sensors: the pairwise registration against the true relative pose (sensor
     i in sensor j's frame), beside the relative pose the two model registrations alone give and
     the one of the combined estimates."""
@@ -167,7 +173,7 @@ def run(args: argparse.Namespace) -> dict:
         calibrated = cell_with_sensor_pose(calibrated, s.id, perturb_pose(truth[s.id], rng, translation_m=args.perturb_m, rotation_deg=args.perturb_deg))
     rec = Reconstructor(calibrated, learn_sweeps=1, min_sweeps=1, refine=args.refine, pairwise=not args.no_pairwise)
     per_sensor = {}
-    worst = {"merge_s": 0.0, "icp_s": 0.0, "trans_err_m": 0.0, "rot_err_deg": 0.0}
+    worst = {"merge_s": 0.0, "icp_s": 0.0, "pairs_s": 0.0, "trans_err_m": 0.0, "rot_err_deg": 0.0}
     all_err = []
     dense = None
     frames_per_sweep = 0
@@ -189,12 +195,13 @@ def run(args: argparse.Namespace) -> dict:
             merged = merge_sweep(m, frames, refine=args.refine)
             points_to_world(merged.points_sensor, perturbed)
             merge_t.append(time.perf_counter() - t0)
-        icp_t = []
+        icp_t, pair_t = [], []
         result = None
         for _ in range(args.repeats):
             rec.poses[s.id] = perturbed
             result = rec.process_sweep(s.id, 1, frames)
             icp_t.append(result.icp_s)
+            pair_t.append(result.pairs_s)
         reg = result.registration
         if reg is not None and reg.accepted:
             model_poses[s.id] = reg.world_from_sensor
@@ -214,6 +221,7 @@ def run(args: argparse.Namespace) -> dict:
             "merge_min_s": round(float(np.min(merge_t)), 4),
             "icp_s": round(float(np.median(icp_t)), 4),
             "icp_min_s": round(float(np.min(icp_t)), 4),
+            "pairs_s": round(float(np.median(pair_t)), 4),
             "perturbation": {"trans_m": round(before[0], 4), "rot_deg": round(before[1], 3)},
             "trans_err_m": round(te, 5),
             "rot_err_deg": round(re, 4),
@@ -222,6 +230,7 @@ def run(args: argparse.Namespace) -> dict:
         }
         worst["merge_s"] = max(worst["merge_s"], float(np.median(merge_t)))
         worst["icp_s"] = max(worst["icp_s"], float(np.median(icp_t)))
+        worst["pairs_s"] = max(worst["pairs_s"], float(np.median(pair_t)))
         if dense is None and args.dense_fraction > 0:
             depth_map, _ = device.depth_m()
             dense_model, arrays = dense_sweep_arrays(s, m.height, m.width, depth_map, depths, args.dense_fraction, args.seed)
@@ -240,13 +249,14 @@ def run(args: argparse.Namespace) -> dict:
         entry["constraints"] = list(est.constraints) if est else []
         worst["trans_err_m"] = max(worst["trans_err_m"], te)
         worst["rot_err_deg"] = max(worst["rot_err_deg"], re)
-    pairs = pair_report(rec, cell, truth, model_poses)
+    pairs = pair_report(rec, truth, model_poses)
     used = [p for p in pairs.values() if p["accepted"]]
     errs = np.concatenate(all_err) if all_err else np.zeros(0)
     out = {
         "frames_per_sweep": frames_per_sweep,
         "merge_s": round(worst["merge_s"], 4),
         "icp_s": round(worst["icp_s"], 4),
+        "pairs_s": round(worst["pairs_s"], 4),
         "trans_err_m": round(worst["trans_err_m"], 5),
         "rot_err_deg": round(worst["rot_err_deg"], 4),
         "cloud_median_err_m": round(float(np.median(errs)), 5) if len(errs) else None,
@@ -290,7 +300,7 @@ def main(argv: list[str]) -> int:
         print(json.dumps(out))
     else:
         print(f"  machine-speed probe: {out['probe']['loop_3m_s']} s for the 3 M-iteration loop")
-        for k in ("frames_per_sweep", "merge_s", "icp_s", "trans_err_m", "rot_err_deg", "cloud_median_err_m", "pairs_registered", "pair_trans_err_mm", "pair_rot_err_deg", "merge_dense_s", "lit_fraction_dense"):
+        for k in ("frames_per_sweep", "merge_s", "icp_s", "pairs_s", "trans_err_m", "rot_err_deg", "cloud_median_err_m", "pairs_registered", "pair_trans_err_mm", "pair_rot_err_deg", "merge_dense_s", "lit_fraction_dense"):
             if k in out:
                 print(f"{k:>20}: {out[k]}")
         for sid, s in out["sensors"].items():

@@ -16,6 +16,8 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
+import numpy as np
+
 from common.config import Cell
 from common.runtime import Input, Liveliness, Outputs, QoS, RateLimitedLog, Service, Timer
 from common.messages import JointState, SensorPoseEstimate
@@ -93,7 +95,7 @@ class PlannerService(Service):
             log.warning("pose estimate seq %d dropped (%d so far): %s", msg.seq, self.poses_rejected, verdict.reason)
         elif verdict.kind in ("fault", "latched"):
             log.error("pose estimate of sweep %d not adopted: %s", msg.sweep_id, verdict.reason)
-        else:
+        elif not np.array_equal(msg.world_from_sensor, self.planner.sensor.world_from_sensor):  # (not the same one re-published)
             self.planner.adopt_pose(msg.world_from_sensor, cell_floor_ranges(self.cell, self.planner.sensor.with_pose(msg.world_from_sensor)))
             log.info("planning through the refined pose of sweep %d: %.1f mm / %.3f deg from the cell file's (from %s)",
                      msg.sweep_id, verdict.translation_m * 1e3, verdict.rotation_deg, ", ".join(msg.constraints))

@@ -4,7 +4,9 @@
 a Detection on every safety frame (empty or not: it is the sensor's heartbeat), a sparse Frame
 for sweep and random frames, a decimated full image about once a second, and Health when it
 changed; with ``publish_raw`` also a RawFrame of every frame (for recordings and the replay
-device). Inputs arrive through ``on_curtain`` (a SafetyCurtain) and ``on_static_map``. A device
+device). Inputs arrive through ``on_curtain`` (a SafetyCurtain), ``on_static_map`` and
+``on_pose_estimate`` (the reconstructor's refined pose: adopted within the cell's bound, a
+latched health fault beyond it; ``common.pose``). A device
 that can only play back what it recorded (devices/replay.py) also dictates the schedule: its
 ``recorded_slots()`` replaces the scheduler, so each frame is asked for as it was imaged.
 
@@ -211,6 +213,8 @@ class DriverCore:
             self.health.pose_fault = verdict.reason
             log.error("sensor %s: %s", self.sensor_id, verdict.reason)
             return False
+        if np.array_equal(msg.world_from_sensor, self.model.world_from_sensor):
+            return True  # the same estimate again (the reconstructor re-publishes it)
         self.model = self.device.model.with_pose(msg.world_from_sensor)
         self.static_depth = static_depth_m(self.model, self.cell.static)
         self.health.pose_offset = (round(verdict.translation_m, 4), round(verdict.rotation_deg, 3))

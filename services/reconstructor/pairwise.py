@@ -21,7 +21,6 @@ perturbations ``X ← exp(δ) X``, ``δ = (ω, t)``. Pure numpy/Open3D, never im
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,8 +31,6 @@ from scipy.spatial.transform import Rotation
 from common.pose import rotation_angle_deg
 from services.reconstructor.core import transform, voxel_downsample
 
-log = logging.getLogger("plcsafe.reconstructor")
-
 # Correspondence gates (m) of the Gauss-Newton iterations, coarse to fine: the clouds start
 # from the relative pose their model registrations give, a few mm off, or from the calibrated
 # poses, a few cm.
@@ -41,9 +38,9 @@ PAIR_GATES_M: tuple[float, ...] = (0.15, 0.10, 0.06, 0.04, 0.03) + (0.02,) * 6  
 PAIR_FINE_GATES_M: tuple[float, ...] = (0.04, 0.03) + (0.02,) * 6  # from the model registrations
 PAIR_VOXEL_M = 0.02  # both clouds are thinned to this before registration
 # An information eigenvalue below this share of the largest pins nothing. Measured on the 4-PLC
-# testbed (plcsafe bench recon --cell testbed-4plc): the overlaps are floor and table tops, and
-# at 1e-3 the weak in-plane directions slid the pair 0.14-0.19 m off; at 2e-2 it keeps height
-# and the tilt the overlap sees.
+# testbed (plcsafe bench recon --cell testbed-4plc, full resolution, seed 1), whose overlaps
+# are floor patches: with no such share the pairs slid 93-307 mm off, at 1e-3 two of three
+# 72-106 mm; at 2e-2 each pins height, roll and pitch only, 2.1-12 mm off.
 DEGENERATE = 2e-2
 
 
@@ -157,7 +154,7 @@ def register_pair(
     take part. Point-to-plane Gauss-Newton (target normals estimated by Open3D from the target
     cloud, Tukey weights, a shrinking correspondence gate) that moves only along the
     directions the overlap pins: an overlap of floor and table tops says nothing about x, y
-    and yaw, and an unconstrained ICP slides there (measured: 0.3-0.4 m on the 4-PLC testbed),
+    and yaw, and an unconstrained ICP slides there (0.09-0.39 m on the 4-PLC testbed: ``DEGENERATE``),
     so directions whose information is below ``DEGENERATE`` of the largest stay at ``init``
     and carry no information into :func:`combine`. Accepted with a fitness (within the finest
     gate) of at least ``min_fitness`` and a plausible change from ``init``."""
@@ -182,6 +179,9 @@ def register_pair(
         return rejected(f"overlap {overlap:.1%} of the source within {overlap_m} m of the target, {len(src)} points (need {min_overlap:.0%}, {min_points})", overlap=overlap, n=len(src))
     if len(src) > max_points:
         src = src[np.random.default_rng(0).choice(len(src), max_points, replace=False)]
+    d, _ = cKDTree(src).query(tgt, distance_upper_bound=max(gates_m[0], overlap_m) + 3 * voxel_m)
+    tgt = tgt[np.isfinite(d)]  # and the target's part near it (its normals are all the ICP needs)
+    tree = cKDTree(tgt)
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt))
     pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel_m, max_nn=30))
     normals = np.asarray(pc.normals)

@@ -80,7 +80,8 @@ class SweepResult:
     world_from_sensor: np.ndarray  # (4, 4) the pose the cloud is in
     raw_points: int
     merge_s: float
-    icp_s: float
+    icp_s: float  # filtering, registration to the model and to the overlapping sensors, combination
+    pairs_s: float = 0.0  # of which the pairwise registrations
 
 
 @dataclass(frozen=True)
@@ -246,6 +247,7 @@ class Reconstructor:
         t2 = time.perf_counter()
         clear = robot_clear(self.cell, transform(fp, moved), joints, self.robot_clearance_m)
         clear_s = time.perf_counter() - t2
+        pairs_s = 0.0
         if reg is not None:
             if self.pairwise:
                 # the pairwise input: the sweep through the calibrated pose, robots cut out
@@ -253,12 +255,14 @@ class Reconstructor:
                 # the sweep's depths
                 inner = swept_inside(m, transform(fp, np.linalg.inv(initial)), frames)
                 self._pair_clouds[sensor] = transform(fp[clear & inner], self.calibrated[sensor] @ np.linalg.inv(initial))
+                t3 = time.perf_counter()
                 self._register_pairs(sensor)
+                pairs_s = time.perf_counter() - t3
             refined = self._combine(sensor, sweep_id, reg)
             pose = initial if refined is None else refined
             fp = transform(fp, pose @ np.linalg.inv(initial))
         icp_s = time.perf_counter() - t1 - clear_s
-        result = SweepResult(sensor, sweep_id, fp, fi, reg, pose, len(pts), merge_s, icp_s)
+        result = SweepResult(sensor, sweep_id, fp, fi, reg, pose, len(pts), merge_s, icp_s, pairs_s)
         self.latest[sensor] = result
         # The drivers take their hits to world through the pose they adopted (the refined one,
         # within the cell's bound; common.pose), so the static map is built in that frame by

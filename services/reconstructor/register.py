@@ -1,12 +1,13 @@
 """Registration of each sensor's cloud to the known static scene, and cloud filtering.
 
-Why against the static model and not sensor to sensor: the testbed's PLCs watch different
-workstations and their swept volumes barely overlap, so a sensor-to-sensor ICP has little to
-lock onto; and even with overlap it would give only the relative pose, while each sensor's
-own calibration error is what the drivers need corrected. So each sensor's cloud is
-registered to a point model of the static scene: the floor, the cell's boxes (tables) with
-their side faces, and the robots' bases (the primitives no joint moves). The result is an
-absolute correction per sensor, ``world_from_sensor_refined = correction @ world_from_sensor``.
+Why against the static model first: a sensor-to-sensor ICP gives only the relative pose of
+two sensors, and only where their sweeps overlap (the testbed's two PLCs watch different
+workstations: under 1 % of one's sweep lies near the other's), while each sensor's own
+calibration error is what the drivers need corrected. So each sensor's cloud is registered to
+a point model of the static scene: the floor, the cell's boxes (tables) with their side faces,
+and the robots' bases (the primitives no joint moves). The result is an absolute correction
+per sensor, ``world_from_sensor_refined = correction @ world_from_sensor``. Where sweeps do
+overlap, ``pairwise.py`` registers them to each other too and combines both kinds.
 
 Two methods, picked per sensor by ``auto_method`` from its mount:
 
