@@ -92,7 +92,7 @@ class PairRegistration:
     accepted: bool
     reason: str = ""
     pinned: int = 0  # of the 6 directions (rotation, translation), how many the overlap pins
-    centre: np.ndarray = field(default_factory=lambda: np.zeros(3))  # (3,) of the overlap, world (calibrated frame of the source)
+    centre: np.ndarray = field(default_factory=lambda: np.zeros(3))  # (3,) of the overlap, world through the target's calibrated pose
 
     def disagreement(self, x_source: np.ndarray, x_target: np.ndarray) -> tuple[float, float]:
         """(m, deg): how far the corrections x_source, x_target (4, 4) leave this pair's
