@@ -28,7 +28,7 @@ from common.tls import INSECURE_WARNING
 # messages are sent again at their rate (status 10 Hz, health 1 Hz, world 100 Hz), so the router
 # drops them for a subscriber whose queue is full instead (docs/reliability.md). Key
 # expressions without the cell prefix: a router serves any cell. Overridable with --cfg qos/network:...
-STATE_KEYS_EGRESS = ["**/sim/world", "**/sim/intrusion", "**/arbiter/state", "**/robot/*/status", "**/sensor/*/health"]
+STATE_KEYS_EGRESS = ["**/sim/world", "**/sim/intrusion", "**/arbiter/state", "**/robot/*/status", "**/sensor/*/health", "**/sensor/*/pose"]
 ROUTER_DEFAULTS: dict[str, str] = {
     "qos/network": json.dumps([{"id": "state keys: drop for a subscriber that cannot keep up", "messages": ["put"],
                                 "flows": ["egress"], "key_exprs": STATE_KEYS_EGRESS, "overwrite": {"congestion_control": "drop"}}]),

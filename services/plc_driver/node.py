@@ -28,7 +28,7 @@ import time
 from dataclasses import dataclass
 
 from common.config import Cell
-from common.messages import SafetyCurtain, StaticMap
+from common.messages import SafetyCurtain, SensorPoseEstimate, StaticMap
 from common.runtime import Input, Liveliness, Outputs, QoS, Service, Timer, WallClock
 from services.plc_driver.core import DriverCore
 from services.plc_driver.devices.base import Device, FaultInjectable
@@ -87,6 +87,7 @@ class DriverService(Service):
             # the last few, in order of arrival: each refreshes the submitted slots not yet begun
             Input(k.curtain(self.sensor_id), SafetyCurtain, self._curtain, depth=4),
             Input(k.static_map, StaticMap, self._static_map, depth=1),
+            Input(k.pose(self.sensor_id), SensorPoseEstimate, self._pose, depth=4),
             *self.device.inputs(k),  # what the device itself listens to (a simulated one: the world)
         ]
 
@@ -113,10 +114,12 @@ class DriverService(Service):
     def on_invalid(self, inp: Input, key: str, reason: str, now_ns: int) -> Outputs:
         if inp.key == self.keys.curtain(self.sensor_id):
             self.core.curtains_rejected += 1  # no valid curtain: the previous one ages and goes stale
+        elif inp.key == self.keys.pose(self.sensor_id):
+            self.core.poses_rejected += 1  # the pose in use stays (the runtime logged why)
         return []
 
     def summary(self) -> str:
-        return f"driver {self.sensor_id}: {self.frames} frames, {self.core.curtains_rejected} curtains rejected"
+        return f"driver {self.sensor_id}: {self.frames} frames, {self.core.curtains_rejected} curtains rejected, {self.core.poses_rejected} pose estimates rejected"
 
     # ------------------------------------------------------------------ handlers
 
@@ -133,6 +136,17 @@ class DriverService(Service):
         self.core.on_static_map(msg)
         log.info("static map: %d voxels of %.3f m", msg.occupied_world.shape[0], msg.voxel_m)
         return []
+
+    def _pose(self, msg: SensorPoseEstimate, now_ns: int) -> Outputs:
+        """A refined pose: judged by the core; a Health it changed goes out at once (before the
+        next frame's Detection says unhealthy, so the arbiter's incident names the reason)."""
+        before = self.core.health.key()
+        self.core.on_pose_estimate(msg)
+        if self.core.health.key() == before:
+            return []
+        t = self.ctx.now_ns()
+        self.last_health_ns = t
+        return [(self.keys.health(self.sensor_id), self.core.health_message(t), QoS.STATE)]
 
     def _fault(self, now_ns: int) -> Outputs:
         f = self.faults.pop(0)
