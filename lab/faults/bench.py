@@ -25,7 +25,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from deploy.demo import REALTIME
+from deploy.demo import SIM_NICE
 from lab.faults.cell import NETNS_SENSOR, SUPERVISED_SENSOR, FaultCell
 from lab.faults.rows import FaultSpec, Window, lost_incidents, score
 
@@ -256,8 +256,9 @@ class Bench:
     def _timer_start(self) -> None:
         fc, k = self.fc, self.fc.cell.keys
         keys = [f"{k.prefix}/robot/*/permit", f"{k.prefix}/robot/*/joints", f"{k.prefix}/sensor/*/detections"]
-        argv = [sys.executable, "-m", "lab.faults.tools", "time", "--alive", f"{k.prefix}/alive/observer/timer",
-                "--realtime-priority", str(REALTIME["sim"]), *[x for key in keys for x in ("--key", key)], *fc.client_argv(fc.observer_tls)]
+        # at the robot controllers' priority: the simulator's nice level (it runs without SCHED_FIFO)
+        argv = [*(["nice", "-n", str(SIM_NICE)] if fc.realtime else []), sys.executable, "-m", "lab.faults.tools", "time",
+                "--alive", f"{k.prefix}/alive/observer/timer", *[x for key in keys for x in ("--key", key)], *fc.client_argv(fc.observer_tls)]
         fc.start_process("tool-timer", argv)
         fc._wait(lambda: self._token("timer"), 120, "the timing client")
 
