@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from dataclasses import replace
 
@@ -34,6 +35,18 @@ ROUTER_DEFAULTS: dict[str, str] = {
                                 "flows": ["egress"], "key_exprs": STATE_KEYS_EGRESS, "overwrite": {"congestion_control": "drop"}}]),
 }
 
+# zenoh 1.10 sets SO_LINGER (on, 10 s: a compile-time constant, no config key) on every TCP and
+# TLS link, and a link whose lease expired is dropped -- close(2) -- inside its receive task, on a
+# worker thread of zenoh's RX runtime, which also runs every link's receive task and with it the
+# routing. Closing the link of an unreachable peer with bytes still unsent blocks that thread
+# until they are acknowledged or 10 s pass. The RX runtime has 2 workers by default: a sensor
+# host cut off (its planner's and driver's sessions expire together) blocked both, and the router
+# forwarded nothing to anyone until the host came back, up to 10 s (docs/reliability.md).
+# With ROUTER_RX_WORKERS workers it keeps forwarding while up to ROUTER_RX_WORKERS - 1 such links
+# close at once. A ZENOH_RUNTIME already in the environment is kept (zenoh's own variable).
+ROUTER_RX_WORKERS = 8
+ROUTER_RUNTIME = f"(rx: (worker_threads: {ROUTER_RX_WORKERS}))"
+
 
 def main(argv: list[str]) -> int:
     """Run a router until SIGINT/SIGTERM."""
@@ -49,6 +62,10 @@ def main(argv: list[str]) -> int:
     listen = opts.listen or (f"{'tls' if opts.tls_dir else 'tcp'}/127.0.0.1:7447",)
     opts = replace(opts, mode="router", listen=listen)
     apply_realtime(args.realtime_priority, "router")
+    # read by zenoh when it builds its runtimes, at the first session: before zenoh.open
+    runtime = os.environ.setdefault("ZENOH_RUNTIME", ROUTER_RUNTIME)
+    if runtime != ROUTER_RUNTIME:
+        logging.getLogger("router").warning("ZENOH_RUNTIME=%s from the environment, instead of %s", runtime, ROUTER_RUNTIME)
     shutdown = Shutdown()
     try:
         conf = zenoh_config(opts)
