@@ -64,13 +64,15 @@ class Bench:
 
     # ------------------------------------------------------------------ one trial
 
-    def trial(self, spec: FaultSpec, inject: Callable[[], None], remove: Callable[[], None] | None, *,
+    def trial(self, spec: FaultSpec, inject: Callable[[], int | None], remove: Callable[[], object] | None, *,
               hold_s: float | None = None, after_recovery: Callable[[], None] | None = None, extra: Callable[[int, int], dict] | None = None) -> dict:
         fc, mon = self.fc, self.fc.monitor
         ready = fc.wait_moving(list(ALL), 60)
         print(f"  {spec.name} ...", file=sys.stderr, flush=True)
         t0 = time.time_ns()
-        inject()
+        stamped = inject()
+        if stamped is not None:  # the injector stamped the fault's own instant (the cut: just before its ioctl)
+            t0 = stamped
         if remove is not None:
             time.sleep(self.hold_s if hold_s is None else hold_s)
             t1 = time.time_ns()

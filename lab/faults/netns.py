@@ -9,8 +9,16 @@ Needs root (CAP_NET_ADMIN).
 
 from __future__ import annotations
 
+import ctypes
+import fcntl
 import os
+import socket
+import struct
 import subprocess
+import threading
+import time
+
+CLONE_NEWNET, SIOCGIFFLAGS, SIOCSIFFLAGS, IFF_UP = 0x40000000, 0x8913, 0x8914, 0x1
 
 
 def _ip(*args: str, ns: str | None = None, check: bool = True) -> subprocess.CompletedProcess:
@@ -64,11 +72,44 @@ class HostNamespace:
         """argv run inside the namespace (``ip netns exec`` execs it: the pid is the command's)."""
         return ["ip", "netns", "exec", self.name, *argv]
 
-    def cut(self) -> None:
-        _ip("link", "set", self.host_if, "down", ns=self.name)
+    def cut(self) -> int:
+        """Take the host's end down; returns the wall-clock ns stamped just before the ioctl
+        that does it (``ip netns exec ... ip link set down`` took 4-23 ms here on a loaded
+        machine, which a stamp taken before it would have charged to the fault's deadline)."""
+        return self._set_up(False)
 
-    def restore(self) -> None:
-        _ip("link", "set", self.host_if, "up", ns=self.name)
+    def restore(self) -> int:
+        return self._set_up(True)
+
+    def _set_up(self, up: bool) -> int:
+        """SIOCSIFFLAGS on the host's end, from a thread that entered the namespace (setns
+        changes only the calling thread's namespace; the thread ends with the call)."""
+        out: dict[str, object] = {}
+
+        def run() -> None:
+            libc = ctypes.CDLL(None, use_errno=True)
+            try:
+                fd = os.open(f"/var/run/netns/{self.name}", os.O_RDONLY)
+                try:
+                    if libc.setns(fd, CLONE_NEWNET) != 0:
+                        raise OSError(ctypes.get_errno(), f"setns into {self.name}")
+                finally:
+                    os.close(fd)
+                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                    req = struct.pack("16sH", self.host_if.encode(), 0)
+                    flags = struct.unpack("16sH", fcntl.ioctl(s, SIOCGIFFLAGS, req + b"\0" * 22)[:18])[1]
+                    flags = flags | IFF_UP if up else flags & ~IFF_UP
+                    out["t_ns"] = time.time_ns()
+                    fcntl.ioctl(s, SIOCSIFFLAGS, struct.pack("16sH", self.host_if.encode(), flags) + b"\0" * 22)
+            except OSError as exc:
+                out["error"] = exc
+
+        t = threading.Thread(target=run, name=f"netns-{self.name}")
+        t.start()
+        t.join()
+        if "error" in out:
+            raise RuntimeError(f"network namespace {self.name}: {self.host_if} {'up' if up else 'down'}: {out['error']}")
+        return int(out["t_ns"])  # type: ignore[arg-type]
 
     def close(self) -> None:
         _ip("netns", "del", self.name, check=False)  # takes the veth pair with it
