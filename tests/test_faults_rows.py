@@ -81,6 +81,16 @@ def test_recovery_is_timed_from_the_removal_of_the_fault():
     assert score(SPEC, window(st, t1_ms=1500), ROBOTS)["recovered"] is False
 
 
+def test_a_stop_of_another_robot_logged_at_the_windows_end_is_not_kept_moving():
+    # its statuses still say moving (the stop came 20 ms before the end), its incident says not
+    st = stop_then_resume("gp4-a1", 300, 1500) + stop_then_resume("gp4-a2", 300, 1500) + timeline("gp4-b1", []) + timeline("gp4-b2", [])
+    log = {"i1": {"robot": "gp4-b1", "cause": "joints", "detection_ns": T0 + 2980 * MS, "robot_stopped_ns": 0}}
+    row = score(SPEC, window(st, log_incidents=log), ROBOTS)
+    assert row["others_kept_moving"] is False and not row["ok"]
+    log = {"i1": {"robot": "gp4-b1", "cause": "joints", "detection_ns": T0 + 3100 * MS, "robot_stopped_ns": 0}}  # after the end
+    assert score(SPEC, window(st, log_incidents=log), ROBOTS)["others_kept_moving"] is True
+
+
 def test_incidents_on_the_bus_missing_or_incomplete_in_the_log_are_lost():
     st = stop_then_resume("gp4-a1", 300, 1500) + stop_then_resume("gp4-a2", 300, 1500) + timeline("gp4-b1", []) + timeline("gp4-b2", [])
     bus = {"i1": 7, "i2": 9, "i3": 0}

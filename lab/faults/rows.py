@@ -13,8 +13,9 @@ simulator's).
   itself is down (the router), the statuses reach no one: the time is then from the
   simulator's own record of the stop (its log, ms resolution: ``measure = "log"``).
 - ``others_kept_moving``: every status of each other robot from ``t0`` to ``end`` says
-  ``moving``, with no gap over ``MAX_STATUS_GAP_S`` (statuses come at 10 Hz); None when every
-  robot is affected.
+  ``moving``, with no gap over ``MAX_STATUS_GAP_S`` (statuses come at 10 Hz), and the incident
+  log holds no stop of it detected in that window (a stop in the window's last ~0.3 s has no
+  ``stopping`` status stamped before ``end`` yet); None when every robot is affected.
 - ``recovered``: every robot that stopped reports ``moving`` again after ``t1``.
 - ``incidents_lost``: incidents seen on ``arbiter/incident`` in the window that the incident
   log does not hold, or holds without the robot-stopped time the bus reported.
@@ -91,6 +92,8 @@ def at_rest_ms(w: Window, robot: str, measure: str) -> float | None:
 def kept_moving(w: Window, robot: str) -> bool:
     seen = [s for s in _by_robot(w.statuses).get(robot, []) if w.t0_ns <= s.stamp_ns <= w.end_ns]
     if any(s.mode != "moving" for s in seen):
+        return False
+    if any(r.get("robot") == robot and w.t0_ns <= int(r.get("detection_ns", 0)) <= w.end_ns for r in w.log_incidents.values()):
         return False
     stamps = [w.t0_ns, *(s.stamp_ns for s in seen), w.end_ns]
     return max(b - a for a, b in zip(stamps, stamps[1:])) <= MAX_STATUS_GAP_S * 1e9
