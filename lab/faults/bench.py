@@ -139,6 +139,12 @@ class Bench:
                              expect_stop=ms < 0)
             self.trial(spec, lambda ms=ms: fc.set_clock_offset_ms(ms), lambda ms=ms: self._slew_to_zero(ms), hold_s=2.0)
 
+    def control(self) -> None:
+        """No fault: a window as long as a clock trial (2 s held, a 4 s slew), to count what stops
+        on this machine with nothing injected (the clock rows' A stops are judged against it)."""
+        spec = FaultSpec("no fault (a control window as long as a clock trial)", (), 0.0, "none: nothing may stop", expect_stop=False)
+        self.trial(spec, lambda: None, lambda: time.sleep(CLOCK_STEP_MS / (SLEW_PER_S * 1e3)), hold_s=2.0)
+
     def disk_full(self) -> None:
         fc = self.fc
         filler = fc.tmpfs / "filler"
@@ -319,6 +325,7 @@ class Bench:
             ("planner", lambda: self.signal_faults(f"planner-{SUPERVISED_SENSOR}", A, b.curtain_s, "arbiter: curtain too old (or the planner's token gone)", label=f"{SUPERVISED_SENSOR}'s planner")),
             ("netns", self.host_cut),
             ("clock", self.clock_steps),
+            ("control", self.control),
             ("disk", self.disk_full),
             ("flood", lambda: self.flood(flood_rate)),
             ("slow", lambda: self.slow_subscriber(slow_window_s)),
@@ -338,7 +345,7 @@ def main(argv: list[str]) -> int:
     from lab.probe import probe_record
 
     ap = argparse.ArgumentParser(prog="plcsafe bench faults", description=main.__doc__)
-    ap.add_argument("--only", default="", help="comma list of: driver,planner,netns,clock,disk,flood,slow,sim,arbiter,router (default: all)")
+    ap.add_argument("--only", default="", help="comma list of: driver,planner,netns,clock,control,disk,flood,slow,sim,arbiter,router (default: all)")
     ap.add_argument("--hold-s", type=float, default=1.5, help="how long a stopped process or a cut link is held (default 1.5 s: past the 1 s lease)")
     ap.add_argument("--recover-s", type=float, default=30.0, help="how long every robot may take to move again (default 30 s)")
     ap.add_argument("--repeat", type=int, default=1, help="inject each selected fault this many times (default 1)")
