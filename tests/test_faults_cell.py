@@ -37,6 +37,7 @@ def test_driver_kill_and_a_full_incident_disk(tmp_path):
         assert all(v is not None for v in row["at_rest_ms"].values()), row  # A came to rest ...
         assert row["others_kept_moving"] is True, row  # ... B did not stop
         assert row["recovered"] and row["incidents_lost"] == 0 and row["incidents_on_bus"] >= 2, row
+        assert row["sim_run_queue_wait_s_per_s"] is not None and row["sim_run_queue_wait_s_per_s"] >= 0, row
 
         bench.disk_full()
         row = bench.rows[-1]

@@ -96,7 +96,11 @@ def test_router_forwards_while_a_cut_hosts_links_close():
                         time.sleep(0.01)
                     assert got, "nothing forwarded before the cut"
                     assert len(_rx_threads(router.pid)) == ROUTER_RX_WORKERS
-                    ns.cut()
+                    before = time.time_ns()
+                    stamp = ns.cut()
+                    assert before <= stamp <= time.time_ns()  # the cut's own instant
+                    link = subprocess.run(["ip", "-n", ns.name, "-br", "link", "show", ns.host_if], capture_output=True, text=True).stdout
+                    assert link.split()[1] in ("DOWN", "LOWERLAYERDOWN"), link
                     deadline = time.monotonic() + 8  # the host's leases (1 s) expire, the links close
                     while _threads_in_close(router.pid) < 2 and time.monotonic() < deadline:
                         time.sleep(0.005)

@@ -69,6 +69,7 @@ class Bench:
         fc, mon = self.fc, self.fc.monitor
         ready = fc.wait_moving(list(ALL), 60)
         print(f"  {spec.name} ...", file=sys.stderr, flush=True)
+        wait0 = fc.run_queue_wait_s("sim")
         t0 = time.time_ns()
         stamped = inject()
         if stamped is not None:  # the injector stamped the fault's own instant (the cut: just before its ioctl)
@@ -93,6 +94,10 @@ class Bench:
                    {i: v for i, v in mon.incidents.items() if mon.incident_seen_ns[i] >= t0}, read_incidents(fc.incident_log),
                    fc.sim_log_stops(t0 - 2_000_000_000) if spec.measure == "log" else [])
         row = score(spec, w, ALL)
+        wait1 = fc.run_queue_wait_s("sim")
+        # how starved the simulator (the robot controllers, at normal priority) was in the window
+        row["sim_run_queue_wait_s_per_s"] = (round((wait1[1] - wait0[1]) / ((end - t0) / 1e9), 2)
+                                             if wait0 and wait1 and wait0[0] == wait1[0] else None)
         row["all_moving_before"] = ready
         row["ok"] = row["ok"] and ready  # a fault injected into a cell at rest says nothing
         if extra is not None:
@@ -138,10 +143,12 @@ class Bench:
                              "flagged (joints too old by the host's clock): the detection budget, the smallest",
                              expect_stop=ms < 0)
             self.trial(spec, lambda ms=ms: fc.set_clock_offset_ms(ms), lambda ms=ms: self._slew_to_zero(ms), hold_s=2.0)
+        self.control()
 
     def control(self) -> None:
-        """No fault: a window as long as a clock trial (2 s held, a 4 s slew), to count what stops
-        on this machine with nothing injected (the clock rows' A stops are judged against it)."""
+        """No fault: a window as long as a clock trial (2 s held, a 4 s slew), after each pair of
+        clock steps, to count what stops on this machine with nothing injected (the clock rows'
+        stops of workstation A are judged against it)."""
         spec = FaultSpec("no fault (a control window as long as a clock trial)", (), 0.0, "none: nothing may stop", expect_stop=False)
         self.trial(spec, lambda: None, lambda: time.sleep(CLOCK_STEP_MS / (SLEW_PER_S * 1e3)), hold_s=2.0)
 
@@ -324,8 +331,7 @@ class Bench:
             ("driver", lambda: self.signal_faults(f"driver-{SUPERVISED_SENSOR}", A, b.detections_s, "arbiter: stale detections", label=f"{SUPERVISED_SENSOR}'s driver")),
             ("planner", lambda: self.signal_faults(f"planner-{SUPERVISED_SENSOR}", A, b.curtain_s, "arbiter: curtain too old (or the planner's token gone)", label=f"{SUPERVISED_SENSOR}'s planner")),
             ("netns", self.host_cut),
-            ("clock", self.clock_steps),
-            ("control", self.control),
+            ("clock", self.clock_steps),  # with a control window after each pair
             ("disk", self.disk_full),
             ("flood", lambda: self.flood(flood_rate)),
             ("slow", lambda: self.slow_subscriber(slow_window_s)),
@@ -345,7 +351,7 @@ def main(argv: list[str]) -> int:
     from lab.probe import probe_record
 
     ap = argparse.ArgumentParser(prog="plcsafe bench faults", description=main.__doc__)
-    ap.add_argument("--only", default="", help="comma list of: driver,planner,netns,clock,control,disk,flood,slow,sim,arbiter,router (default: all)")
+    ap.add_argument("--only", default="", help="comma list of: driver,planner,netns,clock,disk,flood,slow,sim,arbiter,router (default: all)")
     ap.add_argument("--hold-s", type=float, default=1.5, help="how long a stopped process or a cut link is held (default 1.5 s: past the 1 s lease)")
     ap.add_argument("--recover-s", type=float, default=30.0, help="how long every robot may take to move again (default 30 s)")
     ap.add_argument("--repeat", type=int, default=1, help="inject each selected fault this many times (default 1)")

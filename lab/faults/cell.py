@@ -254,6 +254,21 @@ class FaultCell:
             raise RuntimeError(f"{name} is not running")
         return proc.pid
 
+    def run_queue_wait_s(self, name: str) -> tuple[int, float] | None:
+        """(pid, seconds) the service's threads have spent runnable but not running, summed
+        (``/proc/PID/task/*/schedstat``, field 2); None when it is not running."""
+        try:
+            pid = self.pid(name)
+            total = 0
+            for tid in os.listdir(f"/proc/{pid}/task"):
+                try:
+                    total += int(open(f"/proc/{pid}/task/{tid}/schedstat").read().split()[1])
+                except (OSError, IndexError, ValueError):
+                    pass  # a thread that ended meanwhile
+            return pid, total / 1e9
+        except (RuntimeError, OSError):
+            return None
+
     def signal(self, name: str, sig: int) -> None:
         os.killpg(self.pid(name), sig)  # each runs in its own session: the service and its children
 
