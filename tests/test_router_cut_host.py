@@ -4,8 +4,9 @@ zenoh 1.10 closes an expired link with SO_LINGER 10 s inside a worker of its RX 
 the host unreachable and bytes unsent, close(2) blocks that thread. Two clients in a network
 namespace made here (a sensor host's planner and driver) subscribe to a busy key; their veth is
 taken down; while two of the router's threads sit in close(2), a subscriber on loopback must
-still receive what a publisher on loopback sends (with zenoh's default 2 RX workers it received
-nothing until the link came back). Needs root; traffic only on loopback and the namespace.
+still receive what a publisher on loopback sends. With zenoh's default 2 RX workers it received
+nothing until the link came back in 1 of 4 runs here (in the others zenoh had already handed a
+worker over to a spare thread). Needs root; traffic only on loopback and the namespace.
 """
 
 from __future__ import annotations
@@ -95,7 +96,7 @@ def test_router_forwards_while_a_cut_hosts_links_close():
                     while not got and time.monotonic() < deadline:
                         time.sleep(0.01)
                     assert got, "nothing forwarded before the cut"
-                    assert len(_rx_threads(router.pid)) == ROUTER_RX_WORKERS
+                    assert len(_rx_threads(router.pid)) >= ROUTER_RX_WORKERS  # (zenoh may add one when it hands a worker over)
                     before = time.time_ns()
                     stamp = ns.cut()
                     assert before <= stamp <= time.time_ns()  # the cut's own instant
