@@ -42,8 +42,9 @@ ROUTER_DEFAULTS: dict[str, str] = {
 # until they are acknowledged or 10 s pass. The RX runtime has 2 workers by default: a sensor
 # host cut off (its planner's and driver's sessions expire together) blocked both, and the router
 # forwarded nothing to anyone until the host came back, up to 10 s (docs/reliability.md).
-# Over TLS a host's two sessions blocked 4 workers (2 per link). With ROUTER_RX_WORKERS workers
-# it keeps forwarding while up to 3 hosts are cut off at once (12 blocked; the testbed has 2).
+# A cut-off sensor host blocked 4 workers (its planner and driver have two sessions each). With
+# ROUTER_RX_WORKERS workers the router keeps forwarding while up to 3 hosts are cut off at once
+# (12 blocked; the testbed has 2).
 # A ZENOH_RUNTIME already in the environment is kept (zenoh's own variable).
 ROUTER_RX_WORKERS = 16
 ROUTER_RUNTIME = f"(rx: (worker_threads: {ROUTER_RX_WORKERS}))"
