@@ -27,7 +27,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from deploy.demo import REALTIME
+from deploy.demo import SIM_NICE
 from lab.faults.cell import NETNS_SENSOR, SUPERVISED_SENSOR, FaultCell
 from lab.faults.rows import FaultSpec, Window, lost_incidents, manual_recovery, missing_stop_records, moving_at, score, stayed_at_rest
 
@@ -67,13 +67,16 @@ class Bench:
 
     # ------------------------------------------------------------------ one trial
 
-    def trial(self, spec: FaultSpec, inject: Callable[[], None], remove: Callable[[], None] | None, *,
+    def trial(self, spec: FaultSpec, inject: Callable[[], int | None], remove: Callable[[], object] | None, *,
               hold_s: float | None = None, after_recovery: Callable[[], None] | None = None, extra: Callable[[int, int], dict] | None = None) -> dict:
         fc = self.fc
         ready = fc.wait_moving(list(ALL), 60)
         print(f"  {spec.name} ...", file=sys.stderr, flush=True)
+        wait0 = fc.run_queue_wait_s("sim")
         t0 = time.time_ns()
-        inject()
+        stamped = inject()
+        if stamped is not None:  # the injector stamped the fault's own instant (the cut: just before its ioctl)
+            t0 = stamped
         if remove is not None:
             time.sleep(self.hold_s if hold_s is None else hold_s)
             t1 = time.time_ns()
@@ -88,6 +91,10 @@ class Bench:
             after_recovery()
         end = time.time_ns()
         row = score(spec, self.window(t0, t1, end, spec.measure), ALL)
+        wait1 = fc.run_queue_wait_s("sim")
+        # how starved the simulator (the robot controllers, at normal priority) was in the window
+        row["sim_run_queue_wait_s_per_s"] = (round((wait1[1] - wait0[1]) / ((end - t0) / 1e9), 2)
+                                             if wait0 and wait1 and wait0[0] == wait1[0] else None)
         row["all_moving_before"] = ready
         row["ok"] = row["ok"] and ready  # a fault injected into a cell at rest says nothing
         if extra is not None:
@@ -144,6 +151,14 @@ class Bench:
                              "flagged (joints too old by the host's clock): the detection budget, the smallest",
                              expect_stop=ms < 0)
             self.trial(spec, lambda ms=ms: fc.set_clock_offset_ms(ms), lambda ms=ms: self._slew_to_zero(ms), hold_s=2.0)
+        self.control()
+
+    def control(self) -> None:
+        """No fault: a window as long as a clock trial (2 s held, a 4 s slew), after each pair of
+        clock steps, to count what stops on this machine with nothing injected (the clock rows'
+        stops of workstation A are judged against it)."""
+        spec = FaultSpec("no fault (a control window as long as a clock trial)", (), 0.0, "none: nothing may stop", expect_stop=False)
+        self.trial(spec, lambda: None, lambda: time.sleep(CLOCK_STEP_MS / (SLEW_PER_S * 1e3)), hold_s=2.0)
 
     def disk_full(self) -> None:
         fc = self.fc
@@ -462,8 +477,9 @@ class Bench:
     def _timer_start(self) -> None:
         fc, k = self.fc, self.fc.cell.keys
         keys = [f"{k.prefix}/robot/*/permit", f"{k.prefix}/robot/*/joints", f"{k.prefix}/sensor/*/detections"]
-        argv = [sys.executable, "-m", "lab.faults.tools", "time", "--alive", f"{k.prefix}/alive/observer/timer",
-                "--realtime-priority", str(REALTIME["sim"]), *[x for key in keys for x in ("--key", key)], *fc.client_argv(fc.observer_tls)]
+        # at the robot controllers' priority: the simulator's nice level (it runs without SCHED_FIFO)
+        argv = [*(["nice", "-n", str(SIM_NICE)] if fc.realtime else []), sys.executable, "-m", "lab.faults.tools", "time",
+                "--alive", f"{k.prefix}/alive/observer/timer", *[x for key in keys for x in ("--key", key)], *fc.client_argv(fc.observer_tls)]
         fc.start_process("tool-timer", argv)
         fc._wait(lambda: self._token("timer"), 120, "the timing client")
 
@@ -521,7 +537,7 @@ class Bench:
             ("driver", lambda: self.signal_faults(f"driver-{SUPERVISED_SENSOR}", A, b.detections_s, "arbiter: stale detections", label=f"{SUPERVISED_SENSOR}'s driver")),
             ("planner", lambda: self.signal_faults(f"planner-{SUPERVISED_SENSOR}", A, b.curtain_s, "arbiter: curtain too old (or the planner's token gone)", label=f"{SUPERVISED_SENSOR}'s planner")),
             ("netns", self.host_cut),
-            ("clock", self.clock_steps),
+            ("clock", self.clock_steps),  # with a control window after each pair
             ("disk", self.disk_full),
             ("flood", lambda: self.flood(flood_rate)),
             ("slow", lambda: self.slow_subscriber(slow_window_s)),
