@@ -585,7 +585,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--subnet", default="10.231.77.0", help="the private /30 of the veth pair (default 10.231.77.0)")
     ap.add_argument("--router-cfg", action="append", default=[], metavar="KEY:VALUE", help="a Zenoh setting for the router (repeatable), e.g. transport/link/tx/lease:300")
     ap.add_argument("--host-cfg", action="append", default=[], metavar="KEY:VALUE", help=f"a Zenoh setting for {NETNS_SENSOR}'s services in the namespace (repeatable)")
-    ap.add_argument("--insecure", action="store_true", help="plain TCP, no certificates or access control (the flood is skipped)")
+    ap.add_argument("--insecure", action="store_true", help="plain TCP, no certificates or access control (the flood then puts forged and replayed permits that only the robot side's signature check refuses)")
     ap.add_argument("--out", default="runs/bench-faults")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
