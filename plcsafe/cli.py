@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "ros2-bridge": ("services.ros2_bridge.__main__:main", "bridge a ROS 2 robot (rmw_zenoh wire format, no ROS install)"),
     "reset": ("services.stop_arbiter.reset:main", "request a manual reset of a stopped robot"),
     "instrument": ("deploy.instrument.cli:main", "find where to mount the PLCs of a layout"),
+    "instrument-cell": ("deploy.instrument.cellplace:main", "place N PLCs per workstation of a cell by the protective boundary they see"),
     "up": ("deploy.stack:up_main", "start a stack's services on this host"),
     "down": ("deploy.stack:down_main", "stop the services started by 'plcsafe up'"),
     "ps": ("deploy.stack:ps_main", "list the services started by 'plcsafe up'"),

@@ -74,6 +74,14 @@ def test_the_gap_and_end_mounts_keep_the_program_in_view():
     _assert_program_in_view(eight, ("plc-blue-gap", "plc-red-gap", "plc-blue-end", "plc-red-end"))
 
 
+@pytest.mark.parametrize("name", ["testbed-4plc-placed", "testbed-6plc-placed", "testbed-8plc-placed"])
+def test_the_placed_mounts_keep_the_program_in_view(name):
+    """The cells plcsafe instrument-cell wrote: every sensor keeps the program in view."""
+    cell = load_cell(name)
+    assert cell.simulated and len(sensors_for(cell, "gp4-a1")) == int(name.split("-")[1][0]) // 2
+    _assert_program_in_view(cell, tuple(s.id for s in cell.sensors))
+
+
 def _assert_program_in_view(cell, sensors):
     from services.curtain_planner.core import CurtainPlanner, JointSample
     from services.testbed_sim.core import build_trajectory
