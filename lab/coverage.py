@@ -51,6 +51,19 @@ def paper_cell(cell: Cell) -> Cell:
     return Cell(cell.path, cell.doc.model_copy(update=dict(sensors=sensors, safety=safety)))
 
 
+def interleaved_cell(cell: Cell) -> Cell:
+    """The cell with each sensor's frames interleaved between the robots it guards: one curtain
+    per robot, that robot's own grown hull (so another robot's hull in front of it no longer
+    hides it), planned and mapped for that robot alone. Modelled as one virtual sensor per
+    guarded robot at the same pose with ``fps / n`` (its share of the device's frames: the
+    margins grow with the longer frame period), guarding that robot only."""
+    sensors = []
+    for s in cell.doc.sensors:
+        n = len(s.guards)
+        sensors += [s] if n < 2 else [s.model_copy(update=dict(id=f"{s.id}.{r}", guards=[r], fps=s.fps / n)) for r in s.guards]
+    return Cell(cell.path, cell.doc.model_copy(update=dict(sensors=sensors)))
+
+
 def sensors_for(cell: Cell, robot: str) -> list[str]:
     """The sensors simulated for an approach to robot: those guarding its workstation's robots."""
     ws = cell.robot(robot).workstation
@@ -58,22 +71,23 @@ def sensors_for(cell: Cell, robot: str) -> list[str]:
     return [s.id for s in cell.sensors if mates & set(s.guards)]
 
 
-_CELLS: dict[tuple[str, str, str], Cell] = {}  # per worker: (cell file, setup, robot) -> the cell simulated
+_CELLS: dict[tuple[str, str, str, bool], Cell] = {}  # per worker: (cell file, setup, robot, interleaved) -> the cell simulated
 
 
-def _sub_cell(cell_path: str, variant: str, robot: str) -> Cell:
-    key = (cell_path, variant, robot)
+def _sub_cell(cell_path: str, variant: str, robot: str, interleave: bool = False) -> Cell:
+    key = (cell_path, variant, robot, interleave)
     if key not in _CELLS:
         base = load_cell(cell_path)
+        base = interleaved_cell(base) if interleave else base
         full = paper_cell(base) if variant == "paper_config" else base
         keep = set(sensors_for(base, robot))
         _CELLS[key] = Cell(full.path, full.doc.model_copy(update=dict(sensors=[s for s in full.doc.sensors if s.id in keep])))
     return _CELLS[key]
 
 
-def _run_one(job: tuple[str, str, Approach, int, Delays]) -> dict[str, Any]:
-    variant, cell_path, approach, decimate, delays = job
-    return {"variant": variant, **run_approach(_sub_cell(cell_path, variant, approach.robot), approach, delays=delays, decimate=decimate)}
+def _run_one(job: tuple[str, str, Approach, int, Delays, bool]) -> dict[str, Any]:
+    variant, cell_path, approach, decimate, delays, interleave = job
+    return {"variant": variant, **run_approach(_sub_cell(cell_path, variant, approach.robot, interleave), approach, delays=delays, decimate=decimate)}
 
 
 def approaches_for(cell: Cell, count: int, stress: int, seed: int) -> list[Approach]:
@@ -191,6 +205,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--decimate", type=int, default=2, help="simulated image decimation (default 2, as the demo: 320 x 256; at 4 the hand is lost)")
     ap.add_argument("--no-paper", action="store_true", help="skip the paper_config row")
+    ap.add_argument("--interleave", action="store_true", help="interleave each sensor's frames between its robots: one curtain per robot (interleaved_cell)")
     ap.add_argument("--delay", action="append", default=[], metavar="NAME=MEDIAN/P99", help="override a modelled delay (see plcsafe lockstep --help)")
     ap.add_argument("--out", default="runs/bench-coverage", help="directory for coverage_polar.png and approaches.jsonl")
     ap.add_argument("--from-records", default=None, metavar="JSONL", help="summarise and plot an earlier run's approaches.jsonl instead of running")
@@ -204,7 +219,7 @@ def main(argv: list[str]) -> int:
     probe = None if args.from_records else probe_record()  # (an earlier run's figures: its own probe is in its output)
     approaches = approaches_for(cell, args.approaches, stress, args.seed)
     variants = ["ours"] + ([] if args.no_paper else ["paper_config"])
-    jobs = [(v, str(cell.path), a, args.decimate, delays) for v in variants for a in approaches]
+    jobs = [(v, str(cell.path), a, args.decimate, delays, args.interleave) for v in variants for a in approaches]
     t0 = time.monotonic()
     if args.from_records:
         records = [json.loads(line) for line in Path(args.from_records).read_text().splitlines() if line.strip()]
@@ -216,7 +231,8 @@ def main(argv: list[str]) -> int:
         records = [_run_one(j) for j in jobs]
     elapsed = time.monotonic() - t0
     robots = [r.id for r in cell.robots]
-    results = {v: summarise([r for r in records if r["variant"] == v], robots, [s.id for s in (paper_cell(cell) if v == "paper_config" else cell).sensors]) for v in variants}
+    ours = interleaved_cell(cell) if args.interleave else cell
+    results = {v: summarise([r for r in records if r["variant"] == v], robots, [s.id for s in (paper_cell(ours) if v == "paper_config" else ours).sensors]) for v in variants}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     if not args.from_records:
@@ -226,7 +242,7 @@ def main(argv: list[str]) -> int:
     plot = out / "coverage_polar.png"
     polar_plot(results, robots, plot, f"in time % by azimuth from each robot (0° = +x, 90° = +y), {args.approaches} approaches per robot, seed {args.seed}", cell)
     summary = {**results["ours"], "paper_config": results.get("paper_config"), "seed": args.seed, "from_records": args.from_records, "approaches_per_robot": args.approaches,
-               "stress_per_robot": stress, "decimate": args.decimate, "delays_ms": delays.describe(), "plot": str(plot),
+               "stress_per_robot": stress, "decimate": args.decimate, "interleave": args.interleave, "delays_ms": delays.describe(), "plot": str(plot),
                "wall_s": round(elapsed, 1), "workers": args.workers, "probe": probe}
     if args.json:
         print(json.dumps(summary, indent=2))

@@ -134,9 +134,10 @@ class Workstation:
             kz.append(int(inside[0]))
         return Rays(robot, np.array(pts), np.array(phase), np.array(kz))
 
-    def plans(self, cell: Cell, sensor_id: str) -> list[CurtainPlan] | None:
-        """The sensor's plan at every program instant, or None when the program does not fit
-        its image (a pair's column on the image edge or the reference sheet, or flagged)."""
+    def plans(self, cell: Cell, sensor_id: str, *, check: bool = True) -> list[CurtainPlan] | None:
+        """The sensor's plan at every program instant, or (with ``check``) None when the program
+        does not fit its image (a pair's column near the image edge or the reference sheet, or
+        flagged)."""
         planner = CurtainPlanner.from_cell(cell, sensor_id)
         a, b = cell.sensor(sensor_id).reference.columns
         out = []
@@ -144,7 +145,7 @@ class Workstation:
             plan = planner.plan(j, 0, target_capture_ns=0)
             owned = plan.owners >= 0
             g = EDGE_GUARD_COLUMNS
-            if plan.flagged or owned[:g].any() or owned[-g:].any() or owned[max(0, a - g):b + g].any() or not owned.any():
+            if check and (plan.flagged or owned[:g].any() or owned[-g:].any() or owned[max(0, a - g):b + g].any() or not owned.any()):
                 return None
             out.append(plan)
         return out
@@ -341,8 +342,7 @@ def main(argv: list[str]) -> int:
         own = [s for s in cell.sensors if set(robots) & set(s.guards)]
         current = []
         for s in own:
-            plans = ws.plans(cell, s.id)
-            current.append(Candidate(s, "as configured", ws.seen(s, plans) if plans else [np.zeros(len(r.k_zone), bool) for r in ws.rays]))
+            current.append(Candidate(s, "as configured", ws.seen(s, ws.plans(cell, s.id, check=False))))
         entry: dict[str, Any] = {"robots": robots, "rays": [len(r.k_zone) for r in ws.rays],
                                  "current": {"sensors": [s.id for s in own], "seen": dict(zip(robots, (round(f, 4) for f in fractions(current, len(robots)))))}}
         if not args.current:
