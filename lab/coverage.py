@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from common.config import Cell, load_cell
+from deploy.instrument.cellplace import interleaved_cell
 from lab.approaches import KINDS, Approach, make_approaches, run_approach
 from lab.lockstep import Delays
 
@@ -49,19 +50,6 @@ def paper_cell(cell: Cell) -> Cell:
         sensors.append(s.model_copy(update=dict(xyz_m=xyz, rpy_deg=(180.0, 0.0, 0.0), sweep_min_m=2.0, sweep_max_m=3.5)))
     safety = cell.doc.safety.model_copy(update=dict(margin_mode="fixed", fixed_margin_m=PAPER_MARGIN_M))
     return Cell(cell.path, cell.doc.model_copy(update=dict(sensors=sensors, safety=safety)))
-
-
-def interleaved_cell(cell: Cell) -> Cell:
-    """The cell with each sensor's frames interleaved between the robots it guards: one curtain
-    per robot, that robot's own grown hull (so another robot's hull in front of it no longer
-    hides it), planned and mapped for that robot alone. Modelled as one virtual sensor per
-    guarded robot at the same pose with ``fps / n`` (its share of the device's frames: the
-    margins grow with the longer frame period), guarding that robot only."""
-    sensors = []
-    for s in cell.doc.sensors:
-        n = len(s.guards)
-        sensors += [s] if n < 2 else [s.model_copy(update=dict(id=f"{s.id}.{r}", guards=[r], fps=s.fps / n)) for r in s.guards]
-    return Cell(cell.path, cell.doc.model_copy(update=dict(sensors=sensors)))
 
 
 def sensors_for(cell: Cell, robot: str) -> list[str]:

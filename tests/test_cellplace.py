@@ -67,3 +67,12 @@ def test_the_command_scores_the_current_sensors(capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["A"]["current"]["sensors"] == ["plc-blue"] and set(out["B"]["current"]["seen"]) == {"gp4-b1", "gp4-b2"}
     assert all(0.0 <= v <= 1.0 for v in out["A"]["current"]["seen"].values())
+
+
+def test_a_3d_hull_mapping_sees_less_than_the_prism(ws_a):
+    s = CELL.sensor("plc-blue")
+    plans = ws_a.plans(CELL, s.id)
+    prism, hull = ws_a.seen(s, plans), ws_a.seen(s, plans, mapping="hull3d")
+    assert sum(h.sum() for h in hull) < sum(p.sum() for p in prism)
+    with pytest.raises(ValueError, match="mapping"):
+        ws_a.seen(s, plans, mapping="3d")

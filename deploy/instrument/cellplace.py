@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 import tomlkit
+from scipy.spatial import ConvexHull
 
 from common.config import Cell, SensorConfig, load_cell
 from common.safety import curtain_half_thickness_m
@@ -57,6 +58,7 @@ EDGE_GUARD_COLUMNS = 8  # the pair's columns keep this far from the image's edge
 AIM_Z_M = 1.0  # the testbed's mounts aim at their pair 0.3 m over the table
 HAND_RADIUS_M = 0.04  # the hand and forearm's radius about the ray
 OCCLUDER_RADIUS_M = 0.05  # a collision sample this close to the camera's ray hides the point
+MAPPINGS = ("prism", "hull3d")
 _HULL_DIRECTIONS = np.stack([np.cos(a := np.linspace(0.0, 2.0 * np.pi, 64, endpoint=False)), np.sin(a)], axis=1)  # as the arbiter's prism
 
 
@@ -150,14 +152,22 @@ class Workstation:
             out.append(plan)
         return out
 
-    def seen(self, cfg: SensorConfig, plans: list[CurtainPlan]) -> list[np.ndarray]:
-        """Per robot, (n,) bool: the boundary point of each ray seen first by this sensor."""
+    def seen(self, cfg: SensorConfig, plans: list[CurtainPlan], *, mapping: str = "prism") -> list[np.ndarray]:
+        """Per robot, (n,) bool: the boundary point of each ray seen first by this sensor (none
+        of a robot it does not guard). ``mapping``: a hit maps to the robot by the arbiter's
+        prism distance (``prism``) or by its distance to the 3D convex hull of the robot's
+        collision samples (``hull3d``, an alternative measured in docs/experiments.md)."""
+        if mapping not in MAPPINGS:
+            raise ValueError(f"mapping {mapping!r}: one of {MAPPINGS}")
         k = cfg.intrinsics
         sfw = np.linalg.inv(cfg.world_from_sensor)
         cam = cfg.world_from_sensor[:3, 3]
         out = []
         for rays in self.rays:
             seen = np.zeros(len(rays.k_zone), dtype=bool)
+            out.append(seen)
+            if rays.robot not in cfg.guards:
+                continue
             for p in np.unique(rays.phase):
                 idx = np.flatnonzero(rays.phase == p)
                 plan = plans[p]
@@ -181,16 +191,20 @@ class Workstation:
                 body = mine @ sfw[:3, :3].T + sfw[:3, 3]
                 support = (body[:, [0, 2]] @ _HULL_DIRECTIONS.T).max(axis=0)
                 y_lo, y_hi = body[:, 1].min(), body[:, 1].max()
+                facets = ConvexHull(mine).equations if mapping == "hull3d" else None  # (F, 4): n . x + d <= 0 inside
                 for row, ray in enumerate(idx):
                     for kk in np.flatnonzero(cross[row]):
-                        x = s[row, kk]
-                        across = max(float((x[[0, 2]] @ _HULL_DIRECTIONS.T - support).max()), 0.0)
-                        along = max(y_lo - x[1], x[1] - y_hi, 0.0)
-                        if math.hypot(across, along) > reach + self.sampling_error[rays.robot] or self._hidden(cam, world[row, kk], others):
+                        if facets is None:
+                            x = s[row, kk]
+                            across = max(float((x[[0, 2]] @ _HULL_DIRECTIONS.T - support).max()), 0.0)
+                            along = max(y_lo - x[1], x[1] - y_hi, 0.0)
+                            distance = math.hypot(across, along)
+                        else:  # the largest facet distance: a lower bound of the distance to the hull, as the prism's
+                            distance = max(float((facets[:, :3] @ world[row, kk] + facets[:, 3]).max()), 0.0)
+                        if distance > reach + self.sampling_error[rays.robot] or self._hidden(cam, world[row, kk], others):
                             continue
                         seen[ray] = True
                         break
-            out.append(seen)
         return out
 
     def _hidden(self, cam: np.ndarray, x: np.ndarray, occluders: np.ndarray) -> bool:
@@ -213,6 +227,19 @@ class Workstation:
             if lo <= hi and hi > 0 and lo < length - 1e-3:
                 return True
         return False
+
+
+def interleaved_cell(cell: Cell) -> Cell:
+    """The cell with each sensor's frames interleaved between the robots it guards: one curtain
+    per robot, that robot's own grown hull (so another robot's hull in front of it no longer
+    hides it), planned and mapped for that robot alone. Modelled as one virtual sensor per
+    guarded robot at the same pose with ``fps / n`` (its share of the device's frames: the
+    margins grow with the longer frame period), guarding that robot only, id ``SENSOR.ROBOT``."""
+    sensors = []
+    for s in cell.doc.sensors:
+        n = len(s.guards)
+        sensors += [s] if n < 2 else [s.model_copy(update=dict(id=f"{s.id}.{r}", guards=[r], fps=s.fps / n)) for r in s.guards]
+    return Cell(cell.path, cell.doc.model_copy(update=dict(sensors=sensors)))
 
 
 @dataclass
@@ -327,22 +354,28 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--out", default=None, help="write the proposal into this cell file (a copy of --cell)")
     ap.add_argument("--name", default=None, help="the new cell's name (default: the file's stem)")
     ap.add_argument("--current", action="store_true", help="only score the cell's own sensors and exit")
+    ap.add_argument("--interleave", action="store_true", help="with --current: each sensor's frames interleaved between its robots (interleaved_cell)")
+    ap.add_argument("--mapping", choices=MAPPINGS, default="prism", help="with --current: how a hit maps to a robot (default: the arbiter's prism)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     if args.per_workstation < 1 and not args.current:
         ap.error("--per-workstation must be >= 1")
+    if (args.interleave or args.mapping != "prism") and not args.current:
+        ap.error("--interleave and --mapping score a cell's own sensors: give --current")
     cell = load_cell(args.cell)
+    scored = interleaved_cell(cell) if args.interleave else cell
     t0 = time.monotonic()
-    report: dict[str, Any] = {"cell": str(cell.path), "per_workstation": args.per_workstation, "rays_per_robot": args.rays, "seed": args.seed}
+    report: dict[str, Any] = {"cell": str(cell.path), "per_workstation": args.per_workstation, "rays_per_robot": args.rays, "seed": args.seed,
+                              "interleave": args.interleave, "mapping": args.mapping}
     placed: dict[str, list[SensorConfig]] = {}
     wss = sorted({r.workstation for r in cell.robots if r.workstation is not None})
     for wsid in wss:
         robots = [r.id for r in cell.robots if r.workstation == wsid]
         ws = Workstation(cell, robots, args.rays, args.seed)
-        own = [s for s in cell.sensors if set(robots) & set(s.guards)]
+        own = [s for s in scored.sensors if set(robots) & set(s.guards)]
         current = []
         for s in own:
-            current.append(Candidate(s, "as configured", ws.seen(s, ws.plans(cell, s.id, check=False))))
+            current.append(Candidate(s, "as configured", ws.seen(s, ws.plans(scored, s.id, check=False), mapping=args.mapping)))
         entry: dict[str, Any] = {"robots": robots, "rays": [len(r.k_zone) for r in ws.rays],
                                  "current": {"sensors": [s.id for s in own], "seen": dict(zip(robots, (round(f, 4) for f in fractions(current, len(robots)))))}}
         if not args.current:
