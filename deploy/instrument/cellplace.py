@@ -27,6 +27,10 @@ as the testbed's mounts), and kept only when, over the program, no column the pa
 pair, then improved by swaps. The proposal is written into a copy of the cell (tomlkit: the
 rest of the file and its comments stay as written; the workstation's sensors are replaced by
 the placed ones, with the first sensor's device settings).
+
+Measured in closed loop (``plcsafe bench coverage``, docs/experiments.md) the testbed proposals
+are worse than the hand-placed mounts: the proxy has no detection model (the hand's pixels and
+return at range), so it does not yet rank mounts as the bench does.
 """
 
 from __future__ import annotations
