@@ -57,6 +57,12 @@ class Budgets:
         return (watchdog_s + self.stop_s) * 1e3
 
 
+def flood_processes(rate: float) -> int:
+    """Flooding clients for rate puts/s: one per 2,500/s, at least 4 (a Python publisher here
+    puts 5,000/s at most, on an idle router)."""
+    return max(4, -(-int(rate) // 2500))
+
+
 class Bench:
     def __init__(self, fc: FaultCell, hold_s: float, recover_s: float):
         self.fc, self.hold_s, self.recover_s = fc, hold_s, recover_s
@@ -225,10 +231,11 @@ class Bench:
         finally:
             filler.unlink(missing_ok=True)
 
-    def flood(self, rate: float, procs: int = 2) -> None:
+    def flood(self, rate: float, procs: int | None = None) -> None:
         fc = self.fc
         if not fc.tls:  # nothing stops a put: the robot side's verification of the signed permits must
-            return self.flood_unsigned(rate)
+            return self.flood_unsigned(rate, procs)
+        procs = procs or flood_processes(rate)
         keys = [fc.cell.keys.permit(r) for r in A]
         self._start_floods(rate, procs, keys, fc.operator_tls, self._genuine_permits(A))
         time.sleep(1.0)
@@ -303,7 +310,7 @@ class Bench:
         permit keys at ``rate`` for ``flood_s``: A must stay at rest, B keep moving, the
         simulator refuse and count them; A resumes once the driver is continued. One process
         per 2,500/s (at least 4): a Python publisher here puts 5,000/s at most."""
-        procs = procs or max(4, -(-int(rate) // 2500))
+        procs = procs or flood_processes(rate)
         fc = self.fc
         driver = f"driver-{SUPERVISED_SENSOR}"
         keys = [fc.cell.keys.permit(r) for r in A]
