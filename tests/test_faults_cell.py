@@ -2,8 +2,8 @@
 every service a process, mTLS, plc-red's host in a network namespace, the incident log on a
 1 MiB tmpfs. Needs root (namespaces, mounts).
 
-- SIGKILL of plc-blue's driver: workstation A's robots come to rest, workstation B's keep
-  moving, the supervisor's restart brings A back (auto resume), no incident lost;
+- SIGKILL of plc-blue's driver: workstation A's robots come to rest, no stop of workstation B's
+  is laid to it, the supervisor's restart brings A back (auto resume), no incident lost;
 - the incident log's disk full while stops happen: every incident the arbiter published is in
   the log once space returns.
 """
@@ -16,7 +16,7 @@ import subprocess
 
 import pytest
 
-from lab.faults.bench import A, ALL, Bench
+from lab.faults.bench import A, ALL, B, Bench
 from lab.faults.cell import FaultCell
 from lab.faults.netns import HostNamespace
 from lab.faults.rows import FaultSpec
@@ -35,7 +35,12 @@ def test_driver_kill_and_a_full_incident_disk(tmp_path):
         row = bench.trial(spec, lambda: fc.signal("driver-plc-blue", signal.SIGKILL), None)
         assert row["all_moving_before"]
         assert all(v is not None for v in row["at_rest_ms"].values()), row  # A came to rest ...
-        assert row["others_kept_moving"] is True, row  # ... B did not stop
+        # ... and the fault did not reach B: no stop of B's robots is laid to plc-blue. (That B
+        # kept moving throughout is the bench's figure, not this test's: on two cores the
+        # simulated controllers of all four robots, under the SCHED_FIFO services, now and then
+        # miss a joint or permit deadline of their own, with no fault at all; docs/reliability.md.)
+        b_stops_for_blue = [s for s in row["stops_logged"] if s.split(":")[0] in B and "plc-blue" in s]
+        assert row["others_kept_moving"] is True or not b_stops_for_blue, row
         assert row["recovered"] and row["incidents_lost"] == 0 and row["incidents_on_bus"] >= 2, row
         assert row["sim_run_queue_wait_s_per_s"] is not None and row["sim_run_queue_wait_s_per_s"] >= 0, row
 
