@@ -33,6 +33,7 @@ from common.config import load_cell
 from deploy.demo import ONE_MACHINE_SAFETY, REPO, SCENARIOS, Run, demo_stack_text, derive_cell, realtime_cpus
 from deploy.observe import Observer, scenario_actor_kinds
 from deploy.report import PAPER_DETECTION, PAPER_LATENCY_MS, curtain_rates, curtain_trials, detections_per_actor, ground_truth, latency_from_curtain, latency_table, match_trials, missed_intrusions, stop_after_frame, stops_summary
+from lab.probe import probe_record
 
 TESTBED = REPO / "deploy" / "cells" / "testbed.toml"
 
@@ -101,6 +102,7 @@ def latency_main(argv: list[str]) -> int:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     out_root = (Path(args.out) / time.strftime("%Y%m%d-%H%M%S")).resolve()
+    probe = probe_record()
     result: dict[str, Any] = {}
     for mode in args.modes.split(","):
         run_dir = out_root / mode
@@ -136,10 +138,11 @@ def latency_main(argv: list[str]) -> int:
         table["stops_by_cause"] = stops_summary(obs.rec, trials)["by_cause"]
         table["stop_after_frame_ms"] = stop_after_frame(obs.rec)
         result[mode] = table
+    machine = {"probe": probe, "probe_after": probe_record()}  # the machine's speed beside the figures
     if args.json:
-        print(json.dumps(result))
+        print(json.dumps({**result, **machine}))
     else:
-        print(json.dumps(result, indent=2))
+        print(json.dumps({**result, **machine}, indent=2))
         for mode, r in result.items():
             paper = PAPER_LATENCY_MS.get("planar" if mode == "planar" else "dynamic")
             fc = r["from_curtain"]
@@ -186,6 +189,7 @@ def accuracy_main(argv: list[str]) -> int:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     out_root = (Path(args.out) / time.strftime("%Y%m%d-%H%M%S")).resolve()
+    probe = probe_record()
     result: dict[str, Any] = {}
     for kind in args.objects.split(","):
         fname, sensor = ACCURACY_SCENARIOS[kind]
@@ -204,11 +208,12 @@ def accuracy_main(argv: list[str]) -> int:
         rate = curtain_rates(obs.rec).get(sensor, {}).get("safety_frames_hz")
         result[kind] = {"detected": sum(per[a]["detected"] for a in actors), "trials": len(actors),
                         "safety_frames_hz": rate, "missed": [a for a in actors if not per[a]["detected"]]}
+    machine = {"probe": probe, "probe_after": probe_record()}  # the machine's speed beside the figures
     if args.json:
-        print(json.dumps(result))
+        print(json.dumps({**result, **machine}))
     else:
         # per actor only in the JSON (--json): 20 entries per object
-        print(json.dumps({k: {f: v for f, v in r.items() if f != "per_actor"} for k, r in result.items()}, indent=2))
+        print(json.dumps({**{k: {f: v for f, v in r.items() if f != "per_actor"} for k, r in result.items()}, **machine}, indent=2))
         for kind, r in result.items():
             p = PAPER_DETECTION[kind]
             why = "".join(f"\n    {a}: {w}" for a, w in r.get("why_missed", {}).items())
