@@ -30,7 +30,7 @@ import tomlkit
 from common.bus import TEST_CLOCK_ENV, ZenohOptions, free_loopback_port, zenoh_config
 from common.config import load_cell
 from common.messages import Incident, Permit, RobotStatus, decode
-from deploy.demo import ONE_MACHINE_SAFETY, REALTIME, REPO, demo_stack_text, derive_cell
+from deploy.demo import ONE_MACHINE_SAFETY, REALTIME, REPO, demo_stack_text, derive_cell, realtime_cpus
 from lab.faults.netns import HostNamespace
 from lab.faults.rows import PermitSeen, Status
 
@@ -132,6 +132,9 @@ class FaultCell:
         self.cell = load_cell(self.cell_path)
         self.robots = [r.id for r in self.cell.robots]
         self.decimate, self.realtime, self.router_cfg, self.host_cfg, self.tls = decimate, realtime, router_cfg, host_cfg, tls
+        # As the demo: the SCHED_FIFO services on every CPU but the lowest, which is left to the
+        # simulated robot controllers (nice -10) and the bench's own clients.
+        self.rt_cpus = realtime_cpus() if realtime else None
         self.proto = "tls" if tls else "tcp"
         self.observer_tls: str | None = None
         self.operator_tls: str | None = None
@@ -155,7 +158,7 @@ class FaultCell:
             cell=str(self.cell_path), router=f"tcp/127.0.0.1:{self.port}", scenario=str(SCENARIO),
             sim_args=["--duration-s", "36000"], planner_args={}, driver_args={SUPERVISED_SENSOR: ["--decimate", str(self.decimate)]},
             arbiter_args=["--incident-log", str(self.incident_log)], sensors=[SUPERVISED_SENSOR], with_reconstructor=False,
-            realtime=self.realtime, tls_dir=str(self.run_dir / "pki") if self.tls else None)
+            realtime=self.realtime, rt_cpus=self.rt_cpus, tls_dir=str(self.run_dir / "pki") if self.tls else None)
         doc = tomlkit.parse(text)
         for svc in doc["services"]:
             if svc["name"] == "router":  # also on the veth pair, for the sensor host in the namespace
@@ -211,6 +214,8 @@ class FaultCell:
                 argv += ["--realtime-priority", str(REALTIME[role])]
             argv += ["--connect", f"{self.proto}/{self.ns.root_ip}:{self.port}", "--no-multicast-scouting", "--cfg", "connect/timeout_ms:-1",
                      *(["--tls", str(pki.identity_dir(f"{role}.{NETNS_SENSOR}"))] if pki else []), *[x for c in self.host_cfg for x in ("--cfg", c)]]
+            if self.rt_cpus:
+                argv = ["taskset", "-c", self.rt_cpus, *argv]
             self.start_process(f"{role}-{NETNS_SENSOR}", self.ns.exec_argv(argv), env={TEST_CLOCK_ENV: str(self.clock_file)})
         self.monitor = Monitor(self.client_opts(self.observer_tls), self.cell.keys.prefix)
         self._wait(lambda: all(c.ready for c in self.supervisor.children), 180, "every supervised service")
