@@ -188,6 +188,39 @@ class SlotBook:
         return ranges, None
 
 
+def check_laser_power(power: float) -> float:
+    """A relative laser power (0..1), or ValueError."""
+    if not 0.0 <= power <= 1.0:
+        raise ValueError(f"laser power must be within 0..1, got {power}")
+    return float(power)
+
+
+class SlottedDevice:
+    """What a device built on a SensorModel and a SlotBook derives from them: its geometry and
+    the submit rule (the curtain one range per column, held by the book unless too late).
+    Subclasses set ``model`` and ``_book`` (``SlotBook(round(model.frame_period_s * 1e9))``)."""
+
+    model: SensorModel
+    _book: SlotBook
+
+    @property
+    def rows(self) -> int:
+        return self.model.height
+
+    @property
+    def cols(self) -> int:
+        return self.model.width
+
+    @property
+    def frame_period_s(self) -> float:
+        return self.model.frame_period_s
+
+    def submit(self, slot: int, ranges_m: np.ndarray, start_ns: int, now_ns: int) -> bool:
+        if np.shape(ranges_m) != (self.model.width,):
+            raise ValueError(f"ranges_m must have shape ({self.model.width},), got {np.shape(ranges_m)}")
+        return self._book.submit(slot, ranges_m, start_ns, now_ns)
+
+
 def missed_frame(model: SensorModel, slot: int, start_ns: int, reason: str, commanded_m: np.ndarray | None, status: DeviceStatus) -> DeviceFrame:
     """The frame of a missed slot: dark, laser off, nothing imaged, the reason given."""
     w = model.width

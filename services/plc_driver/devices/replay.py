@@ -39,7 +39,7 @@ from common.config import Cell
 from common.errors import DecodeError
 from common.messages import RawFrame, decode
 from common.sensor import SensorModel
-from services.plc_driver.devices.base import DeviceFrame, DeviceStatus, SlotBook, missed_frame
+from services.plc_driver.devices.base import DeviceFrame, DeviceStatus, SlotBook, SlottedDevice, check_laser_power, missed_frame
 from services.plc_driver.devices.sim import decimated_config
 from services.plc_driver.scheduler import Slot
 
@@ -50,7 +50,7 @@ class ReplayError(ValueError):
     """A recording the replay device cannot play (names the file and what is wrong)."""
 
 
-class ReplayDevice:
+class ReplayDevice(SlottedDevice):
     """Plays back one sensor's recorded RawFrames (see the module docstring)."""
 
     kind = "replay"  # Detection.device / Health.device: a recording never vouches for a cell that is not simulated
@@ -118,18 +118,6 @@ class ReplayDevice:
     # ------------------------------------------------------------------ Device protocol
 
     @property
-    def rows(self) -> int:
-        return self.model.height
-
-    @property
-    def cols(self) -> int:
-        return self.model.width
-
-    @property
-    def frame_period_s(self) -> float:
-        return self.model.frame_period_s
-
-    @property
     def laser_on(self) -> bool:
         return self._laser_on
 
@@ -140,8 +128,7 @@ class ReplayDevice:
 
     def set_laser(self, on: bool, power: float = 1.0) -> None:
         """Off: dark frames from now on. The power cannot change what was recorded."""
-        if not 0.0 <= power <= 1.0:
-            raise ValueError(f"laser power must be within 0..1, got {power}")
+        check_laser_power(power)
         self._laser_on = bool(on)
 
     def status(self, now_ns: int) -> DeviceStatus:
@@ -152,11 +139,6 @@ class ReplayDevice:
             return DeviceStatus(int(now_ns), self._laser_on and not self._ended_logged, 0.0, True, None)
         on = self._laser_on and raw.laser_on and not self._ended_logged
         return DeviceStatus(int(now_ns), on, raw.laser_power if on else 0.0, raw.galvo_ok, raw.interlock)
-
-    def submit(self, slot: int, ranges_m: np.ndarray, start_ns: int, now_ns: int) -> bool:
-        if np.shape(ranges_m) != (self.model.width,):
-            raise ValueError(f"ranges_m must have shape ({self.model.width},), got {np.shape(ranges_m)}")
-        return self._book.submit(slot, ranges_m, start_ns, now_ns)
 
     def _advance(self) -> RawFrame | None:
         raw, self._next = self._next, next(self._messages, None) if self._next is not None else None

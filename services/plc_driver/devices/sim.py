@@ -75,7 +75,7 @@ from common.keys import Keys
 from common.messages import GRAVITY_MPS2, WorldState
 from common.runtime.api import Input
 from common.sensor import SensorModel
-from services.plc_driver.devices.base import DeviceFrame, DeviceStatus, SlotBook, missed_frame
+from services.plc_driver.devices.base import DeviceFrame, DeviceStatus, SlotBook, SlottedDevice, check_laser_power, missed_frame
 from services.plc_driver.devices.simtag import FlangeTag, render_tag
 from services.plc_driver.geometry import Solid, View, cast_solid, cast_static, pixel_rects, solid_from_world
 
@@ -170,7 +170,7 @@ def _same_structure(a: list[Solid], b: list[Solid]) -> bool:
     return len(a) == len(b) and all(x.kind == y.kind and x.owner == y.owner and x.size_m == y.size_m for x, y in zip(a, b))
 
 
-class SimDevice:
+class SimDevice(SlottedDevice):
     """A simulated PLC device (see the module docstring for the physics and the stable API)."""
 
     kind = "sim"  # Detection.device / Health.device: never vouches for a cell that is not simulated
@@ -243,18 +243,6 @@ class SimDevice:
     # ------------------------------------------------------------------ Device protocol
 
     @property
-    def rows(self) -> int:
-        return self.model.height
-
-    @property
-    def cols(self) -> int:
-        return self.model.width
-
-    @property
-    def frame_period_s(self) -> float:
-        return self.model.frame_period_s
-
-    @property
     def laser_on(self) -> bool:
         """The laser is enabled: asked for and the interlock not tripped."""
         return self._laser_on and self._interlock is None
@@ -265,19 +253,12 @@ class SimDevice:
 
     def set_laser(self, on: bool, power: float = 1.0) -> None:
         """Switch the laser; power is relative (0..1). A tripped interlock keeps it off."""
-        if not 0.0 <= power <= 1.0:
-            raise ValueError(f"laser power must be within 0..1, got {power}")
+        self._power = check_laser_power(power)
         self._laser_on = bool(on)
-        self._power = float(power)
 
     def status(self, now_ns: int) -> DeviceStatus:
         on = self.laser_on
         return DeviceStatus(int(now_ns), on, self.laser_power if on else 0.0, self._stuck_angle is None, self._interlock)
-
-    def submit(self, slot: int, ranges_m: np.ndarray, start_ns: int, now_ns: int) -> bool:
-        if np.shape(ranges_m) != (self.model.width,):
-            raise ValueError(f"ranges_m must have shape ({self.model.width},), got {np.shape(ranges_m)}")
-        return self._book.submit(slot, ranges_m, start_ns, now_ns)
 
     def receive(self, slot: int, start_ns: int, now_ns: int) -> DeviceFrame:
         """The slot's frame, rendered now from the world around its exposure (or missed)."""
