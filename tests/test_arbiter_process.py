@@ -71,12 +71,25 @@ def _reset_all(cell, opts, robots, key, deadline_s: float = 15.0) -> None:
     assert not pending, {r: last.get(r) for r in pending}
 
 
+def _wide_cell(tmp_path, **kw):
+    """The test cell with widened deadlines: its file and the Cell, with the testbed's robot models."""
+    path = cell_file(tmp_path, wide=True, **kw)
+    cell = load_cell(path)
+    cell.__dict__["robot_models"] = base_cell().robot_models
+    return path, cell
+
+
+def _start_arbiter(router, cell, args: list[str], tmp_path) -> subprocess.Popen:
+    """The arbiter as a process on the router, once its liveliness token is up."""
+    arbiter = _start("services.stop_arbiter", [*args, *router.client().to_argv()], tmp_path / "arbiter.log")
+    assert _wait_alive(router, cell.keys.alive("stop_arbiter", "main")), (tmp_path / "arbiter.log").read_text()
+    return arbiter
+
+
 def test_sigkill_stops_every_robot_and_a_restart_under_manual_reset_resumes_none(router, tmp_path):
     keydir = make_keys(tmp_path)
     operator, _ = keydir.issue_operator_key("pytest")
-    path = cell_file(tmp_path, resume="manual", wide=True, keys_dir=keydir.path)
-    cell = load_cell(path)
-    cell.__dict__["robot_models"] = base_cell().robot_models
+    path, cell = _wide_cell(tmp_path, resume="manual", keys_dir=keydir.path)
     opts = router.client()
     zflags = [*opts.to_argv()]
     arbiter_args = ["--cell", path, "--incident-log", str(tmp_path / "inc.jsonl"), "--log-level", "WARNING", *zflags]
@@ -133,16 +146,13 @@ def test_sigkill_stops_every_robot_and_a_restart_under_manual_reset_resumes_none
 
 
 def test_incident_log_holds_the_stop_after_a_sigkill_right_after_it(router, tmp_path):
-    path = cell_file(tmp_path, wide=True)
-    cell = load_cell(path)
-    cell.__dict__["robot_models"] = base_cell().robot_models
+    path, cell = _wide_cell(tmp_path)
     opts = router.client()
     log_path = tmp_path / "inc.jsonl"
     arbiter = None
     with Feeder(cell, opts) as feeder:
         try:
-            arbiter = _start("services.stop_arbiter", ["--cell", path, "--incident-log", str(log_path), "--log-level", "WARNING", *opts.to_argv()], tmp_path / "arbiter.log")
-            assert _wait_alive(router, cell.keys.alive("stop_arbiter", "main")), (tmp_path / "arbiter.log").read_text()
+            arbiter = _start_arbiter(router, cell, ["--cell", path, "--incident-log", str(log_path), "--log-level", "WARNING"], tmp_path)
             assert wait_until(lambda: all(feeder.holds_permit(r) for r in ALL), 15)
             feeder.hits["plc-blue"] = np.array([NEAR_A1_ONLY])
             # The Incident goes on the bus only after its line is fsync-ed: kill on first sight.
@@ -162,15 +172,12 @@ def test_incident_log_holds_the_stop_after_a_sigkill_right_after_it(router, tmp_
 
 
 def test_sigterm_withdraws_every_permit_and_exits_cleanly(router, tmp_path):
-    path = cell_file(tmp_path, wide=True)
-    cell = load_cell(path)
-    cell.__dict__["robot_models"] = base_cell().robot_models
+    path, cell = _wide_cell(tmp_path)
     opts = router.client()
     arbiter = None
     with Feeder(cell, opts) as feeder:
         try:
-            arbiter = _start("services.stop_arbiter", ["--cell", path, "--incident-log", str(tmp_path / "inc.jsonl"), *opts.to_argv()], tmp_path / "arbiter.log")
-            assert _wait_alive(router, cell.keys.alive("stop_arbiter", "main")), (tmp_path / "arbiter.log").read_text()
+            arbiter = _start_arbiter(router, cell, ["--cell", path, "--incident-log", str(tmp_path / "inc.jsonl")], tmp_path)
             assert wait_until(lambda: all(feeder.holds_permit(r) for r in ALL), 15)
             arbiter.send_signal(signal.SIGTERM)
             assert arbiter.wait(5) == 0
@@ -185,16 +192,13 @@ def test_sigterm_withdraws_every_permit_and_exits_cleanly(router, tmp_path):
 
 
 def test_sigstop_past_the_robots_rest_stops_them_with_a_record_and_they_resume_as_after_any_stop(router, tmp_path):
-    path = cell_file(tmp_path, wide=True)
-    cell = load_cell(path)
-    cell.__dict__["robot_models"] = base_cell().robot_models
+    path, cell = _wide_cell(tmp_path)
     opts = router.client()
     log_path = tmp_path / "inc.jsonl"
     arbiter = None
     with Feeder(cell, opts) as feeder:
         try:
-            arbiter = _start("services.stop_arbiter", ["--cell", path, "--incident-log", str(log_path), "--log-level", "WARNING", *opts.to_argv()], tmp_path / "arbiter.log")
-            assert _wait_alive(router, cell.keys.alive("stop_arbiter", "main")), (tmp_path / "arbiter.log").read_text()
+            arbiter = _start_arbiter(router, cell, ["--cell", path, "--incident-log", str(log_path), "--log-level", "WARNING"], tmp_path)
             assert wait_until(lambda: all(feeder.holds_permit(r) for r in ALL), 15)
             s = cell.safety
             arbiter.send_signal(signal.SIGSTOP)
