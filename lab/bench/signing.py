@@ -38,22 +38,20 @@ def measure(permits: int) -> dict:
         p = sign_permit(key, "testbed", stamp_ns=now, seq=now + i, robot="gp4-a1", allowed=True, reason="running", valid_until_ns=now + 10**12)
         sign_us.append((time.perf_counter_ns() - a) / 1e3)
         signed.append(p)
-    verify_us = []
-    for p in signed:
-        a = time.perf_counter_ns()
-        verdict = verifier.accept(p, now)
-        verify_us.append((time.perf_counter_ns() - a) / 1e3)
-        if verdict.refused:
-            raise RuntimeError(f"bench permit refused: {verdict.refused}")
-    wire_verifier = PermitVerifier("testbed", "gp4-a1", key.keyring())
+    def accept_us(verifier: PermitVerifier, items: list) -> list[float]:
+        """µs per accept of each item (a Permit or its wire bytes), every one accepted."""
+        out = []
+        for item in items:
+            a = time.perf_counter_ns()
+            verdict = verifier.accept(item, now)
+            out.append((time.perf_counter_ns() - a) / 1e3)
+            if verdict.refused:
+                raise RuntimeError(f"bench permit refused: {verdict.refused}")
+        return out
+
+    verify_us = accept_us(verifier, signed)
     payloads = [encode(p) for p in signed]
-    wire_us = []
-    for payload in payloads:
-        a = time.perf_counter_ns()
-        verdict = wire_verifier.accept(payload, now)
-        wire_us.append((time.perf_counter_ns() - a) / 1e3)
-        if verdict.refused:
-            raise RuntimeError(f"bench permit refused: {verdict.refused}")
+    wire_us = accept_us(PermitVerifier("testbed", "gp4-a1", key.keyring()), payloads)
 
     def stats(xs: list[float]) -> dict:
         return {"median": round(float(np.median(xs)), 1), "p99": round(float(np.percentile(xs, 99)), 1)}
