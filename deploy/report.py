@@ -164,6 +164,26 @@ def _states_at(rec: Recording):
     return state_at
 
 
+def _resumes(rec: Recording):
+    """``resumed_before(robot, t_ns)``: the last instant before t at which the robot's recorded
+    arbiter state became RUNNING (0 when it was running from the first state recorded)."""
+    states = sorted(rec.states, key=lambda st: st[0])
+    starts: dict[str, list[int]] = {}
+    prev: dict[str, str | None] = {}
+    for t, by_robot in states:
+        for robot, state in by_robot.items():
+            if state == "RUNNING" and prev.get(robot) != "RUNNING":
+                starts.setdefault(robot, []).append(t if robot in prev else 0)
+            prev[robot] = state
+
+    def resumed_before(robot: str, t_ns: int) -> int:
+        ts = starts.get(robot, [])
+        k = bisect.bisect_left(ts, t_ns) - 1
+        return ts[k] if k >= 0 else 0
+
+    return resumed_before
+
+
 def _first_hit_actors(rec: Recording, inc: Incident) -> dict[str, int]:
     """The actors the hits of an incident's first hit frame lay on (ground truth), if recorded."""
     frames = rec.detections.get(inc.sensor, [])
@@ -266,8 +286,13 @@ def curtain_trials(rec: Recording, trials: list[Trial], *, lead_s: float = CURTA
     frame of that sensor with hits on the actor (ground-truth attribution; for a dynamic curtain
     in the robot's columns, when recorded) from half a frame before the entry
     (the frame exposing at the entry); ``detected_ms``, ``stop_issued_ms``, ``stopped_ms`` as in
-    :func:`match_trials`. ``entry_ns`` is None when no entry was found (the times then too)."""
+    :func:`match_trials`. ``entry_ns`` is None when no entry was found (the times then too).
+    Only entries since the robot last began running count (an earlier one was answered by the
+    earlier stop, whatever its cause); an actor still in the curtain from before then, so that
+    the robot resumed with it in the slab, has no crossing to time (``entry_of =
+    "before_resume"``, its first entry in ``entry_ns``, times None)."""
     out = []
+    resumed_before = _resumes(rec)
     for t in trials:
         inc = rec.incidents.get(t.incident_id)
         row: dict[str, Any] = {"actor": t.actor, "robot": t.robot, "mode": t.mode, "incident_id": t.incident_id,
@@ -277,6 +302,7 @@ def curtain_trials(rec: Recording, trials: list[Trial], *, lead_s: float = CURTA
             continue
         def window(pool: dict[str, list[int]]) -> list[int]:
             return [e for e in pool.get(t.actor, []) if t.intrusion_ns - lead_s * 1e9 <= e <= inc.permit_withdrawn_ns]
+
 
         # a dynamic curtain guards each robot with its own columns: the robot's, when recorded;
         # the whole curtain when the actor never came into them (the arbiter maps hits to robots
@@ -289,7 +315,11 @@ def curtain_trials(rec: Recording, trials: list[Trial], *, lead_s: float = CURTA
             entries = window(rec.curtain_entries.get(inc.sensor, {}))
         if not entries:
             continue
-        t0 = entries[0]
+        since = [e for e in entries if e >= resumed_before(t.robot, inc.permit_withdrawn_ns)]
+        if not since:
+            row.update(entry_ns=entries[0], entry_of="before_resume")
+            continue
+        t0 = since[0]
         dets = rec.detections.get(inc.sensor, [])
         caps = np.array([d.capture_ns for d in dets], dtype=np.int64)
         half_ns = 0.5 * float(np.median(np.diff(caps))) if caps.size > 1 else 0.0
@@ -313,12 +343,14 @@ def latency_from_curtain(rec: Recording, trials: list[Trial], mode: str) -> dict
     (:func:`curtain_trials`): ``first_hit``, ``detected``, ``stop_issued``, ``stopped``. Left out of
     the figures: ``other_columns``, the dynamic stops of a robot whose own columns the actor never
     entered (hits elsewhere on the curtain, mapped to it by where they lay: a neighbour's stop, not
-    the curtain answering an entry; in ``curtain_trials`` with ``entry_of = "other_columns"``), and
-    ``no_entry``, the trials for which no entry was found at all."""
+    the curtain answering an entry; in ``curtain_trials`` with ``entry_of = "other_columns"``),
+    ``before_resume``, the actors already in the curtain when the robot last resumed (no crossing
+    to time, see :func:`curtain_trials`), and ``no_entry``, the trials for which no entry was found at all."""
     rows = [r for r in curtain_trials(rec, trials) if r["mode"] == mode]
     timed = [r for r in rows if r["entry_of"] == "own"]
     col = {k: [r[f"{k}_ms"] for r in timed] for k in CURTAIN_EVENTS}
     return {"trials": len(timed), "other_columns": sum(1 for r in rows if r["entry_of"] == "other_columns"),
+            "before_resume": sum(1 for r in rows if r["entry_of"] == "before_resume"),
             "no_entry": sum(1 for r in rows if r["entry_ns"] is None),
             "median_ms": {k: _stat(v, 50) for k, v in col.items()}, "p95_ms": {k: _stat(v, 95) for k, v in col.items()}}
 

@@ -188,3 +188,14 @@ def test_latency_from_the_curtain_is_timed_from_the_actors_entry_into_the_stoppi
     report = build_report(rec)
     assert report["latency_from_curtain"]["planar"]["median_ms"]["stopped"] == pytest.approx(340)
     assert "Latency from the curtain" in render_markdown(report)
+    # a1 was held for something else from 650 ms and resumed at 750 ms: the entry at 700 ms was
+    # answered by that stop; the next crossing, at 1005 ms, is the one this stop answers
+    rec.states = [(T0, {"a1": "RUNNING"}), (T0 + 650 * MS, {"a1": "STOPPING"}), (T0 + 750 * MS, {"a1": "RUNNING"})]
+    a1 = {r["robot"]: r for r in curtain_trials(rec, trials)}["a1"]
+    assert a1["entry_ns"] == T0 + 1005 * MS and a1["stop_issued_ms"] == pytest.approx(85)
+    # resumed at 1010 ms, after the hand's last entry: it was in the curtain as the robot resumed
+    rec.states[-1] = (T0 + 1010 * MS, {"a1": "RUNNING"})
+    a1 = {r["robot"]: r for r in curtain_trials(rec, trials)}["a1"]
+    assert a1["entry_of"] == "before_resume" and a1["stop_issued_ms"] is None
+    dyn = latency_from_curtain(rec, trials, "dynamic")
+    assert dyn["trials"] == 0 and dyn["before_resume"] == 1
