@@ -24,6 +24,10 @@ of the simulator, 2.5-10 ms apart):
   never did);
 - ``late``: stopped, but the intruder touched the moving robot first;
 - ``missed``: no stop while the intruder was in the zone;
+- ``restarted``: stopped (in time or late), then moving again while the intruder was still in
+  the zone: the arbiter resumed a robot whose intruder stood behind its curtain, unseen. After
+  the rest the approach runs on until the intruder has left the zone (the reach retracts, the
+  walker walks back) or the robot moves again;
 - ``no_intrusion`` (never entered the zone: a table in the way) and ``not_running`` (the robot
   was not moving when the intruder set off) are counted apart and left out of the percentages.
 
@@ -56,7 +60,7 @@ WALK_CLOSEST_M = 0.55
 WALK_DWELL_S = 1.0
 TABLE_CLEARANCE_M = 0.05  # a walker stops this far from a table
 STRESS_SPEED_MPS = 2.0
-REST_TAIL_S = 0.05  # run on this long after the robot came to rest
+REST_TAIL_S = 0.05  # run on this long after the robot came to rest and the intruder left the zone
 KINDS = ("reach", "walk_in", "stress")
 
 
@@ -151,6 +155,8 @@ class _Track:
     t_zone: int | None = None
     t_exit: int | None = None
     t_contact: int | None = None
+    t_restart: int | None = None  # the robot moving again, after its rest, with the intruder in its zone
+    in_zone: bool = False  # the intruder in the approached robot's zone at the latest step
     moving_at_start: bool | None = None
     min_d: dict[str, float] = field(default_factory=dict)
     in_margin: set[str] = field(default_factory=set)  # robots the intruder came within their planned margin of
@@ -184,12 +190,15 @@ def run_approach(cell: Cell, approach: Approach, *, delays: Delays = Delays(), d
             if rid != approach.robot:
                 continue
             s = track.separation[rid]
+            track.in_zone = d <= s
             if track.t_zone is None and d <= s:
                 track.t_zone = t_ns
             elif track.t_zone is not None and track.t_exit is None and d > s + scenario.intrusion.rearm_m:
                 track.t_exit = t_ns
             if track.t_contact is None and d <= 0.0:
                 track.t_contact = t_ns
+            if rest and track.t_restart is None and rc.mode == "moving" and d <= s:
+                track.t_restart = t_ns
         if not rest:
             rest.extend(c.t_ns for c in rc.changes if c.mode == "stopped" and c.t_ns > track.started_ns and t_ns >= c.t_ns)
 
@@ -198,8 +207,8 @@ def run_approach(cell: Cell, approach: Approach, *, delays: Delays = Delays(), d
     withdrawn = lambda: any(i.robot == approach.robot and i.permit_withdrawn_ns >= track.started_ns for i in track.incidents.values())  # noqa: E731
 
     def resolved() -> bool:
-        if rest:  # at rest: in time or late, whatever comes next
-            return loop.t_ns >= rest[0] + REST_TAIL_S * 1e9
+        if rest:  # at rest: in time or late, unless it moves again before the intruder has left
+            return track.t_restart is not None or (not track.in_zone and loop.t_ns >= rest[0] + REST_TAIL_S * 1e9)
         return track.t_exit is not None and not withdrawn()  # left the zone unanswered: missed
 
     loop.run(end_ns, stop=resolved)
@@ -217,6 +226,8 @@ def _outcome(cell: Cell, approach: Approach, loop: Lockstep, track: _Track, t_re
         outcome = "no_intrusion"
     elif t_stop is None or (track.t_exit is not None and t_stop > track.t_exit):
         outcome = "missed"
+    elif track.t_restart is not None:
+        outcome = "restarted"
     elif t_rest is not None and (track.t_contact is None or t_rest <= track.t_contact):
         outcome = "in_time"
     else:
@@ -231,7 +242,7 @@ def _outcome(cell: Cell, approach: Approach, loop: Lockstep, track: _Track, t_re
     return {
         **{k: v for k, v in asdict(approach).items() if k not in ("start_m", "target_m")},
         "start_m": [round(v, 4) for v in approach.start_m], "target_m": [round(v, 4) for v in approach.target_m],
-        "outcome": outcome, "zone_ms": ms(track.t_zone), "contact_ms": ms(track.t_contact), "stop_ms": ms(t_stop), "rest_ms": ms(t_rest),
+        "outcome": outcome, "zone_ms": ms(track.t_zone), "contact_ms": ms(track.t_contact), "stop_ms": ms(t_stop), "rest_ms": ms(t_rest), "restart_ms": ms(track.t_restart),
         "stop_cause": mine[0].cause if mine else None, "stops": [(i.robot, i.cause) for i in stops], "false_stops": false_stops,
         "virtual_s": round(loop.t_ns / 1e9, 4),
     }

@@ -3,8 +3,8 @@
 For every robot of the cell, ``--approaches`` seeded approaches from uniformly random azimuths
 (three reaches to one walk-in, ``lab.approaches``) at the ISO 13855 speeds, plus ``--stress``
 reaches at 2.0 m/s, each run in lockstep (``lab.lockstep``) and judged on the simulator's
-ground truth: ``in_time``, ``late``, ``missed``, and false stops. The same approaches run against
-the paper's setup (``paper_config``: its downward-facing mounts over each workstation and a
+ground truth: ``in_time``, ``late``, ``missed``, ``restarted`` (``lab.approaches``), and false
+stops. The same approaches run against the paper's setup (``paper_config``: its downward-facing mounts over each workstation and a
 fixed 0.30 m margin), in the same run. Prints the summary and writes a polar plot of in-time %
 by azimuth per robot, and every approach's record (``approaches.jsonl``).
 
@@ -32,7 +32,7 @@ from lab.approaches import KINDS, Approach, make_approaches, run_approach
 from lab.lockstep import Delays
 
 SECTOR_DEG = 30
-COUNTED = ("in_time", "late", "missed")
+COUNTED = ("in_time", "late", "missed", "restarted")
 PAPER_MARGIN_M = 0.30
 # The paper's mounts (Ram et al., Section V-A; this cell's first version): 3.35 m above each
 # workstation, looking straight down.

@@ -57,6 +57,17 @@ def test_a_reach_from_the_sensors_side_is_stopped_in_time_and_one_from_the_far_s
     assert run_approach(cell, _reach(250.0), decimate=2) == near  # deterministic
 
 
+def test_a_robot_resumed_with_the_hand_still_in_its_zone_is_counted_restarted():
+    """The hand holds at the arm's path behind the curtain, unseen: under auto resume the arbiter
+    lets the arm move again with the hand in its zone: a failure, not in time."""
+    cell = _sub_cell(str(CELL.path), "ours", "gp4-a1")
+    hand = Approach("gp4-a1", "reach", 0, 184.26, 1.6, (0.6055, 2.8016, 0.8677), (2.6121, 2.8507, 0.7), 5.3124,
+                    protective_distance_m(CELL, "gp4-a1"), 100003)
+    out = run_approach(cell, hand, decimate=2)
+    assert out["outcome"] == "restarted", out
+    assert out["stop_cause"] == "intrusion" and out["zone_ms"] <= out["rest_ms"] <= out["restart_ms"]
+
+
 def test_the_far_mounts_of_the_four_plc_cell_keep_the_program_in_view():
     """testbed-4plc's far sensors are the near ones turned 180 deg about their workstation: over
     the arms' program at speed nothing is flagged, cut off at the image edge or on the sheet."""
@@ -140,7 +151,7 @@ def test_the_bench_prints_its_figures_and_writes_the_plot(tmp_path, capsys):
     assert main(["--approaches", "1", "--stress", "0", "--no-paper", "--workers", "1", "--json", "--out", str(tmp_path)]) == 0
     out = json.loads(capsys.readouterr().out)
     judged = out["approaches"] + sum(out["excluded"].values())
-    assert judged == 4 and out["in_time"] + out["late"] + out["missed"] == out["approaches"]
+    assert judged == 4 and out["in_time"] + out["late"] + out["missed"] + out["restarted"] == out["approaches"]
     assert set(out["by_robot"]) == {"gp4-a1", "gp4-a2", "gp4-b1", "gp4-b2"} and out["paper_config"] is None
     assert out["sensors"] == ["plc-blue", "plc-red"] and "loop_3m_s" in out["probe"]
     assert (tmp_path / "coverage_polar.png").stat().st_size > 10_000
