@@ -56,6 +56,18 @@ def reach_scenario(n: int, seed: int, *, robot: str = "gp4-a1", target_xy: tuple
     return "\n".join(lines)
 
 
+def _lockstep_observe(cell_path: Path, run_dir: Path, scenario_text: str, *, planar: bool, decimate: int) -> Observer:
+    """The live bench's run, in lockstep instead: the simulator's, every planner's, driver's
+    and the arbiter's cores stepping in virtual time with the modelled delays (lab.lockstep);
+    plc-blue images planar curtains when asked, as its planner's ``--planar`` does live."""
+    from lab.lockstep import run_observed
+
+    scenario = run_dir / "scenario.toml"
+    scenario.write_text(scenario_text)
+    obs, _, _ = run_observed(load_cell(cell_path), str(scenario), decimate=decimate, planar=["plc-blue"] if planar else [])
+    return obs
+
+
 def _observe(run: Run, cell, port: int, duration_s: float, modes: dict[str, str], kinds: dict[str, str], quiet: bool) -> Observer:
     run.wait_ready()
     with Observer(cell, loopback(port, tls_dir=run.observer_tls), sensor_modes=modes, actor_kinds=kinds) as obs:
@@ -99,6 +111,9 @@ def latency_main(argv: list[str]) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--decimate", type=int, default=2, help="simulated image decimation (default 2, as the demo)")
     ap.add_argument("--out", default="runs/bench-latency")
+    ap.add_argument("--lockstep", action="store_true",
+                    help="run each mode's scenario in closed loop in virtual time (lab.lockstep, the modelled delays) instead of live: "
+                         "figures of the geometry, the schedule and the debounce, independent of this machine's load")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     out_root = (Path(args.out) / time.strftime("%Y%m%d-%H%M%S")).resolve()
@@ -116,9 +131,12 @@ def latency_main(argv: list[str]) -> int:
         # the plane, from around the sensor's own direction (-116 deg from gp4-a1).
         scenario = (reach_scenario(args.trials, args.seed, from_azimuth_deg=-110.0, dist_m=(1.7, 1.9), period_s=4.5)
                     if mode == "planar" else reach_scenario(args.trials, args.seed))
-        obs = run_scenario(cell_path=cell_path, sensor="plc-blue", scenario_text=scenario,
-                           run_dir=run_dir, mode=mode, planner_args=["--planar"] if mode == "planar" else [],
-                           decimate=args.decimate, quiet=args.json)
+        if args.lockstep:
+            obs = _lockstep_observe(cell_path, run_dir, scenario, planar=mode == "planar", decimate=args.decimate)
+        else:
+            obs = run_scenario(cell_path=cell_path, sensor="plc-blue", scenario_text=scenario,
+                               run_dir=run_dir, mode=mode, planner_args=["--planar"] if mode == "planar" else [],
+                               decimate=args.decimate, quiet=args.json)
         trials, unmatched = match_trials(obs.rec)
         hz = curtain_rates(obs.rec).get("plc-blue", {}).get("safety_frames_hz")
         table = latency_table(trials, mode, hz)
@@ -139,6 +157,10 @@ def latency_main(argv: list[str]) -> int:
         table["stop_after_frame_ms"] = stop_after_frame(obs.rec)
         result[mode] = table
     machine = {"probe": probe, "probe_after": probe_record()}  # the machine's speed beside the figures
+    if args.lockstep:
+        from lab.lockstep import Delays
+
+        machine["lockstep"] = {"delays_ms": Delays().describe(), "note": "virtual time: the figures do not depend on the probe"}
     if args.json:
         print(json.dumps({**result, **machine}))
     else:
@@ -209,6 +231,10 @@ def accuracy_main(argv: list[str]) -> int:
         result[kind] = {"detected": sum(per[a]["detected"] for a in actors), "trials": len(actors),
                         "safety_frames_hz": rate, "missed": [a for a in actors if not per[a]["detected"]]}
     machine = {"probe": probe, "probe_after": probe_record()}  # the machine's speed beside the figures
+    if args.lockstep:
+        from lab.lockstep import Delays
+
+        machine["lockstep"] = {"delays_ms": Delays().describe(), "note": "virtual time: the figures do not depend on the probe"}
     if args.json:
         print(json.dumps({**result, **machine}))
     else:

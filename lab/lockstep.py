@@ -418,14 +418,11 @@ class Lockstep:
 # --------------------------------------------------------------------------- plcsafe lockstep
 
 
-def run_report(cell: Cell, scenario_path: str, out_dir, *, seed: int | None = None, delays: Delays = Delays(), decimate: int = 2,
-               planar: Iterable[str] = (), duration_s: float | None = None) -> dict[str, Any]:
-    """Run a scenario file in lockstep and write the demo's report (report.md, report.json,
-    timeline.png) into out_dir; returns the report."""
-    from pathlib import Path
-
+def run_observed(cell: Cell, scenario_path: str, *, seed: int | None = None, delays: Delays = Delays(), decimate: int = 2,
+                 planar: Iterable[str] = (), duration_s: float | None = None) -> tuple[Any, "Lockstep", int]:
+    """Run a scenario file in lockstep with the live observer recording it; returns the
+    observer (its ``rec`` is the demo's Recording), the loop and the virtual end (ns)."""
     from deploy.observe import Observer, scenario_actor_kinds
-    from deploy.report import write_report
     from services.testbed_sim.scenario import check_against_cell, load_scenario
 
     scenario = load_scenario(scenario_path)
@@ -438,8 +435,20 @@ def run_report(cell: Cell, scenario_path: str, out_dir, *, seed: int | None = No
     loop.run(end_ns)
     obs.catch_up(loop.last_world_ns)  # the recording ends with the last world snapshot (all of them are in)
     obs.__exit__(None, None, None)  # attributes the last Detections; no bus to close
+    return obs, loop, end_ns
+
+
+def run_report(cell: Cell, scenario_path: str, out_dir, *, seed: int | None = None, delays: Delays = Delays(), decimate: int = 2,
+               planar: Iterable[str] = (), duration_s: float | None = None) -> dict[str, Any]:
+    """Run a scenario file in lockstep and write the demo's report (report.md, report.json,
+    timeline.png) into out_dir; returns the report."""
+    from pathlib import Path
+
+    from deploy.report import write_report
+
+    obs, loop, end_ns = run_observed(cell, scenario_path, seed=seed, delays=delays, decimate=decimate, planar=planar, duration_s=duration_s)
     obs.rec.notes.append(
-        f"lockstep: cell {cell.name}, scenario {scenario.name}, seed {loop.seed}, {end_ns / _NS:.1f} s of virtual time, "
+        f"lockstep: cell {cell.name}, scenario {loop.sim.scenario.name}, seed {loop.seed}, {end_ns / _NS:.1f} s of virtual time, "
         f"simulated images decimated by {decimate}; modelled delays (median / p99 ms): "
         + ", ".join(f"{k} {v['median_ms']:g} / {v['p99_ms']:g}" for k, v in delays.describe().items())
     )
