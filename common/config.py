@@ -97,6 +97,10 @@ class SafetySection(_Strict):
     joint_timeout_s: float = Field(0.1, gt=0, le=2.0, description="joints older than this are stale")
     resume: Literal["auto", "manual"] = "auto"
     resume_clear_frames: int = Field(10, ge=1, le=600)
+    zone_check_shells: int = Field(0, ge=0, le=16, description=(
+        "before a robot held for an intrusion resumes, its planners image its protective zone as this many nested shells "
+        "(its hull grown from just clear of its own surface up towards its margin in n steps, one per frame) and every one must come back clear from each "
+        "guarding sensor that images them: a hand that crossed the curtain and holds behind it is seen; 0 = off (the paper's)"))
     incident_log: str = Field("run/incidents.jsonl", description="JSON-lines incident log, relative to the working directory")
 
 

@@ -322,6 +322,7 @@ class SafetyCurtain(Message):
     feasible: bool = Field(description="the galvo can follow this curtain as planned")
     target_capture_ns: int = Field(0, ge=0, description="capture time the robots' poses were predicted for, ns")
     flagged_robots: list[str] = Field(default_factory=list, description="robots with stale/invalid joints: no curtain, stop")
+    shells: list[int] = Field(default_factory=list, description="per robot: -1 = its protective curtain, k >= 0 = shell k of its zone check (safety.zone_check_shells) while it is held; empty = a planner that does no zone check")
 
     @model_validator(mode="after")
     def _consistent(self) -> "SafetyCurtain":
@@ -329,6 +330,8 @@ class SafetyCurtain(Message):
             raise _ArrayError(ArrayShapeError, f"owners {list(self.owners.shape)} vs ranges_m {list(self.ranges_m.shape)}", "owners")
         if len(self.joint_stamps_ns) != len(self.robots):
             raise _ArrayError(FieldTypeError, "joint_stamps_ns must have one stamp per robot", "joint_stamps_ns")
+        if self.shells and (len(self.shells) != len(self.robots) or min(self.shells) < -1):
+            raise _ArrayError(FieldTypeError, "shells must be empty or one index >= -1 per robot", "shells")
         if self.owners.size and (self.owners.max() >= len(self.robots) or self.owners.min() < -1):
             raise _ArrayError(FieldTypeError, "owners index outside robots", "owners")
         return self
@@ -353,6 +356,7 @@ class Detection(Message):
     healthy: bool
     galvo_clamped: bool = Field(False, description="the galvo could not follow the curtain exactly")
     uncovered_robots: list[str] = Field(default_factory=list, description="robots this frame did not guard")
+    shells: list[int] = Field(default_factory=list, description="the imaged curtain's shells (SafetyCurtain.shells), per robot")
     missed: Optional[str] = Field(None, description="why the slot was not imaged (no curtain in time, the camera dropped it); the frame vouches for nothing")
 
     @model_validator(mode="after")
@@ -362,6 +366,8 @@ class Detection(Message):
             raise _ArrayError(ArrayShapeError, f"points_world has {k} rows; intensities and owners must match", "intensities" if self.intensities.shape[0] != k else "owners")
         if self.owners.size and (self.owners.max() >= len(self.robots) or self.owners.min() < -1):
             raise _ArrayError(FieldTypeError, "owners index outside robots", "owners")
+        if self.shells and (len(self.shells) != len(self.robots) or min(self.shells) < -1):
+            raise _ArrayError(FieldTypeError, "shells must be empty or one index >= -1 per robot", "shells")
         return self
 
 

@@ -398,7 +398,7 @@ class Lockstep:
             return
         out_ns = t_ns + self._delay("arbitration")
         for permit in acts.permits:
-            self._send(permit, f"permit/{permit.robot}", lambda m, t, r=permit.robot: self._sim_permit(r, m, t), out_ns - self.t_ns)
+            self._publish_permit(permit, out_ns - self.t_ns)
         for incident in acts.incidents:
             if incident.robot_stopped_ns == 0:
                 incident = self.arbiter.set_withdrawn(incident.incident_id, out_ns) or incident
@@ -409,7 +409,17 @@ class Lockstep:
     def _heartbeat(self) -> None:
         self._act(self.arbiter.tick(self.t_ns), self.t_ns)
         for permit in self.arbiter.permits(self.t_ns):
-            self._send(permit, f"permit/{permit.robot}", lambda m, t, r=permit.robot: self._sim_permit(r, m, t))
+            self._publish_permit(permit)
+
+    def _publish_permit(self, permit: Permit, extra_ns: int = 0) -> None:
+        """To the robot, and to the planners that sweep its zone while it is held (the planner
+        node's permit inputs: dynamic curtains, ``zone_check_shells`` > 0)."""
+        r = permit.robot
+        self._send(permit, f"permit/{r}", lambda m, t: self._sim_permit(r, m, t), extra_ns)
+        for sensor in self.sensors.values():
+            if r in sensor.latest and sensor.planar is None and sensor.planner.options.zone_check_shells:
+                self._send(permit, f"permit/{r}>{sensor.id}",
+                           lambda m, t, s=sensor: s.planner.set_held(r, not m.allowed) if isinstance(m, Permit) else None, extra_ns)
 
     def _publish_state(self) -> None:
         self._record(self.arbiter.state_message(self.t_ns), self.t_ns)

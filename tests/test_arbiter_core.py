@@ -356,6 +356,31 @@ def test_missed_slots_vouch_for_nothing_and_stop_once_they_outlast_the_deadline(
     assert all("slots missed" in i.detail for i in incidents)
 
 
+def test_a_zone_checked_robot_resumes_only_once_every_shell_came_back_clear():
+    """safety.zone_check_shells = 3: plc-blue's curtains carry shells; after an intrusion stop
+    gp4-a1 waits, past its clear frames, until shells 0, 1 and 2 of its zone were each imaged
+    clear since the last hit; a hit on a shell starts the check again."""
+    clock = running(Clock(cell_variant(zone_check_shells=3)))
+    clock.frames(3, shells=[-1, -1])  # a planner that sweeps: every robot protective while it runs
+    limit = clock.arbiter.robots["gp4-a1"].limit
+    clock.frames(limit, hits=HIT_A1, shells=[-1, -1])
+    assert only_stopped(clock, ["gp4-a1"])
+    clock.report_stopped(["gp4-a1"])
+    clock.frames(2 * clock.cell.safety.resume_clear_frames, shells=[-1, -1])
+    assert not clock.arbiter.permitted("gp4-a1")
+    assert "waiting for the zone check: plc-blue 0/3 shells clear" in clock.arbiter.blocking("gp4-a1", clock.now)
+    clock.frame(shells=[0, -1])
+    clock.frame(shells=[1, -1])
+    clock.frame(hits=HIT_A1, shells=[1, -1])  # a hand behind the curtain, seen on shell 1
+    clock.frames(clock.cell.safety.resume_clear_frames, shells=[2, -1])
+    assert not clock.arbiter.permitted("gp4-a1")
+    assert "plc-blue 1/3 shells clear" in clock.arbiter.blocking("gp4-a1", clock.now)
+    clock.frame(shells=[0, -1])
+    assert not clock.arbiter.permitted("gp4-a1")
+    clock.frame(shells=[1, -1])
+    assert clock.arbiter.permitted("gp4-a1")
+
+
 def test_a_missed_slot_is_no_clear_frame_and_a_hit_run_goes_on_through_it():
     clock = running(Clock())
     clock.frames(3, hits=HIT_A1)

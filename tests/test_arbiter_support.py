@@ -112,7 +112,7 @@ FAR_ALONG_Y = far_along_y("plc-blue", NEAR_A1_ONLY)  # on gp4-a1's curtain colum
 
 def detection(sensor: str, seq: int, now_ns: int, points=(), owners=None, *, kind="safety", healthy=True,
               curtain_age_ns=0, curtain_seq: Optional[int] = None, uncovered: Iterable[str] = (), stamp_ns=None,
-              device: str = "sim", missed: Optional[str] = None) -> Detection:
+              device: str = "sim", missed: Optional[str] = None, shells: Iterable[int] = ()) -> Detection:
     cell = base_cell()
     robots = list(cell.sensor(sensor).guards)
     pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
@@ -121,7 +121,7 @@ def detection(sensor: str, seq: int, now_ns: int, points=(), owners=None, *, kin
         stamp_ns=stamp_ns or now_ns, seq=seq, sensor=sensor, device=device, frame_seq=seq,
         curtain_seq=seq if curtain_seq is None else curtain_seq, capture_ns=now_ns - 1_000_000, kind=kind,
         points_world=pts, intensities=np.full(len(pts), 0.8, dtype=np.float32), owners=own, robots=robots,
-        curtain_age_ns=curtain_age_ns, healthy=healthy, uncovered_robots=list(uncovered), missed=missed,
+        curtain_age_ns=curtain_age_ns, healthy=healthy, uncovered_robots=list(uncovered), missed=missed, shells=list(shells),
     )
 
 

@@ -96,3 +96,19 @@ def test_cli_writes_the_report(walk_file, tmp_path, capsys):
     report = json.loads(capsys.readouterr().out)
     assert report["lockstep"]["virtual_s"] == 1.005 and (tmp_path / "report.md").is_file()
     assert main(["lockstep", str(walk_file), "--delay", "bogus"]) == 2
+
+
+def test_with_the_zone_check_the_held_robots_zones_are_swept_before_they_start():
+    """safety.zone_check_shells = 4: at start-up every robot is held; its planner learns that
+    from the permits and, the robot at rest, sweeps its zone in shells; the arbiter starts it
+    only once each shell came back clear, and its curtains are protective again once it runs."""
+    cell = type(CELL)(CELL.path, CELL.doc.model_copy(update=dict(safety=CELL.safety.model_copy(update=dict(zone_check_shells=4)))))
+    scenario = parse_scenario(__import__("tomllib").loads(SHORT_WALK.replace("start_s = 0.8", "start_s = 3.0")))
+    curtains = []
+    loop = Lockstep(cell, scenario, seed=5, decimate=4, recorder=lambda m, t: curtains.append((t, m)) if type(m).__name__ == "SafetyCurtain" else None)
+    loop.run(1_500_000_000)
+    assert all(loop.arbiter.permitted(r.id) for r in cell.robots), [loop.arbiter.blocking(r.id, loop.t_ns) for r in cell.robots]
+    blue = [m for _, m in curtains if m.sensor == "plc-blue"]
+    swept = {k for m in blue for k in m.shells}
+    assert swept == {-1, 0, 1, 2, 3}
+    assert blue[-1].shells == [-1, -1]  # running: protective

@@ -20,6 +20,7 @@ from services.curtain_planner.core import (
     GuardedRobot,
     JointSample,
     PlannerOptions,
+    curtain_message,
     static_fallback_ranges,
     to_float32_conservative,
 )
@@ -560,3 +561,46 @@ def test_compiled_hull_and_cast_agree_with_the_numpy_reference(seed, kind):
         np.testing.assert_allclose(entry[0], expect_py, atol=1e-9)
     else:
         assert np.all(np.isinf(entry[0]))
+
+
+def test_a_held_robot_at_rest_has_its_zone_swept_in_shells_and_a_moving_one_never(tmp_path):
+    """zone_check_shells = 3: while held and at rest, the box's hull is grown from just clear
+    of its own surface (the curtain's half-thickness at its bottom, 3.0 m deep, + 2 cm position
+    uncertainty + the sampling error) in 3 steps towards its 0.4 m margin, then by the whole of
+    it, frame by frame (and one more protective frame:
+    the cycle is kept coprime with the two robots a driver may take in turn); the other robot's
+    curtain stays protective. Held but moving, or let run, the protective curtain stays."""
+    box = box_model(tmp_path)
+    sensor = sensor_model(width=128)
+    robots = [GuardedRobot("box", box, pose_matrix((0.0, 0.0, 0.25), (0, 0, 0)), times()),
+              GuardedRobot("far", box, pose_matrix((5.0, 0.0, 0.25), (0, 0, 0)), times())]
+    planner = CurtainPlanner(sensor, robots, PlannerOptions(fallback="off", fixed_margin_m=0.4, galvo=False, zone_check_shells=3))
+    joints = {"box": still(box, [0.0, 0.0]), "far": still(box, [0.0, 0.0])}
+    top = int(np.argmin(np.abs(sensor.column_dirs_xz[:, 0])))  # the column straight down, through the top face at depth 2.5
+    depth = lambda plan: float(plan.ranges_m[top] * sensor.column_dirs_xz[top, 1])  # noqa: E731
+    protective = planner.plan(joints, NOW_NS)
+    assert protective.shells == [-1, -1] and depth(protective) == pytest.approx(2.5 - 0.4)
+    planner.set_held("box", True)
+    plans = [planner.plan(joints, NOW_NS) for _ in range(10)]
+    assert [p.shells[0] for p in plans] == [0, 1, 2, -1, -1] * 2 and all(p.shells[1] == -1 for p in plans)
+    inner = 0.5 * float(sensor.thickness_m(3.0)) + 0.02 + box.sampling_error_m
+    assert 0.02 < inner < 0.2
+    assert [depth(p) for p in plans[:4]] == pytest.approx([2.5 - inner - (0.4 - inner) * k / 3 for k in range(3)] + [2.1])
+    assert all(p.margin_m == pytest.approx(0.4) for p in plans)  # the protective distance the arbiter maps by stays
+    planner.set_held("box", False)
+    assert planner.plan(joints, NOW_NS).shells == [-1, -1]
+    msg = curtain_message("s", plans[0], 0, NOW_NS)
+    assert msg.shells == [0, -1]
+    assert CurtainPlanner(sensor, robots[:1], PlannerOptions(fallback="off", fixed_margin_m=0.4, galvo=False)).plan(joints, NOW_NS).shells == []
+
+
+def test_a_held_robot_that_moves_keeps_its_protective_curtain():
+    """Whatever a Permit says, the zone is swept only once the robot's own joints say it is at
+    rest: a robot still stopping (or one a wrong permit calls held) keeps its protective curtain."""
+    planner = CurtainPlanner.from_cell(CELL, "plc-blue", zone_check_shells=4)
+    q = np.array([0.3, 0.2, -0.1, 0.5, 0.4, 0.0])
+    moving = {r.robot_id: still(r.model, q, qdot=0.2 * np.array([1.0, -0.8, 0.6, 1.5, 1.0, 2.0])) for r in planner.robots}
+    at_rest = {r.robot_id: still(r.model, q) for r in planner.robots}
+    planner.set_held("gp4-a1", True)
+    assert [planner.plan(moving, NOW_NS).shells for _ in range(3)] == [[-1, -1]] * 3
+    assert [planner.plan(at_rest, NOW_NS).shells[0] for _ in range(5)] == [0, 1, 2, 3, -1]

@@ -49,6 +49,10 @@ __all__ = [
 ]
 
 Fallback = Literal["off", "fixed", "floor"]
+# A held robot's zone is swept in shells only once its fastest point moves slower than this
+# (m/s, the planner's own bound from the joints): a Permit can never take the protective
+# curtain from a robot that moves.
+ZONE_CHECK_REST_MPS = 0.02
 
 
 @dataclass(frozen=True)
@@ -85,6 +89,7 @@ class PlannerOptions:
     fixed_margin_m: float | None = None  # None = computed margin
     galvo: bool = True
     flag_unlit: bool = False  # flag a robot when some of its columns lie outside the laser fan
+    zone_check_shells: int = 0  # safety.zone_check_shells: shells per held robot's zone check, 0 = none
 
     @classmethod
     def from_cell(cls, cell: Cell, frame_period_s: float, **overrides: object) -> "PlannerOptions":
@@ -98,6 +103,7 @@ class PlannerOptions:
             intrusion_allowance_m=s.intrusion_allowance_m,
             position_uncertainty_m=s.position_uncertainty_m,
             fixed_margin_m=s.fixed_margin_m if s.margin_mode == "fixed" else None,
+            zone_check_shells=s.zone_check_shells,
         )
         base.update(overrides)
         return cls(**base)  # type: ignore[arg-type]
@@ -120,6 +126,7 @@ class CurtainPlan:
     hulls_xz: list[np.ndarray | None] = field(default_factory=list)  # per robot, ccw vertices
     points_xz: list[np.ndarray | None] = field(default_factory=list)  # per robot, every collision point in x-z
     unlit_columns: int = 0
+    shells: list[int] = field(default_factory=list)  # per robot: -1 protective, k shell k of its zone check; empty = no zone check
     reported_margin_m: float | None = None  # set when the imaged curtain lies farther out than the hulls' margin (planar)
 
     @property
@@ -200,7 +207,32 @@ class CurtainPlanner:
         # per-frame scratch the kernels fill (never handed out)
         self._points = np.zeros((len(self.robots), self._max_extreme, 2))
         self._hull_buf = np.empty((len(self.robots), self._max_extreme + 1, 2))
+        # the zone check: per held robot, its position in the cycle of shells (set_held)
+        n = options.zone_check_shells
+        cycle = [*range(n), -1] if n else []
+        while cycle and math.gcd(len(cycle), max(1, len(self.robots))) != 1:
+            cycle.append(-1)  # coprime with the robots a driver may take in turn: every shell comes round to each
+        self._shell_cycle = tuple(cycle)
+        self._held: dict[str, int] = {}
         self._warm_up()
+
+    def set_held(self, robot_id: str, held: bool) -> None:
+        """The arbiter holds the robot (its latest Permit is not allowed) or lets it run. While
+        it is held and ``zone_check_shells`` > 0, each plan grows its hull by the margin of the
+        next shell (:meth:`_shell_margin_m`), then by the whole margin again: frame by
+        frame the curtain sweeps its protective zone, so that a hand that crossed the curtain
+        and holds behind it comes back as hits, and the arbiter resumes the robot only once
+        every shell was imaged clear. Only while the robot is at rest by its own joints
+        (``ZONE_CHECK_REST_MPS``): a robot still stopping, or one that moves (whatever a Permit
+        said), keeps its protective curtain. A Permit the planner missed leaves the protective
+        curtain in place: the arbiter then sees no shells and keeps the robot held (the
+        planner's view of the permits can delay a resume, never cause one)."""
+        if robot_id not in self.robot_ids or not self._shell_cycle:
+            return
+        if held:
+            self._held.setdefault(robot_id, 0)
+        else:
+            self._held.pop(robot_id, None)
 
     def _set_frame(self, sensor: SensorModel) -> None:
         self.sensor = sensor
@@ -301,6 +333,17 @@ class CurtainPlanner:
         q_target = np.clip(q + qdot * dt_s, model.lower_rad, model.upper_rad)
         return q_target, qdot
 
+    def _shell_margin_m(self, robot: GuardedRobot, points_xz: np.ndarray, margin_m: float, k: int) -> float:
+        """The margin of shell k of n: from ``inner`` (just clear of the robot's own surface: the
+        curtain's half-thickness at the robot's farthest depth, the position uncertainty and the
+        sampling error, so that the shell's slab does not light the robot itself) towards the
+        protective margin in n equal steps, ``inner + (margin - inner) * k / n``."""
+        n = self.options.zone_check_shells
+        far_z = float(points_xz[:, 1].max()) if points_xz.size else 0.0
+        inner = 0.5 * float(self.sensor.thickness_m(far_z)) + self.options.position_uncertainty_m + robot.model.sampling_error_m
+        inner = min(inner, margin_m)
+        return inner + (margin_m - inner) * k / n
+
     # ------------------------------------------------------------------ plan
 
     def plan(self, joints: Mapping[str, JointSample | str | None], now_ns: int, *, target_capture_ns: int | None = None) -> CurtainPlan:
@@ -334,6 +377,7 @@ class CurtainPlanner:
 
         counts = np.zeros(n_robots, dtype=np.int64)
         margin_m = np.zeros(n_robots)
+        shells = [-1] * n_robots if self._shell_cycle else []
         for i, q, qdot in zip(valid, qs, qdots):
             robot, chain = self.robots[i], self._chains[i]
             xz = np.empty((len(chain.points_local), 2))
@@ -354,6 +398,12 @@ class CurtainPlanner:
             margins[i] = margin
             counts[i] = len(chain.extreme)  # the same hull as all samples', from far fewer
             margin_m[i] = margin.total_m
+            if robot.robot_id in self._held and speed < ZONE_CHECK_REST_MPS:  # held and at rest: the next shell
+                k = self._held[robot.robot_id]
+                self._held[robot.robot_id] = (k + 1) % len(self._shell_cycle)
+                shells[i] = self._shell_cycle[k]
+                if shells[i] >= 0:
+                    margin_m[i] = self._shell_margin_m(robot, xz, margin.total_m, shells[i])
         sensor = self.sensor
         raw = np.empty(sensor.width)
         final = np.empty(sensor.width)
@@ -388,6 +438,7 @@ class CurtainPlanner:
             hulls_xz=hulls,
             points_xz=points_out,
             unlit_columns=unlit,
+            shells=shells,
         )
 
 
@@ -415,4 +466,5 @@ def curtain_message(sensor_id: str, plan: CurtainPlan, seq: int, stamp_ns: int) 
         feasible=bool(plan.feasible),
         target_capture_ns=int(plan.target_capture_ns),
         flagged_robots=plan.flagged_robots,
+        shells=list(plan.shells),
     )

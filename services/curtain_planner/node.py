@@ -20,7 +20,7 @@ import numpy as np
 
 from common.config import Cell
 from common.runtime import Input, Liveliness, Outputs, QoS, RateLimitedLog, Service, Timer
-from common.messages import JointState, SensorPoseEstimate
+from common.messages import JointState, Permit, SensorPoseEstimate
 from common.pose import PoseBound
 from services.curtain_planner.core import CurtainPlan, CurtainPlanner, JointSample, cell_floor_ranges, curtain_message
 from services.curtain_planner.planar import FixedPlanar
@@ -51,13 +51,18 @@ class PlannerService(Service):
         self.latest: dict[str, JointSample | str | None] = {r: None for r in planner.robot_ids}
         self.seq = 0
         self.robot_of_key = {self.keys.joints(r): r for r in planner.robot_ids}
+        self.permit_keys = {self.keys.permit(r) for r in planner.robot_ids}
         self._flags = RateLimitedLog(log)
         self.pose_bound = PoseBound.from_cell(cell, sensor_id)
         self.poses_rejected = 0
 
     def inputs(self) -> list[Input | Liveliness]:
+        # the permits say which robots the arbiter holds: their zones are swept in shells
+        # (CurtainPlanner.set_held; a fixed planar curtain sweeps nothing)
+        checks = [] if self.options.planar is not None or not self.planner.options.zone_check_shells else [
+            Input(self.keys.permit(r), Permit, self._permit_of(r), depth=1) for r in self.planner.robot_ids]
         return [*(Input(self.keys.joints(r), JointState, self._joints_of(r), depth=1, owner=("robot", r)) for r in self.planner.robot_ids),
-                Input(self.keys.pose(self.sensor_id), SensorPoseEstimate, self._pose, depth=4)]
+                Input(self.keys.pose(self.sensor_id), SensorPoseEstimate, self._pose, depth=4), *checks]
 
     def timers(self) -> list[Timer]:
         return [Timer(self._plan, period_s=self.period_s, name="frame")]
@@ -66,7 +71,19 @@ class PlannerService(Service):
         log.info("planning curtains of %s for %s at %.1f Hz on %s", self.sensor_id, ", ".join(self.planner.robot_ids), 1.0 / self.period_s, self.keys.curtain(self.sensor_id))
         return []
 
+    def _permit_of(self, robot: str):
+        """Not verified here: only the arbiter may put permits (the router's access control),
+        and a permit can only make the planner sweep the zone of a robot at rest by its joints,
+        which delays a resume and never causes one (CurtainPlanner.set_held)."""
+        def on(msg: Permit, now_ns: int) -> Outputs:
+            self.planner.set_held(robot, not msg.allowed or msg.robot != robot)
+            return []
+
+        return on
+
     def on_invalid(self, inp: Input, key: str, reason: str, now_ns: int) -> Outputs:
+        if inp.key in self.permit_keys:
+            return []  # the planner's view of the robot stays as it was (the runtime logged why)
         if inp.key == self.keys.pose(self.sensor_id):
             self.poses_rejected += 1  # the pose in use stays (the runtime logged why)
             return []

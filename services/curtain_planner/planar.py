@@ -43,7 +43,7 @@ class FixedPlanar:
         if self.ranges_m is None and not self._fix(plan):
             off = np.full_like(plan.ranges_m, np.nan)
             flagged = dict(plan.flagged) or {r: "planar curtain not placed yet" for r in plan.robots}
-            return dataclasses.replace(plan, ranges_m=off, flagged=flagged)
+            return dataclasses.replace(plan, ranges_m=off, flagged=flagged, shells=[])
         assert self.ranges_m is not None and self.owners is not None
         # The plane lies in front of this frame's envelope by (envelope range - plane range) along
         # each of the robots' columns: a hit on it is at most that much farther from a robot than
@@ -53,4 +53,4 @@ class FixedPlanar:
         ahead = float(np.max(plan.raw_ranges_m[both] - self.ranges_m[both], initial=0.0))
         return dataclasses.replace(plan, ranges_m=self.ranges_m.copy(), owners=self.owners.copy(),
                                    feasible=self.sensor.galvo_feasible(self.ranges_m),
-                                   reported_margin_m=plan.margin_m + max(0.0, ahead))
+                                   reported_margin_m=plan.margin_m + max(0.0, ahead), shells=[])  # a fixed plane sweeps no zone

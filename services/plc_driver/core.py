@@ -378,7 +378,7 @@ class DriverCore:
             stamp_ns=df.capture_ns, seq=self._det_seq, sensor=self.sensor_id, device=self.device.kind, frame_seq=self.frame_seq,
             curtain_seq=seq, capture_ns=df.capture_ns, kind="safety",
             points_world=hits.points_world[keep].astype(np.float32), intensities=np.clip(hits.intensities[keep], 0, 1),
-            owners=hits_owners, robots=robots, curtain_age_ns=int(age),
+            owners=hits_owners, robots=robots, curtain_age_ns=int(age), shells=list(c.shells) if c is not None else [],
             healthy=self.health.healthy and (df.laser_on or df.missed is not None), galvo_clamped=df.clamped, uncovered_robots=uncovered,
             missed=df.missed,
         )

@@ -171,6 +171,8 @@ class _Run:
     hits: int = 0
     clear: int = 0
     first_capture_ns: int = 0
+    zone_checked: bool = False  # this sensor's curtains carry zone-check shells (SafetyCurtain.shells)
+    shells: set[int] = field(default_factory=set)  # the shells of the robot's zone imaged clear since its last hit or stop
 
 
 @dataclass
@@ -366,6 +368,10 @@ class Arbiter:
         short = [f"{g} {robot.runs[g].clear}/{self.safety.resume_clear_frames}" for g in robot.guards if robot.runs[g].clear < self.safety.resume_clear_frames]
         if short:
             return "waiting for clear safety frames: " + ", ".join(short)
+        unchecked = self._zone_unchecked(robot)
+        if unchecked:
+            want = self.safety.zone_check_shells
+            return "waiting for the zone check: " + ", ".join(f"{g} {len(robot.runs[g].shells & set(range(want)))}/{want} shells clear" for g in unchecked)
         if robot.state == STOPPING and not self._stop_complete(robot, now_ns):
             return "robot has not reported stopped yet"
         if robot.needs_reset:
@@ -801,11 +807,14 @@ class Arbiter:
     def _count(self, robot: _Robot, sensor_id: str, det: Detection, mask: Optional[np.ndarray], now_ns: int) -> None:
         """Advance the debounce and clear-frame runs of one robot with one safety frame."""
         run = robot.runs[sensor_id]
+        if det.shells:
+            run.zone_checked = True
         if mask is not None:
             if run.hits == 0:
                 run.first_capture_ns = det.capture_ns
             run.hits += 1
             run.clear = 0
+            run.shells.clear()
             if run.hits >= robot.limit:
                 points = det.points_world[mask]
                 key = CauseKey(StopCause.INTRUSION, sensor_id)
@@ -825,10 +834,23 @@ class Arbiter:
             run.clear = 0
         else:
             run.clear += 1
+            if det.shells and robot.id in det.robots:
+                run.shells.add(det.shells[det.robots.index(robot.id)])
         n = self.safety.resume_clear_frames
         if all(r.clear >= n for r in robot.runs.values()):
             for key in [k for k in robot.causes if k.kind == StopCause.INTRUSION]:
                 del robot.causes[key]
+
+    def _zone_unchecked(self, robot: _Robot) -> list[str]:
+        """The guarding sensors that image the robot's zone check and have not yet seen each of
+        its shells clear since its last hit (or its stop): it may not resume before they have
+        (``safety.zone_check_shells``; a sensor whose curtains carry no shells, such as a fixed
+        planar one, checks nothing and is not waited for)."""
+        n = self.safety.zone_check_shells
+        if n == 0:
+            return []
+        want = set(range(n))
+        return [g for g in robot.guards if robot.runs[g].zone_checked and not want <= robot.runs[g].shells]
 
     def _stop_complete(self, robot: _Robot, now_ns: int) -> bool:
         if robot.state == STOPPED:
@@ -847,7 +869,7 @@ class Arbiter:
                 continue
             if robot.causes or robot.needs_reset:
                 continue
-            if any(robot.runs[g].clear < n for g in robot.guards):
+            if any(robot.runs[g].clear < n for g in robot.guards) or self._zone_unchecked(robot):
                 continue
             if not self._stop_complete(robot, now_ns):
                 continue
@@ -862,6 +884,8 @@ class Arbiter:
         robot.state = STOPPING
         robot.withdrawn_ns = now_ns
         robot.needs_reset = robot.policy == "manual"
+        for run in robot.runs.values():  # the zone is checked anew after every stop
+            run.shells.clear()
         acts.state_changed = True
         acts.permits.append(self.permit(robot.id, now_ns))
         others = [c.text() for c in list(robot.causes.values())[1:]]
