@@ -15,6 +15,7 @@ import zenoh
 from common.bus import Bus, Shutdown, now_ns, wait_for_liveliness, zenoh_config
 from common.config import load_cell
 from common.messages import JointState, SafetyCurtain, decode, encode
+from common.signing import SigningKey, sign_permit
 from conftest import wait_until
 from services.curtain_planner.core import CurtainPlanner, JointSample
 from common.runtime import run
@@ -137,6 +138,50 @@ def test_joints_in_curtains_out_with_stamps_and_owners(router, planner_thread):
         t_wrong = now_ns()
         assert wait_until(lambda: any("gp4-a1" in cur.flagged_robots for cur in curtains.after(t_wrong)), 5.0)
         curtains.close()
+
+
+def test_with_the_zone_check_a_permit_withdrawn_sweeps_the_robots_zone(router):
+    """zone_check_shells = 3: the node reads a1's permits; withdrawn, with a1 at rest, its part
+    of the curtain cycles through the shells; granted again, it is protective."""
+    cell = type(CELL)(CELL.path, CELL.doc.model_copy(update=dict(safety=CELL.safety.model_copy(update=dict(zone_check_shells=3)))))
+    shutdown = Shutdown(install=False)
+    planner = CurtainPlanner.from_cell(cell, SENSOR)
+    service = PlannerService(cell, SENSOR, planner, NodeOptions(rate_hz=50))
+    assert cell.keys.permit("gp4-a1") in {inp.key for inp in service.inputs()}
+    thread = threading.Thread(target=lambda: run(service, router.client(), shutdown=shutdown), daemon=True)
+    thread.start()
+    key = SigningKey.generate()
+    try:
+        with Bus(router.client(), cell.keys, "test", "client") as bus:
+            assert wait_for_liveliness(bus.session, cell.keys.alive("curtain_planner", SENSOR), 10.0)
+            curtains = Curtains(bus)
+            joints = {r: bus.publisher(cell.keys.joints(r), {}) for r in ROBOTS}
+            permit = bus.publisher(cell.keys.permit("gp4-a1"), {})
+
+            def feed(allowed: bool, seq: int) -> None:
+                for r in ROBOTS:
+                    joints[r].put(joint_msg(r, now_ns(), seq))
+                t = now_ns()
+                permit.put(sign_permit(key, cell.name, stamp_ns=t, seq=seq + 1, robot="gp4-a1", allowed=allowed, reason="test", valid_until_ns=t + 60_000_000))
+
+            t0, seq, deadline = now_ns(), 0, time.monotonic() + 10.0
+            while time.monotonic() < deadline and len({c.shells[0] for c in curtains.after(t0) if c.shells}) < 4:
+                feed(False, seq)
+                seq += 1
+                time.sleep(0.02)
+            held = [c for c in curtains.after(t0) if c.shells]
+            assert {c.shells[0] for c in held} == {-1, 0, 1, 2} and all(c.shells[1] == -1 for c in held)
+            t1 = now_ns()
+            for _ in range(20):
+                feed(True, seq)
+                seq += 1
+                time.sleep(0.02)
+            assert [c.shells for c in curtains.after(t1)][-5:] == [[-1, -1]] * 5
+            curtains.close()
+    finally:
+        shutdown.set()
+        thread.join(timeout=5)
+        assert not thread.is_alive()
 
 
 def test_planner_process_starts_serves_and_stops_on_sigterm(router):
