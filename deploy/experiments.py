@@ -56,7 +56,7 @@ def reach_scenario(n: int, seed: int, *, robot: str = "gp4-a1", target_xy: tuple
     return "\n".join(lines)
 
 
-def _lockstep_observe(cell_path: Path, run_dir: Path, scenario_text: str, *, planar: bool, decimate: int) -> Observer:
+def _lockstep_observe(cell_path: Path, run_dir: Path, scenario_text: str, mode: str, *, decimate: int) -> Observer:
     """The live bench's run, in lockstep instead: the simulator's, every planner's, driver's
     and the arbiter's cores stepping in virtual time with the modelled delays (lab.lockstep);
     plc-blue images planar curtains when asked, as its planner's ``--planar`` does live."""
@@ -64,7 +64,8 @@ def _lockstep_observe(cell_path: Path, run_dir: Path, scenario_text: str, *, pla
 
     scenario = run_dir / "scenario.toml"
     scenario.write_text(scenario_text)
-    obs, _, _ = run_observed(load_cell(cell_path), str(scenario), decimate=decimate, planar=["plc-blue"] if planar else [])
+    obs, _, _ = run_observed(load_cell(cell_path), str(scenario), decimate=decimate, planar=["plc-blue"] if mode == "planar" else [],
+                             mode_names={"plc-blue": mode})
     return obs
 
 
@@ -132,7 +133,7 @@ def latency_main(argv: list[str]) -> int:
         scenario = (reach_scenario(args.trials, args.seed, from_azimuth_deg=-110.0, dist_m=(1.7, 1.9), period_s=4.5)
                     if mode == "planar" else reach_scenario(args.trials, args.seed))
         if args.lockstep:
-            obs = _lockstep_observe(cell_path, run_dir, scenario, planar=mode == "planar", decimate=args.decimate)
+            obs = _lockstep_observe(cell_path, run_dir, scenario, mode, decimate=args.decimate)
         else:
             obs = run_scenario(cell_path=cell_path, sensor="plc-blue", scenario_text=scenario,
                                run_dir=run_dir, mode=mode, planner_args=["--planar"] if mode == "planar" else [],

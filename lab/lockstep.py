@@ -429,16 +429,18 @@ class Lockstep:
 
 
 def run_observed(cell: Cell, scenario_path: str, *, seed: int | None = None, delays: Delays = Delays(), decimate: int = 2,
-                 planar: Iterable[str] = (), duration_s: float | None = None) -> tuple[Any, "Lockstep", int]:
+                 planar: Iterable[str] = (), duration_s: float | None = None, mode_names: dict[str, str] | None = None) -> tuple[Any, "Lockstep", int]:
     """Run a scenario file in lockstep with the live observer recording it; returns the
-    observer (its ``rec`` is the demo's Recording), the loop and the virtual end (ns)."""
+    observer (its ``rec`` is the demo's Recording), the loop and the virtual end (ns).
+    ``mode_names``: what the recording calls a sensor's mode (default ``planar`` / ``dynamic``;
+    the latency bench names its strict runs ``dynamic_strict``)."""
     from deploy.observe import Observer, scenario_actor_kinds
     from services.testbed_sim.scenario import check_against_cell, load_scenario
 
     scenario = load_scenario(scenario_path)
     check_against_cell(scenario, cell, scenario_path)
     planar = [s for s in planar if s in {c.id for c in cell.sensors}]
-    modes = {s.id: ("planar" if s.id in planar else "dynamic") for s in cell.sensors}
+    modes = {s.id: ("planar" if s.id in planar else "dynamic") for s in cell.sensors} | (mode_names or {})
     obs = Observer(cell, None, sensor_modes=modes, actor_kinds=scenario_actor_kinds(str(scenario_path)))  # type: ignore[arg-type]
     loop = Lockstep(cell, scenario, seed=seed, delays=delays, decimate=decimate, planar=planar, recorder=obs.record)
     end_ns = int(round((scenario.duration_s + 2.0 if duration_s is None else duration_s) * _NS))

@@ -5,19 +5,22 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from deploy.experiments import latency_main
 
 
-def test_the_planar_reach_is_stopped_and_timed_from_the_curtain_in_virtual_time(tmp_path, capsys):
-    assert latency_main(["--lockstep", "--trials", "1", "--modes", "planar", "--out", str(tmp_path), "--json"]) == 0
+@pytest.mark.parametrize("mode", ["planar", "dynamic_strict"])
+def test_a_reach_is_stopped_and_timed_from_the_curtain_in_virtual_time(tmp_path, capsys, mode):
+    assert latency_main(["--lockstep", "--trials", "1", "--modes", mode, "--out", str(tmp_path), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    planar = out["planar"]
-    assert planar["missed"] == 0 and planar["trials"] == 1
-    fc = planar["from_curtain"]
+    run = out[mode]
+    assert run["missed"] == 0 and run["trials"] == 1
+    fc = run["from_curtain"]
     assert fc["trials"] == 1 and fc["no_entry"] == 0
     med = fc["median_ms"]
     # first hit within a frame or two of the entry, then the stop, then the robot at rest
     assert 0 <= med["first_hit"] <= med["detected"] < med["stop_issued"] < med["stopped"]
     assert med["stopped"] - med["stop_issued"] <= 350  # the testbed's 0.28 s stopping time and its report
-    assert 55 <= planar["curtain_hz"] <= 60  # 60 Hz, a sweep every 20th slot
+    assert 55 <= run["curtain_hz"] <= 60  # 60 Hz, a sweep every 20th slot
     assert "delays_ms" in out["lockstep"] and "loop_3m_s" in out["probe"]
