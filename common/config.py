@@ -228,6 +228,8 @@ class SensorConfig(_Strict):
     sweep_step_m: float = Field(0.01, gt=0)
     noise_floor: float = Field(0.05, gt=0, lt=1, description="intensity threshold for a return")
     reference: ReferenceConfig = ReferenceConfig()
+    interleave: StrictBool = Field(False, description="image one curtain per guarded robot, in turn, on the safety slots "
+                                   "(each robot's own grown hull; each robot's frame period is len(guards) x the camera's)")
 
     @field_validator("id")
     @classmethod
@@ -249,6 +251,19 @@ class SensorConfig(_Strict):
     @property
     def frame_period_s(self) -> float:
         return 1.0 / self.fps
+
+    @property
+    def turns(self) -> int:
+        """Safety slots per turn of one guarded robot: len(guards) when interleaved, else 1 (every
+        safety slot images every guarded robot)."""
+        return len(self.guards) if self.interleave else 1
+
+    @property
+    def robot_frame_period_s(self) -> float:
+        """The period of one guarded robot's safety frames as the margins and deadlines count it:
+        the camera's frame period x :attr:`turns` (the schedule's non-safety slots are counted
+        by the arbiter's safety-gap deadline, not here, as without interleaving)."""
+        return self.frame_period_s * self.turns
 
 
 class BoxConfig(_Strict):
@@ -354,6 +369,12 @@ class Cell:
             if s.id == sensor_id:
                 return s
         raise KeyError(f"{self.path}: no sensor {sensor_id!r}; sensors are {[s.id for s in self.doc.sensors]}")
+
+    def with_interleave(self) -> "Cell":
+        """This cell with ``interleave = true`` on every sensor guarding two or more robots (what
+        ``plcsafe bench coverage --interleave`` and ``plcsafe instrument-cell --interleave`` run)."""
+        sensors = [s.model_copy(update=dict(interleave=True)) if len(s.guards) >= 2 else s for s in self.doc.sensors]
+        return Cell(self.path, self.doc.model_copy(update=dict(sensors=sensors)))
 
     def guards_of(self, robot_id: str) -> list[str]:
         """Sensors that guard a robot."""
