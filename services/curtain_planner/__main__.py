@@ -37,7 +37,7 @@ def main(argv: list[str]) -> int:
     sensor_id = args.sensor or (args.id if args.id in sensor_ids else sensor_ids[0])
     if sensor_id not in sensor_ids:
         raise ConfigError(cell.path, "sensors", sensor_id, f"--sensor must name a sensor of the cell, one of {sensor_ids}")
-    from services.curtain_planner.core import CurtainPlanner
+    from services.curtain_planner.core import planners_for
     from common.runtime import run
     from services.curtain_planner.node import NodeOptions, PlannerService
 
@@ -46,7 +46,7 @@ def main(argv: list[str]) -> int:
         overrides["capture_lead_s"] = args.capture_lead_ms / 1000.0
     if args.fixed_margin_m is not None:
         overrides["fixed_margin_m"] = args.fixed_margin_m
-    planner = CurtainPlanner.from_cell(cell, sensor_id, **overrides)
+    planners = planners_for(cell, sensor_id, **overrides)  # one per guarded robot when interleaved
     opts = zenoh_options(args)
     apply_realtime(args.realtime_priority, f"curtain planner of {sensor_id}")
     shutdown = Shutdown()
@@ -55,8 +55,8 @@ def main(argv: list[str]) -> int:
         if args.planar or args.planar_depth_m is not None:
             from services.curtain_planner.planar import FixedPlanar
 
-            planar = FixedPlanar(planner.sensor, args.planar_depth_m)
-        return run(PlannerService(cell, sensor_id, planner, NodeOptions(rate_hz=args.rate_hz, node_id=args.id, planar=planar)), opts, shutdown=shutdown)
+            planar = FixedPlanar(planners[0].sensor, args.planar_depth_m)
+        return run(PlannerService(cell, sensor_id, planners, NodeOptions(rate_hz=args.rate_hz, node_id=args.id, planar=planar)), opts, shutdown=shutdown)
     except ValueError as exc:  # a planar depth the laser cannot reach, a --cfg zenoh refuses, and the like
         raise UsageError(str(exc)) from None
 

@@ -44,6 +44,7 @@ __all__ = [
     "CurtainPlanner",
     "static_fallback_ranges",
     "cell_floor_ranges",
+    "planners_for",
     "to_float32_conservative",
     "curtain_message",
 ]
@@ -241,15 +242,25 @@ class CurtainPlanner:
         self._velocity_index: dict[tuple[str, tuple[str, ...]], np.ndarray] = {}
 
     @classmethod
-    def from_cell(cls, cell: Cell, sensor_id: str, **option_overrides: object) -> "CurtainPlanner":
-        """The planner of one of a cell's sensors, for the robots it guards (in cell order)."""
+    def from_cell(cls, cell: Cell, sensor_id: str, *, robot: str | None = None, **option_overrides: object) -> "CurtainPlanner":
+        """The planner of one of a cell's sensors, for the robots it guards (in cell order), or
+        with ``robot`` for that one alone (the curtain of its turn on an interleaved sensor:
+        :func:`planners_for`).
+
+        Each robot's margin counts the period of *its* safety frames,
+        ``SensorConfig.robot_frame_period_s``: on an interleaved sensor a robot's curtain is
+        imaged on every n-th safety slot (n guarded robots), so its debounce window of K + 1
+        of its own frames, and the motion between them, last n times as long; the capture lead
+        stays half the camera's frame (the curtain is planned for the next frame, whoever's)."""
         cfg = cell.sensor(sensor_id)
+        if robot is not None and robot not in cfg.guards:
+            raise ValueError(f"sensor {sensor_id} does not guard {robot!r}; it guards {list(cfg.guards)}")
         sensor = SensorModel.from_config(cfg)
         models = cell.robot_models
         robots = [
-            GuardedRobot(r.id, models[r.id], r.world_from_base, response_times(cell, r.id, sensor.frame_period_s))
+            GuardedRobot(r.id, models[r.id], r.world_from_base, response_times(cell, r.id, cfg.robot_frame_period_s))
             for r in cell.robots
-            if r.id in cfg.guards
+            if r.id in cfg.guards and (robot is None or r.id == robot)
         ]
         options = PlannerOptions.from_cell(cell, sensor.frame_period_s, **option_overrides)
         return cls(sensor, robots, options, floor_ranges_m=cell_floor_ranges(cell, sensor))
@@ -389,6 +400,18 @@ class CurtainPlanner:
             points_xz=points_out,
             unlit_columns=unlit,
         )
+
+
+def planners_for(cell: Cell, sensor_id: str, **option_overrides: object) -> list[CurtainPlanner]:
+    """Every curtain a sensor images, as its planner: one for the robots it guards, or on an
+    interleaved sensor (``interleave = true``) one per guarded robot (cell order), each holding
+    only that robot's grown hull: the mate arm's hull no longer hides it, and a hit on its
+    curtain is that robot's alone. Each is checked as the sensor's own would be (flagged
+    robots, unlit columns, the sensor inside the hull); the driver images them in turn."""
+    cfg = cell.sensor(sensor_id)
+    if not cfg.interleave:
+        return [CurtainPlanner.from_cell(cell, sensor_id, **option_overrides)]
+    return [CurtainPlanner.from_cell(cell, sensor_id, robot=r.id, **option_overrides) for r in cell.robots if r.id in cfg.guards]
 
 
 def to_float32_conservative(ranges_m: np.ndarray) -> np.ndarray:

@@ -8,6 +8,11 @@ core flags the robot and the arbiter stops it (never a silently old curtain). St
 core's decision, from the joint stamp and the runtime's clock. :class:`PlannerService` is what
 :func:`common.runtime.run` runs.
 
+An interleaved sensor (``interleave = true``) has one planner per guarded robot
+(``core.planners_for``): each tick publishes each robot's curtain on the same key, one message
+each, ``SafetyCurtain.robots`` naming whose it is; the driver keeps the latest of each and
+images them in turn.
+
 Liveliness: ``alive/curtain_planner/<id>`` (the id defaults to the sensor id).
 """
 
@@ -15,6 +20,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 
@@ -44,26 +50,30 @@ class PlannerService(Service):
 
     name = SERVICE
 
-    def __init__(self, cell: Cell, sensor_id: str, planner: CurtainPlanner, options: NodeOptions = NodeOptions()):
-        self.cell, self.keys, self.sensor_id, self.planner, self.options = cell, cell.keys, sensor_id, planner, options
+    def __init__(self, cell: Cell, sensor_id: str, planner: CurtainPlanner | Sequence[CurtainPlanner], options: NodeOptions = NodeOptions()):
+        """``planner``: the sensor's planner, or its planners (``core.planners_for``: one per
+        guarded robot on an interleaved sensor), each planned and published every tick."""
+        self.planners = [planner] if isinstance(planner, CurtainPlanner) else list(planner)
+        self.cell, self.keys, self.sensor_id, self.planner, self.options = cell, cell.keys, sensor_id, self.planners[0], options
         self.node_id = options.node_id or sensor_id
-        self.period_s = 1.0 / (options.rate_hz or planner.sensor.fps)
-        self.latest: dict[str, JointSample | str | None] = {r: None for r in planner.robot_ids}
+        self.period_s = 1.0 / (options.rate_hz or self.planner.sensor.fps)
+        self.robot_ids = tuple(r for p in self.planners for r in p.robot_ids)
+        self.latest: dict[str, JointSample | str | None] = {r: None for r in self.robot_ids}
         self.seq = 0
-        self.robot_of_key = {self.keys.joints(r): r for r in planner.robot_ids}
+        self.robot_of_key = {self.keys.joints(r): r for r in self.robot_ids}
         self._flags = RateLimitedLog(log)
         self.pose_bound = PoseBound.from_cell(cell, sensor_id)
         self.poses_rejected = 0
 
     def inputs(self) -> list[Input | Liveliness]:
-        return [*(Input(self.keys.joints(r), JointState, self._joints_of(r), depth=1, owner=("robot", r)) for r in self.planner.robot_ids),
+        return [*(Input(self.keys.joints(r), JointState, self._joints_of(r), depth=1, owner=("robot", r)) for r in self.robot_ids),
                 Input(self.keys.pose(self.sensor_id), SensorPoseEstimate, self._pose, depth=4)]
 
     def timers(self) -> list[Timer]:
         return [Timer(self._plan, period_s=self.period_s, name="frame")]
 
     def start(self, now_ns: int) -> Outputs:
-        log.info("planning curtains of %s for %s at %.1f Hz on %s", self.sensor_id, ", ".join(self.planner.robot_ids), 1.0 / self.period_s, self.keys.curtain(self.sensor_id))
+        log.info("planning curtains of %s for %s at %.1f Hz on %s", self.sensor_id, ", ".join(self.robot_ids), 1.0 / self.period_s, self.keys.curtain(self.sensor_id))
         return []
 
     def on_invalid(self, inp: Input, key: str, reason: str, now_ns: int) -> Outputs:
@@ -96,18 +106,23 @@ class PlannerService(Service):
         elif verdict.kind in ("fault", "latched"):
             log.error("pose estimate of sweep %d not adopted: %s", msg.sweep_id, verdict.reason)
         elif not np.array_equal(msg.world_from_sensor, self.planner.sensor.world_from_sensor):  # (not the same one re-published)
-            self.planner.adopt_pose(msg.world_from_sensor, cell_floor_ranges(self.cell, self.planner.sensor.with_pose(msg.world_from_sensor)))
+            floor = cell_floor_ranges(self.cell, self.planner.sensor.with_pose(msg.world_from_sensor))
+            for planner in self.planners:
+                planner.adopt_pose(msg.world_from_sensor, floor)
             log.info("planning through the refined pose of sweep %d: %.1f mm / %.3f deg from the cell file's (from %s)",
                      msg.sweep_id, verdict.translation_m * 1e3, verdict.rotation_deg, ", ".join(msg.constraints))
         return []
 
     def _plan(self, now_ns: int) -> Outputs:
-        plan = self.planner.plan(self.latest, now_ns)
-        if self.options.planar is not None:
-            plan = self.options.planar.apply(plan)
-        msg = curtain_message(self.sensor_id, plan, self.seq, self.ctx.now_ns())
-        self.seq += 1
-        return [(self.keys.curtain(self.sensor_id), msg, QoS.SAFETY), lambda t: self._log_flags(plan)]
+        out: Outputs = []
+        for planner in self.planners:
+            plan = planner.plan(self.latest, now_ns)
+            if self.options.planar is not None:
+                plan = self.options.planar.apply(plan)
+            msg = curtain_message(self.sensor_id, plan, self.seq, self.ctx.now_ns())
+            self.seq += 1
+            out += [(self.keys.curtain(self.sensor_id), msg, QoS.SAFETY), lambda t, plan=plan: self._log_flags(plan)]
+        return out
 
     def _log_flags(self, plan: CurtainPlan) -> Outputs:
         """A robot's flag reason when it changes, not every frame (reasons carry ages: compare
