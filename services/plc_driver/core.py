@@ -14,6 +14,14 @@ cell's bound, a latched health fault beyond it; ``common.pose``). A device that 
 back what it recorded (devices/replay.py) also dictates the schedule: its ``recorded_slots()``
 replaces the scheduler.
 
+Interleaved (``SensorConfig.interleave``): the planner sends one curtain per guarded robot
+(``SafetyCurtain.robots == [r]``), the driver keeps the latest of each, and the safety slots
+take the robots' curtains in turn (round robin over the guards, counted in safety slots
+submitted, so a reference or sweep slot never skips a robot's turn). Each rule below then holds
+per robot: the Detection of a slot names its turn's robot (``robots = [r]``, even with no
+curtain), and a robot without a curtain of its own is reported uncovered on its turn with
+``curtain_seq = -1``; a curtain naming anything but one guarded robot is rejected.
+
 Fail closed: a malformed curtain is rejected (the previous one is kept and its age keeps
 growing, so the arbiter stops when it is stale); with no curtain the laser images nothing and
 the Detection carries ``curtain_seq = -1`` and every guarded robot as uncovered; a failed
@@ -115,6 +123,16 @@ class Submitted:
     ranges_m: np.ndarray  # (W,) at the device's resolution, as submitted
     curtain: SafetyCurtain | None = None
     owners: np.ndarray | None = None
+    turn: str = ""  # an interleaved sensor's safety slot: the robot whose curtain it images ('' otherwise)
+
+
+@dataclass(frozen=True)
+class _Loaded:
+    """An accepted curtain at the device's resolution."""
+
+    msg: SafetyCurtain
+    ranges_m: np.ndarray
+    owners: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -167,9 +185,11 @@ class DriverCore:
         self._raw_seq = 0
         self.health = HealthState(laser_on=device.status(start_ns).laser_on)
         self.monitor = ReferenceMonitor(self.config.reference, self.noise_floor)
-        self.curtain: SafetyCurtain | None = None
-        self._curtain_ranges: np.ndarray | None = None
-        self._curtain_owners: np.ndarray | None = None
+        self.curtain: SafetyCurtain | None = None  # the latest curtain accepted (of any turn)
+        # the turns of the safety slots: one per guarded robot when interleaved, else one for all ('')
+        self.turns: tuple[str, ...] = tuple(self.full_config.guards) if self.full_config.interleave else ("",)
+        self._loaded: dict[str, _Loaded] = {}  # per turn, its latest accepted curtain
+        self._safety_slots = 0  # safety slots submitted: whose turn the next one is
         self.curtains_rejected = 0
         self.last_hits = None
         self._ratelog = RateLimitedLog(log)
@@ -201,15 +221,18 @@ class DriverCore:
             reason = f"{msg.ranges_m.shape[0]} columns, expected {w}"
         elif np.any(np.isinf(msg.ranges_m)) or np.any(msg.ranges_m[np.isfinite(msg.ranges_m)] <= 0):
             reason = "ranges must be > 0 or NaN"
-        elif self.curtain is not None and msg.stamp_ns < self.curtain.stamp_ns:
+        elif len(self.turns) > 1 and (len(msg.robots) != 1 or msg.robots[0] not in self.turns):
+            reason = f"for robots {list(msg.robots)}: an interleaved sensor's curtain holds one of {list(self.turns)}"
+        turn = msg.robots[0] if len(self.turns) > 1 and reason is None else ""
+        in_use = self._loaded.get(turn)
+        if reason is None and in_use is not None and msg.stamp_ns < in_use.msg.stamp_ns:
             reason = "older than the curtain in use"
         if reason is not None:
             self.curtains_rejected += 1
             log.warning("rejected curtain seq %d (%d so far): %s", msg.seq, self.curtains_rejected, reason)
             return False
         self.curtain = msg
-        self._curtain_ranges = resample_curtain(self.full_model, self.model, msg.ranges_m)
-        self._curtain_owners = resample_owners(msg.owners, self.model.width)
+        self._loaded[turn] = _Loaded(msg, resample_curtain(self.full_model, self.model, msg.ranges_m), resample_owners(msg.owners, self.model.width))
         return True
 
     def on_static_map(self, msg: StaticMap) -> None:
@@ -253,8 +276,13 @@ class DriverCore:
         Every slot must be submitted, in order, late or not: the schedule advances with each."""
         plan = self.scheduler.next(start_ns)
         if plan.kind == "safety":
-            ranges = self._curtain_ranges if self._curtain_ranges is not None else np.full(self.model.width, np.nan)
-            sub = Submitted(plan, int(start_ns), ranges, self.curtain, self._curtain_owners)
+            turn = self.turns[self._safety_slots % len(self.turns)]
+            self._safety_slots += 1
+            c = self._loaded.get(turn)
+            if c is None:  # no curtain (of this robot's) yet: the laser images nothing, the robot is uncovered
+                sub = Submitted(plan, int(start_ns), np.full(self.model.width, np.nan), turn=turn)
+            else:
+                sub = Submitted(plan, int(start_ns), c.ranges_m, c.msg, c.owners, turn=turn)
         else:
             sub = Submitted(plan, int(start_ns), plan.ranges_m)
         ok = self.device.submit(slot, sub.ranges_m, start_ns, now_ns)
@@ -263,12 +291,14 @@ class DriverCore:
         return ok
 
     def refresh(self, now_ns: int) -> None:
-        """Resubmit the curtain in use to every submitted safety slot that holds an older one
-        and has not begun (the device refuses those that have: they keep what they hold)."""
+        """Resubmit the curtain in use of each submitted safety slot's turn to the slot when it
+        holds an older one and has not begun (the device refuses those that have: they keep
+        what they hold)."""
         for slot, sub in self.pending.items():
-            if sub.slot.kind == "safety" and sub.curtain is not self.curtain and sub.start_ns >= now_ns:
-                if self.device.submit(slot, self._curtain_ranges, sub.start_ns, now_ns):
-                    self.pending[slot] = replace(sub, ranges_m=self._curtain_ranges, curtain=self.curtain, owners=self._curtain_owners)
+            c = self._loaded.get(sub.turn) if sub.slot.kind == "safety" else None
+            if c is not None and sub.curtain is not c.msg and sub.start_ns >= now_ns:
+                if self.device.submit(slot, c.ranges_m, sub.start_ns, now_ns):
+                    self.pending[slot] = replace(sub, ranges_m=c.ranges_m, curtain=c.msg, owners=c.owners)
 
     def receive(self, slot: int, now_ns: int) -> StepOutput:
         """Receive a submitted slot's frame after its exposure and return what to publish.
@@ -352,10 +382,12 @@ class DriverCore:
         if hits.rows.size > MAX_HITS:  # stay far below the Detection size limit: every k-th hit
             keep = slice(None, None, -(-hits.rows.size // MAX_HITS))
             self._ratelog.warning("hit_cap", df.capture_ns, "frame %d: %d hits, publishing every %d-th", self.frame_seq, hits.rows.size, keep.step)
+        # the robots this slot guards: its turn's on an interleaved sensor, else all of them
+        guarded = [sub.turn] if sub.turn else list(self.full_config.guards)
         if c is None:
-            robots: list[str] = []
+            robots: list[str] = [sub.turn] if sub.turn else []
             owners = np.zeros(0, dtype=np.int16)
-            uncovered = list(self.full_config.guards)
+            uncovered = list(guarded)
             seq, age = -1, df.capture_ns
             hits_owners = np.full(hits.rows[keep].size, -1, dtype=np.int16)
         else:
@@ -372,7 +404,7 @@ class DriverCore:
                     uncovered.append(robots[o])
             seq, age = c.seq, max(0, df.capture_ns - c.stamp_ns)
         if df.missed is not None:  # the slot guarded no one
-            uncovered += [r for r in self.full_config.guards if r not in uncovered]
+            uncovered += [r for r in guarded if r not in uncovered]
         self._det_seq += 1
         return Detection(
             stamp_ns=df.capture_ns, seq=self._det_seq, sensor=self.sensor_id, device=self.device.kind, frame_seq=self.frame_seq,
