@@ -646,7 +646,7 @@ def _threatened_numpy(arb, sensor_id, det, now_ns):
         if arb._fresh_q(robot, now_ns) is None:
             mask = own | (owner_names == "")
         else:
-            margin = sensor.margin_m if sensor.margin_m is not None else robot.default_margin_m[sensor.id]
+            margin = sensor.margin_m.get(robot_id, robot.default_margin_m[sensor.id])
             reach = margin + half_thickness + arb.safety.position_uncertainty_m + arb.mapping_tolerance_m + robot.model.sampling_error_m
             y_min, y_max, planes = arb._footprint(robot, sensor)
             in_band = (y >= y_min - reach) & (y <= y_max + reach)

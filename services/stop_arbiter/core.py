@@ -13,7 +13,17 @@ robot, the sensor's driver and planner are alive, the robot's joints are fresh a
 no message on one of its safety keys failed to decode, and no debounced intrusion is active.
 In a cell that does not declare itself simulated, only a hardware device vouches: a sensor
 whose Detection or Health names a simulated (or replayed) device holds its robots stopped.
-Each failed condition is a *cause*; a robot with any cause is stopped. At start-up every
+Each failed condition is a *cause*; a robot with any cause is stopped.
+
+An interleaved sensor (``SensorConfig.interleave``, n guarded robots) images one robot's curtain
+per safety slot, in turn: its frame vouches for, and threatens, only the robot its curtain was
+planned for (``Detection.robots``, exactly one guarded robot; anything else is a malformed
+message: counted, logged, and a ``decode_error`` stop of the sensor's robots). Robot r's
+debounce and clear-frame runs on the sensor advance on r's frames only (a frame of the mate's
+curtain is neither a hit nor a clear frame for r), its safety-frame deadline and its default
+margin count r's frame period (n camera frames; ``safety_gap_frames(schedule, n)``), and the
+curtain's reported margin is r's. A missed slot still resets every guard's clear run and carries
+every guard's hit run on (it vouches for no one, whoever's turn it was). At start-up every
 input is missing, so every robot starts stopped; under manual-reset policy a (re)started
 arbiter additionally waits for an accepted reset (restart interlock).
 
@@ -103,13 +113,16 @@ def default_margin_m(cell: Cell, robot_id: str, frame_period_s: float) -> float:
     return stationary_margin_m(cell, robot_id, frame_period_s)
 
 
-def safety_gap_frames(schedule: Iterable[str]) -> int:
-    """Longest interval between safety frames, in frames, of a cyclic schedule, plus one for
-    the reference check the driver inserts once per period."""
-    kinds = list(schedule)
+def safety_gap_frames(schedule: Iterable[str], turns: int = 1) -> int:
+    """Longest interval between one robot's safety frames, in frames, of a cyclic schedule whose
+    safety slots take ``turns`` robots' curtains in turn (1: every safety slot is every robot's),
+    plus one for the reference check the driver inserts once per period (it delays one safety
+    frame by one frame and takes no turn)."""
+    kinds = list(schedule) * turns  # after this many cycles the turns repeat
     n = len(kinds)
     idx = [i for i, k in enumerate(kinds) if k == "safety"]
-    gaps = [((idx[(j + 1) % len(idx)] - i - 1) % n) + 1 for j, i in enumerate(idx)]
+    m = len(idx)
+    gaps = [((idx[(j + turns) % m] - i - 1) % n) + 1 for j, i in enumerate(idx)]
     return max(gaps) + 1
 
 
@@ -182,11 +195,12 @@ class _Sensor:
     deadline_ns: int
     safety_deadline_ns: int
     keys: dict[str, str]  # detections/health/curtain -> key
+    turns: int = 1  # safety slots per turn of one robot (len(guards) when interleaved)
     last_detection_ns: Optional[int] = None
     last_capture_ns: int = -1
-    last_safety_ns: Optional[int] = None
+    last_safety_ns: dict[str, int] = field(default_factory=dict)  # per guarded robot, its last safety frame
     missed: int = 0  # Detections of slots the sensor did not image
-    margin_m: Optional[float] = None
+    margin_m: dict[str, float] = field(default_factory=dict)  # per guarded robot, the latest curtain's margin
     alive: dict[str, bool] = field(default_factory=lambda: {s: False for s in WATCHED_SERVICES})
     rot_t: np.ndarray = field(init=False)  # world point @ rot_t + trans = point in the sensor frame
     trans: np.ndarray = field(init=False)
@@ -284,6 +298,7 @@ class Arbiter:
         self._ratelog = RateLimitedLog(log)  # the out-of-order and unmapped-hit lines, every 5 s at most
         self.unmapped_hits = 0  # hits that threatened no guarded robot (far from every robot)
         self.out_of_order = 0  # detections / joints not newer than their predecessor, ignored
+        self.malformed = 0  # interleaved sensors' detections / curtains naming the wrong robots
 
         s = self.safety
         self.sensors: dict[str, _Sensor] = {}
@@ -294,8 +309,9 @@ class Arbiter:
                 guards=tuple(cfg.guards),
                 model=SensorModel.from_config(cfg),
                 frame_period_s=period,
+                turns=cfg.turns,
                 deadline_ns=int(s.detection_deadline_frames * period * 1e9),
-                safety_deadline_ns=int(s.detection_deadline_frames * safety_gap_frames(cfg.schedule) * period * 1e9),
+                safety_deadline_ns=int(s.detection_deadline_frames * safety_gap_frames(cfg.schedule, cfg.turns) * period * 1e9),
                 keys={"detections": self.keys.detections(cfg.id), "health": self.keys.health(cfg.id), "curtain": self.keys.curtain(cfg.id)},
             )
         models = cell.robot_models
@@ -319,7 +335,7 @@ class Arbiter:
                 chain=chains[id(models[rc.id].pin_model)],
                 world_from_base=rc.world_from_base,
                 joints_key=self.keys.joints(rc.id),
-                default_margin_m={g: default_margin_m(cell, rc.id, self.sensors[g].frame_period_s) for g in guards},
+                default_margin_m={g: default_margin_m(cell, rc.id, cell.sensor(g).robot_frame_period_s) for g in guards},
                 withdrawn_ns=now_ns,
                 needs_reset=cell.resume_policy(rc.id) == "manual",
                 runs={g: _Run() for g in guards},
@@ -422,6 +438,9 @@ class Arbiter:
         if sensor is None:
             log.warning("detection from unknown sensor %r ignored", det.sensor)
             return Actions()
+        wrong = self._wrong_robots(sensor, list(det.robots), list(det.uncovered_robots))
+        if wrong:
+            return self._malformed(sensor, "detections", f"detection frame {det.frame_seq} {wrong}", now_ns)
         if det.capture_ns <= sensor.last_capture_ns:
             # A replayed, duplicated or reordered frame vouches for nothing: it neither
             # refreshes the deadline nor counts, so a sensor sending only those goes stale.
@@ -445,11 +464,12 @@ class Arbiter:
             else:
                 self._set(robot, StopCause.HEALTH_FAULT, sensor.id, "detection reports the sensor unhealthy", now_ns, source="detection")
         if det.kind == "safety":
-            sensor.last_safety_ns = now_ns
             age_s = det.curtain_age_ns / 1e9
             stale = det.curtain_seq < 0 or age_s > self.safety.curtain_max_age_s
             threatened = self.threatened(sensor.id, det, now_ns)
-            for robot in robots:
+            # whom the frame vouches for: every guard, or on an interleaved sensor its turn's robot
+            for robot in robots if sensor.turns == 1 else [self.robots[det.robots[0]]]:
+                sensor.last_safety_ns[robot.id] = now_ns
                 self._clear(robot, StopCause.NO_SAFETY_FRAMES, sensor.id)
                 if stale:
                     detail = "frame imaged no curtain" if det.curtain_seq < 0 else f"curtain {age_s * 1e3:.0f} ms old > {self.safety.curtain_max_age_s * 1e3:.0f} ms"
@@ -461,6 +481,29 @@ class Arbiter:
                 else:
                     self._clear(robot, StopCause.UNCOVERED, sensor.id)
                 self._count(robot, sensor.id, det, threatened.get(robot.id), now_ns)
+        return self._evaluate(robots, now_ns)
+
+    @staticmethod
+    def _wrong_robots(sensor: _Sensor, robots: list[str], uncovered: list[str]) -> str:
+        """Why an interleaved sensor's message names the wrong robots ('' when it names one
+        robot the sensor guards, and nothing else); '' for every other sensor."""
+        if sensor.turns == 1:
+            return ""
+        if len(robots) != 1 or robots[0] not in sensor.guards:
+            return f"names robots {robots}: a frame of interleaved sensor {sensor.id} is of one of {list(sensor.guards)}"
+        if any(r != robots[0] for r in uncovered):
+            return f"of {robots[0]} reports {uncovered} uncovered"
+        return ""
+
+    def _malformed(self, sensor: _Sensor, key: str, reason: str, now_ns: int) -> Actions:
+        """A message of an interleaved sensor naming the wrong robots: counted, logged, dropped,
+        and a decode_error stop of every robot the sensor guards (cleared by the next good
+        message on that key, as an undecodable one)."""
+        self.malformed += 1
+        self._ratelog.warning("malformed", now_ns, "%s: %s; dropped, its robots stopped (%d so far)", sensor.id, reason, self.malformed)
+        robots = [self.robots[r] for r in sensor.guards]
+        for robot in robots:
+            self._set(robot, StopCause.DECODE_ERROR, sensor.id, f"malformed message on {sensor.keys[key]}: {reason}", now_ns, source=sensor.keys[key])
         return self._evaluate(robots, now_ns)
 
     def _missed(self, sensor: _Sensor, det: Detection, now_ns: int) -> Actions:
@@ -505,9 +548,13 @@ class Arbiter:
         if sensor is None:
             log.warning("curtain of unknown sensor %r ignored", curtain.sensor)
             return Actions()
-        sensor.margin_m = float(curtain.margin_m)
-        robots = [self.robots[r] for r in sensor.guards]
+        wrong = self._wrong_robots(sensor, list(curtain.robots), list(curtain.flagged_robots))
+        if wrong:
+            return self._malformed(sensor, "curtain", f"curtain seq {curtain.seq} {wrong}", now_ns)
+        # whose curtain it is: every guard's, or on an interleaved sensor its one robot's
+        robots = [self.robots[r] for r in (sensor.guards if sensor.turns == 1 else curtain.robots)]
         for robot in robots:
+            sensor.margin_m[robot.id] = float(curtain.margin_m)
             self._clear(robot, StopCause.DECODE_ERROR, sensor.id, sensor.keys["curtain"])
             if robot.id in curtain.flagged_robots:
                 self._set(robot, StopCause.CURTAIN_FLAGGED, sensor.id, "planner flagged the robot: no curtain", now_ns)
@@ -677,9 +724,9 @@ class Arbiter:
         """Check every deadline (detections, safety frames, joints) and pending resumes."""
         for sensor in self.sensors.values():
             late = self._late(sensor.last_detection_ns, sensor.deadline_ns, now_ns)
-            late_safety = self._late(sensor.last_safety_ns, sensor.safety_deadline_ns, now_ns)
             for robot_id in sensor.guards:
                 robot = self.robots[robot_id]
+                late_safety = self._late(sensor.last_safety_ns.get(robot_id), sensor.safety_deadline_ns, now_ns)
                 if late is not None:
                     self._set(robot, StopCause.STALE_DETECTIONS, sensor.id, late + (f" ({sensor.missed} slots missed so far)" if sensor.missed else ""), now_ns)
                 if late_safety is not None:
@@ -774,13 +821,15 @@ class Arbiter:
             if self._fresh_q(robot, now_ns) is None:
                 continue
             fresh[r] = True
-            margin = sensor.margin_m if sensor.margin_m is not None else robot.default_margin_m[sensor.id]
+            margin = sensor.margin_m.get(robot_id, robot.default_margin_m[sensor.id])
             reach[r] = margin + slack + robot.model.sampling_error_m
             y_min[r], y_max[r], planes[r] = self._footprint(robot, sensor)
         masks = np.empty((n, k), dtype=np.bool_)
         model = sensor.model
         hit_threats(det.points_world, sensor.rot_t, sensor.trans, model.divergence_rad, model.baseline_m,
                     det.owners, own_index, fresh, reach, y_min, y_max, planes, masks)
+        if sensor.turns > 1:  # interleaved: the frame's curtain was planned for its robot alone
+            masks[[robot_id not in det.robots for robot_id in guards]] = False
         out = {robot_id: masks[r] for r, robot_id in enumerate(guards) if masks[r].any()}
         any_mask = masks.any(axis=0)
         unmapped = int(k - any_mask.sum())
