@@ -27,7 +27,6 @@ from typing import Any
 import numpy as np
 
 from common.config import Cell, load_cell
-from deploy.instrument.cellplace import interleaved_cell
 from lab.approaches import KINDS, Approach, make_approaches, run_approach
 from lab.lockstep import Delays
 
@@ -66,7 +65,7 @@ def _sub_cell(cell_path: str, variant: str, robot: str, interleave: bool = False
     key = (cell_path, variant, robot, interleave)
     if key not in _CELLS:
         base = load_cell(cell_path)
-        base = interleaved_cell(base) if interleave else base
+        base = base.with_interleave() if interleave else base
         full = paper_cell(base) if variant == "paper_config" else base
         keep = set(sensors_for(base, robot))
         _CELLS[key] = Cell(full.path, full.doc.model_copy(update=dict(sensors=[s for s in full.doc.sensors if s.id in keep])))
@@ -193,7 +192,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--decimate", type=int, default=2, help="simulated image decimation (default 2, as the demo: 320 x 256; at 4 the hand is lost)")
     ap.add_argument("--no-paper", action="store_true", help="skip the paper_config row")
-    ap.add_argument("--interleave", action="store_true", help="interleave each sensor's frames between its robots: one curtain per robot (interleaved_cell)")
+    ap.add_argument("--interleave", action="store_true", help="interleave = true on every sensor guarding two or more robots: its safety slots image one curtain per robot, in turn")
     ap.add_argument("--delay", action="append", default=[], metavar="NAME=MEDIAN/P99", help="override a modelled delay (see plcsafe lockstep --help)")
     ap.add_argument("--out", default="runs/bench-coverage", help="directory for coverage_polar.png and approaches.jsonl")
     ap.add_argument("--from-records", default=None, metavar="JSONL", help="summarise and plot an earlier run's approaches.jsonl instead of running")
@@ -219,7 +218,7 @@ def main(argv: list[str]) -> int:
         records = [_run_one(j) for j in jobs]
     elapsed = time.monotonic() - t0
     robots = [r.id for r in cell.robots]
-    ours = interleaved_cell(cell) if args.interleave else cell
+    ours = cell.with_interleave() if args.interleave else cell
     results = {v: summarise([r for r in records if r["variant"] == v], robots, [s.id for s in (paper_cell(ours) if v == "paper_config" else ours).sensors]) for v in variants}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

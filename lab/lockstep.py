@@ -18,9 +18,12 @@ Who does what, as the processes do it:
   gets it); a permit reaching it is handed to ``SimCore.on_permit`` at its arrival time, and a
   robot comes to rest along its path within its stopping time (0.28 s in the testbed);
 - each planner plans at its sensor's frame rate (ticks half a frame after the camera's slot
-  boundaries) from the joints that had arrived, and its curtain leaves ``planning`` later;
+  boundaries) from the joints that had arrived, and its curtain leaves ``planning`` later; an
+  interleaved sensor's planner node plans one curtain per guarded robot each tick
+  (``planners_for``), each sent as its own message, one ``planning`` after the other;
 - each driver submits slot ``[S, S + P)`` at ``S`` with the curtain that had arrived by then
-  (the driver node's rule: the latest curtain before the exposure begins) and receives it at
+  (the driver node's rule: the latest curtain before the exposure begins; interleaved, the
+  latest of the slot's turn's robot, ``DriverCore``'s own round robin) and receives it at
   ``S + P`` from a ``SimDevice`` that holds the simulator's world at the slot's start and end
   (the device is the physical world: it sees the true scene, not a message); its Detection
   leaves ``frame_work`` after the slot's end;
@@ -56,7 +59,7 @@ from common.messages import (
 )
 from common.sensor import SensorModel
 from common.signing import SigningKey
-from services.curtain_planner.core import CurtainPlanner, JointSample
+from services.curtain_planner.core import CurtainPlanner, JointSample, planners_for
 from services.curtain_planner.node import curtain_message
 from services.curtain_planner.planar import FixedPlanar
 from services.plc_driver.core import DriverCore
@@ -140,7 +143,7 @@ class _SensorLoop:
     """One sensor's planner and driver with the state their nodes keep."""
 
     id: str
-    planner: CurtainPlanner
+    planners: list[CurtainPlanner]  # one, or one per guarded robot (interleaved)
     driver: DriverCore
     device: SimDevice
     period_ns: int
@@ -200,11 +203,11 @@ class Lockstep:
         for k, cfg in enumerate(cell.sensors):
             model = SensorModel.from_config(cfg)
             device = SimDevice(model, cell, seed=self.seed * 101 + k, decimate=decimate)
-            planner = CurtainPlanner.from_cell(cell, cfg.id)
+            planners = planners_for(cell, cfg.id)
             loop = _SensorLoop(
-                cfg.id, planner, DriverCore(cell, cfg.id, device, seed=self.seed, start_ns=0), device,
-                int(round(_NS / cfg.fps)), FixedPlanar(planner.sensor) if cfg.id in planar else None,
-                latest={r: None for r in planner.robot_ids},
+                cfg.id, planners, DriverCore(cell, cfg.id, device, seed=self.seed, start_ns=0), device,
+                int(round(_NS / cfg.fps)), FixedPlanar(planners[0].sensor) if cfg.id in planar else None,
+                latest={r: None for p in planners for r in p.robot_ids},
             )
             self.sensors[cfg.id] = loop
         self.t_ns = 0
@@ -340,19 +343,22 @@ class Lockstep:
             sensor.latest[msg.robot] = JointSample(tuple(msg.names), msg.position, msg.velocity, msg.stamp_ns)
 
     def _plan(self, sensor: _SensorLoop) -> None:
-        plan = sensor.planner.plan(sensor.latest, self.t_ns)
-        if sensor.planar is not None:
-            plan = sensor.planar.apply(plan)
-        for rid, m in zip(plan.robots, plan.margins):
-            if m is not None:
-                sensor.margins_m[rid] = m.total_m
-        work = self._delay("planning")
-        plan.plan_ns = work  # the modelled planning time, not this machine's
-        msg = curtain_message(sensor.id, plan, sensor.curtain_seq, self.t_ns + work)
-        sensor.curtain_seq += 1
-        self._record(msg, self.t_ns + work)
-        self._send(msg, f"curtain/{sensor.id}>driver", lambda m, t: sensor.arrived.append((t, m)) if isinstance(m, SafetyCurtain) else None, work)
-        self._send(msg, f"curtain/{sensor.id}>arbiter", self._arbiter_in, work)
+        work = 0
+        for planner in sensor.planners:  # the node plans them one after the other in one tick
+            plan = planner.plan(sensor.latest, self.t_ns)
+            if sensor.planar is not None:
+                plan = sensor.planar.apply(plan)
+            for rid, m in zip(plan.robots, plan.margins):
+                if m is not None:
+                    sensor.margins_m[rid] = m.total_m
+            step = self._delay("planning")
+            work += step
+            plan.plan_ns = step  # the modelled planning time, not this machine's
+            msg = curtain_message(sensor.id, plan, sensor.curtain_seq, self.t_ns + work)
+            sensor.curtain_seq += 1
+            self._record(msg, self.t_ns + work)
+            self._send(msg, f"curtain/{sensor.id}>driver", lambda m, t: sensor.arrived.append((t, m)) if isinstance(m, SafetyCurtain) else None, work)
+            self._send(msg, f"curtain/{sensor.id}>arbiter", self._arbiter_in, work)
 
     def _slot_boundary(self, sensor: _SensorLoop) -> None:
         """A slot boundary: the world of this instant to the device, the slot that ended

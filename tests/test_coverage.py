@@ -11,7 +11,7 @@ import pytest
 
 from common.config import load_cell
 from lab.approaches import REACH_HEIGHTS_M, REACH_START_M, Approach, iso13855_speed_mps, make_approaches, run_approach
-from lab.coverage import interleaved_cell, main, paper_cell, sector_of, sensors_for, summarise, tally, _sub_cell
+from lab.coverage import main, paper_cell, sector_of, sensors_for, summarise, tally, _sub_cell
 from services.testbed_sim.core import protective_distance_m
 from services.testbed_sim.scenario import _clear_of_boxes
 
@@ -100,17 +100,17 @@ def _assert_program_in_view(cell, sensors):
             assert not plan.flagged and not owned[0] and not owned[-1] and not owned[a:b].any(), (sid, t)
 
 
-def test_interleaving_gives_each_robot_its_own_curtain_at_its_share_of_the_frames():
-    cell = interleaved_cell(load_cell("testbed-4plc-placed"))
-    assert [s.id for s in cell.sensors][:2] == ["plc-blue.gp4-a1", "plc-blue.gp4-a2"] and len(cell.sensors) == 8
-    src = load_cell("testbed-4plc-placed").sensor("plc-blue")
-    for s in cell.sensors[:2]:
-        assert len(s.guards) == 1 and s.fps == src.fps / 2 and s.xyz_m == src.xyz_m and s.rpy_deg == src.rpy_deg
-    assert sensors_for(cell, "gp4-b1") == ["plc-red.gp4-b1", "plc-red.gp4-b2", "plc-red-2.gp4-b1", "plc-red-2.gp4-b2"]
-    from services.curtain_planner.core import CurtainPlanner
+def test_interleave_sets_the_flag_on_every_sensor_guarding_a_pair_and_keeps_the_sensors():
+    src = load_cell("testbed-4plc-placed")
+    cell = src.with_interleave()
+    assert [s.id for s in cell.sensors] == [s.id for s in src.sensors]
+    assert all(s.interleave and s.turns == 2 and s.robot_frame_period_s == 2 * s.frame_period_s for s in cell.sensors)
+    assert not any(s.interleave for s in src.sensors)
+    assert sensors_for(cell, "gp4-b1") == ["plc-red", "plc-red-2"]
+    from services.curtain_planner.core import planners_for
 
-    assert CurtainPlanner.from_cell(cell, "plc-red.gp4-b2").robot_ids == ("gp4-b2",)
-    assert _sub_cell(str(load_cell("testbed-4plc-placed").path), "ours", "gp4-a1", True).sensors[0].id == "plc-blue.gp4-a1"
+    assert [p.robot_ids for p in planners_for(cell, "plc-red")] == [("gp4-b1",), ("gp4-b2",)]
+    assert all(s.interleave for s in _sub_cell(str(src.path), "ours", "gp4-a1", True).sensors)
 
 
 def test_the_summary_counts_judged_approaches_only():

@@ -50,7 +50,7 @@ from scipy.spatial import ConvexHull
 from common.config import Cell, SensorConfig, load_cell
 from common.safety import curtain_half_thickness_m
 from deploy.calibrate.cellfile import rpy_deg_from_matrix
-from services.curtain_planner.core import CurtainPlan, CurtainPlanner, JointSample
+from services.curtain_planner.core import CurtainPlan, JointSample, planners_for
 from services.stop_arbiter.core import DEFAULT_MAPPING_TOLERANCE_M
 from services.testbed_sim.core import build_trajectory, protective_distance_m
 
@@ -140,23 +140,28 @@ class Workstation:
             kz.append(int(inside[0]))
         return Rays(robot, np.array(pts), np.array(phase), np.array(kz))
 
-    def plans(self, cell: Cell, sensor_id: str, *, check: bool = True) -> list[CurtainPlan] | None:
-        """The sensor's plan at every program instant, or (with ``check``) None when the program
-        does not fit its image (a pair's column near the image edge or the reference sheet, or
-        flagged)."""
-        planner = CurtainPlanner.from_cell(cell, sensor_id)
+    def plans(self, cell: Cell, sensor_id: str, *, check: bool = True) -> list[dict[str, CurtainPlan]] | None:
+        """At every program instant, per robot the sensor guards, the plan of the curtain that
+        holds it (the sensor's one curtain, or on an interleaved sensor the robot's own:
+        ``planners_for``, as the planner service plans them); or (with ``check``) None when the
+        program does not fit its image (a pair's column near the image edge or the reference
+        sheet, or flagged)."""
+        planners = planners_for(cell, sensor_id)
         a, b = cell.sensor(sensor_id).reference.columns
         out = []
         for j in self.joints:
-            plan = planner.plan(j, 0, target_capture_ns=0)
-            owned = plan.owners >= 0
-            g = EDGE_GUARD_COLUMNS
-            if check and (plan.flagged or owned[:g].any() or owned[-g:].any() or owned[max(0, a - g):b + g].any() or not owned.any()):
-                return None
-            out.append(plan)
+            by_robot = {}
+            for planner in planners:
+                plan = planner.plan(j, 0, target_capture_ns=0)
+                owned = plan.owners >= 0
+                g = EDGE_GUARD_COLUMNS
+                if check and (plan.flagged or owned[:g].any() or owned[-g:].any() or owned[max(0, a - g):b + g].any() or not owned.any()):
+                    return None
+                by_robot.update({r: plan for r in plan.robots})
+            out.append(by_robot)
         return out
 
-    def seen(self, cfg: SensorConfig, plans: list[CurtainPlan], *, mapping: str = "prism") -> list[np.ndarray]:
+    def seen(self, cfg: SensorConfig, plans: list[dict[str, CurtainPlan]], *, mapping: str = "prism") -> list[np.ndarray]:
         """Per robot, (n,) bool: the boundary point of each ray seen first by this sensor (none
         of a robot it does not guard). ``mapping``: a hit maps to the robot by the arbiter's
         prism distance (``prism``) or by its distance to the 3D convex hull of the robot's
@@ -174,7 +179,7 @@ class Workstation:
                 continue
             for p in np.unique(rays.phase):
                 idx = np.flatnonzero(rays.phase == p)
-                plan = plans[p]
+                plan = plans[p][rays.robot]
                 world = rays.points[idx]
                 s = world @ sfw[:3, :3].T + sfw[:3, 3]
                 zc = s[..., 2]
@@ -231,19 +236,6 @@ class Workstation:
             if lo <= hi and hi > 0 and lo < length - 1e-3:
                 return True
         return False
-
-
-def interleaved_cell(cell: Cell) -> Cell:
-    """The cell with each sensor's frames interleaved between the robots it guards: one curtain
-    per robot, that robot's own grown hull (so another robot's hull in front of it no longer
-    hides it), planned and mapped for that robot alone. Modelled as one virtual sensor per
-    guarded robot at the same pose with ``fps / n`` (its share of the device's frames: the
-    margins grow with the longer frame period), guarding that robot only, id ``SENSOR.ROBOT``."""
-    sensors = []
-    for s in cell.doc.sensors:
-        n = len(s.guards)
-        sensors += [s] if n < 2 else [s.model_copy(update=dict(id=f"{s.id}.{r}", guards=[r], fps=s.fps / n)) for r in s.guards]
-    return Cell(cell.path, cell.doc.model_copy(update=dict(sensors=sensors)))
 
 
 @dataclass
@@ -358,7 +350,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--out", default=None, help="write the proposal into this cell file (a copy of --cell)")
     ap.add_argument("--name", default=None, help="the new cell's name (default: the file's stem)")
     ap.add_argument("--current", action="store_true", help="only score the cell's own sensors and exit")
-    ap.add_argument("--interleave", action="store_true", help="with --current: each sensor's frames interleaved between its robots (interleaved_cell)")
+    ap.add_argument("--interleave", action="store_true", help="with --current: interleave = true on every sensor guarding two or more robots (one curtain per robot, in turn)")
     ap.add_argument("--mapping", choices=MAPPINGS, default="prism", help="with --current: how a hit maps to a robot (default: the arbiter's prism)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
@@ -367,7 +359,7 @@ def main(argv: list[str]) -> int:
     if (args.interleave or args.mapping != "prism") and not args.current:
         ap.error("--interleave and --mapping score a cell's own sensors: give --current")
     cell = load_cell(args.cell)
-    scored = interleaved_cell(cell) if args.interleave else cell
+    scored = cell.with_interleave() if args.interleave else cell
     t0 = time.monotonic()
     report: dict[str, Any] = {"cell": str(cell.path), "per_workstation": args.per_workstation, "rays_per_robot": args.rays, "seed": args.seed,
                               "interleave": args.interleave, "mapping": args.mapping}
