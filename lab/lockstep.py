@@ -471,6 +471,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--seed", type=int, default=None, help="override the scenario's seed (also seeds the image noise and the delays)")
     ap.add_argument("--decimate", type=int, default=2, help="simulated image decimation (default 2, as the demo; 1 = full resolution)")
     ap.add_argument("--planar", action="append", default=[], metavar="SENSOR", help="this sensor images fixed planar curtains (repeatable)")
+    ap.add_argument("--interleave", action="store_true", help="interleave = true on every sensor guarding two or more robots (one curtain per robot, in turn)")
     ap.add_argument("--delay", action="append", default=[], metavar="NAME=MEDIAN/P99",
                     help=f"override a modelled delay in ms ({', '.join(Delays.__dataclass_fields__)}); e.g. transport=0.5/3")
     ap.add_argument("--duration-s", type=float, default=None, help="virtual seconds to run (default: the scenario's duration + 2 s)")
@@ -479,6 +480,7 @@ def main(argv: list[str]) -> int:
     args = ap.parse_args(argv)
     try:
         cell = load_cell(args.cell)
+        cell = cell.with_interleave() if args.interleave else cell
         scenario = resolve_scenario(args.scenario)
         delays = Delays().with_overrides(args.delay)
     except (ConfigError, ValueError) as exc:
