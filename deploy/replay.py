@@ -48,7 +48,7 @@ from common.config import load_cell
 from common.sensor import SensorModel, pixels_above
 from common.signing import SigningKey, sign_permit
 from deploy.observe import actor_kinds, attributed
-from services.curtain_planner.core import CurtainPlanner, JointSample, curtain_message
+from services.curtain_planner.core import JointSample, curtain_message, planners_for
 from services.plc_driver.core import DriverCore
 from services.plc_driver.devices.sim import SimDevice
 from services.testbed_sim.core import SimCore
@@ -87,7 +87,7 @@ def replay(cell_path: str | Path, scenario_text: str, sensor: str, *, decimate: 
     device = SimDevice(full, cell, seed=seed, decimate=decimate)
     clean = SimDevice(full, cell, seed=seed, decimate=decimate, noise_sigma=0.0, ambient=0.0)
     driver = DriverCore(cell, sensor, device, seed=seed, start_ns=0)
-    planner = CurtainPlanner.from_cell(cell, sensor)
+    planners = planners_for(cell, sensor)  # one per guarded robot on an interleaved sensor
     key = SigningKey.generate()  # the replay's own arbiter key: its robots trust only it
     core = SimCore(cell, scenario, start_ns=0, trusted=key.keyring())
     permit_seq = itertools.count(1)
@@ -113,8 +113,8 @@ def replay(cell_path: str | Path, scenario_text: str, sensor: str, *, decimate: 
         for rid in cfg.guards:
             j = core.joint_state(rid, seq)
             joints[rid] = JointSample(tuple(j.names), np.asarray(j.position), np.asarray(j.velocity), t)
-        plan = planner.plan(joints, t, target_capture_ns=t + half_ns)
-        driver.on_curtain(curtain_message(sensor, plan, seq, t))
+        for planner in planners:
+            driver.on_curtain(curtain_message(sensor, planner.plan(joints, t, target_capture_ns=t + half_ns), seq, t))
         mid = world_at(t + half_ns)
         last = world_at(t + period_ns)
         for w in (mid, last):
