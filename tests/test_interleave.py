@@ -127,6 +127,19 @@ def test_the_driver_alternates_the_curtains_and_reports_a_robot_without_one_unco
     assert core.on_curtain(_curtain(model, A1, 6, t - 1))  # (not older than A1's)
 
 
+def test_a_sensor_guarding_one_robot_is_unchanged_by_the_flag():
+    base = base_cell()
+    sensors = [s.model_copy(update=dict(guards=[A1], interleave=True)) if s.id == SENSOR else s for s in base.doc.sensors]
+    cell = Cell(base.path, base.doc.model_copy(update=dict(sensors=sensors)))
+    cell.__dict__["robot_models"] = base.robot_models
+    assert cell.sensor(SENSOR).turns == 1 and [p.robot_ids for p in planners_for(cell, SENSOR)] == [(A1,)]
+    model = SensorModel.from_config(cell.sensor(SENSOR))
+    core = DriverCore(cell, SENSOR, SimDevice(model, cell, seed=3, decimate=4), seed=1)
+    assert core.on_curtain(_curtain(model, A1, 1, 0))
+    dets = [out.detection for i in range(8) if (out := core.step(i * core.period_ns)).detection is not None]
+    assert dets and all(d.robots == [A1] and d.curtain_seq == 1 for d in dets)
+
+
 # --------------------------------------------------------------------------- arbiter
 
 

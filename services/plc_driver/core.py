@@ -187,7 +187,7 @@ class DriverCore:
         self.monitor = ReferenceMonitor(self.config.reference, self.noise_floor)
         self.curtain: SafetyCurtain | None = None  # the latest curtain accepted (of any turn)
         # the turns of the safety slots: one per guarded robot when interleaved, else one for all ('')
-        self.turns: tuple[str, ...] = tuple(self.full_config.guards) if self.full_config.interleave else ("",)
+        self.turns: tuple[str, ...] = tuple(self.full_config.guards) if self.full_config.turns > 1 else ("",)
         self._loaded: dict[str, _Loaded] = {}  # per turn, its latest accepted curtain
         self._safety_slots = 0  # safety slots submitted: whose turn the next one is
         self.curtains_rejected = 0

@@ -438,7 +438,7 @@ class Arbiter:
         if sensor is None:
             log.warning("detection from unknown sensor %r ignored", det.sensor)
             return Actions()
-        wrong = self._wrong_robots(sensor, list(det.robots), list(det.uncovered_robots))
+        wrong = self._wrong_robots(sensor, list(det.robots), list(det.uncovered_robots), "uncovered")
         if wrong:
             return self._malformed(sensor, "detections", f"detection frame {det.frame_seq} {wrong}", now_ns)
         if det.capture_ns <= sensor.last_capture_ns:
@@ -484,15 +484,15 @@ class Arbiter:
         return self._evaluate(robots, now_ns)
 
     @staticmethod
-    def _wrong_robots(sensor: _Sensor, robots: list[str], uncovered: list[str]) -> str:
+    def _wrong_robots(sensor: _Sensor, robots: list[str], listed: list[str], what: str) -> str:
         """Why an interleaved sensor's message names the wrong robots ('' when it names one
-        robot the sensor guards, and nothing else); '' for every other sensor."""
+        robot the sensor guards, and lists no other as ``what``); '' for every other sensor."""
         if sensor.turns == 1:
             return ""
         if len(robots) != 1 or robots[0] not in sensor.guards:
-            return f"names robots {robots}: a frame of interleaved sensor {sensor.id} is of one of {list(sensor.guards)}"
-        if any(r != robots[0] for r in uncovered):
-            return f"of {robots[0]} reports {uncovered} uncovered"
+            return f"names robots {robots}; a message of interleaved sensor {sensor.id} names one of {list(sensor.guards)}"
+        if any(r != robots[0] for r in listed):
+            return f"of {robots[0]}'s curtain lists {listed} as {what}"
         return ""
 
     def _malformed(self, sensor: _Sensor, key: str, reason: str, now_ns: int) -> Actions:
@@ -548,7 +548,7 @@ class Arbiter:
         if sensor is None:
             log.warning("curtain of unknown sensor %r ignored", curtain.sensor)
             return Actions()
-        wrong = self._wrong_robots(sensor, list(curtain.robots), list(curtain.flagged_robots))
+        wrong = self._wrong_robots(sensor, list(curtain.robots), list(curtain.flagged_robots), "flagged")
         if wrong:
             return self._malformed(sensor, "curtain", f"curtain seq {curtain.seq} {wrong}", now_ns)
         # whose curtain it is: every guard's, or on an interleaved sensor its one robot's
