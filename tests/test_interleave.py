@@ -182,32 +182,41 @@ def test_hits_on_a_robots_curtain_stop_it_alone_and_the_mates_frames_do_not_rese
     clock.warm_up()
     limit = clock.arbiter.robots[A1].limit
     assert limit == clock.cell.debounce_frames(A1) + 1
-    # the hit is in every frame: on A2's curtain it threatens no one (A2 is far, the curtain is
-    # A2's) and it is no clear frame for A1 either. Frame k is A1's when k is even.
-    a1_frames = 0
-    while a1_frames < limit - 1:
-        a1_frames += (clock.seq + 1) % 2 == 0
-        clock.frame(hits={SENSOR: np.array([NEAR_A1_ONLY])})
-        assert all(clock.permitted().values())
-    while (clock.seq + 1) % 2 != 0:  # A2's frame, then A1's limit-th
-        clock.frame(hits={SENSOR: np.array([NEAR_A1_ONLY])})
-        assert clock.permitted()[A1]
-    clock.frame(hits={SENSOR: np.array([NEAR_A1_ONLY])})
+    # frame k is A1's when k is even: the hit on A1's frames only; A2's frames between them are
+    # clear (no hit), which must not reset A1's run
+    for a1_frame in range(1, limit + 1):
+        if clock.seq % 2 == 1:  # the next frame is A1's
+            clock.frame(hits={SENSOR: np.array([NEAR_A1_ONLY])})
+        else:
+            clock.frame()
+            clock.frame(hits={SENSOR: np.array([NEAR_A1_ONLY])})
+        if a1_frame < limit:
+            assert all(clock.permitted().values()), a1_frame
+        clock.frame()  # A2's, clear
     assert {r for r, ok in clock.permitted().items() if not ok} == {A1}
     [incident] = clock.incidents()
     assert incident.cause == StopCause.INTRUSION and f"for {limit} consecutive frame(s)" in incident.detail
 
 
-def test_a_hit_on_the_mates_curtain_alone_never_stops_the_robot_it_is_near():
+def test_a_hit_on_the_mates_curtain_within_a_robots_reach_counts_for_it_but_only_its_own_frames_clear_it():
     clock = TurnClock(interleaved_cell())
     clock.warm_up()
+    arb = clock.arbiter
+    limit = arb.robots[A1].limit
     clock.only = {SENSOR: A2}
-    # in a column of A2's curtain it does not own (A2's own columns threaten A2 wherever the hit is)
-    clock.frames(4 * clock.arbiter.robots[A1].limit, hits={SENSOR: np.array([NEAR_A1_ONLY])}, owners={SENSOR: [-1]})
-    assert clock.permitted()[A2] and {i.robot for i in clock.incidents()} == {A1}
-    # A1 has no frame of its own meanwhile: it stops on its safety-frame deadline, not on the hit
-    assert not clock.permitted()[A1]
-    assert {c.kind for c in clock.arbiter.causes_of(A1)} == {StopCause.NO_SAFETY_FRAMES}
+    # in a column of A2's curtain A2 does not own: near A1 (within its reach), far from A2
+    for _ in range(limit - 1):
+        clock.frame(hits={SENSOR: np.array([NEAR_A1_ONLY])}, owners={SENSOR: [-1]})
+    assert arb.robots[A1].runs[SENSOR].hits == limit - 1 and all(clock.permitted().values())
+    clock.frames(3)  # A2's frames, clear: A1's run goes on (they vouch for A2 only)
+    assert arb.robots[A1].runs[SENSOR].hits == limit - 1 and arb.robots[A2].runs[SENSOR].clear >= 3
+    clock.only = {SENSOR: A1}
+    clock.frame()  # A1's own clear frame ends its run
+    assert arb.robots[A1].runs[SENSOR].hits == 0
+    clock.only = {SENSOR: A2}
+    clock.frames(limit, hits={SENSOR: np.array([NEAR_A1_ONLY])}, owners={SENSOR: [-1]})
+    assert {r for r, ok in clock.permitted().items() if not ok} == {A1}  # stopped on the mate's curtain, A2 untouched
+    assert [i.cause for i in clock.incidents()] == [StopCause.INTRUSION]
 
 
 def test_a_robots_safety_frame_deadline_counts_its_own_frames_every_nth_slot():

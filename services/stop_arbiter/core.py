@@ -16,14 +16,19 @@ whose Detection or Health names a simulated (or replayed) device holds its robot
 Each failed condition is a *cause*; a robot with any cause is stopped.
 
 An interleaved sensor (``SensorConfig.interleave``, n guarded robots) images one robot's curtain
-per safety slot, in turn: its frame vouches for, and threatens, only the robot its curtain was
-planned for (``Detection.robots``, exactly one guarded robot; anything else is a malformed
-message: counted, logged, and a ``decode_error`` stop of the sensor's robots). Robot r's
-debounce and clear-frame runs on the sensor advance on r's frames only (a frame of the mate's
-curtain is neither a hit nor a clear frame for r), its safety-frame deadline and its default
-margin count r's frame period (n camera frames; ``safety_gap_frames(schedule, n)``), and the
-curtain's reported margin is r's. A missed slot still resets every guard's clear run and carries
-every guard's hit run on (it vouches for no one, whoever's turn it was). At start-up every
+per safety slot, in turn: its frame vouches only for the robot its curtain was planned for
+(``Detection.robots``, exactly one guarded robot; anything else is a malformed message:
+counted, logged, and a ``decode_error`` stop of the sensor's robots). Robot r's clear-frame run
+on the sensor advances on frames of r's curtain only, and a frame of the mate's curtain never
+resets r's hit run: only r's own curtain, planned around r, can show that nothing crossed it.
+A hit on the mate's curtain still threatens r when it lies within r's reach (its prism, as on
+any sensor): a person there is within r's protective distance whichever curtain imaged them, and
+ignoring it would be less conservative than the same sensor not interleaved (the hand that
+crossed r's own curtain within fewer than K + 1 of r's frames is then often still seen on the
+mate's: measured, docs/stop_arbiter.md). r's safety-frame deadline and its default margin count
+r's frame period (n camera frames; ``safety_gap_frames(schedule, n)``), and the curtain's
+reported margin is r's. A missed slot still resets every guard's clear run and carries every
+guard's hit run on (it vouches for no one, whoever's turn it was). At start-up every
 input is missing, so every robot starts stopped; under manual-reset policy a (re)started
 arbiter additionally waits for an accepted reset (restart interlock).
 
@@ -481,6 +486,10 @@ class Arbiter:
                 else:
                     self._clear(robot, StopCause.UNCOVERED, sensor.id)
                 self._count(robot, sensor.id, det, threatened.get(robot.id), now_ns)
+            if sensor.turns > 1:  # a mate within reach of a hit: a hit frame for it; no clear frame (not its curtain)
+                for robot in robots:
+                    if robot.id != det.robots[0] and robot.id in threatened:
+                        self._count(robot, sensor.id, det, threatened[robot.id], now_ns)
         return self._evaluate(robots, now_ns)
 
     @staticmethod
@@ -828,8 +837,6 @@ class Arbiter:
         model = sensor.model
         hit_threats(det.points_world, sensor.rot_t, sensor.trans, model.divergence_rad, model.baseline_m,
                     det.owners, own_index, fresh, reach, y_min, y_max, planes, masks)
-        if sensor.turns > 1:  # interleaved: the frame's curtain was planned for its robot alone
-            masks[[robot_id not in det.robots for robot_id in guards]] = False
         out = {robot_id: masks[r] for r, robot_id in enumerate(guards) if masks[r].any()}
         any_mask = masks.any(axis=0)
         unmapped = int(k - any_mask.sum())
