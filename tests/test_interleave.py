@@ -312,3 +312,36 @@ def test_a_lockstep_walk_in_on_an_interleaved_cell_stops_the_approached_robot(ce
     tripped = [i for i in incidents if i.robot == A1 and "intrusion (plc-blue)" in i.detail]
     assert tripped and 0.8e9 < tripped[0].detection_ns < 0.8e9 + 1.25 / 1.4 * 1e9 + 0.5e9, [(i.robot, i.detail) for i in incidents]
     assert not any("intrusion" in i.detail for i in incidents if i.robot in ("gp4-b1", "gp4-b2"))
+
+
+def test_the_planner_node_publishes_each_robots_curtain_every_tick(router):
+    import threading
+
+    from common.bus import Bus, Shutdown, wait_for_liveliness
+    from common.runtime import run
+    from conftest import wait_until
+    from services.curtain_planner.node import NodeOptions, PlannerService
+    from test_planner_node import Curtains
+
+    cell = interleaved_cell()
+    shutdown = Shutdown(install=False)
+    service = PlannerService(cell, SENSOR, planners_for(cell, SENSOR), NodeOptions(rate_hz=50))
+    result = {}
+    thread = threading.Thread(target=lambda: result.setdefault("rc", run(service, router.client(), shutdown=shutdown)), daemon=True)
+    thread.start()
+    try:
+        with Bus(router.client(), cell.keys, "test", "client") as bus:
+            assert wait_for_liveliness(bus.session, cell.keys.alive("curtain_planner", SENSOR), 10.0)
+            curtains = Curtains(bus)
+            assert wait_until(lambda: len(curtains.after(0)) >= 6, 10.0)
+            got = curtains.after(0)
+            curtains.close()
+    finally:
+        shutdown.set()
+        thread.join(timeout=5)
+    assert not thread.is_alive() and result.get("rc") == 0
+    # no joints yet: each curtain holds one robot, flagged on its own curtain only, in turn
+    assert all(len(c.robots) == 1 and c.flagged_robots == c.robots for c in got)
+    assert {c.robots[0] for c in got} == {A1, A2}
+    seqs = [c.seq for c in got]
+    assert seqs == sorted(seqs) and all(got[k].robots != got[k + 1].robots for k in range(len(got) - 1))
