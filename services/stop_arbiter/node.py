@@ -70,8 +70,9 @@ class ArbiterService(Service):
             ins.append(Input(keys.detections(s.id), Detection, self._on(a.on_detection), first=True, owner=own))
             ins.append(Input(keys.health(s.id), Health, self._on(a.on_health), owner=own))
             # latest-value streams: after a stall only the newest curtain and joints matter
-            # (every Detection counts towards a debounce run, so those stay FIFO)
-            ins.append(Input(keys.curtain(s.id), SafetyCurtain, self._on(a.on_curtain), depth=1, owner=own))
+            # (every Detection counts towards a debounce run, so those stay FIFO); an
+            # interleaved sensor sends one curtain per robot per frame: the newest of each
+            ins.append(Input(keys.curtain(s.id), SafetyCurtain, self._on(a.on_curtain), depth=s.turns, owner=own))
         for r in self.cell.robots:
             own = ("robot", r.id)
             ins.append(Input(keys.joints(r.id), JointState, self._on(a.on_joints), depth=1, owner=own))
