@@ -567,14 +567,14 @@ def test_a_held_robot_at_rest_has_its_zone_swept_in_shells_and_a_moving_one_neve
     """zone_check_shells = 3: while held and at rest, the box's hull is grown from just clear
     of its own surface (the curtain's half-thickness at its bottom, 3.0 m deep, + 2 cm position
     uncertainty + the sampling error) in 3 steps towards its 0.4 m margin, then by the whole of
-    it, frame by frame (and one more protective frame:
-    the cycle is kept coprime with the two robots a driver may take in turn); the other robot's
-    curtain stays protective. Held but moving, or let run, the protective curtain stays."""
+    it, frame by frame; interleaved between two robots (turns = 2) the cycle gets one more
+    protective frame, so that a curtain imaged on every other tick still shows every shell. The
+    other robot's curtain stays protective; let run, the protective curtain comes back."""
     box = box_model(tmp_path)
     sensor = sensor_model(width=128)
     robots = [GuardedRobot("box", box, pose_matrix((0.0, 0.0, 0.25), (0, 0, 0)), times()),
               GuardedRobot("far", box, pose_matrix((5.0, 0.0, 0.25), (0, 0, 0)), times())]
-    planner = CurtainPlanner(sensor, robots, PlannerOptions(fallback="off", fixed_margin_m=0.4, galvo=False, zone_check_shells=3))
+    planner = CurtainPlanner(sensor, robots, PlannerOptions(fallback="off", fixed_margin_m=0.4, galvo=False, zone_check_shells=3, turns=2))
     joints = {"box": still(box, [0.0, 0.0]), "far": still(box, [0.0, 0.0])}
     top = int(np.argmin(np.abs(sensor.column_dirs_xz[:, 0])))  # the column straight down, through the top face at depth 2.5
     depth = lambda plan: float(plan.ranges_m[top] * sensor.column_dirs_xz[top, 1])  # noqa: E731

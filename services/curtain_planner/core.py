@@ -44,6 +44,7 @@ __all__ = [
     "CurtainPlanner",
     "static_fallback_ranges",
     "cell_floor_ranges",
+    "planners_for",
     "to_float32_conservative",
     "curtain_message",
 ]
@@ -90,6 +91,7 @@ class PlannerOptions:
     galvo: bool = True
     flag_unlit: bool = False  # flag a robot when some of its columns lie outside the laser fan
     zone_check_shells: int = 0  # safety.zone_check_shells: shells per held robot's zone check, 0 = none
+    turns: int = 1  # the sensor's safety slots per turn of one curtain (SensorConfig.turns): interleaved, its guards
 
     @classmethod
     def from_cell(cls, cell: Cell, frame_period_s: float, **overrides: object) -> "PlannerOptions":
@@ -210,8 +212,8 @@ class CurtainPlanner:
         # the zone check: per held robot, its position in the cycle of shells (set_held)
         n = options.zone_check_shells
         cycle = [*range(n), -1] if n else []
-        while cycle and math.gcd(len(cycle), max(1, len(self.robots))) != 1:
-            cycle.append(-1)  # coprime with the robots a driver may take in turn: every shell comes round to each
+        while cycle and math.gcd(len(cycle), options.turns) != 1:
+            cycle.append(-1)  # coprime with the turns: a curtain imaged on every n-th tick still shows every shell
         self._shell_cycle = tuple(cycle)
         self._held: dict[str, int] = {}
         self._warm_up()
@@ -273,17 +275,27 @@ class CurtainPlanner:
         self._velocity_index: dict[tuple[str, tuple[str, ...]], np.ndarray] = {}
 
     @classmethod
-    def from_cell(cls, cell: Cell, sensor_id: str, **option_overrides: object) -> "CurtainPlanner":
-        """The planner of one of a cell's sensors, for the robots it guards (in cell order)."""
+    def from_cell(cls, cell: Cell, sensor_id: str, *, robot: str | None = None, **option_overrides: object) -> "CurtainPlanner":
+        """The planner of one of a cell's sensors, for the robots it guards (in cell order), or
+        with ``robot`` for that one alone (the curtain of its turn on an interleaved sensor:
+        :func:`planners_for`).
+
+        Each robot's margin counts the period of *its* safety frames,
+        ``SensorConfig.robot_frame_period_s``: on an interleaved sensor a robot's curtain is
+        imaged on every n-th safety slot (n guarded robots), so its debounce window of K + 1
+        of its own frames, and the motion between them, last n times as long; the capture lead
+        stays half the camera's frame (the curtain is planned for the next frame, whoever's)."""
         cfg = cell.sensor(sensor_id)
+        if robot is not None and robot not in cfg.guards:
+            raise ValueError(f"sensor {sensor_id} does not guard {robot!r}; it guards {list(cfg.guards)}")
         sensor = SensorModel.from_config(cfg)
         models = cell.robot_models
         robots = [
-            GuardedRobot(r.id, models[r.id], r.world_from_base, response_times(cell, r.id, sensor.frame_period_s))
+            GuardedRobot(r.id, models[r.id], r.world_from_base, response_times(cell, r.id, cfg.robot_frame_period_s))
             for r in cell.robots
-            if r.id in cfg.guards
+            if r.id in cfg.guards and (robot is None or r.id == robot)
         ]
-        options = PlannerOptions.from_cell(cell, sensor.frame_period_s, **option_overrides)
+        options = PlannerOptions.from_cell(cell, sensor.frame_period_s, **{"turns": cfg.turns, **option_overrides})
         return cls(sensor, robots, options, floor_ranges_m=cell_floor_ranges(cell, sensor))
 
     # ------------------------------------------------------------------ inputs
@@ -440,6 +452,18 @@ class CurtainPlanner:
             unlit_columns=unlit,
             shells=shells,
         )
+
+
+def planners_for(cell: Cell, sensor_id: str, **option_overrides: object) -> list[CurtainPlanner]:
+    """Every curtain a sensor images, as its planner: one for the robots it guards, or on an
+    interleaved sensor (``interleave = true``) one per guarded robot (cell order), each holding
+    only that robot's grown hull: the mate arm's hull no longer hides it, and a hit on its
+    curtain is that robot's alone. Each is checked as the sensor's own would be (flagged
+    robots, unlit columns, the sensor inside the hull); the driver images them in turn."""
+    cfg = cell.sensor(sensor_id)
+    if not cfg.interleave:
+        return [CurtainPlanner.from_cell(cell, sensor_id, **option_overrides)]
+    return [CurtainPlanner.from_cell(cell, sensor_id, robot=r.id, **option_overrides) for r in cell.robots if r.id in cfg.guards]
 
 
 def to_float32_conservative(ranges_m: np.ndarray) -> np.ndarray:
