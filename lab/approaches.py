@@ -44,6 +44,7 @@ import numpy as np
 from common.config import Cell
 from common.messages import Incident, Message
 from lab.lockstep import Delays, Lockstep
+from services.testbed_sim.actors import Reach
 from services.testbed_sim.core import build_trajectory, protective_distance_m
 from services.testbed_sim.scenario import _clear_of_boxes, parse_scenario
 
@@ -58,6 +59,13 @@ TABLE_CLEARANCE_M = 0.05  # a walker stops this far from a table
 STRESS_SPEED_MPS = 2.0
 REST_TAIL_S = 0.05  # run on this long after the robot came to rest
 KINDS = ("reach", "walk_in", "stress")
+# A reach's bodies (services.testbed_sim.actors.Reach): the forearm with the hand, then the upper arm behind it.
+ARM_RADIUS_M = max(Reach.FOREARM[0], Reach.UPPER_ARM[0])
+ARM_TRAIL_M = 2 * Reach.FOREARM[0] + Reach.FOREARM[1] + 2 * Reach.UPPER_ARM[0] + Reach.UPPER_ARM[1]  # tip to the upper arm's end
+PATH_STEP_M = 0.01
+ENVELOPE_STEP_S = 0.01  # another robot's program sampled this often for its envelope
+SAMPLE_GAP_M = 0.10  # a point within d of a robot's surface is within d + this of one of its surface samples (measured: <= 0.091 m for the GP4)
+MAX_DRAWS = 1000
 
 
 def iso13855_speed_mps(separation_m: float) -> float:
@@ -79,6 +87,7 @@ class Approach:
     path_offset_s: float  # the robots' programs shifted by this
     separation_m: float  # the robot's protective distance S (the zone of the ground truth)
     seed: int
+    rejected: int = 0  # draws at this azimuth thrown away before this one: not physical (``physical_reach``)
 
     def scenario(self):
         actor: dict[str, Any]
@@ -109,9 +118,91 @@ def _walk_path(cell: Cell, base_xy: np.ndarray, u: np.ndarray, radius_m: float) 
     return base_xy + dists[first] * u, base_xy + dists[stop] * u
 
 
+def reach_skeleton(start: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(K, 3) points, ``PATH_STEP_M`` apart, of the axis the reach's forearm and upper arm
+    (``Reach``) sweep from start to target: from ``ARM_TRAIL_M`` behind the start (the upper
+    arm's end when the hand sets off) to the target; every body of the reach lies within
+    ``ARM_RADIUS_M`` of it throughout."""
+    start, target = np.asarray(start, dtype=np.float64), np.asarray(target, dtype=np.float64)
+    d = (target - start) / np.linalg.norm(target - start)
+    back = start - ARM_TRAIL_M * d
+    n = max(2, int(math.ceil(np.linalg.norm(target - back) / PATH_STEP_M)) + 1)
+    return back + np.linspace(0.0, 1.0, n)[:, None] * (target - back)
+
+
+def box_distance_m(points: np.ndarray, cell: Cell) -> np.ndarray:
+    """(K,) smallest distance from each point to the cell's static boxes (3D; <= 0 inside one)."""
+    out = np.full(len(points), np.inf)
+    for box in cell.static.boxes:
+        pose = box.world_from_box
+        local = (points - pose[:3, 3]) @ pose[:3, :3]
+        excess = np.abs(local) - 0.5 * np.asarray(box.size_m)
+        outside = np.linalg.norm(np.maximum(excess, 0.0), axis=1)
+        out = np.minimum(out, np.where(outside > 0.0, outside, excess.max(axis=1)))
+    return out
+
+
+class Envelopes:
+    """The other robots' envelopes: where each robot's collision geometry is over its whole
+    program (``ENVELOPE_STEP_S`` apart), whatever the phase the run gives it. ``clear`` tells
+    whether points come closer than a distance to any of them (exact, ``distance_to_surface``,
+    at the instants a k-d tree of the surface samples says they might)."""
+
+    def __init__(self, cell: Cell, robots: list[str]):
+        from scipy.spatial import cKDTree
+
+        self.cell, self.robots = cell, robots
+        self.qs: dict[str, np.ndarray] = {}
+        self.trees = {}
+        self.n_points: dict[str, int] = {}
+        for rid in robots:
+            model, wfb = cell.robot_models[rid], cell.robot(rid).world_from_base
+            traj = build_trajectory(model)
+            self.qs[rid] = traj.sample_many(np.arange(0.0, traj.period_s, ENVELOPE_STEP_S))
+            pts = model.collision_points_in_world(self.qs[rid], wfb)  # (B, P, 3)
+            self.n_points[rid] = pts.shape[1]
+            self.trees[rid] = cKDTree(pts.reshape(-1, 3))
+
+    def clear(self, points: np.ndarray, distance_m: float) -> bool:
+        for rid in self.robots:
+            tree = self.trees[rid]
+            if tree.query(points, distance_upper_bound=distance_m)[0].min() <= distance_m:
+                return False  # a surface sample itself is that close
+            hits = tree.query_ball_point(points, distance_m + SAMPLE_GAP_M)
+            lengths = np.fromiter((len(h) for h in hits), dtype=np.int64, count=len(hits))
+            if not lengths.any():
+                continue
+            instant = np.concatenate([np.asarray(h, dtype=np.int64) for h in hits]) // self.n_points[rid]
+            pairs = np.unique(instant * len(points) + np.repeat(np.arange(len(points)), lengths))  # (instant, point) that may be that close
+            instant, k = np.divmod(pairs, len(points))
+            starts = np.flatnonzero(np.r_[True, instant[1:] != instant[:-1]])
+            model, wfb = self.cell.robot_models[rid], self.cell.robot(rid).world_from_base
+            for lo, hi in zip(starts, np.r_[starts[1:], len(pairs)]):
+                if model.distance_to_surface(points[k[lo:hi]], self.qs[rid][instant[lo]], wfb).min() <= distance_m:
+                    return False
+        return True
+
+
+def physical_reach(cell: Cell, start: np.ndarray, target: np.ndarray, envelopes: Envelopes) -> str | None:
+    """Why a straight reach from start to target is not physical (None: it is): its forearm
+    or upper arm would pass through a static box (a table: a hand comes over a table top, not
+    through it) or through another robot's envelope (the mate arm's, a moving arm's)."""
+    axis = reach_skeleton(start, target)
+    if (box_distance_m(axis, cell) <= ARM_RADIUS_M).any():
+        return "table"
+    if not envelopes.clear(axis, ARM_RADIUS_M):
+        return "robot"
+    return None
+
+
 def make_approaches(cell: Cell, robot: str, kind: str, count: int, seed: int, *, separation_m: float | None = None) -> list[Approach]:
     """``count`` approaches of one kind to a robot; the same arguments give the same approaches.
-    ``separation_m`` (default: the cell's protective distance of the robot) sets the zone and K."""
+    ``separation_m`` (default: the cell's protective distance of the robot) sets the zone and K.
+
+    The azimuth is drawn first, once per approach; a reach that is not physical
+    (``physical_reach``) is re-drawn at the same azimuth (its height, target, instant and
+    program offset), from the same seeded stream, up to ``MAX_DRAWS`` times: the azimuths stay
+    uniform and the count stays ``count``; ``Approach.rejected`` counts the draws thrown away."""
     models = cell.robot_models
     rcfg = cell.robot(robot)
     wfb = rcfg.world_from_base
@@ -119,23 +210,29 @@ def make_approaches(cell: Cell, robot: str, kind: str, count: int, seed: int, *,
     s_m = protective_distance_m(cell, robot) if separation_m is None else separation_m
     k = STRESS_SPEED_MPS if kind == "stress" else iso13855_speed_mps(s_m)
     base = np.asarray(rcfg.base_xyz_m, dtype=np.float64)
+    envelopes = None if kind == "walk_in" else Envelopes(cell, [r.id for r in cell.robots if r.id != robot])
     out = []
     for i in range(count):
         rng = np.random.default_rng([seed, [r.id for r in cell.robots].index(robot), KINDS.index(kind), i])
         az = float(rng.uniform(0.0, 360.0))
         u = np.array([math.cos(math.radians(az)), math.sin(math.radians(az))])
-        q = traj.sample(float(rng.uniform(0.0, traj.period_s)))[0]
-        pts = models[robot].collision_points_in_world(q, wfb)
-        target = pts[int(rng.integers(len(pts)))]
-        offset = float(rng.uniform(0.0, traj.period_s))
-        if kind == "walk_in":
-            start, stop = _walk_path(cell, base[:2], u, 0.18)
-            start3, target3 = (float(start[0]), float(start[1]), 0.0), (float(stop[0]), float(stop[1]), 0.0)
-        else:
+        for rejected in range(MAX_DRAWS):
+            q = traj.sample(float(rng.uniform(0.0, traj.period_s)))[0]
+            pts = models[robot].collision_points_in_world(q, wfb)
+            target = pts[int(rng.integers(len(pts)))]
+            offset = float(rng.uniform(0.0, traj.period_s))
+            if kind == "walk_in":
+                start, stop = _walk_path(cell, base[:2], u, 0.18)
+                start3, target3 = (float(start[0]), float(start[1]), 0.0), (float(stop[0]), float(stop[1]), 0.0)
+                break
             h = float(rng.uniform(*REACH_HEIGHTS_M))
             xy = base[:2] + REACH_START_M * u
             start3, target3 = (float(xy[0]), float(xy[1]), h), tuple(float(v) for v in target)
-        out.append(Approach(robot, kind, i, az, k, start3, target3, offset, s_m, int(seed * 100_003 + i)))
+            if physical_reach(cell, np.array(start3), np.array(target3), envelopes) is None:  # type: ignore[arg-type]
+                break
+        else:
+            raise ValueError(f"{kind} {i} at {robot} from {az:.1f} deg: no physical reach in {MAX_DRAWS} draws")
+        out.append(Approach(robot, kind, i, az, k, start3, target3, offset, s_m, int(seed * 100_003 + i), rejected))
     return out
 
 

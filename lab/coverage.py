@@ -108,6 +108,7 @@ def tally(records: list[dict[str, Any]]) -> dict[str, Any]:
     return {"approaches": judged, **{k: counts[k] for k in COUNTED}, "in_time_pct": _pct(counts["in_time"], judged),
             "false_stops": sum(len(r["false_stops"]) for r in records),
             "false_stops_outside_speed_margin": sum(1 for r in records for f in r["false_stops"] if not f["within_speed_margin"]),
+            "rejected_draws": sum(r.get("rejected", 0) for r in records),  # reaches re-drawn at the same azimuth: not physical
             "excluded": {"no_intrusion": counts["no_intrusion"], "not_running": counts["not_running"]}}
 
 
@@ -116,7 +117,7 @@ def by_sector(records: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     for lo in range(0, 360, SECTOR_DEG):
         key = f"{lo}-{lo + SECTOR_DEG}"
         t = tally([r for r in records if sector_of(r["azimuth_deg"]) == key])
-        out[key] = {"in_time_pct": t["in_time_pct"], "approaches": t["approaches"], "missed": t["missed"], "late": t["late"]}
+        out[key] = {"in_time_pct": t["in_time_pct"], "approaches": t["approaches"], "missed": t["missed"], "late": t["late"], "rejected_draws": t["rejected_draws"]}
     return out
 
 
@@ -240,6 +241,7 @@ def main(argv: list[str]) -> int:
                   f"false stops {res['false_stops']}; stress 2 m/s: in time {res['stress_2mps']['in_time_pct']}%")
             for rid, r in res["by_robot"].items():
                 worst = min(((k, v["in_time_pct"]) for k, v in r["by_sector"].items() if v["in_time_pct"] is not None), key=lambda kv: kv[1], default=None)
-                print(f"  {rid}: in time {r['in_time_pct']}% of {r['approaches']}, missed {r['missed']}, late {r['late']}; worst sector {worst}")
+                print(f"  {rid}: in time {r['in_time_pct']}% of {r['approaches']}, missed {r['missed']}, late {r['late']}; worst sector {worst}; "
+                      f"{r['rejected_draws']} reach draws rejected")
         print(f"plot: {plot}; {elapsed:.0f} s on {args.workers} workers; probe {probe}")
     return 0

@@ -36,6 +36,52 @@ def test_approaches_are_seeded_and_shaped_as_specified():
         assert _clear_of_boxes(path, CELL, 0.18)
 
 
+def test_no_reach_passes_through_a_table_or_another_arm():
+    """Checked on the simulator's own bodies of each reach (services.testbed_sim.actors.Reach,
+    its capsules' skeletons), every 10 ms of its motion, against the tables (3D) and against
+    the other arms wherever their program takes them (every 20 ms of it, exact distance)."""
+    from services.testbed_sim import actors as act
+    from services.testbed_sim.core import build_trajectory
+
+    cell = load_cell("testbed-8plc")
+    mates = ["gp4-a2", "gp4-b1"]  # the mate across the table, and the nearest arm of the other workstation
+    qs = {r: build_trajectory(cell.robot_models[r]).sample_many(np.arange(0.0, build_trajectory(cell.robot_models[r]).period_s, 0.02)) for r in mates}
+    approaches = make_approaches(cell, "gp4-a1", "reach", 16, 3) + make_approaches(cell, "gp4-a1", "stress", 4, 3)
+    assert len(approaches) == 20 and sum(a.rejected for a in approaches) > 0  # some were re-drawn
+    for a in approaches:
+        reach = act.Reach("hand", start_s=0.0, from_m=a.start_m, target_m=a.target_m, speed_mps=a.speed_mps, stop_short_m=0.0, hold_s=0.0)
+        pts, radii = [], []
+        for t in np.arange(0.0, reach.end_s / 2 + 1e-9, 0.01):
+            for body in reach.bodies_at(min(t, reach.end_s / 2)):
+                local, r = act.skeleton(body.spec)
+                pts.append(local @ body.world_from_shape[:3, :3].T + body.world_from_shape[:3, 3])
+                radii.append(np.full(len(local), r))
+        pts, radii = np.concatenate(pts), np.concatenate(radii)
+        for box in cell.static.boxes:
+            local = (pts - box.world_from_box[:3, 3]) @ box.world_from_box[:3, :3]
+            outside = np.linalg.norm(np.maximum(np.abs(local) - 0.5 * np.asarray(box.size_m), 0.0), axis=1)
+            assert (outside > radii).all(), (a.index, a.kind, box.id)
+        for rid in mates:
+            model, wfb = cell.robot_models[rid], cell.robot(rid).world_from_base
+            near = np.linalg.norm(pts - wfb[:3, 3], axis=1) < 1.5
+            for q in qs[rid]:
+                assert (model.distance_to_surface(pts[near], q, wfb) > radii[near]).all(), (a.index, a.kind, rid)
+
+
+def test_redrawing_keeps_the_azimuths_uniform():
+    """Re-drawn reaches keep their azimuth: over 12 sectors a chi-square test at the 1 % level
+    with a fixed seed (one that re-draws many near the mate arm, at 330-30 deg)."""
+    from scipy.stats import chisquare
+
+    cell = load_cell("testbed-8plc")
+    a = make_approaches(cell, "gp4-a1", "reach", 120, 1)
+    assert len(a) == 120 and a == make_approaches(cell, "gp4-a1", "reach", 120, 1)
+    counts = np.bincount([int(x.azimuth_deg // 30) for x in a], minlength=12)
+    mate_side = [x.rejected for x in a if x.azimuth_deg >= 330 or x.azimuth_deg < 30]
+    assert sum(mate_side) > 2 * len(mate_side)  # the rejections are there, and did not starve the sector
+    assert counts.min() >= 4 and chisquare(counts).pvalue > 0.01, counts
+
+
 def _reach(azimuth_deg: float, height_m: float = 1.1) -> Approach:
     base = np.array(CELL.robot("gp4-a1").base_xyz_m)
     u = np.array([math.cos(math.radians(azimuth_deg)), math.sin(math.radians(azimuth_deg))])
@@ -118,11 +164,13 @@ def test_the_summary_counts_judged_approaches_only():
         "outcome": outcome, "azimuth_deg": az, "kind": kind, "robot": robot, "false_stops": list(fs)}
     records = [rec("in_time"), rec("in_time", 200.0), rec("missed", 95.0), rec("late", 95.0), rec("no_intrusion"),
                rec("not_running"), rec("in_time", kind="stress"), rec("in_time", fs=[{"within_speed_margin": False}])]
+    records[2]["rejected"] = 3  # re-drawn reaches (an earlier run's records have no such field: 0)
     t = tally([r for r in records if r["kind"] != "stress"])
     assert (t["approaches"], t["in_time"], t["missed"], t["late"], t["in_time_pct"]) == (5, 3, 1, 1, 60.0)
     assert t["excluded"] == {"no_intrusion": 1, "not_running": 1} and t["false_stops"] == 1
     s = summarise(records, ["gp4-a1"], ["plc-blue"])
-    assert s["by_sector"]["90-120"] == {"in_time_pct": 0.0, "approaches": 2, "missed": 1, "late": 1}
+    assert s["by_sector"]["90-120"] == {"in_time_pct": 0.0, "approaches": 2, "missed": 1, "late": 1, "rejected_draws": 3}
+    assert t["rejected_draws"] == 3 and s["by_robot"]["gp4-a1"]["rejected_draws"] == 3
     assert s["by_sector"]["0-30"]["in_time_pct"] == 100.0 and s["by_sector"]["30-60"]["in_time_pct"] is None
     assert s["stress_2mps"]["approaches"] == 1 and len(s["by_sector"]) == 12
     assert sector_of(359.9) == "330-360" and sector_of(0.0) == "0-30"
