@@ -76,3 +76,25 @@ def test_a_3d_hull_mapping_sees_less_than_the_prism(ws_a):
     assert sum(h.sum() for h in hull) < sum(p.sum() for p in prism)
     with pytest.raises(ValueError, match="mapping"):
         ws_a.seen(s, plans, mapping="3d")
+
+
+def test_refitting_for_interleaved_curtains_moves_a_misfit_and_keeps_a_fit(ws_a):
+    """testbed's plc-blue (fitted for the pair's 60 Hz curtain) misfits interleaved; no aim from
+    where it hangs fixes that (reach 0: ValueError), one within 1 m does, and a mount that fits
+    is kept as it is."""
+    from deploy.instrument.cellplace import interleaved_misfits, refit_interleaved
+
+    assert interleaved_misfits(ws_a, CELL, "plc-blue")
+    with pytest.raises(ValueError, match="no mount within 0.0 m"):
+        refit_interleaved(CELL, ws_a, "plc-blue", reach_m=0.0)
+    cfg, seen, before = refit_interleaved(CELL, ws_a, "plc-blue", reach_m=1.0, step_m=1.0)
+    assert cfg.xyz_m != CELL.sensor("plc-blue").xyz_m and not interleaved_misfits(ws_a, _with(CELL, cfg), "plc-blue")
+    assert ws_a.plans(_with(CELL, cfg), "plc-blue") is not None  # the pair's curtain fits too
+    again = refit_interleaved(_with(CELL, cfg), ws_a, "plc-blue", reach_m=1.0)
+    assert again[0] == cfg and again[1] == again[2]
+
+
+def _with(cell, cfg):
+    from common.config import Cell
+
+    return Cell(cell.path, cell.doc.model_copy(update=dict(sensors=[cfg if s.id == cfg.id else s for s in cell.doc.sensors])))

@@ -16,6 +16,7 @@ from services.testbed_sim.core import protective_distance_m
 from services.testbed_sim.scenario import _clear_of_boxes
 
 CELL = load_cell("testbed")
+REFIT_CELL = "testbed-8plc-refit"  # testbed-8plc's mounts refitted for interleaved curtains (plcsafe instrument-cell --refit-interleaved)
 
 
 def test_approaches_are_seeded_and_shaped_as_specified():
@@ -118,6 +119,27 @@ def test_the_gap_and_end_mounts_keep_the_program_in_view():
     assert sensors_for(six, "gp4-b2") == ["plc-red", "plc-red-far", "plc-red-gap"]
     assert len(sensors_for(eight, "gp4-a1")) == 4
     _assert_program_in_view(eight, ("plc-blue-gap", "plc-red-gap", "plc-blue-end", "plc-red-end"))
+
+
+def test_the_interleaved_curtains_of_the_refitted_eight_fit_their_images():
+    """Interleaved (each arm's own hull at half the frame rate, a larger margin), no arm's
+    curtain comes near the reference sheet or the image's edges and none is flagged over the
+    program (the driver would report it uncovered: a fail-closed false stop); the mounts of
+    testbed.toml, fitted for the pair's 60 Hz curtain, do not fit so, and the refitted mounts
+    still fit the pair's curtain (the cell runs without interleaving too)."""
+    from deploy.instrument.cellplace import Workstation, interleaved_misfits
+
+    old = load_cell("testbed")
+    ws = Workstation(old, ["gp4-a1", "gp4-a2"], 1, 7)
+    misfits = interleaved_misfits(ws, old, "plc-blue")
+    assert misfits and {r for _, r, _ in misfits} <= {"gp4-a1", "gp4-a2"} and any(w == "on the reference sheet" for *_, w in misfits)
+    cell = load_cell(REFIT_CELL)
+    for wsid in ("A", "B"):
+        robots = [r.id for r in cell.robots if r.workstation == wsid]
+        ws = Workstation(cell, robots, 1, 7)
+        for s in (s for s in cell.sensors if set(robots) & set(s.guards)):
+            assert interleaved_misfits(ws, cell, s.id) == [], s.id
+    _assert_program_in_view(cell, tuple(s.id for s in cell.sensors))
 
 
 @pytest.mark.parametrize("name", ["testbed-4plc-placed", "testbed-6plc-placed", "testbed-8plc-placed"])

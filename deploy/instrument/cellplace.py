@@ -49,7 +49,7 @@ from scipy.spatial import ConvexHull
 
 from common.config import Cell, SensorConfig, load_cell
 from common.safety import curtain_half_thickness_m
-from deploy.calibrate.cellfile import rpy_deg_from_matrix
+from deploy.calibrate.cellfile import rpy_deg_from_matrix, with_sensor_pose
 from services.curtain_planner.core import CurtainPlan, CurtainPlanner, JointSample
 from services.stop_arbiter.core import DEFAULT_MAPPING_TOLERANCE_M
 from services.testbed_sim.core import build_trajectory, protective_distance_m
@@ -246,6 +246,80 @@ def interleaved_cell(cell: Cell) -> Cell:
     return Cell(cell.path, cell.doc.model_copy(update=dict(sensors=sensors)))
 
 
+def interleaved_misfits(ws: Workstation, cell: Cell, sensor_id: str) -> list[tuple[float, str, str]]:
+    """Where the sensor's curtains, interleaved between its robots (``interleaved_cell``: each
+    robot's own grown hull at its share of the frames, hence a larger margin), do not fit its
+    image over the program: (instant s, robot, why) for each instant at which a robot's plan is
+    flagged or owns a planned column within ``EDGE_GUARD_COLUMNS`` of the reference sheet (the
+    driver reports such a robot ``uncovered``: the sheet hides what is behind it; the arbiter
+    stops the robot) or of the image's edges (its hull runs out of the image). Empty: it fits."""
+    il = interleaved_cell(Cell(cell.path, cell.doc.model_copy(update=dict(sensors=[s for s in cell.doc.sensors if s.id == sensor_id]))))
+    a, b = cell.sensor(sensor_id).reference.columns
+    g = EDGE_GUARD_COLUMNS
+    out = []
+    for s in il.sensors:
+        for t, plan in zip(ws.phases_s, ws.plans(il, s.id, check=False)):
+            owned = plan.owners >= 0
+            planned = owned & np.isfinite(plan.ranges_m)
+            why = ("flagged: " + "; ".join(plan.flagged.values()) if plan.flagged else
+                   "on the reference sheet" if planned[max(0, a - g):b + g].any() else
+                   "at the image's edge" if owned[:g].any() or owned[-g:].any() else None)
+            if why is not None:
+                out.append((round(float(t), 3), s.guards[0], why))
+    return out
+
+
+def refit_interleaved(cell: Cell, ws: Workstation, sensor_id: str, *, reach_m: float = 1.0, step_m: float = 0.25) -> tuple[SensorConfig, list[float], list[float]]:
+    """A mount for the sensor whose interleaved curtains fit (``interleaved_misfits``) and whose
+    pair curtain fits too (``Workstation.plans``, so the cell still runs without interleaving):
+    the current mount when it fits; else, of the ceiling mounts within ``reach_m`` of it on a
+    ``step_m`` grid at its height, aimed within 0.3 m of the pair's centre (0.8-1.2 m high),
+    that fit, the nearest one whose interleaved curtains, with the workstation's other
+    sensors', see as much of every robot's boundary as the current mount's do (the closed loop favours mounts near the arms: docs/experiments.md), or, when
+    none does, the one that sees the most. Returns (its config, the boundary seen per robot
+    with it, with the current mount). ValueError when no candidate fits."""
+    src = cell.sensor(sensor_id)
+    own = [s.id for s in cell.sensors if set(ws.robots) & set(s.guards) and s.id != sensor_id]
+    il = interleaved_cell(cell)
+    others = [Candidate(v, "", ws.seen(v, ws.plans(il, v.id, check=False))) for v in il.sensors if v.id.split(".")[0] in own]
+
+    def seen(cfg: SensorConfig) -> list[float]:
+        tri = interleaved_cell(Cell(cell.path, cell.doc.model_copy(update=dict(sensors=[cfg]))))
+        return fractions([Candidate(v, "", ws.seen(v, ws.plans(tri, v.id, check=False))) for v in tri.sensors] + others, len(ws.robots))
+
+    def fits(cfg: SensorConfig) -> bool:
+        trial = Cell(cell.path, cell.doc.model_copy(update=dict(sensors=[cfg])))
+        return not interleaved_misfits(ws, trial, cfg.id) and ws.plans(trial, cfg.id) is not None
+
+    current = seen(src)
+    if fits(src):
+        return src, current, current
+    w, h = cell.doc.cell.size_m
+    centre = np.mean([cell.robot(r).base_xyz_m for r in ws.robots], axis=0)
+    x0, y0, z0 = src.xyz_m
+    found: list[tuple[float, tuple[float, float], SensorConfig, list[float]]] = []
+    offsets = np.arange(-reach_m, reach_m + 1e-9, step_m)
+    for dx in offsets:
+        for dy in offsets:
+            x, y = x0 + dx, y0 + dy
+            if not (0.3 <= x <= w - 0.3 and 0.3 <= y <= h - 0.3):
+                continue
+            for ax in (-0.3, 0.0, 0.3):
+                for ay in (-0.3, 0.0, 0.3):
+                    for az in (0.8, AIM_Z_M, 1.2):
+                        pose = aim_pose(np.array([x, y, z0]), np.array([centre[0] + ax, centre[1] + ay, az]))
+                        cfg = src.model_copy(update=dict(xyz_m=(round(float(x), 4) + 0.0, round(float(y), 4) + 0.0, z0),
+                                                         rpy_deg=tuple(round(v, 2) + 0.0 for v in rpy_deg_from_matrix(pose[:3, :3]))))
+                        if fits(cfg):
+                            f = seen(cfg)
+                            found.append((round(math.hypot(dx, dy), 6), _key(f), cfg, f))
+    if not found:
+        raise ValueError(f"sensor {sensor_id}: no mount within {reach_m} m fits its interleaved curtains")
+    keep = [c for c in found if all(a >= b for a, b in zip(c[3], current))]  # no robot sees less
+    best = min(keep, key=lambda c: (c[0], tuple(-v for v in c[1]))) if keep else max(found, key=lambda c: c[1])
+    return best[2], best[3], current
+
+
 @dataclass
 class Candidate:
     config: SensorConfig
@@ -360,8 +434,12 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--current", action="store_true", help="only score the cell's own sensors and exit")
     ap.add_argument("--interleave", action="store_true", help="with --current: each sensor's frames interleaved between its robots (interleaved_cell)")
     ap.add_argument("--mapping", choices=MAPPINGS, default="prism", help="with --current: how a hit maps to a robot (default: the arbiter's prism)")
+    ap.add_argument("--refit-interleaved", action="store_true",
+                    help="move each sensor whose curtains, interleaved between its robots, do not fit its image to the nearest mount that fits and sees as much (with --out: written there)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    if args.refit_interleaved:
+        return _refit_main(args)
     if args.per_workstation < 1 and not args.current:
         ap.error("--per-workstation must be >= 1")
     if (args.interleave or args.mapping != "prism") and not args.current:
@@ -416,6 +494,43 @@ def main(argv: list[str]) -> int:
                 print(f"  {p['id']}: xyz_m {p['xyz_m']} rpy_deg {p['rpy_deg']} aimed at {p['aim']} -> {p['seen_cumulative']}")
             if "candidates" in e:
                 print(f"  ({e['candidates']} candidate mounts kept the program in view)")
+        print(f"{report['elapsed_s']} s" + (f"; wrote {report['written']}" if "written" in report else ""))
+    return 0
+
+
+def _refit_main(args: argparse.Namespace) -> int:
+    """``--refit-interleaved``: every sensor of every workstation in the file's order, each
+    refitted with the ones before it already moved; the poses written into a copy of the cell
+    (``with_sensor_pose``: the rest of the file, comments included, as written)."""
+    cell = load_cell(args.cell)
+    t0 = time.monotonic()
+    report: dict[str, Any] = {"cell": str(cell.path), "rays_per_robot": args.rays, "seed": args.seed, "sensors": []}
+    for wsid in sorted({r.workstation for r in cell.robots if r.workstation is not None}):
+        robots = [r.id for r in cell.robots if r.workstation == wsid]
+        ws = Workstation(cell, robots, args.rays, args.seed)
+        for sid in [s.id for s in cell.sensors if set(robots) & set(s.guards)]:
+            misfits = interleaved_misfits(ws, cell, sid)
+            cfg, seen, before = refit_interleaved(cell, ws, sid)
+            cell = Cell(cell.path, cell.doc.model_copy(update=dict(sensors=[cfg if s.id == sid else s for s in cell.doc.sensors])))
+            report["sensors"].append({"id": sid, "workstation": wsid, "misfits_before": len(misfits),
+                                      "xyz_m": list(cfg.xyz_m), "rpy_deg": list(cfg.rpy_deg), "seen_before": dict(zip(robots, (round(v, 4) for v in before))),
+                                      "seen": dict(zip(robots, (round(v, 4) for v in seen)))})
+    report["elapsed_s"] = round(time.monotonic() - t0, 1)
+    if args.out:
+        text = Path(cell.path).read_text(encoding="utf-8")
+        for s in report["sensors"]:
+            if s["misfits_before"]:
+                text = with_sensor_pose(text, s["id"], cell.sensor(s["id"]).world_from_sensor, path=str(cell.path))
+        out = Path(args.out)
+        out.write_text(text, encoding="utf-8")
+        load_cell(out)
+        report["written"] = str(out)
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        for s in report["sensors"]:
+            what = f"moved to xyz_m {s['xyz_m']} rpy_deg {s['rpy_deg']}" if s["misfits_before"] else "fits as mounted"
+            print(f"{s['id']}: {s['misfits_before']} program instants misfit interleaved; {what}; boundary seen {s['seen_before']} -> {s['seen']}")
         print(f"{report['elapsed_s']} s" + (f"; wrote {report['written']}" if "written" in report else ""))
     return 0
 
