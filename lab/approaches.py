@@ -9,7 +9,9 @@ outcome is known. Kinds:
   (horizontal, from the robot's base: outside the robot's grown hull) at a height in
   ``REACH_HEIGHTS_M``, straight at a random point of the robot's envelope (a random collision
   sample of the robot at a random instant of its program), at the ISO 13855 speed K: 2.0 m/s
-  where the separation distance S <= 0.5 m, else 1.6 m/s; it holds 0.5 s there and retracts;
+  where the separation distance S <= 0.5 m, else 1.6 m/s; it holds 0.5 s there and retracts.
+  A reach is physical (``physical_reach``): its forearm and upper arm pass through no table
+  and no other robot's envelope; one that would is re-drawn at the same azimuth;
 - ``walk_in``: a whole person (``Person``) walking at K straight at the robot's base from up to
   ``WALK_START_M`` (clear of the tables), stopping where the torso meets a table (or at
   ``WALK_CLOSEST_M``), standing there ``WALK_DWELL_S`` and walking back;

@@ -81,7 +81,7 @@ def test_a_3d_hull_mapping_sees_less_than_the_prism(ws_a):
 def test_refitting_for_interleaved_curtains_moves_a_misfit_and_keeps_a_fit(ws_a):
     """testbed's plc-blue (fitted for the pair's 60 Hz curtain) misfits interleaved; no aim from
     where it hangs fixes that (reach 0: ValueError), one within 1 m does, and a mount that fits
-    is kept as it is."""
+    is kept as it is; asked only what the driver reports, a new aim from where it hangs does."""
     from deploy.instrument.cellplace import interleaved_misfits, refit_interleaved
 
     assert interleaved_misfits(ws_a, CELL, "plc-blue")
@@ -92,6 +92,11 @@ def test_refitting_for_interleaved_curtains_moves_a_misfit_and_keeps_a_fit(ws_a)
     assert ws_a.plans(_with(CELL, cfg), "plc-blue") is not None  # the pair's curtain fits too
     again = refit_interleaved(_with(CELL, cfg), ws_a, "plc-blue", reach_m=1.0)
     assert again[0] == cfg and again[1] == again[2]
+    # loose: only what the driver reports (the sheet, flagged): re-aimed where it hangs
+    loose, seen, before = refit_interleaved(CELL, ws_a, "plc-blue", reach_m=0.0, strict=False)
+    assert loose.xyz_m == CELL.sensor("plc-blue").xyz_m and loose.rpy_deg != CELL.sensor("plc-blue").rpy_deg
+    assert not interleaved_misfits(ws_a, _with(CELL, loose), "plc-blue", edges=False)
+    assert interleaved_misfits(ws_a, _with(CELL, loose), "plc-blue") or ws_a.plans(_with(CELL, loose), "plc-blue") is None  # not strictly
 
 
 def _with(cell, cfg):

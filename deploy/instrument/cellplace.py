@@ -246,13 +246,14 @@ def interleaved_cell(cell: Cell) -> Cell:
     return Cell(cell.path, cell.doc.model_copy(update=dict(sensors=sensors)))
 
 
-def interleaved_misfits(ws: Workstation, cell: Cell, sensor_id: str) -> list[tuple[float, str, str]]:
+def interleaved_misfits(ws: Workstation, cell: Cell, sensor_id: str, *, edges: bool = True) -> list[tuple[float, str, str]]:
     """Where the sensor's curtains, interleaved between its robots (``interleaved_cell``: each
     robot's own grown hull at its share of the frames, hence a larger margin), do not fit its
     image over the program: (instant s, robot, why) for each instant at which a robot's plan is
     flagged or owns a planned column within ``EDGE_GUARD_COLUMNS`` of the reference sheet (the
     driver reports such a robot ``uncovered``: the sheet hides what is behind it; the arbiter
-    stops the robot) or of the image's edges (its hull runs out of the image). Empty: it fits."""
+    stops the robot) or (with ``edges``) of the image's edges (its hull runs out of the image:
+    coverage lost, but nothing the driver reports). Empty: it fits."""
     il = interleaved_cell(Cell(cell.path, cell.doc.model_copy(update=dict(sensors=[s for s in cell.doc.sensors if s.id == sensor_id]))))
     a, b = cell.sensor(sensor_id).reference.columns
     g = EDGE_GUARD_COLUMNS
@@ -263,13 +264,14 @@ def interleaved_misfits(ws: Workstation, cell: Cell, sensor_id: str) -> list[tup
             planned = owned & np.isfinite(plan.ranges_m)
             why = ("flagged: " + "; ".join(plan.flagged.values()) if plan.flagged else
                    "on the reference sheet" if planned[max(0, a - g):b + g].any() else
-                   "at the image's edge" if owned[:g].any() or owned[-g:].any() else None)
+                   "at the image's edge" if edges and (owned[:g].any() or owned[-g:].any()) else None)
             if why is not None:
                 out.append((round(float(t), 3), s.guards[0], why))
     return out
 
 
-def refit_interleaved(cell: Cell, ws: Workstation, sensor_id: str, *, reach_m: float = 1.0, step_m: float = 0.25) -> tuple[SensorConfig, list[float], list[float]]:
+def refit_interleaved(cell: Cell, ws: Workstation, sensor_id: str, *, reach_m: float = 1.0, step_m: float = 0.25,
+                      strict: bool = True) -> tuple[SensorConfig, list[float], list[float]]:
     """A mount for the sensor whose interleaved curtains fit (``interleaved_misfits``) and whose
     pair curtain fits too (``Workstation.plans``, so the cell still runs without interleaving):
     the current mount when it fits; else, of the ceiling mounts within ``reach_m`` of it on a
@@ -277,7 +279,9 @@ def refit_interleaved(cell: Cell, ws: Workstation, sensor_id: str, *, reach_m: f
     that fit, the nearest one whose interleaved curtains, with the workstation's other
     sensors', see as much of every robot's boundary as the current mount's do (the closed loop favours mounts near the arms: docs/experiments.md), or, when
     none does, the one that sees the most. Returns (its config, the boundary seen per robot
-    with it, with the current mount). ValueError when no candidate fits."""
+    with it, with the current mount). ``strict=False`` asks only what the driver reports
+    (``interleaved_misfits`` without ``edges``), not the pair's curtain: a cell for interleaved
+    curtains only. ValueError when no candidate fits."""
     src = cell.sensor(sensor_id)
     own = [s.id for s in cell.sensors if set(ws.robots) & set(s.guards) and s.id != sensor_id]
     il = interleaved_cell(cell)
@@ -289,7 +293,7 @@ def refit_interleaved(cell: Cell, ws: Workstation, sensor_id: str, *, reach_m: f
 
     def fits(cfg: SensorConfig) -> bool:
         trial = Cell(cell.path, cell.doc.model_copy(update=dict(sensors=[cfg])))
-        return not interleaved_misfits(ws, trial, cfg.id) and ws.plans(trial, cfg.id) is not None
+        return not interleaved_misfits(ws, trial, cfg.id, edges=strict) and (not strict or ws.plans(trial, cfg.id) is not None)
 
     current = seen(src)
     if fits(src):
@@ -434,6 +438,8 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--current", action="store_true", help="only score the cell's own sensors and exit")
     ap.add_argument("--interleave", action="store_true", help="with --current: each sensor's frames interleaved between its robots (interleaved_cell)")
     ap.add_argument("--mapping", choices=MAPPINGS, default="prism", help="with --current: how a hit maps to a robot (default: the arbiter's prism)")
+    ap.add_argument("--loose", action="store_true",
+                    help="with --refit-interleaved: fit only what the driver reports uncovered (the sheet, flagged), not the image's edges nor the pair's curtain")
     ap.add_argument("--refit-interleaved", action="store_true",
                     help="move each sensor whose curtains, interleaved between its robots, do not fit its image to the nearest mount that fits and sees as much (with --out: written there)")
     ap.add_argument("--json", action="store_true")
@@ -504,13 +510,13 @@ def _refit_main(args: argparse.Namespace) -> int:
     (``with_sensor_pose``: the rest of the file, comments included, as written)."""
     cell = load_cell(args.cell)
     t0 = time.monotonic()
-    report: dict[str, Any] = {"cell": str(cell.path), "rays_per_robot": args.rays, "seed": args.seed, "sensors": []}
+    report: dict[str, Any] = {"cell": str(cell.path), "rays_per_robot": args.rays, "seed": args.seed, "loose": args.loose, "sensors": []}
     for wsid in sorted({r.workstation for r in cell.robots if r.workstation is not None}):
         robots = [r.id for r in cell.robots if r.workstation == wsid]
         ws = Workstation(cell, robots, args.rays, args.seed)
         for sid in [s.id for s in cell.sensors if set(robots) & set(s.guards)]:
-            misfits = interleaved_misfits(ws, cell, sid)
-            cfg, seen, before = refit_interleaved(cell, ws, sid)
+            misfits = interleaved_misfits(ws, cell, sid, edges=not args.loose)
+            cfg, seen, before = refit_interleaved(cell, ws, sid, strict=not args.loose)
             cell = Cell(cell.path, cell.doc.model_copy(update=dict(sensors=[cfg if s.id == sid else s for s in cell.doc.sensors])))
             report["sensors"].append({"id": sid, "workstation": wsid, "misfits_before": len(misfits),
                                       "xyz_m": list(cfg.xyz_m), "rpy_deg": list(cfg.rpy_deg), "seen_before": dict(zip(robots, (round(v, 4) for v in before))),
