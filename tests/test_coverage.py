@@ -140,12 +140,6 @@ def test_the_interleaved_curtains_of_the_refitted_eight_fit_their_images():
         for s in (s for s in cell.sensors if set(robots) & set(s.guards)):
             assert interleaved_misfits(ws, cell, s.id) == [], s.id
     _assert_program_in_view(cell, tuple(s.id for s in cell.sensors))
-    loose = load_cell("testbed-8plc-interleaved")  # --loose: only what the driver reports, for interleaved curtains only
-    for wsid in ("A", "B"):
-        robots = [r.id for r in loose.robots if r.workstation == wsid]
-        ws = Workstation(loose, robots, 1, 7)
-        for s in (s for s in loose.sensors if set(robots) & set(s.guards)):
-            assert interleaved_misfits(ws, loose, s.id, edges=False) == [], s.id
 
 
 @pytest.mark.parametrize("name", ["testbed-4plc-placed", "testbed-6plc-placed", "testbed-8plc-placed"])

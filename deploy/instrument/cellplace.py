@@ -277,9 +277,9 @@ def refit_interleaved(cell: Cell, ws: Workstation, sensor_id: str, *, reach_m: f
     the current mount when it fits; else, of the ceiling mounts within ``reach_m`` of it on a
     ``step_m`` grid at its height, aimed within 0.3 m of the pair's centre (0.8-1.2 m high),
     that fit, the nearest one whose interleaved curtains, with the workstation's other
-    sensors', see as much of every robot's boundary as the current mount's do (the closed loop favours mounts near the arms: docs/experiments.md), or, when
-    none does, the one that sees the most. Returns (its config, the boundary seen per robot
-    with it, with the current mount). ``strict=False`` asks only what the driver reports
+    sensors', see as much of every robot's boundary as the current mount's do (the closed loop
+    favours mounts near the arms: docs/experiments.md), or, when none does, the one that sees
+    the most. Returns (its config, the boundary seen per robot with it, with the current mount). ``strict=False`` asks only what the driver reports
     (``interleaved_misfits`` without ``edges``), not the pair's curtain: a cell for interleaved
     curtains only. ValueError when no candidate fits."""
     src = cell.sensor(sensor_id)
