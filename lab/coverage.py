@@ -116,7 +116,7 @@ def by_sector(records: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     for lo in range(0, 360, SECTOR_DEG):
         key = f"{lo}-{lo + SECTOR_DEG}"
         t = tally([r for r in records if sector_of(r["azimuth_deg"]) == key])
-        out[key] = {"in_time_pct": t["in_time_pct"], "approaches": t["approaches"], "missed": t["missed"], "late": t["late"], "rejected_draws": t["rejected_draws"]}
+        out[key] = {"in_time_pct": t["in_time_pct"], "approaches": t["approaches"], "missed": t["missed"], "late": t["late"], "restarted": t["restarted"], "rejected_draws": t["rejected_draws"]}
     return out
 
 
@@ -236,11 +236,11 @@ def main(argv: list[str]) -> int:
         print(json.dumps(summary, indent=2))
     else:
         for name, res in results.items():
-            print(f"{name}: {res['approaches']} approaches, in time {res['in_time_pct']}% ({res['in_time']}), late {res['late']}, missed {res['missed']}, "
+            print(f"{name}: {res['approaches']} approaches, in time {res['in_time_pct']}% ({res['in_time']}), late {res['late']}, missed {res['missed']}, restarted {res['restarted']}, "
                   f"false stops {res['false_stops']}; stress 2 m/s: in time {res['stress_2mps']['in_time_pct']}%")
             for rid, r in res["by_robot"].items():
                 worst = min(((k, v["in_time_pct"]) for k, v in r["by_sector"].items() if v["in_time_pct"] is not None), key=lambda kv: kv[1], default=None)
-                print(f"  {rid}: in time {r['in_time_pct']}% of {r['approaches']}, missed {r['missed']}, late {r['late']}; worst sector {worst}; "
+                print(f"  {rid}: in time {r['in_time_pct']}% of {r['approaches']}, missed {r['missed']}, late {r['late']}, restarted {r['restarted']}; worst sector {worst}; "
                       f"{r['rejected_draws']} reach draws rejected")
         print(f"plot: {plot}; {elapsed:.0f} s on {args.workers} workers; probe {probe}")
     return 0
