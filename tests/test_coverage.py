@@ -202,7 +202,7 @@ def test_the_summary_counts_judged_approaches_only():
     assert (t["approaches"], t["in_time"], t["missed"], t["late"], t["in_time_pct"]) == (5, 3, 1, 1, 60.0)
     assert t["excluded"] == {"no_intrusion": 1, "not_running": 1} and t["false_stops"] == 1
     s = summarise(records, ["gp4-a1"], ["plc-blue"])
-    assert s["by_sector"]["90-120"] == {"in_time_pct": 0.0, "approaches": 2, "missed": 1, "late": 1, "rejected_draws": 3}
+    assert s["by_sector"]["90-120"] == {"in_time_pct": 0.0, "approaches": 2, "missed": 1, "late": 1, "restarted": 0, "rejected_draws": 3}
     assert t["rejected_draws"] == 3 and s["by_robot"]["gp4-a1"]["rejected_draws"] == 3
     assert s["by_sector"]["0-30"]["in_time_pct"] == 100.0 and s["by_sector"]["30-60"]["in_time_pct"] is None
     assert s["stress_2mps"]["approaches"] == 1 and len(s["by_sector"]) == 12
