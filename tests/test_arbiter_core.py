@@ -13,6 +13,8 @@ from hypothesis import strategies as st
 from common.messages import StopCause, decode, encode
 from services.stop_arbiter.core import RUNNING, STOPPED, STOPPING, Arbiter, default_margin_m, safety_gap_frames
 from test_arbiter_support import (
+    HOME,
+    tool_point,
     FAR_ALONG_Y,
     NEAR_A1_ONLY,
     NEAR_BOTH_A,
@@ -689,6 +691,7 @@ def test_the_compiled_mapping_equals_the_numpy_formulation(seed, stale_a1, margi
     rng = np.random.default_rng(seed)
     clock = running(Clock())
     arb = clock.arbiter
+    arb.robot_body_filter = False  # the kernel alone (the filter: test_a_hit_on_the_mate_arms_own_surface_...)
     if margin is not None:
         arb.on_curtain(curtain("plc-blue", clock.now, margin_m=margin), clock.now)
     arb.on_joints(joints("gp4-a2", clock.now + 1, rng.uniform(-1.0, 1.0, 6)), clock.now + 1)
@@ -830,3 +833,26 @@ def test_an_unclean_restart_records_a_stop_of_every_robot_permitted_when_the_pre
     assert "pid 123" in first.detail and "3.0 s before" in first.detail
     done = clock.arbiter.on_status(status("gp4-a1", clock.now + 5), clock.now + 5).incidents
     assert [(i.incident_id, i.robot_stopped_ns) for i in done] == [(first.incident_id, clock.now + 5)]
+
+
+def test_a_hit_on_the_mate_arms_own_surface_threatens_only_the_mate():
+    """Robot body filtering: a return from gp4-a2's own surface (its upper arm, 0.3 m from
+    gp4-a1) is gp4-a2, not an intruder: it no longer threatens gp4-a1 (without the filter every
+    point of a2's body at rest is within a1's reach); it still counts for gp4-a2 on a curtain
+    planned around a2, not on one planned for a1 alone (an interleaved sensor's); a point
+    0.15 m off a2's surface is a threat to both."""
+    clock = running(Clock())
+    arb = clock.arbiter
+    a1, a2 = arb.robots["gp4-a1"], arb.robots["gp4-a2"]
+    on_a2 = np.array([3.303, 2.979, 1.345])
+    off = on_a2 + np.array([0.0, -0.15, 0.15])
+    dist = lambda robot, p: float(robot.model.distance_to_surface(p[None], HOME, robot.world_from_base)[0])  # noqa: E731
+    assert abs(dist(a2, on_a2)) <= 0.01 and dist(a1, on_a2) > 0.25 and dist(a2, off) > 0.12
+    arb.robot_body_filter = False
+    assert "gp4-a1" in arb.threatened("plc-blue", detection("plc-blue", 99, clock.now, [on_a2]), clock.now)
+    arb.robot_body_filter = True
+    got = arb.threatened("plc-blue", detection("plc-blue", 100, clock.now, [on_a2]), clock.now)
+    assert "gp4-a1" not in got and "gp4-a2" in got and arb.robot_body_hits == 1
+    a1_only = detection("plc-blue", 102, clock.now, [on_a2]).model_copy(update=dict(robots=["gp4-a1"]))
+    assert arb.threatened("plc-blue", a1_only, clock.now) == {}
+    assert {"gp4-a1", "gp4-a2"} <= set(arb.threatened("plc-blue", detection("plc-blue", 101, clock.now, [off]), clock.now))

@@ -66,7 +66,7 @@ from common.messages import (
 )
 from common.kinematics import Chain
 from common.robot import RobotModel
-from common.safety import stationary_margin_m
+from common.safety import curtain_half_thickness_m, stationary_margin_m
 from common.runtime.api import RateLimitedLog
 from common.sensor import SensorModel
 from common.signing import Keyring, ResetVerifier, SigningKey, Trusted, next_seq, sign_permit
@@ -288,7 +288,7 @@ class Arbiter:
     """
 
     def __init__(self, cell: Cell, now_ns: int, *, arbiter_id: str = "main", mapping_tolerance_m: float = DEFAULT_MAPPING_TOLERANCE_M,
-                 signer: Optional[object] = None, operators: Optional[Trusted] = None):
+                 signer: Optional[object] = None, operators: Optional[Trusted] = None, robot_body_filter: bool = True):
         self.cell = cell
         self.signer = signer if signer is not None else SigningKey.generate()
         self.resets = ResetVerifier(cell.name, operators if operators is not None else Keyring())
@@ -296,6 +296,7 @@ class Arbiter:
         self.keys = cell.keys
         self.arbiter_id = arbiter_id
         self.mapping_tolerance_m = float(mapping_tolerance_m)
+        self.robot_body_filter = robot_body_filter  # hits on another robot's surface threaten no robot (threatened)
         self.started_ns = now_ns
         self._last_call_ns = now_ns  # the latest event time (check_stall)
         self._stall_ns = int(cell.safety.permit_timeout_s * 1e9)
@@ -304,6 +305,7 @@ class Arbiter:
         self._incident_seq = 0
         self._ratelog = RateLimitedLog(log)  # the out-of-order and unmapped-hit lines, every 5 s at most
         self.unmapped_hits = 0  # hits that threatened no guarded robot (far from every robot)
+        self.robot_body_hits = 0  # hits on another robot's own surface, no threat to the robot guarded (robot body filtering)
         self.out_of_order = 0  # detections / joints not newer than their predecessor, ignored
         self.malformed = 0  # interleaved sensors' detections / curtains naming the wrong robots
 
@@ -815,6 +817,16 @@ class Arbiter:
 
         Without fresh joints, the column owner decides and a hit of a column without owner
         threatens the robot (fail closed).
+
+        A hit on a robot's own surface is that robot, not an intruder (robot body filtering):
+        it lies within half the curtain's thickness at its depth + the position uncertainty +
+        that robot's sampling error of the robot's geometry at its fresh joints, and threatens
+        no other robot, nor the robot itself unless the curtain was planned around it
+        (``det.robots``: such a curtain lies a margin away from it, so a return from its
+        surface is something touching it). An arm's curtain can pass through its mate
+        (interleaved: each arm's own curtain; a held arm's zone-check shells), whose returns
+        would otherwise stop or hold both. A robot without fresh joints is never filtered; the
+        cost: a hand touching a robot is left to that robot's own curtain.
         """
         sensor = self.sensors[sensor_id]
         k = det.points_world.shape[0]
@@ -843,6 +855,8 @@ class Arbiter:
         model = sensor.model
         hit_threats(det.points_world, sensor.rot_t, sensor.trans, model.divergence_rad, model.baseline_m,
                     det.owners, own_index, fresh, reach, y_min, y_max, planes, masks)
+        if self.robot_body_filter and masks.any():
+            self._filter_robot_bodies(sensor, det, guards, masks, now_ns)
         out = {robot_id: masks[r] for r, robot_id in enumerate(guards) if masks[r].any()}
         any_mask = masks.any(axis=0)
         unmapped = int(k - any_mask.sum())
@@ -850,6 +864,28 @@ class Arbiter:
             self.unmapped_hits += unmapped
             self._ratelog.info("unmapped", now_ns, "%s frame %d: %d hit(s) far from every guarded robot, not a threat (%d so far)", det.sensor, det.frame_seq, unmapped, self.unmapped_hits)
         return out
+
+    def _filter_robot_bodies(self, sensor: _Sensor, det: Detection, guards: tuple[str, ...], masks: np.ndarray, now_ns: int) -> None:
+        """Clear, in each guard's row of masks (G, K), the hits on another robot's own surface
+        (see :meth:`threatened`); counted in ``robot_body_hits``."""
+        points = np.asarray(det.points_world, dtype=np.float64)
+        depth = points @ sensor.rot_t[:, 2] + sensor.trans[2]
+        slack = curtain_half_thickness_m(depth, sensor.model.divergence_rad, sensor.model.baseline_m) + self.safety.position_uncertainty_m
+        candidates = masks.any(axis=0)
+        for body in self.robots.values():
+            q = self._fresh_q(body, now_ns)
+            if q is None:
+                continue
+            on = np.zeros(len(points), dtype=bool)
+            on[candidates] = body.model.distance_to_surface(points[candidates], q, body.world_from_base) <= slack[candidates] + body.model.sampling_error_m
+            if not on.any():
+                continue
+            for r, robot_id in enumerate(guards):
+                if robot_id != body.id or body.id not in det.robots:  # the robot itself, on a curtain not planned around it
+                    muted = masks[r] & on
+                    if muted.any():
+                        masks[r] &= ~on
+                        self.robot_body_hits += int(muted.sum())
 
     def _footprint(self, robot: _Robot, sensor: _Sensor) -> tuple[float, float, np.ndarray]:
         """:func:`_footprint_at` the robot's latest joints, cached per joint message."""
