@@ -39,15 +39,20 @@ PAPER_MOUNTS = {"plc-blue": (2.9, 2.95, 3.35), "plc-red": (6.2, 2.95, 3.35)}
 
 
 def paper_cell(cell: Cell) -> Cell:
-    """The cell with the paper's setup: its sensors looking straight down over their pairs (the
-    workstation's centre when the cell's sensor is not one of the testbed's) and the fixed
-    0.30 m margin of the paper's code."""
-    sensors = []
-    for s in cell.doc.sensors:
+    """The cell with the paper's setup: one sensor per guarded pair looking straight down over
+    it (the testbed's own one where the cell has it, else the pair's first, over the pair's
+    centre), one curtain for the pair (no interleaving), the fixed 0.30 m margin of the paper's
+    code and its resume (no zone check), whatever the cell's own setup adds."""
+    sensors, pairs = [], set()
+    for s in sorted(cell.doc.sensors, key=lambda s: s.id not in PAPER_MOUNTS):
+        if tuple(s.guards) in pairs:
+            continue
+        pairs.add(tuple(s.guards))
         robots = [cell.robot(r).base_xyz_m for r in s.guards]
         xyz = PAPER_MOUNTS.get(s.id) or (float(np.mean([p[0] for p in robots])), float(np.mean([p[1] for p in robots])), 3.35)
-        sensors.append(s.model_copy(update=dict(xyz_m=xyz, rpy_deg=(180.0, 0.0, 0.0), sweep_min_m=2.0, sweep_max_m=3.5)))
-    safety = cell.doc.safety.model_copy(update=dict(margin_mode="fixed", fixed_margin_m=PAPER_MARGIN_M))
+        sensors.append(s.model_copy(update=dict(xyz_m=xyz, rpy_deg=(180.0, 0.0, 0.0), sweep_min_m=2.0, sweep_max_m=3.5, interleave=False)))
+    sensors.sort(key=lambda s: [c.id for c in cell.doc.sensors].index(s.id))
+    safety = cell.doc.safety.model_copy(update=dict(margin_mode="fixed", fixed_margin_m=PAPER_MARGIN_M, zone_check_shells=0))
     return Cell(cell.path, cell.doc.model_copy(update=dict(sensors=sensors, safety=safety)))
 
 

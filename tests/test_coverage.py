@@ -215,6 +215,10 @@ def test_the_paper_setup_looks_straight_down_with_its_fixed_margin():
     for s in paper.sensors:
         assert s.world_from_sensor[2, 2] == pytest.approx(-1.0) and s.xyz_m[2] == 3.35
     assert protective_distance_m(paper, "gp4-a1") == 0.30
+    # a cell of more sensors, interleaved, with the zone check: the paper's one per pair, neither
+    big = paper_cell(load_cell("testbed-8plc").with_interleave())
+    assert [s.id for s in big.sensors] == ["plc-blue", "plc-red"] and not any(s.interleave for s in big.sensors)
+    assert big.safety.zone_check_shells == 0 and load_cell("testbed-8plc").safety.zone_check_shells == 6
 
 
 def test_the_bench_prints_its_figures_and_writes_the_plot(tmp_path, capsys):
