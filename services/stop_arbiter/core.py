@@ -872,7 +872,7 @@ class Arbiter:
         depth = points @ sensor.rot_t[:, 2] + sensor.trans[2]
         slack = curtain_half_thickness_m(depth, sensor.model.divergence_rad, sensor.model.baseline_m) + self.safety.position_uncertainty_m
         candidates = masks.any(axis=0)
-        for body in self.robots.values():
+        for body in (self.robots[g] for g in guards):  # (a robot the sensor does not guard is out of every guard's reach)
             q = self._fresh_q(body, now_ns)
             if q is None:
                 continue
