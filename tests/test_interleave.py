@@ -19,6 +19,7 @@ from services.plc_driver.devices.sim import SimDevice
 from services.plc_driver.scheduler import planar_ranges
 from services.stop_arbiter.core import Arbiter, safety_gap_frames
 from test_arbiter_support import NEAR_A1_ONLY, Clock, base_cell, detection
+from test_lockstep import SHORT_WALK  # the same short walk-in
 
 A1, A2 = "gp4-a1", "gp4-a2"
 SENSOR = "plc-blue"
@@ -272,21 +273,6 @@ def test_a_curtains_margin_is_its_robots_alone():
 
 
 # --------------------------------------------------------------------------- closed loop
-
-SHORT_WALK = """
-name = "short-walk"
-seed = 11
-duration_s = 3.5
-
-[[actors]]
-id = "walker"
-kind = "person"
-start_s = 0.8
-path_m = [[2.6, 1.0], [2.6, 2.25], [2.6, 1.0]]
-dwell_s = [0.0, 0.5, 0.0]
-speed_mps = 1.4
-"""
-
 
 def test_a_lockstep_walk_in_on_an_interleaved_cell_stops_the_approached_robot(cell_file, tmp_path):
     from common.messages import Incident
