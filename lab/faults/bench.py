@@ -93,6 +93,10 @@ class Bench:
         time.sleep(max(0.0, spec.deadline_ms / 1e3 + 0.2 - (time.time_ns() - t0) / 1e9))
         fc.wait_moving(list(ALL), self.recover_s)
         time.sleep(0.6)  # a few statuses of every robot after the recovery
+        # A stop of its own in those 0.6 s (on two cores a starved process now and then misses its
+        # lease, with no fault at all: docs/reliability.md) is in the row (stops_logged, others);
+        # the window ends once the cell moves again, so that it does not read as "not recovered".
+        fc.wait_moving(list(ALL), self.recover_s)
         if after_recovery is not None:
             after_recovery()
         end = time.time_ns()
