@@ -232,10 +232,6 @@ def accuracy_main(argv: list[str]) -> int:
         result[kind] = {"detected": sum(per[a]["detected"] for a in actors), "trials": len(actors),
                         "safety_frames_hz": rate, "missed": [a for a in actors if not per[a]["detected"]]}
     machine = {"probe": probe, "probe_after": probe_record()}  # the machine's speed beside the figures
-    if args.lockstep:
-        from lab.lockstep import Delays
-
-        machine["lockstep"] = {"delays_ms": Delays().describe(), "note": "virtual time: the figures do not depend on the probe"}
     if args.json:
         print(json.dumps({**result, **machine}))
     else:
