@@ -430,7 +430,7 @@ class Lockstep:
     def _planner_permit(sensor: _SensorLoop, robot: str, msg: Message) -> None:
         if isinstance(msg, Permit):
             for planner in sensor.planners:  # (each takes only its own robots)
-                planner.set_held(robot, not msg.allowed or msg.robot != robot)
+                planner.on_permit(robot, msg)
 
     def _publish_state(self) -> None:
         self._record(self.arbiter.state_message(self.t_ns), self.t_ns)

@@ -28,7 +28,7 @@ from typing import Literal, Mapping, Sequence
 import numpy as np
 
 from common.config import Cell
-from common.messages import SafetyCurtain
+from common.messages import Permit, SafetyCurtain
 from common.robot import JOINT_LIMIT_TOLERANCE_RAD, JointError, RobotModel
 from common.safety import MarginBreakdown, ResponseTimes, protective_margin, response_times
 from common.sensor import SensorModel
@@ -217,6 +217,11 @@ class CurtainPlanner:
         self._shell_cycle = tuple(cycle)
         self._held: dict[str, int] = {}
         self._warm_up()
+
+    def on_permit(self, robot_id: str, permit: Permit) -> None:
+        """The Permit on robot_id's key: held unless it allows that very robot to run
+        (:meth:`set_held`; the planner node and the lockstep hand every permit here)."""
+        self.set_held(robot_id, not permit.allowed or permit.robot != robot_id)
 
     def set_held(self, robot_id: str, held: bool) -> None:
         """The arbiter holds the robot (its latest Permit is not allowed) or lets it run. While

@@ -84,10 +84,10 @@ class PlannerService(Service):
     def _permit_of(self, robot: str):
         """Not verified here: only the arbiter may put permits (the router's access control),
         and a permit can only make the planner sweep the zone of a robot at rest by its joints,
-        which delays a resume and never causes one (CurtainPlanner.set_held)."""
+        which delays a resume and never causes one (CurtainPlanner.on_permit)."""
         def on(msg: Permit, now_ns: int) -> Outputs:
             for planner in self.planners:  # (each takes only its own robots)
-                planner.set_held(robot, not msg.allowed or msg.robot != robot)
+                planner.on_permit(robot, msg)
             return []
 
         return on
