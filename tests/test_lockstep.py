@@ -10,6 +10,7 @@ import pytest
 from common.config import load_cell
 from lab.lockstep import Delay, Delays, Lockstep, run_report
 from services.testbed_sim.scenario import parse_scenario
+from test_arbiter_support import cell_variant
 
 CELL = load_cell("testbed")
 A = {"gp4-a1", "gp4-a2"}
@@ -102,7 +103,7 @@ def test_with_the_zone_check_the_held_robots_zones_are_swept_before_they_start()
     """safety.zone_check_shells = 4: at start-up every robot is held; its planner learns that
     from the permits and, the robot at rest, sweeps its zone in shells; the arbiter starts it
     only once each shell came back clear, and its curtains are protective again once it runs."""
-    cell = type(CELL)(CELL.path, CELL.doc.model_copy(update=dict(safety=CELL.safety.model_copy(update=dict(zone_check_shells=4)))))
+    cell = cell_variant(zone_check_shells=4)
     scenario = parse_scenario(__import__("tomllib").loads(SHORT_WALK.replace("start_s = 0.8", "start_s = 3.0")))
     curtains = []
     loop = Lockstep(cell, scenario, seed=5, decimate=4, recorder=lambda m, t: curtains.append((t, m)) if type(m).__name__ == "SafetyCurtain" else None)

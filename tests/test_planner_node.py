@@ -20,6 +20,7 @@ from conftest import wait_until
 from services.curtain_planner.core import CurtainPlanner, JointSample
 from common.runtime import run
 from services.curtain_planner.node import NodeOptions, PlannerService
+from test_arbiter_support import cell_variant
 
 ROOT = Path(__file__).resolve().parent.parent
 CELL = load_cell("testbed")
@@ -143,7 +144,7 @@ def test_joints_in_curtains_out_with_stamps_and_owners(router, planner_thread):
 def test_with_the_zone_check_a_permit_withdrawn_sweeps_the_robots_zone(router):
     """zone_check_shells = 3: the node reads a1's permits; withdrawn, with a1 at rest, its part
     of the curtain cycles through the shells; granted again, it is protective."""
-    cell = type(CELL)(CELL.path, CELL.doc.model_copy(update=dict(safety=CELL.safety.model_copy(update=dict(zone_check_shells=3)))))
+    cell = cell_variant(zone_check_shells=3)
     shutdown = Shutdown(install=False)
     planner = CurtainPlanner.from_cell(cell, SENSOR)
     service = PlannerService(cell, SENSOR, planner, NodeOptions(rate_hz=50))
