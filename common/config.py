@@ -77,7 +77,7 @@ class CellSection(_Strict):
 class SafetySection(_Strict):
     """Safety parameters; per-robot overrides live on the robot."""
 
-    debounce_frames: int = Field(4, ge=0, le=30, description="stop after more than K consecutive frames with hits")
+    debounce_frames: int = Field(4, ge=0, le=30, description="stop after more than K consecutive frames with hits (camera frames: an interleaved robot trips after ceil(K / n) + 1 of its own, common.safety.debounce_window_frames)")
     strict: bool = Field(False, description="stop on the first frame with a hit")
     human_speed_mps: float = Field(1.6, gt=0, le=3.0, description="ISO 13855 approach speed K")
     robot_stopping_time_s: float = Field(0.28, gt=0, le=5.0, description="robot's stop time from STOP to rest")

@@ -13,7 +13,10 @@ the uncertainties: ``S_p = S_h + S_r + S_s + C + Z_d + Z_r``. Here, per robot:
 
 - ``T_r`` (reaction) = frame period x (debounce + 1) + planning + transport: the time from a
   person crossing the curtain to the stop being issued (the debounce window of K frames plus
-  the frame that trips, the curtain's planning and the bus hops);
+  the frame that trips, the curtain's planning and the bus hops). On an interleaved sensor
+  (n robots' curtains in turn) the frame period is the robot's own (n camera frames) and its
+  debounce window ``ceil(K / n)`` of its frames (:func:`debounce_window_frames`): the same K
+  camera frames of persisting hits, not n times as long;
 - ``T_s`` = the robot's stopping time (STOP issued -> at rest), from the cell config;
 - ``S_h = K·(T_r + T_s)``: the person's approach (ISO 13855's K·T);
 - ``S_r = v_r·T_r`` and ``S_s = v_r·T_s``: the robot's own travel towards the person, with
@@ -48,6 +51,7 @@ from common.config import Cell
 __all__ = [
     "ResponseTimes",
     "MarginBreakdown",
+    "debounce_window_frames",
     "response_times",
     "protective_margin",
     "stationary_margin_m",
@@ -92,12 +96,34 @@ class MarginBreakdown:
         return self.human_m + self.intrusion_m + self.robot_reaction_m + self.robot_stopping_m + self.uncertainty_m
 
 
-def response_times(cell: Cell, robot_id: str, frame_period_s: float) -> ResponseTimes:
-    """The reaction and stopping times of one robot, from the cell's safety section.
+def debounce_window_frames(cell: Cell, robot_id: str, turns: int = 1) -> int:
+    """Consecutive frames with hits that trip a robot's stop on a sensor whose safety slots take
+    ``turns`` robots' curtains in turn (``SensorConfig.turns``; 1: every safety frame is every
+    guarded robot's): ``K + 1`` (one when strict or K = 0) without interleaving, and
+    ``ceil(K / turns) + 1`` of the robot's own frames with it.
+
+    K (``debounce_frames``) is a noise filter of K camera frames: hits must persist that long
+    before they stop a robot. An interleaved robot's frames come every ``turns``-th camera frame,
+    so K + 1 of them would ask the hits to persist ``turns`` times as long, and the margin grows
+    with it (measured on ``testbed-8plc``: 5 of a robot's frames at 28.5 Hz are 175 ms, and a
+    hand crossing its curtain at 1.6 m/s stayed in the slab for 2-4 of them;
+    docs/stop_arbiter.md). ``ceil(K / turns)`` frames span the same K camera frames."""
+    if cell.strict(robot_id):
+        return 1
+    k = cell.debounce_frames(robot_id)
+    if k == 0:
+        return 1
+    return -(-k // max(1, turns)) + 1
+
+
+def response_times(cell: Cell, robot_id: str, frame_period_s: float, turns: int = 1) -> ResponseTimes:
+    """The reaction and stopping times of one robot, from the cell's safety section, for
+    frames of ``frame_period_s`` (the robot's own: ``SensorConfig.robot_frame_period_s``) on a
+    sensor of ``turns`` (:func:`debounce_window_frames`).
 
     A strict robot trips on the first frame with a hit, so its debounce window is one frame."""
     safety = cell.safety
-    frames = 1 if cell.strict(robot_id) else cell.debounce_frames(robot_id) + 1
+    frames = debounce_window_frames(cell, robot_id, turns)
     reaction_s = frame_period_s * frames + safety.planning_s + safety.transport_s
     return ResponseTimes(reaction_s, cell.stopping_time_s(robot_id), frame_period_s)
 
@@ -126,7 +152,7 @@ def protective_margin(
     )
 
 
-def stationary_margin_m(cell: Cell, robot_id: str, frame_period_s: float) -> float:
+def stationary_margin_m(cell: Cell, robot_id: str, frame_period_s: float, turns: int = 1) -> float:
     """The margin of a robot at rest (m): ISO 13855's ``K·T + C`` plus the position uncertainty,
     or ``fixed_margin_m`` when ``margin_mode = "fixed"``; ``T`` as in :func:`response_times`.
 
@@ -135,7 +161,7 @@ def stationary_margin_m(cell: Cell, robot_id: str, frame_period_s: float) -> flo
     no sampling error is the same number."""
     s = cell.safety
     return protective_margin(
-        response_times(cell, robot_id, frame_period_s),
+        response_times(cell, robot_id, frame_period_s, turns),
         human_speed_mps=s.human_speed_mps,
         robot_speed_mps=0.0,
         intrusion_allowance_m=s.intrusion_allowance_m,

@@ -364,7 +364,7 @@ def test_a_zone_checked_robot_resumes_only_once_every_shell_came_back_clear():
     clear since the last hit; a hit on a shell starts the check again."""
     clock = running(Clock(cell_variant(zone_check_shells=3)))
     clock.frames(3, shells=[-1, -1])  # a planner that sweeps: every robot protective while it runs
-    limit = clock.arbiter.robots["gp4-a1"].limit
+    limit = clock.arbiter.robots["gp4-a1"].runs["plc-blue"].limit
     clock.frames(limit, hits=HIT_A1, shells=[-1, -1])
     assert only_stopped(clock, ["gp4-a1"])
     clock.report_stopped(["gp4-a1"])

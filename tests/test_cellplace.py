@@ -79,16 +79,21 @@ def test_a_3d_hull_mapping_sees_less_than_the_prism(ws_a):
 
 
 def test_refitting_for_interleaved_curtains_moves_a_misfit_and_keeps_a_fit(ws_a):
-    """testbed's plc-blue (fitted for the pair's 60 Hz curtain) misfits interleaved; no aim from
-    where it hangs fixes that (reach 0: ValueError), one within 1 m does, and a mount that fits
-    is kept as it is; asked only what the driver reports, a new aim from where it hangs does."""
+    """testbed's plc-blue (fitted for the pair's 60 Hz curtain) misfits interleaved; a new aim
+    from where it hangs fits but sees less of the arms' boundary, so within 1 m the refit takes
+    the nearest mount that sees as much; a mount that fits is kept as it is; asked only what the
+    driver reports, a new aim from where it hangs does. (With the debounce window of K + 1 of a
+    robot's own frames, until 2026-12-18, the margin was 0.11 m larger and no aim from where it
+    hangs fitted.)"""
     from deploy.instrument.cellplace import interleaved_misfits, refit_interleaved
 
     assert interleaved_misfits(ws_a, CELL, "plc-blue")
-    with pytest.raises(ValueError, match="no mount within 0.0 m"):
-        refit_interleaved(CELL, ws_a, "plc-blue", reach_m=0.0)
+    here, seen_here, before = refit_interleaved(CELL, ws_a, "plc-blue", reach_m=0.0)
+    assert here.xyz_m == CELL.sensor("plc-blue").xyz_m and here.rpy_deg != CELL.sensor("plc-blue").rpy_deg
+    assert not interleaved_misfits(ws_a, _with(CELL, here), "plc-blue") and min(seen_here) < min(before)
     cfg, seen, before = refit_interleaved(CELL, ws_a, "plc-blue", reach_m=1.0, step_m=1.0)
     assert cfg.xyz_m != CELL.sensor("plc-blue").xyz_m and not interleaved_misfits(ws_a, _with(CELL, cfg), "plc-blue")
+    assert all(a >= b for a, b in zip(seen, before))
     assert ws_a.plans(_with(CELL, cfg), "plc-blue") is not None  # the pair's curtain fits too
     again = refit_interleaved(_with(CELL, cfg), ws_a, "plc-blue", reach_m=1.0)
     assert again[0] == cfg and again[1] == again[2]
@@ -96,7 +101,6 @@ def test_refitting_for_interleaved_curtains_moves_a_misfit_and_keeps_a_fit(ws_a)
     loose, seen, before = refit_interleaved(CELL, ws_a, "plc-blue", reach_m=0.0, strict=False)
     assert loose.xyz_m == CELL.sensor("plc-blue").xyz_m and loose.rpy_deg != CELL.sensor("plc-blue").rpy_deg
     assert not interleaved_misfits(ws_a, _with(CELL, loose), "plc-blue", edges=False)
-    assert interleaved_misfits(ws_a, _with(CELL, loose), "plc-blue") or ws_a.plans(_with(CELL, loose), "plc-blue") is None  # not strictly
 
 
 def _with(cell, cfg):

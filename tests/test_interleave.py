@@ -11,7 +11,7 @@ import pytest
 
 from common.config import Cell, load_cell
 from common.messages import SafetyCurtain, StopCause
-from common.safety import stationary_margin_m
+from common.safety import debounce_window_frames, stationary_margin_m
 from common.sensor import SensorModel
 from services.curtain_planner.core import JointSample, planners_for
 from services.plc_driver.core import DriverCore
@@ -65,16 +65,18 @@ def test_the_planner_plans_one_curtain_per_robot_with_the_longer_periods_margin(
     assert [p.robot_ids for p in planners] == [(A1,), (A2,)]
     joined = whole.plan(_home(plain), 0, target_capture_ns=0)
     period = cell.sensor(SENSOR).frame_period_s
-    k = cell.debounce_frames(A1) + 1
     for p, rid in zip(planners, (A1, A2)):
         plan = p.plan(_home(cell), 0, target_capture_ns=0)
         assert plan.robots == (rid,) and not plan.flagged
         assert set(np.unique(plan.owners)) <= {-1, 0} and (plan.owners == 0).any()
-        # at rest: the stationary margin of two frame periods (+ the hull's sampling error) ...
+        # at rest: the stationary margin of two frame periods and ceil(K / 2) + 1 of them (+ the hull's sampling error) ...
         sampling = cell.robot_models[rid].sampling_error_m
-        assert plan.margin_m == pytest.approx(stationary_margin_m(cell, rid, 2 * period) + sampling)
-        # ... the person's approach during K + 1 more frames beyond the joint curtain's
-        assert plan.margin_m - joined.margins[joined.robots.index(rid)].total_m == pytest.approx(cell.safety.human_speed_mps * k * period)
+        assert plan.margin_m == pytest.approx(stationary_margin_m(cell, rid, 2 * period, 2) + sampling)
+        # ... the person's approach during the longer debounce window beyond the joint curtain's:
+        # 3 frames of 2 camera frames against K + 1 = 5 camera frames
+        own, joint = debounce_window_frames(cell, rid, 2), debounce_window_frames(cell, rid)
+        assert (own, joint) == (3, 5)
+        assert plan.margin_m - joined.margins[joined.robots.index(rid)].total_m == pytest.approx(cell.safety.human_speed_mps * (2 * own - joint) * period)
         # each robot owns at least the columns it owns on the joint curtain (no mate hull in front of it)
         assert (plan.owners == 0).sum() >= (joined.owners == joined.robots.index(rid)).sum()
 
@@ -181,8 +183,8 @@ def _joints(cell, robot, now, seq):
 def test_hits_on_a_robots_curtain_stop_it_alone_and_the_mates_frames_do_not_reset_its_run():
     clock = TurnClock(interleaved_cell())
     clock.warm_up()
-    limit = clock.arbiter.robots[A1].limit
-    assert limit == clock.cell.debounce_frames(A1) + 1
+    limit = clock.arbiter.robots[A1].runs[SENSOR].limit
+    assert limit == 3  # ceil(K / 2) + 1 of its own frames: K = 4 camera frames (common.safety.debounce_window_frames)
     # frame k is A1's when k is even: the hit on A1's frames only; A2's frames between them are
     # clear (no hit), which must not reset A1's run
     for a1_frame in range(1, limit + 1):
@@ -203,7 +205,7 @@ def test_a_hit_on_the_mates_curtain_within_a_robots_reach_counts_for_it_but_only
     clock = TurnClock(interleaved_cell())
     clock.warm_up()
     arb = clock.arbiter
-    limit = arb.robots[A1].limit
+    limit = arb.robots[A1].runs[SENSOR].limit
     clock.only = {SENSOR: A2}
     # in a column of A2's curtain A2 does not own: near A1 (within its reach), far from A2
     for _ in range(limit - 1):
@@ -269,7 +271,7 @@ def test_a_curtains_margin_is_its_robots_alone():
     assert StopCause.CURTAIN_FLAGGED in {c.kind for c in arb.causes_of(A1)}
     assert StopCause.CURTAIN_FLAGGED not in {c.kind for c in arb.causes_of(A2)}
     p = clock.cell.sensor(SENSOR).frame_period_s
-    assert arb.robots[A2].default_margin_m[SENSOR] == pytest.approx(stationary_margin_m(clock.cell, A2, 2 * p))
+    assert arb.robots[A2].default_margin_m[SENSOR] == pytest.approx(stationary_margin_m(clock.cell, A2, 2 * p, 2))
 
 
 # --------------------------------------------------------------------------- closed loop

@@ -17,6 +17,7 @@ from common.safety import (
     ResponseTimes,
     curtain_half_thickness_m,
     curtain_thickness_m,
+    debounce_window_frames,
     protective_margin,
     response_times,
     stationary_margin_m,
@@ -68,6 +69,23 @@ def test_response_time_is_the_debounce_window_plus_planning_transport_and_stoppi
         t = response_times(CELL, robot.id, 1 / 60)
         assert t.reaction_s == pytest.approx(frames / 60 + s.planning_s + s.transport_s)
         assert t.total_s == pytest.approx(t.reaction_s + CELL.stopping_time_s(robot.id))
+
+
+@pytest.mark.parametrize("k, turns, strict, expected", [
+    (4, 1, False, 5), (4, 2, False, 3), (4, 3, False, 3), (4, 4, False, 2), (5, 2, False, 4), (1, 2, False, 2),
+    (0, 2, False, 1), (4, 2, True, 1),
+])
+def test_an_interleaved_robots_debounce_window_spans_the_same_k_camera_frames(tmp_path, k, turns, strict, expected):
+    """K + 1 frames without interleaving; ceil(K / n) + 1 of the robot's own frames when n
+    robots' curtains take the safety slots in turn; one when strict or K = 0."""
+    path = tmp_path / "k.toml"
+    text = CELL.path.read_text().replace("debounce_frames = 4", f"debounce_frames = {k}").replace("strict = false", f"strict = {str(strict).lower()}")
+    path.write_text(text)
+    cell = load_cell(str(path))
+    assert cell.debounce_frames("gp4-a1") == k and cell.strict("gp4-a1") == strict
+    assert debounce_window_frames(cell, "gp4-a1", turns) == expected
+    t = response_times(cell, "gp4-a1", turns / 60, turns)
+    assert t.reaction_s == pytest.approx(expected * turns / 60 + cell.safety.planning_s + cell.safety.transport_s)
 
 
 def test_planner_arbiter_and_simulator_share_one_stationary_margin():

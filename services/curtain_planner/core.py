@@ -287,8 +287,9 @@ class CurtainPlanner:
 
         Each robot's margin counts the period of *its* safety frames,
         ``SensorConfig.robot_frame_period_s``: on an interleaved sensor a robot's curtain is
-        imaged on every n-th safety slot (n guarded robots), so its debounce window of K + 1
-        of its own frames, and the motion between them, last n times as long; the capture lead
+        imaged on every n-th safety slot (n guarded robots), so the motion between its frames
+        lasts n times as long, and its debounce window is ceil(K / n) + 1 of its frames
+        (``common.safety.debounce_window_frames``: the same K camera frames); the capture lead
         stays half the camera's frame (the curtain is planned for the next frame, whoever's)."""
         cfg = cell.sensor(sensor_id)
         if robot is not None and robot not in cfg.guards:
@@ -296,7 +297,7 @@ class CurtainPlanner:
         sensor = SensorModel.from_config(cfg)
         models = cell.robot_models
         robots = [
-            GuardedRobot(r.id, models[r.id], r.world_from_base, response_times(cell, r.id, cfg.robot_frame_period_s))
+            GuardedRobot(r.id, models[r.id], r.world_from_base, response_times(cell, r.id, cfg.robot_frame_period_s, cfg.turns))
             for r in cell.robots
             if r.id in cfg.guards and (robot is None or r.id == robot)
         ]

@@ -66,7 +66,7 @@ from common.messages import (
 )
 from common.kinematics import Chain
 from common.robot import RobotModel
-from common.safety import curtain_half_thickness_m, stationary_margin_m
+from common.safety import curtain_half_thickness_m, debounce_window_frames, stationary_margin_m
 from common.runtime.api import RateLimitedLog
 from common.sensor import SensorModel
 from common.signing import Keyring, ResetVerifier, SigningKey, Trusted, next_seq, sign_permit
@@ -108,14 +108,16 @@ MAX_INCIDENT_POINTS = 256
 DEFAULT_MAPPING_TOLERANCE_M = 0.10
 
 
-def default_margin_m(cell: Cell, robot_id: str, frame_period_s: float) -> float:
+def default_margin_m(cell: Cell, robot_id: str, frame_period_s: float, turns: int = 1) -> float:
     """Protective distance (m) used for hit mapping until a sensor's curtain reports its margin.
 
     ``fixed_margin_m`` when ``margin_mode = "fixed"``; otherwise ISO 13855's ``K·T + C`` for a
     stationary robot plus the position uncertainty, with ``T`` = the debounce window
-    (K + 1 frames, one frame when strict) + planning + transport + the robot's stopping time.
+    (``common.safety.debounce_window_frames``: K + 1 frames, one when strict, ceil(K / n) + 1
+    of the robot's own on a sensor interleaving n) + planning + transport + the robot's
+    stopping time.
     """
-    return stationary_margin_m(cell, robot_id, frame_period_s)
+    return stationary_margin_m(cell, robot_id, frame_period_s, turns)
 
 
 def safety_gap_frames(schedule: Iterable[str], turns: int = 1) -> int:
@@ -186,6 +188,7 @@ class Actions:
 class _Run:
     """Consecutive safety frames of one sensor for one robot."""
 
+    limit: int  # consecutive hit frames that trip (common.safety.debounce_window_frames)
     hits: int = 0
     clear: int = 0
     first_capture_ns: int = 0
@@ -224,7 +227,6 @@ class _Sensor:
 class _Robot:
     id: str
     guards: tuple[str, ...]
-    limit: int  # consecutive hit frames that trip (K + 1, or 1 when strict)
     policy: str
     stopping_time_s: float
     model: RobotModel
@@ -332,22 +334,19 @@ class Arbiter:
         self.robots: dict[str, _Robot] = {}
         for rc in cell.robots:
             guards = tuple(cell.guards_of(rc.id))
-            strict = cell.strict(rc.id)
-            k = cell.debounce_frames(rc.id)
             robot = _Robot(
                 id=rc.id,
                 guards=guards,
-                limit=1 if strict or k == 0 else k + 1,
                 policy=cell.resume_policy(rc.id),
                 stopping_time_s=cell.stopping_time_s(rc.id),
                 model=models[rc.id],
                 chain=chains[id(models[rc.id].pin_model)],
                 world_from_base=rc.world_from_base,
                 joints_key=self.keys.joints(rc.id),
-                default_margin_m={g: default_margin_m(cell, rc.id, cell.sensor(g).robot_frame_period_s) for g in guards},
+                default_margin_m={g: default_margin_m(cell, rc.id, cell.sensor(g).robot_frame_period_s, cell.sensor(g).turns) for g in guards},
                 withdrawn_ns=now_ns,
                 needs_reset=cell.resume_policy(rc.id) == "manual",
-                runs={g: _Run() for g in guards},
+                runs={g: _Run(debounce_window_frames(cell, rc.id, cell.sensor(g).turns)) for g in guards},
             )
             self.robots[rc.id] = robot
             for g in guards:  # numba compiles (or loads) on first use: now, not at the first stop
@@ -907,7 +906,7 @@ class Arbiter:
             run.hits += 1
             run.clear = 0
             run.shells.clear()
-            if run.hits >= robot.limit:
+            if run.hits >= run.limit:
                 points = det.points_world[mask]
                 key = CauseKey(StopCause.INTRUSION, sensor_id)
                 if key not in robot.causes:
