@@ -108,8 +108,10 @@ def test_a_robot_resumed_with_the_hand_still_in_its_zone_is_counted_restarted():
     """The hand holds at the arm's path behind the curtain, unseen: under auto resume the arbiter
     lets the arm move again with the hand in its zone: a failure, not in time."""
     cell = _sub_cell(str(CELL.path), "ours", "gp4-a1")
-    hand = Approach("gp4-a1", "reach", 0, 184.26, 1.6, (0.6055, 2.8016, 0.8677), (2.6121, 2.8507, 0.7), 5.3124,
-                    protective_distance_m(CELL, "gp4-a1"), 100003)
+    # seed 1's reach 10 at gp4-a1 (plcsafe bench coverage --cell testbed); the reach from 184 deg this
+    # test first used is missed since the planner brings the fallback down beside a robot's run
+    hand = Approach("gp4-a1", "reach", 10, 290.39, 1.6, (3.2968, 1.0753, 0.7891), (2.6233, 3.086, 1.2018), 5.57946,
+                    protective_distance_m(CELL, "gp4-a1"), 100013)
     out = run_approach(cell, hand, decimate=2)
     assert out["outcome"] == "restarted", out
     assert out["stop_cause"] == "intrusion" and out["zone_ms"] <= out["rest_ms"] <= out["restart_ms"]

@@ -604,3 +604,40 @@ def test_a_held_robot_that_moves_keeps_its_protective_curtain():
     planner.set_held("gp4-a1", True)
     assert [planner.plan(moving, NOW_NS).shells for _ in range(3)] == [[-1, -1]] * 3
     assert [planner.plan(at_rest, NOW_NS).shells[0] for _ in range(5)] == [0, 1, 2, 3, -1]
+
+
+def test_a_run_of_a_robots_columns_is_joined_from_the_fallback_without_a_hole():
+    """Traced on testbed-8plc (plc-blue-end, gp4-a1): the floor behind the hull's silhouette lay
+    further out than the hull's edge, and the galvo stage's parabola under that step dipped into
+    the robot's first columns beyond the laser fan (unlit). With the fallback columns beside the
+    run brought down to its edge (kernels._join_runs) the run is lit, its columns no further
+    than planned, and the chain is followable."""
+    from services.curtain_planner.kernels import JOIN_COLUMNS, _join_runs, make_feasible_angles
+
+    sensor = SensorModel.from_config(load_cell("testbed-8plc").sensor("plc-blue-end"))
+    w, dirs, b, fov = sensor.width, sensor.column_dirs_xz, sensor.baseline_m, sensor.laser_half_fov_rad
+    owners = np.full(w, -1, dtype=np.int16)
+    owners[143:230] = 0
+    c = np.arange(w)
+    theta = np.where(owners >= 0, math.radians(-18.1) + math.radians(0.1) * (c - 143), math.radians(-17.3) + math.radians(0.1) * (c - 139))
+    ranges = b * np.cos(theta) / (dirs[:, 0] * np.cos(theta) - dirs[:, 1] * np.sin(theta))
+    assert np.all(ranges > 0) and np.allclose(sensor.laser_angles_rad(ranges), theta)
+    owned = owners >= 0
+
+    def galvo(theta0, raw):
+        out = np.empty(w)
+        feasible = make_feasible_angles(raw, theta0.copy(), dirs, b, fov, sensor.max_step_rad, sensor.max_step_change_rad, out)
+        return out, feasible
+
+    plain, _ = galvo(theta, ranges)
+    assert np.isnan(plain[owned]).sum() >= 5  # the hole, as traced
+
+    joined, raw = theta.copy(), ranges.copy()
+    changed = _join_runs(joined, raw, owners, dirs, b, fov, sensor.max_range_m, JOIN_COLUMNS)
+    assert changed.any() and not changed[owned].any() and np.array_equal(raw[owned], ranges[owned])  # only fallback columns move
+    assert np.all(raw[changed] < ranges[changed]) and not changed[:143 - JOIN_COLUMNS].any()  # nearer, and only beside the run
+    assert np.allclose(sensor.laser_angles_rad(raw), joined) and np.all((raw[changed] > 0) & (raw[changed] <= sensor.max_range_m))
+    out, feasible = galvo(joined, raw)
+    assert feasible and sensor.galvo_feasible(out)
+    assert np.isfinite(out[owned]).all()
+    assert np.all(out[owned] <= ranges[owned] + 1e-12)  # never further out than planned where a robot is

@@ -23,6 +23,10 @@ the sensor) stays feasible. Columns whose point lies outside the laser's fan: a 
 +half-FOV is pulled in to the fan's edge (towards the sensor); one beyond -half-FOV cannot
 be lit by pulling in and is switched off (NaN), as are points pulled behind the laser.
 
+The planner brings the fallback columns beside the robots' runs down to meet them before this
+stage (``kernels._join_runs``), so that a run starts without a step to lower across;
+:func:`make_feasible` takes the ranges as they are.
+
 The stage itself is compiled (``kernels.make_feasible_angles``, run inside the planner's
 per-frame kernel); this module is its sensor-level entry point. Never imports zenoh.
 """

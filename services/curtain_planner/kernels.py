@@ -486,6 +486,58 @@ def make_feasible_angles(ranges, theta0, dirs, baseline, half_fov, max_step, max
 # --------------------------------------------------------------------------- one frame
 
 
+JOIN_COLUMNS = 32  # fallback columns beside a robot's run that plan_curtain may bring nearer to meet it
+
+
+@_jit
+def _join_runs(theta, ranges, owners, dirs, baseline, half_fov, max_range, max_cols):
+    """Bring the fallback columns (owner -1) within ``max_cols`` of a robot's run of columns
+    down to meet it: to the straight line (in beam angle) from one run's edge to the next's
+    between two runs, the edge's angle held before the first run and after the last, wherever
+    that is nearer than the fallback (a lower angle) and meets the column's ray within
+    ``max_range`` (the laser at +baseline on x); ``theta`` (W,) and ``ranges`` (W,) in place.
+    Only ever towards the sensor; a column left off stays off. Returns the mask of the columns changed.
+
+    A fallback column guards no robot. Left at the floor it can lie far out beyond a hull's
+    silhouette, and the galvo stage, which may only bring a beam nearer, brings it down across
+    that step with a parabola under the corner that dips into the robot's first columns, often
+    past the laser fan's edge: unlit, a hole in the fence just where a hand moving across the
+    columns enters (traced on testbed-8plc: plc-blue-end, gp4-a1; docs/curtain_planner.md).
+    Brought down to the edge beforehand, the chain meets the run without that step; further
+    than ``max_cols`` out the fallback stays where it was (a step there is lowered across in
+    fallback columns, far from the run)."""
+    width = len(theta)
+    changed = np.zeros(width, dtype=np.bool_)
+    prev = -1  # the last owned column seen
+    for c in range(width + 1):
+        if c < width and owners[c] < 0:
+            continue
+        # the fallback stretch (prev, c): between runs, before the first, or after the last
+        if c - prev > 1 and (prev >= 0 or c < width):
+            left = min(max(theta[prev], -half_fov), half_fov) if prev >= 0 else math.nan
+            right = min(max(theta[c], -half_fov), half_fov) if c < width else math.nan
+            for f in range(prev + 1, c):
+                if (prev < 0 or f - prev > max_cols) and (c >= width or c - f > max_cols):
+                    continue
+                if prev < 0:
+                    t = right
+                elif c >= width:
+                    t = left
+                else:
+                    t = left + (right - left) * (f - prev) / (c - prev)
+                if not (t < theta[f]):
+                    continue  # only ever nearer (and a column left off stays off)
+                cos, sin = math.cos(t), math.sin(t)
+                den = dirs[f, 0] * cos - dirs[f, 1] * sin
+                r = baseline * cos / den if den != 0.0 else -1.0
+                if 0.0 < r <= max_range:
+                    theta[f] = t
+                    ranges[f] = r
+                    changed[f] = True
+        prev = c
+    return changed
+
+
 @_jit
 def plan_curtain(points, counts, margins, dirs, angles, fallback, fallback_theta, max_range, galvo, baseline, half_fov, max_step, max_step_change, hulls, raw, final, owners):
     """One sensor frame from each robot's extreme samples in x-z.
@@ -494,8 +546,11 @@ def plan_curtain(points, counts, margins, dirs, angles, fallback, fallback_theta
     ``margins`` (R,). Fills ``hulls`` (R, E + 1, 2) with each hull's vertices, ``raw`` (W,) the
     nearest entry over the grown hulls (clipped to ``max_range``) or the fallback (whose beam
     angles are ``fallback_theta``), ``owners`` (W,) the index of the hull met first (-1 none)
-    and ``final`` (W,) after the galvo stage (or ``raw`` without it). Returns (hull vertex
-    counts (R,), origin inside (R,), unlit owned columns per robot (R,), feasible)."""
+    and ``final`` (W,) after the galvo stage (or ``raw`` without it); the galvo stage starts
+    from ``raw`` with the fallback columns beside the robots' runs brought down to meet them
+    (:func:`_join_runs`), so ``final`` stays no further out than ``raw``.
+    Returns (hull vertex counts (R,), origin inside (R,), unlit owned columns per robot (R,),
+    feasible)."""
     n_robots = len(counts)
     hull_counts = np.zeros(n_robots, dtype=np.int64)
     for i in range(n_robots):
@@ -520,7 +575,9 @@ def plan_curtain(points, counts, margins, dirs, angles, fallback, fallback_theta
     unlit = np.zeros(n_robots, dtype=np.int64)
     feasible = True
     if galvo:
-        feasible = make_feasible_angles(raw, theta0, dirs, baseline, half_fov, max_step, max_step_change, final)
+        base = raw.copy()  # raw is reported as planned; the galvo stage starts from the joined copy
+        _join_runs(theta0, base, owners, dirs, baseline, half_fov, max_range, JOIN_COLUMNS)
+        feasible = make_feasible_angles(base, theta0, dirs, baseline, half_fov, max_step, max_step_change, final)
         for c in range(width):
             if owners[c] >= 0 and not math.isfinite(final[c]):
                 unlit[owners[c]] += 1
