@@ -435,6 +435,15 @@ def beam_angles(ranges, dirs, baseline, out):
 
 
 @_jit
+def _range_at_angle(theta, dx, dz, baseline):
+    """Range along a column's ray (unit ``(dx, dz)``) where the laser sheet at beam angle theta
+    crosses it, the laser at +baseline on x (``SensorModel.ranges_from_laser_angles`` for one
+    column); <= 0, inf or NaN where the sheet does not cross it in front of the camera."""
+    cos, sin = math.cos(theta), math.sin(theta)
+    return baseline * cos / (dx * cos - dz * sin)
+
+
+@_jit
 def make_feasible_angles(ranges, theta0, dirs, baseline, half_fov, max_step, max_step_change, out):
     """Galvo stage: ``out`` (W,) ranges never further than ``ranges`` (NaN = off) whose beam
     angles (``theta0``, from :func:`beam_angles`) the mirror can follow. A point beyond
@@ -473,8 +482,7 @@ def make_feasible_angles(ranges, theta0, dirs, baseline, half_fov, max_step, max
         if not changed or theta[c] == theta0[c]:  # unmoved: the range it came from, exactly
             out[c] = ranges[c]
             continue
-        cos, sin = math.cos(theta[c]), math.sin(theta[c])
-        r = baseline * cos / (dirs[c, 0] * cos - dirs[c, 1] * sin)
+        r = _range_at_angle(theta[c], dirs[c, 0], dirs[c, 1], baseline)
         if not r > 0.0:
             r = np.nan
         elif r > ranges[c]:  # rounding only: never further out
@@ -527,10 +535,8 @@ def _join_runs(theta, ranges, owners, dirs, baseline, half_fov, max_range, max_c
                     t = left + (right - left) * (f - prev) / (c - prev)
                 if not (t < theta[f]):
                     continue  # only ever nearer (and a column left off stays off)
-                cos, sin = math.cos(t), math.sin(t)
-                den = dirs[f, 0] * cos - dirs[f, 1] * sin
-                r = baseline * cos / den if den != 0.0 else -1.0
-                if 0.0 < r <= max_range:
+                r = _range_at_angle(t, dirs[f, 0], dirs[f, 1], baseline)
+                if 0.0 < r <= max_range:  # (not inf or NaN: the sheet misses the ray)
                     theta[f] = t
                     ranges[f] = r
                     changed[f] = True
